@@ -1,0 +1,47 @@
+"""GAE against hand-computed values, with a termination, a truncation and a rollout-end bootstrap."""
+
+import numpy as np
+import pytest
+
+from trainables.ppo.gae import compute_gae, normalize
+
+
+def test_gae_matches_hand_computation_with_truncation_and_termination() -> None:
+    # t0 -> s1 (V=1); t1 is a time-limit truncation whose final observation has V=10;
+    # t2 -> s3 (V=2); t3 terminates (its next value, 7, must be ignored).
+    rewards = np.array([1.0, 2.0, 3.0, 4.0])
+    values = np.array([0.5, 1.0, 1.5, 2.0])
+    next_values = np.array([1.0, 10.0, 2.0, 7.0])
+    terminated = np.array([False, False, False, True])
+    episode_end = np.array([False, True, False, True])
+    gamma, lam = 0.9, 0.5
+    # By hand: deltas = [1 + .9*1 - .5, 2 + .9*10 - 1, 3 + .9*2 - 1.5, 4 - 2] = [1.4, 10, 3.3, 2]
+    # A3 = 2; A2 = 3.3 + .45*2 = 4.2; A1 = 10 (episode ends, recursion cut); A0 = 1.4 + .45*10 = 5.9
+    result = compute_gae(rewards, values, next_values, terminated, episode_end, gamma, lam)
+    np.testing.assert_allclose(result.advantages, [5.9, 10.0, 4.2, 2.0])
+    np.testing.assert_allclose(result.returns, [6.4, 11.0, 5.7, 4.0])
+
+
+def test_truncation_bootstraps_but_termination_does_not() -> None:
+    args = dict(rewards=np.array([1.0]), values=np.array([0.0]), next_values=np.array([5.0]),
+                episode_end=np.array([True]), gamma=0.5, gae_lambda=0.9)
+    truncated = compute_gae(terminated=np.array([False]), **args)
+    terminated = compute_gae(terminated=np.array([True]), **args)
+    assert truncated.advantages[0] == pytest.approx(1.0 + 0.5 * 5.0)
+    assert terminated.advantages[0] == pytest.approx(1.0)
+
+
+def test_rollout_end_bootstraps_from_next_value_and_lambda_one_gives_discounted_returns() -> None:
+    rewards = np.array([1.0, 1.0, 1.0])
+    values = np.zeros(3)
+    next_values = np.array([0.0, 0.0, 4.0])  # V(s_T) = 4 after the rollout's last step
+    none = np.zeros(3, dtype=bool)
+    result = compute_gae(rewards, values, next_values, none, none, gamma=0.5, gae_lambda=1.0)
+    # lambda = 1 and V = 0 inside: A_t is the discounted return bootstrapped with V(s_T).
+    np.testing.assert_allclose(result.advantages, [1 + 0.5 + 0.25 + 0.125 * 4, 1 + 0.5 + 0.25 * 4, 1 + 0.5 * 4])
+
+
+def test_normalize_zero_mean_unit_std() -> None:
+    adv = normalize(np.array([1.0, 2.0, 3.0, 10.0]))
+    assert adv.mean() == pytest.approx(0.0, abs=1e-12)
+    assert adv.std() == pytest.approx(1.0, rel=1e-6)

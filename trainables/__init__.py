@@ -1,0 +1,1 @@
+"""Trainables: the pure PPO core (``trainables.ppo``) and, beside it, the Ray Tune adapter."""

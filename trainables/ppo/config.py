@@ -1,0 +1,220 @@
+"""The PPO core's configuration: one frozen dataclass, validated on construction.
+
+Field names are the project's config names (DESIGN.md, "Config names"): the same key is used in
+search-space files, Tune param spaces and MLflow params. Build it with ``PPOConfig(**params)`` or
+:func:`make_config` so that a stray key fails loudly instead of being ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+METHODS: tuple[str, ...] = ("vanilla", "subsample", "skip_k", "random_skip_k")
+OPTIMIZERS: tuple[str, ...] = ("adam", "adamw")
+
+
+class ConfigError(ValueError):
+    """A configuration value or key that the PPO core cannot accept; the message says what to change."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Every setting of one PPO run. Defaults are the paper's CartPole-v1 column (vanilla PPO)."""
+
+    env_id: str = "CartPole-v1"
+    """Gymnasium environment id, e.g. ``CartPole-v1`` or ``Hopper-v5``."""
+
+    method: Literal["vanilla", "subsample", "skip_k", "random_skip_k"] = "vanilla"
+    """Training variant: ``vanilla`` PPO, ``subsample`` (paper's Method 3), ``skip_k`` (Method 1) or
+    ``random_skip_k`` (Method 2)."""
+
+    subsample_fraction: float = 1.0
+    """p: fraction of each rollout's transitions that enter the gradient update (Method 3), in (0, 1]."""
+
+    skip_k: int = 2
+    """K: store every K-th transition (Method 1) or gaps of K or K+1 (Method 2); at least 1."""
+
+    rollout_steps: int = 1400
+    """T: environment steps collected per update (for every method, so env-step budgets compare)."""
+
+    minibatch_size: int = 96
+    """Transitions per gradient step; the last minibatch of an epoch may be smaller."""
+
+    update_epochs: int = 1
+    """Passes over the kept transitions per update."""
+
+    clip_coef: float = 0.2
+    """PPO clip range epsilon of the probability ratio."""
+
+    ent_coef: float = 0.01
+    """Entropy bonus coefficient at the start of training (beta_0)."""
+
+    ent_coef_end: float | None = None
+    """Entropy coefficient at the end of training, reached linearly in env steps; None keeps it constant."""
+
+    actor_lr: float = 3e-4
+    """Learning rate of the actor's optimizer."""
+
+    critic_lr: float = 5e-4
+    """Learning rate of the critic's optimizer."""
+
+    optimizer: Literal["adam", "adamw"] = "adamw"
+    """``adam`` or ``adamw`` (torch defaults otherwise, as in the author's code)."""
+
+    gamma: float = 0.99
+    """Discount factor, in [0, 1]."""
+
+    gae_lambda: float = 0.98
+    """GAE lambda, in [0, 1]."""
+
+    actor_max_grad_norm: float = 1.0
+    """Gradient-norm clip of the actor; 0 disables it."""
+
+    critic_max_grad_norm: float = 1.0
+    """Gradient-norm clip of the critic; 0 disables it."""
+
+    d_model: int = 128
+    """Hidden width. Continuous: every hidden layer. Discrete: the middle layer, outer layers d_model/2
+    (128 gives the author's 64-128-64)."""
+
+    total_steps: int = 500_000
+    """Training budget in environment steps."""
+
+    eval_interval: int = 10_000
+    """Evaluate every this many environment steps (and after the first and the last update)."""
+
+    eval_episodes: int = 5
+    """Deterministic episodes per evaluation, on a separately seeded evaluation environment."""
+
+    seed: int = 0
+    """Seed of networks, environments, action sampling and subsampling."""
+
+    device: str = "cpu"
+    """Torch device of the update (``cpu`` or ``cuda``); acting always runs on the CPU."""
+
+    mixed_precision: bool = False
+    """fp16 autocast with separate gradient scalers for actor and critic; needs a CUDA device."""
+
+    normalize_observations: bool = False
+    """Running mean/std observation normalisation (not in the paper; used by the opt-in presets)."""
+
+    normalize_rewards: bool = False
+    """Scale rewards by a running std of the discounted return (not in the paper; opt-in presets)."""
+
+    anneal_lr: bool = False
+    """Decay both learning rates linearly to zero over training (not in the paper; opt-in presets)."""
+
+    log_std_init: float = -0.5
+    """Initial state-independent log-std of the continuous actor (author's code: -0.5, clamped to [-2, 2])."""
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    # Derived values are properties, not fields (DESIGN.md).
+    @property
+    def kept_per_update(self) -> int:
+        """floor(p * T) for Method 3, T for vanilla; the stored count of Methods 1/2 varies per rollout."""
+        if self.method == "subsample":
+            return int(math.floor(self.subsample_fraction * self.rollout_steps))
+        if self.method == "skip_k":
+            return self.rollout_steps // self.skip_k
+        if self.method == "random_skip_k":
+            return self.rollout_steps // (self.skip_k + 1)
+        return self.rollout_steps
+
+    @property
+    def num_updates(self) -> int:
+        """Updates needed to reach ``total_steps``."""
+        return math.ceil(self.total_steps / self.rollout_steps)
+
+    def to_dict(self) -> dict[str, Any]:
+        """All fields as plain values (for JSON, Tune and MLflow params)."""
+        return dataclasses.asdict(self)
+
+
+def config_keys() -> tuple[str, ...]:
+    """The valid config names."""
+    return tuple(f.name for f in dataclasses.fields(PPOConfig))
+
+
+def check_keys(params: dict[str, Any]) -> None:
+    """Raise ConfigError naming the closest valid key for every unknown key in ``params``."""
+    valid = config_keys()
+    for key in params:
+        if key not in valid:
+            close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+            hint = f"; did you mean '{close[0]}'?" if close else f"; valid keys are: {', '.join(valid)}"
+            raise ConfigError(f"unknown config key '{key}'{hint}")
+
+
+def make_config(params: dict[str, Any]) -> PPOConfig:
+    """``PPOConfig(**params)`` with a ConfigError (closest valid key) instead of a TypeError."""
+    check_keys(params)
+    return PPOConfig(**params)
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)
+
+
+def _validate(c: PPOConfig) -> None:
+    _require(c.method in METHODS, f"method={c.method!r} is not one of {', '.join(METHODS)}")
+    _require(
+        c.optimizer in OPTIMIZERS, f"optimizer={c.optimizer!r} is not one of {', '.join(OPTIMIZERS)}"
+    )
+    _require(
+        isinstance(c.subsample_fraction, (int, float)) and 0.0 < c.subsample_fraction <= 1.0,
+        f"subsample_fraction={c.subsample_fraction!r} must be in (0, 1] (1 keeps every transition)",
+    )
+    _require(
+        c.method in ("subsample", "vanilla") or c.subsample_fraction == 1.0,
+        f"subsample_fraction={c.subsample_fraction} only applies to method='subsample'; "
+        f"method={c.method!r} needs subsample_fraction=1.0",
+    )
+    _require(
+        c.method != "vanilla" or c.subsample_fraction == 1.0,
+        f"method='vanilla' keeps every transition; for subsample_fraction={c.subsample_fraction} "
+        "use method='subsample'",
+    )
+    for name in ("skip_k", "rollout_steps", "minibatch_size", "update_epochs", "d_model",
+                 "total_steps", "eval_interval", "eval_episodes"):
+        value = getattr(c, name)
+        _require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                 f"{name}={value!r} must be an integer >= 1")
+    for name in ("actor_lr", "critic_lr", "clip_coef", "ent_coef", "actor_max_grad_norm",
+                 "critic_max_grad_norm"):
+        value = getattr(c, name)
+        _require(isinstance(value, (int, float)) and value >= 0 and math.isfinite(value),
+                 f"{name}={value!r} must be a finite number >= 0")
+    _require(c.actor_lr > 0 and c.critic_lr > 0,
+             f"learning rates must be > 0 (actor_lr={c.actor_lr}, critic_lr={c.critic_lr})")
+    _require(c.ent_coef_end is None or (math.isfinite(c.ent_coef_end) and c.ent_coef_end >= 0),
+             f"ent_coef_end={c.ent_coef_end!r} must be None (constant) or a number >= 0")
+    _require(0.0 <= c.gamma <= 1.0, f"gamma={c.gamma} must be in [0, 1]")
+    _require(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda={c.gae_lambda} must be in [0, 1]")
+    _require(c.d_model >= 2, f"d_model={c.d_model} must be >= 2")
+    _require(c.device == "cpu" or c.device.startswith("cuda"),
+             f"device={c.device!r} must be 'cpu' or 'cuda[:N]'")
+    _require(not c.mixed_precision or c.device.startswith("cuda"),
+             "mixed_precision=True needs device='cuda' (fp16 autocast is GPU only, as in the paper)")
+    kept = c.kept_per_update
+    if c.method == "subsample":
+        _require(
+            kept >= c.minibatch_size,
+            f"floor(subsample_fraction * rollout_steps) = floor({c.subsample_fraction} * "
+            f"{c.rollout_steps}) = {kept} is smaller than minibatch_size={c.minibatch_size}; "
+            f"raise subsample_fraction to at least {c.minibatch_size / c.rollout_steps:.4f} "
+            "or lower minibatch_size",
+        )
+    else:
+        _require(
+            kept >= c.minibatch_size,
+            f"method={c.method!r} keeps about {kept} of rollout_steps={c.rollout_steps} transitions, "
+            f"fewer than minibatch_size={c.minibatch_size}; raise rollout_steps or lower minibatch_size",
+        )
+

@@ -1,0 +1,170 @@
+"""Actor and critic networks as in the author's notebooks (PAPER.md), plus a numpy mirror for acting.
+
+- Actor and critic are separate networks (separate optimizers in the trainer), default PyTorch init.
+- Discrete: Linear(obs, d/2)-ReLU-Linear(d/2, d)-ReLU-Linear(d, d/2)-ReLU-Linear(d/2, out) for both;
+  d_model=128 is the author's 64-128-64 (17,026 actor parameters on CartPole-v1, as the paper's table).
+- Continuous actor: three hidden ReLU layers of d_model, a mean head and a state-independent log-std
+  (initialised at -0.5, clamped to [-2, 2]); actions are tanh(u), u ~ N(mean, std), rescaled to the action
+  bounds, with the tanh log-det correction. Continuous critic: two hidden ReLU layers of d_model.
+
+Acting needs only an action per step, so it runs on a numpy copy of the actor (:class:`NumpyActor`), about
+5x cheaper per step than a torch forward; log-probs and values of the whole rollout are then computed in
+one batched torch pass, which is exact because the policy does not change during a rollout.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+LOG_STD_MIN, LOG_STD_MAX = -2.0, 2.0
+_LOG2 = math.log(2.0)
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    """Linear layers of the given sizes with ReLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def discrete_hidden(d_model: int) -> list[int]:
+    """Hidden widths of the discrete networks: d/2, d, d/2."""
+    return [max(1, d_model // 2), d_model, max(1, d_model // 2)]
+
+
+class PolicyOutput(NamedTuple):
+    """Batched log-probs and entropies, each of shape (B,)."""
+
+    log_prob: torch.Tensor
+    entropy: torch.Tensor
+
+
+class DiscreteActor(nn.Module):
+    """Categorical policy over ``n_actions`` logits."""
+
+    def __init__(self, obs_dim: int, n_actions: int, d_model: int) -> None:
+        super().__init__()
+        self.net = mlp([obs_dim, *discrete_hidden(d_model), n_actions])
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> PolicyOutput:
+        """obs (B, obs_dim), actions (B,) int64 -> log-prob and entropy, each (B,)."""
+        logits = self.net(obs)
+        log_probs = torch.log_softmax(logits, dim=-1)
+        log_prob = log_probs.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1)
+        return PolicyOutput(log_prob, entropy)
+
+
+def log1m_tanh_sq(u: torch.Tensor) -> torch.Tensor:
+    """log(1 - tanh(u)^2), computed stably as 2 * (log 2 - u - softplus(-2u))."""
+    return 2.0 * (_LOG2 - u - nn.functional.softplus(-2.0 * u))
+
+
+class TanhGaussianActor(nn.Module):
+    """tanh-squashed Gaussian with state-independent log-std, rescaled to [low, high].
+
+    The stored action is the pre-tanh sample u (shape (B, act_dim)); the environment gets
+    ``low + (tanh(u) + 1) * (high - low) / 2``. The log-density is that of the action the
+    environment receives: log N(u) - sum log(1 - tanh(u)^2) - sum log((high - low) / 2).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, d_model: int, low: np.ndarray,
+                 high: np.ndarray, log_std_init: float = -0.5) -> None:
+        super().__init__()
+        self.net = mlp([obs_dim, d_model, d_model, d_model, act_dim])
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std_init)))
+        half_range = (np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)) / 2.0
+        self.register_buffer("log_half_range_sum", torch.tensor(float(np.log(half_range).sum())))
+
+    def clamped_log_std(self) -> torch.Tensor:
+        """log-std clamped to [-2, 2], shape (act_dim,)."""
+        return self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def evaluate(self, obs: torch.Tensor, pre_tanh: torch.Tensor) -> PolicyOutput:
+        """obs (B, obs_dim), pre_tanh (B, act_dim) -> log-prob of the rescaled action and entropy, (B,).
+
+        The entropy is that of the Gaussian before the tanh (the squashed entropy has no closed form);
+        with a state-independent std it is the same for every state.
+        """
+        mean = self.net(obs)
+        log_std = self.clamped_log_std()
+        dist = torch.distributions.Normal(mean, log_std.exp())
+        log_prob = dist.log_prob(pre_tanh).sum(-1) - log1m_tanh_sq(pre_tanh).sum(-1)
+        log_prob = log_prob - self.log_half_range_sum
+        entropy = dist.entropy().sum(-1)
+        return PolicyOutput(log_prob, entropy)
+
+
+class Critic(nn.Module):
+    """State-value network; ``forward`` maps obs (B, obs_dim) to values (B,)."""
+
+    def __init__(self, obs_dim: int, hidden: list[int]) -> None:
+        super().__init__()
+        self.net = mlp([obs_dim, *hidden, 1])
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+class NumpyMLP:
+    """A float32 numpy copy of an ``mlp`` (ReLU between layers); forward of one obs (obs_dim,)."""
+
+    def __init__(self, net: nn.Sequential) -> None:
+        linears = [m for m in net if isinstance(m, nn.Linear)]
+        self.weights = [np.ascontiguousarray(m.weight.detach().cpu().numpy().T, dtype=np.float32)
+                        for m in linears]
+        self.biases = [m.bias.detach().cpu().numpy().astype(np.float32) for m in linears]
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = x @ w + b
+            if i < last:
+                np.maximum(x, 0.0, out=x)
+        return x
+
+
+class NumpyActor:
+    """Per-step action selection on a numpy snapshot of the actor (no autograd, no torch dispatch).
+
+    Discrete: inverse-CDF sampling of softmax(logits) with one uniform draw. Continuous: u = mean +
+    std * N(0, 1) draw, returned as the stored pre-tanh action. Rebuild it after every update.
+    """
+
+    def __init__(self, actor: nn.Module, low: np.ndarray | None = None,
+                 high: np.ndarray | None = None) -> None:
+        self.mlp = NumpyMLP(actor.net)
+        self.continuous = isinstance(actor, TanhGaussianActor)
+        if self.continuous:
+            assert low is not None and high is not None
+            self.std = actor.clamped_log_std().detach().cpu().exp().numpy().astype(np.float32)
+            self.low = np.asarray(low, dtype=np.float64)
+            self.half_range = (np.asarray(high, dtype=np.float64) - self.low) / 2.0
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray | int:
+        """One stochastic action: an int (discrete) or the pre-tanh sample u (act_dim,) float32."""
+        out = self.mlp(obs)
+        if self.continuous:
+            return out + self.std * rng.standard_normal(out.shape[0]).astype(np.float32)
+        z = np.exp(out - out.max())
+        cdf = np.cumsum(z)
+        return int(min(np.searchsorted(cdf, rng.random() * cdf[-1], side="right"), len(cdf) - 1))
+
+    def deterministic(self, obs: np.ndarray) -> np.ndarray | int:
+        """Evaluation action: argmax (discrete) or the mean as pre-tanh u (continuous)."""
+        out = self.mlp(obs)
+        return out if self.continuous else int(np.argmax(out))
+
+    def to_env(self, action: np.ndarray | int) -> np.ndarray | int:
+        """The environment's action: tanh(u) rescaled to the bounds (continuous), unchanged otherwise."""
+        if self.continuous:
+            return self.low + (np.tanh(action.astype(np.float64)) + 1.0) * self.half_range
+        return action

@@ -1,0 +1,106 @@
+"""The paper's hyperparameter tables (the one place they are quoted), and opt-in presets.
+
+Source: the paper's Tables 1 and 2 (``shared/seed``; summary in ``shared/PAPER.md``) and, for what the
+tables leave out, the author's notebooks: discrete minibatch 96 and gradient-norm clip 1.0 on both
+networks; the discrete entropy coefficient is constant (only the MuJoCo one decays).
+
+``paper_preset(env_id, p)`` gives the faithful settings. ``tuned_preset(env_id, p)`` is an opt-in MuJoCo
+variant with observation and reward normalisation (which the paper lacks); it is not the paper's method.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+DISCRETE_ENVS: tuple[str, ...] = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
+MUJOCO_ENVS: tuple[str, ...] = ("HalfCheetah-v5", "Hopper-v5")
+PAPER_ENVS: tuple[str, ...] = DISCRETE_ENVS + MUJOCO_ENVS
+
+# Table 1 (discrete). The p columns of one environment differ only in p.
+_DISCRETE_COMMON: dict[str, Any] = {
+    "rollout_steps": 1400, "optimizer": "adamw", "actor_lr": 3e-4, "critic_lr": 5e-4,
+    "update_epochs": 1, "gamma": 0.99, "gae_lambda": 0.98, "d_model": 128,
+    # From the author's notebooks, not the table:
+    "minibatch_size": 96, "actor_max_grad_norm": 1.0, "critic_max_grad_norm": 1.0,
+    "ent_coef_end": None,
+}
+_DISCRETE: dict[str, dict[str, Any]] = {
+    "CartPole-v1": {"total_steps": 500_000, "clip_coef": 0.20, "ent_coef": 0.01},
+    "Acrobot-v1": {"total_steps": 900_000, "clip_coef": 0.20, "ent_coef": 0.09},
+    "LunarLander-v3": {"total_steps": 1_000_000, "clip_coef": 0.18, "ent_coef": 0.05},
+}
+PAPER_P: dict[str, tuple[float, ...]] = {
+    "CartPole-v1": (1.0, 0.75),
+    "Acrobot-v1": (1.0, 0.80, 0.65),
+    "LunarLander-v3": (1.0, 0.75, 0.65),
+    "HalfCheetah-v5": (1.0, 0.85, 0.75, 0.65),
+    "Hopper-v5": (1.0, 0.85, 0.75, 0.65),
+}
+"""The p values the paper ran per environment."""
+
+# Table 2 (HalfCheetah-v5 and Hopper-v5, shared).
+_MUJOCO_COMMON: dict[str, Any] = {
+    "total_steps": 1_200_000, "rollout_steps": 2048, "optimizer": "adam", "actor_lr": 9e-5,
+    "critic_lr": 3e-4, "minibatch_size": 256, "gamma": 0.995, "gae_lambda": 0.96,
+    "actor_max_grad_norm": 0.5, "critic_max_grad_norm": 0.8, "ent_coef": 1e-4, "ent_coef_end": 0.0,
+}
+MUJOCO_BY_P: dict[float, dict[str, Any]] = {
+    1.00: {"clip_coef": 0.18, "update_epochs": 10, "d_model": 128},
+    0.85: {"clip_coef": 0.18, "update_epochs": 10, "d_model": 128},
+    0.75: {"clip_coef": 0.18, "update_epochs": 8, "d_model": 96},
+    0.65: {"clip_coef": 0.15, "update_epochs": 6, "d_model": 96},
+}
+"""The p columns of Table 2: epochs, d_model and clip change with p (a confound the paper notes)."""
+
+EVAL_INTERVAL: dict[str, int] = {
+    "CartPole-v1": 10_000, "Acrobot-v1": 10_000, "LunarLander-v3": 10_000,
+    "HalfCheetah-v5": 20_480, "Hopper-v5": 20_480,
+}
+"""Our choice: the paper evaluates 'every K training steps' without giving K."""
+
+
+def nearest_column(p: float, columns: tuple[float, ...] | list[float]) -> float:
+    """The tabulated p closest to ``p`` (ties go to the larger p)."""
+    return min(columns, key=lambda col: (round(abs(col - p), 9), -col))
+
+
+def _check(env_id: str, p: float) -> None:
+    if env_id not in PAPER_ENVS:
+        raise ValueError(f"no paper preset for env '{env_id}'; presets exist for {', '.join(PAPER_ENVS)}")
+    if not 0.0 < p <= 1.0:
+        raise ValueError(f"subsample_fraction={p} must be in (0, 1]")
+
+
+def paper_preset(env_id: str, subsample_fraction: float = 1.0, method: str | None = None) -> dict[str, Any]:
+    """The paper's settings for ``env_id`` at fraction p, as PPOConfig keyword arguments.
+
+    ``method`` defaults to ``vanilla`` for p = 1 and ``subsample`` otherwise; ``skip_k`` and
+    ``random_skip_k`` take the p = 1 column. For MuJoCo, a p between the table's columns takes the
+    nearest column's epochs, d_model and clip (see :func:`nearest_column`).
+    """
+    p = float(subsample_fraction)
+    _check(env_id, p)
+    method = method or ("vanilla" if p == 1.0 else "subsample")
+    if env_id in _DISCRETE:
+        params = {**_DISCRETE_COMMON, **_DISCRETE[env_id]}
+    else:
+        params = {**_MUJOCO_COMMON, **MUJOCO_BY_P[nearest_column(p, tuple(MUJOCO_BY_P))]}
+    params.update(env_id=env_id, method=method, subsample_fraction=p,
+                  eval_interval=EVAL_INTERVAL[env_id])
+    return params
+
+
+def tuned_preset(env_id: str, subsample_fraction: float = 1.0, method: str | None = None) -> dict[str, Any]:
+    """Opt-in MuJoCo preset: the paper's settings plus observation and reward normalisation, a larger
+    actor learning rate and linear learning-rate decay (common practice, e.g. CleanRL's PPO). Not the
+    paper's method; use it when the faithful preset falls short. Discrete envs get the paper preset.
+    """
+    params = paper_preset(env_id, subsample_fraction, method)
+    if env_id in MUJOCO_ENVS:
+        params.update(normalize_observations=True, normalize_rewards=True, anneal_lr=True,
+                      actor_lr=3e-4, critic_lr=1e-3, gamma=0.99, gae_lambda=0.95)
+    return params
+
+
+PRESETS = {"paper": paper_preset, "tuned": tuned_preset}
+"""Preset families by name, for the command line and search-space files."""

@@ -1,0 +1,451 @@
+"""The PPO trainer: one call per training iteration (rollout -> GAE -> subsample -> update -> evaluate).
+
+Knows torch and gymnasium, nothing of Ray or MLflow. ``PPOTrainer.train_iteration()`` returns the metrics
+of DESIGN.md for one update; ``state_dict()`` / ``load_state_dict()`` hold everything needed to continue
+exactly where training stopped (networks, optimizers, RNG states, counters, the running episode).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from contextlib import nullcontext
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from trainables.ppo import metrics as M
+from trainables.ppo.config import PPOConfig, make_config
+from trainables.ppo.gae import compute_gae, normalize
+from trainables.ppo.networks import (Critic, DiscreteActor, NumpyActor, TanhGaussianActor,
+                                     discrete_hidden)
+from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
+
+EVAL_SEED_OFFSET = 1_000_000
+"""Evaluation episode k of a run with seed s is reset with seed EVAL_SEED_OFFSET + 1000 * s + k, so every
+evaluation of a run scores the same episodes and only the policy changes between evaluations."""
+
+
+class Rollout(NamedTuple):
+    """The stored transitions of one rollout (N of them; N = T except for Methods 1 and 2).
+
+    obs (N, obs_dim) float32; actions (N,) int64 or (N, act_dim) float32 pre-tanh samples;
+    rewards (N,) float64 (for Methods 1/2 the summed rewards); next_obs (N, obs_dim) float32, the
+    observation after the transition (the final observation at an episode end);
+    terminated (N,) bool; episode_end (N,) bool (terminated or truncated).
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    episode_end: np.ndarray
+
+
+class Batch(NamedTuple):
+    """Update tensors for the N stored transitions: obs (N, obs_dim), actions (N,) or (N, act_dim),
+    old_log_prob (N,), advantages (N,) normalised over the full rollout, returns (N,) lambda-returns."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    old_log_prob: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+
+
+def make_env(env_id: str) -> gym.Env:
+    """The gymnasium environment with its registered time limit."""
+    try:
+        return gym.make(env_id)
+    except gym.error.Error as exc:
+        raise ValueError(f"cannot make environment '{env_id}': {exc}") from exc
+
+
+class PPOTrainer:
+    """PPO on one environment that runs on across rollout and episode boundaries."""
+
+    def __init__(self, config: PPOConfig | dict[str, Any],
+                 env_factory: Callable[[str], gym.Env] = make_env) -> None:
+        """``env_factory(env_id)`` builds the training and the evaluation environment (default:
+        ``gym.make`` with the registered time limit)."""
+        self.config = config if isinstance(config, PPOConfig) else make_config(dict(config))
+        c = self.config
+        self.device = torch.device(c.device)
+        torch.manual_seed(c.seed)
+        seeds = np.random.SeedSequence(c.seed).spawn(4)
+        self.rng_act = np.random.default_rng(seeds[0])  # action sampling
+        self.rng_update = np.random.default_rng(seeds[1])  # subsample draw and minibatch order
+        self.rng_gap = np.random.default_rng(seeds[2])  # Method 2 gap draws
+        self.rng_env = np.random.default_rng(seeds[3])  # reset seeds of training episodes
+
+        self.env = env_factory(c.env_id)
+        self.eval_env = env_factory(c.env_id)
+        obs_space, act_space = self.env.observation_space, self.env.action_space
+        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+            raise ValueError(f"{c.env_id}: only flat Box observations are supported, got {obs_space}")
+        self.obs_dim = int(obs_space.shape[0])
+        self.continuous = isinstance(act_space, gym.spaces.Box)
+        if self.continuous:
+            self.act_dim = int(act_space.shape[0])
+            self.low, self.high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
+            self.actor: nn.Module = TanhGaussianActor(self.obs_dim, self.act_dim, c.d_model,
+                                                      self.low, self.high, c.log_std_init)
+            self.critic = Critic(self.obs_dim, [c.d_model, c.d_model])
+        elif isinstance(act_space, gym.spaces.Discrete):
+            self.act_dim = int(act_space.n)
+            self.low = self.high = None
+            self.actor = DiscreteActor(self.obs_dim, self.act_dim, c.d_model)
+            self.critic = Critic(self.obs_dim, discrete_hidden(c.d_model))
+        else:
+            raise ValueError(f"{c.env_id}: action space {act_space} is neither Discrete nor Box")
+        self.actor.to(self.device)
+        self.critic.to(self.device)
+        opt_cls = torch.optim.AdamW if c.optimizer == "adamw" else torch.optim.Adam
+        self.actor_opt = opt_cls(self.actor.parameters(), lr=c.actor_lr)
+        self.critic_opt = opt_cls(self.critic.parameters(), lr=c.critic_lr)
+        amp = c.mixed_precision
+        self.actor_scaler = torch.amp.GradScaler("cuda", enabled=amp)
+        self.critic_scaler = torch.amp.GradScaler("cuda", enabled=amp)
+        self.obs_norm = ObservationNormalizer((self.obs_dim,)) if c.normalize_observations else None
+        self.reward_scaler = RewardScaler(c.gamma) if c.normalize_rewards else None
+
+        # Preallocated rollout storage (DESIGN.md: the hot loop writes into fixed arrays).
+        T = c.rollout_steps
+        self._obs = np.zeros((T, self.obs_dim), dtype=np.float32)
+        self._next_obs = np.zeros((T, self.obs_dim), dtype=np.float32)
+        if self.continuous:
+            self._actions = np.zeros((T, self.act_dim), dtype=np.float32)
+        else:
+            self._actions = np.zeros(T, dtype=np.int64)
+        self._rewards = np.zeros(T, dtype=np.float64)
+        self._terminated = np.zeros(T, dtype=bool)
+        self._episode_end = np.zeros(T, dtype=bool)
+
+        # Counters and the running episode.
+        self.env_steps = 0
+        self.updates = 0
+        self.episodes = 0
+        self.last_eval_return = math.nan
+        self.last_timings: dict[str, float] = {}
+        self._countdown = 0  # Methods 1/2: steps to skip before the next stored one
+        self._pending_reward = 0.0  # Methods 1/2: rewards of skipped steps not yet stored
+        self._start_episode()
+
+    # ------------------------------------------------------------------ episodes
+    def _start_episode(self) -> None:
+        self._episode_seed = int(self.rng_env.integers(2**31 - 1))
+        self._raw_obs, _ = self.env.reset(seed=self._episode_seed)
+        self._episode_actions: list[Any] = []
+        self._episode_return = 0.0
+        self._episode_length = 0
+
+    @property
+    def done(self) -> bool:
+        """True once ``total_steps`` environment steps have been collected."""
+        return self.env_steps >= self.config.total_steps
+
+    def _normalize_obs(self, raw: np.ndarray, update: bool) -> np.ndarray:
+        if self.obs_norm is None:
+            return np.asarray(raw, dtype=np.float32)
+        return self.obs_norm(raw, update)
+
+    # ------------------------------------------------------------------ rollout
+    def _next_gap(self) -> int:
+        """Steps from one stored transition to the next: K (Method 1) or K / K+1 (Method 2)."""
+        k = self.config.skip_k
+        if self.config.method == "random_skip_k":
+            # Paper, Method 2: epsilon ~ N(0, 1); k' = k if epsilon > 0 else k + 1, drawn for every gap.
+            return k if self.rng_gap.standard_normal() > 0 else k + 1
+        return k
+
+    def collect_rollout(self, actor: NumpyActor | None = None) -> tuple[Rollout, list[float]]:
+        """Run the policy for ``rollout_steps`` environment steps; returns the stored transitions and
+        the returns of the episodes that finished.
+
+        vanilla / subsample store every step. skip_k (Method 1) stores every K-th step and random_skip_k
+        (Method 2) steps K or K+1 apart; both sum the rewards of the skipped steps into the next stored
+        transition and always store an episode's last step. This is the paper's procedure with its
+        flaws kept on purpose: the summed rewards were earned by earlier actions, so credit goes to the
+        wrong action, and GAE then discounts across a K-step gap with a single gamma.
+        """
+        c = self.config
+        actor = actor or NumpyActor(self.actor, self.low, self.high)
+        every_step = c.method in ("vanilla", "subsample")
+        obs_buf, next_buf, act_buf = self._obs, self._next_obs, self._actions
+        rew_buf, term_buf, end_buf = self._rewards, self._terminated, self._episode_end
+        env, rng, scaler = self.env, self.rng_act, self.reward_scaler
+        finished: list[float] = []
+        n = 0
+        for _ in range(c.rollout_steps):
+            obs = self._normalize_obs(self._raw_obs, update=True)
+            store = every_step or self._countdown == 0
+            action = actor.sample(obs, rng)
+            env_action = actor.to_env(action)
+            raw_next, reward, terminated, truncated, _ = env.step(env_action)
+            self._episode_actions.append(env_action)
+            self._episode_return += float(reward)
+            self._episode_length += 1
+            episode_end = terminated or truncated
+            self._pending_reward += scaler(float(reward), episode_end) if scaler else float(reward)
+            if store or episode_end:
+                if n > 0 and not end_buf[n - 1]:
+                    next_buf[n - 1] = obs  # the previous stored transition leads to this state
+                obs_buf[n] = obs
+                act_buf[n] = action
+                rew_buf[n] = self._pending_reward
+                term_buf[n] = terminated
+                end_buf[n] = episode_end
+                self._pending_reward = 0.0
+                n += 1
+                if not every_step:
+                    self._countdown = self._next_gap() - 1
+            elif not every_step:
+                self._countdown -= 1
+            if episode_end:
+                # The final observation, not the reset one: truncation bootstraps from it (gae.py).
+                next_buf[n - 1] = self._normalize_obs(raw_next, update=False)
+                finished.append(self._episode_return)
+                self.episodes += 1
+                self._countdown = 0  # the first step of the next episode is always stored
+                self._start_episode()
+            else:
+                self._raw_obs = raw_next
+        if n > 0 and not end_buf[n - 1]:
+            next_buf[n - 1] = self._normalize_obs(self._raw_obs, update=False)
+        self.env_steps += c.rollout_steps
+        rollout = Rollout(obs_buf[:n].copy(), act_buf[:n].copy(), rew_buf[:n].copy(),
+                          next_buf[:n].copy(), term_buf[:n].copy(), end_buf[:n].copy())
+        return rollout, finished
+
+    # ------------------------------------------------------------------ update
+    def _tensor(self, x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(x, device=self.device)
+
+    def prepare_batch(self, rollout: Rollout) -> tuple[Batch, dict[str, float]]:
+        """One batched pass for old log-probs and values, then GAE on the full rollout.
+
+        Returns the update batch and the pre-update rollout metrics (explained variance, value bias).
+        """
+        c = self.config
+        obs, next_obs = self._tensor(rollout.obs), self._tensor(rollout.next_obs)
+        actions = self._tensor(rollout.actions)
+        with torch.no_grad():
+            old_log_prob = self.actor.evaluate(obs, actions).log_prob
+            values = self.critic(obs).double().cpu().numpy()
+            next_values = self.critic(next_obs).double().cpu().numpy()
+        gae = compute_gae(rollout.rewards, values, next_values, rollout.terminated,
+                          rollout.episode_end, c.gamma, c.gae_lambda)
+        residual = gae.returns - values
+        var_returns = float(np.var(gae.returns))
+        stats = {
+            M.EXPLAINED_VARIANCE: math.nan if var_returns == 0 else 1.0 - float(np.var(residual)) / var_returns,
+            M.VALUE_BIAS: float(residual.mean()),  # positive: the critic underestimates
+        }
+        batch = Batch(obs, actions, old_log_prob,
+                      self._tensor(normalize(gae.advantages).astype(np.float32)),
+                      self._tensor(gae.returns.astype(np.float32)))
+        return batch, stats
+
+    def update_indices(self, n: int) -> np.ndarray:
+        """Indices of the transitions that enter this update's gradient steps."""
+        c = self.config
+        if c.method == "subsample":
+            # Paper, Algorithm 1, line 6: after GAE on the full rollout, draw floor(p * T) indices
+            # uniformly without replacement, once per update; every epoch reuses this subset.
+            keep = int(math.floor(c.subsample_fraction * n))
+            return np.sort(self.rng_update.choice(n, size=keep, replace=False))
+        return np.arange(n)
+
+    def _coefficients(self) -> tuple[float, float]:
+        """(entropy coefficient, learning-rate factor) at the current training progress."""
+        c = self.config
+        progress = min(1.0, self.env_steps / c.total_steps)
+        ent = c.ent_coef if c.ent_coef_end is None else c.ent_coef + (c.ent_coef_end - c.ent_coef) * progress
+        lr_factor = max(0.0, 1.0 - progress) if c.anneal_lr else 1.0
+        return ent, lr_factor
+
+    def update(self, batch: Batch, indices: np.ndarray) -> dict[str, float]:
+        """PPO update on ``batch[indices]``: clipped surrogate plus entropy bonus for the actor, value MSE
+        for the critic; separate optimizers, gradient clips and (on CUDA) fp16 gradient scalers."""
+        c = self.config
+        ent_coef, lr_factor = self._coefficients()
+        for opt, lr in ((self.actor_opt, c.actor_lr), (self.critic_opt, c.critic_lr)):
+            for group in opt.param_groups:
+                group["lr"] = lr * lr_factor
+        autocast = (torch.autocast(device_type="cuda", dtype=torch.float16)
+                    if c.mixed_precision else nullcontext())
+        sums = {M.KL: 0.0, M.ENTROPY: 0.0, M.CRITIC_LOSS: 0.0, M.POLICY_LOSS: 0.0, M.CLIP_FRACTION: 0.0}
+        steps = 0
+        for _ in range(c.update_epochs):
+            order = self.rng_update.permutation(indices)
+            for start in range(0, len(order), c.minibatch_size):
+                mb = self._tensor(order[start:start + c.minibatch_size])
+                obs, adv = batch.obs[mb], batch.advantages[mb]
+                with autocast:
+                    out = self.actor.evaluate(obs, batch.actions[mb])
+                    log_ratio = out.log_prob.float() - batch.old_log_prob[mb]
+                    ratio = log_ratio.exp()
+                    surrogate = torch.min(ratio * adv, ratio.clamp(1 - c.clip_coef, 1 + c.clip_coef) * adv)
+                    policy_loss = -surrogate.mean()
+                    entropy = out.entropy.float().mean()
+                    actor_loss = policy_loss - ent_coef * entropy
+                self._step(self.actor, self.actor_opt, self.actor_scaler, actor_loss, c.actor_max_grad_norm)
+                with autocast:
+                    critic_loss = ((self.critic(obs).float() - batch.returns[mb]) ** 2).mean()
+                self._step(self.critic, self.critic_opt, self.critic_scaler, critic_loss,
+                           c.critic_max_grad_norm)
+                with torch.no_grad():
+                    # KL(old || new) with the plain estimator mean(old_logp - new_logp) ("k1"), as the
+                    # author's notebooks log it; it is unbiased but can be negative on a minibatch.
+                    sums[M.KL] += float(-log_ratio.mean())
+                    sums[M.ENTROPY] += float(entropy)
+                    sums[M.CRITIC_LOSS] += float(critic_loss)
+                    sums[M.POLICY_LOSS] += float(policy_loss)
+                    sums[M.CLIP_FRACTION] += float(((ratio - 1.0).abs() > c.clip_coef).float().mean())
+                steps += 1
+        return {k: v / steps for k, v in sums.items()}
+
+    @staticmethod
+    def _step(net: nn.Module, opt: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
+              loss: torch.Tensor, max_norm: float) -> None:
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        if max_norm > 0:
+            scaler.unscale_(opt)
+            nn.utils.clip_grad_norm_(net.parameters(), max_norm)
+        scaler.step(opt)
+        scaler.update()
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, episodes: int | None = None) -> float:
+        """Mean return of deterministic episodes (argmax, or tanh of the mean) on the evaluation env.
+
+        Episode k is reset with a fixed seed (see EVAL_SEED_OFFSET); observation statistics are frozen.
+        """
+        c = self.config
+        actor = NumpyActor(self.actor, self.low, self.high)
+        returns = []
+        for k in range(episodes or c.eval_episodes):
+            raw, _ = self.eval_env.reset(seed=EVAL_SEED_OFFSET + 1000 * c.seed + k)
+            total, finished = 0.0, False
+            while not finished:
+                action = actor.to_env(actor.deterministic(self._normalize_obs(raw, update=False)))
+                raw, reward, terminated, truncated, _ = self.eval_env.step(action)
+                total += float(reward)
+                finished = terminated or truncated
+            returns.append(total)
+        return float(np.mean(returns))
+
+    # ------------------------------------------------------------------ one iteration
+    def train_iteration(self) -> dict[str, float]:
+        """Collect one rollout, update once, evaluate when due; returns DESIGN.md's metrics."""
+        if self.done:
+            raise RuntimeError(f"training is complete: env_steps={self.env_steps} >= "
+                               f"total_steps={self.config.total_steps}")
+        c = self.config
+        t0 = time.perf_counter()
+        steps_before = self.env_steps
+        rollout, finished = self.collect_rollout()
+        t1 = time.perf_counter()
+        batch, rollout_stats = self.prepare_batch(rollout)
+        indices = self.update_indices(len(rollout.rewards))
+        t2 = time.perf_counter()
+        update_stats = self.update(batch, indices)
+        self.updates += 1
+        t3 = time.perf_counter()
+        due = (self.updates == 1 or self.done
+               or self.env_steps // c.eval_interval > steps_before // c.eval_interval)
+        if due:
+            self.last_eval_return = self.evaluate()
+        t4 = time.perf_counter()
+        self.last_timings = {"acting": t1 - t0, "gae": t2 - t1, "update": t3 - t2, "eval": t4 - t3}
+        result = {
+            M.ENV_STEPS: float(self.env_steps),
+            M.EVAL_RETURN: self.last_eval_return,
+            M.TRAIN_RETURN: float(np.mean(finished)) if finished else math.nan,
+            **update_stats,
+            **rollout_stats,
+            M.KEPT_TRANSITIONS: float(len(indices)),
+            M.SPS: (self.env_steps - steps_before) / (t4 - t0),
+        }
+        return {name: result[name] for name in M.METRIC_NAMES}
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue training exactly: networks, optimizers, gradient scalers, RNG
+        states, counters, normaliser statistics and the running episode (its reset seed and actions,
+        replayed on restore because gymnasium environments cannot be saved in general)."""
+        return {
+            "config": self.config.to_dict(),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "actor_scaler": self.actor_scaler.state_dict(),
+            "critic_scaler": self.critic_scaler.state_dict(),
+            "rng": {name: getattr(self, name).bit_generator.state
+                    for name in ("rng_act", "rng_update", "rng_gap", "rng_env")},
+            "torch_rng": torch.get_rng_state(),
+            "counters": {"env_steps": self.env_steps, "updates": self.updates,
+                         "episodes": self.episodes, "last_eval_return": self.last_eval_return,
+                         "countdown": self._countdown, "pending_reward": self._pending_reward},
+            "episode": {"seed": self._episode_seed, "actions": list(self._episode_actions),
+                        "return": self._episode_return, "length": self._episode_length,
+                        "raw_obs": np.array(self._raw_obs)},
+            "obs_norm": self.obs_norm.stats.state_dict() if self.obs_norm else None,
+            "reward_scaler": self.reward_scaler.state_dict() if self.reward_scaler else None,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a ``state_dict()``; the trainer must have been built with the same config."""
+        saved = make_config(state["config"])
+        if saved != self.config:
+            diff = {k: (v, getattr(self.config, k)) for k, v in saved.to_dict().items()
+                    if getattr(self.config, k) != v}
+            raise ValueError(f"state was saved with a different config (saved, current): {diff}")
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.actor_scaler.load_state_dict(state["actor_scaler"])
+        self.critic_scaler.load_state_dict(state["critic_scaler"])
+        for name, rng_state in state["rng"].items():
+            getattr(self, name).bit_generator.state = rng_state
+        torch.set_rng_state(state["torch_rng"])
+        counters = state["counters"]
+        self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
+        self.episodes, self.last_eval_return = int(counters["episodes"]), float(counters["last_eval_return"])
+        self._countdown, self._pending_reward = int(counters["countdown"]), float(counters["pending_reward"])
+        if self.obs_norm is not None:
+            self.obs_norm.stats.load_state_dict(state["obs_norm"])
+        if self.reward_scaler is not None:
+            self.reward_scaler.load_state_dict(state["reward_scaler"])
+        episode = state["episode"]
+        self._episode_seed = int(episode["seed"])
+        raw, _ = self.env.reset(seed=self._episode_seed)
+        for action in episode["actions"]:
+            raw, *_ = self.env.step(action)
+        if not np.allclose(raw, episode["raw_obs"], atol=1e-6):
+            warnings.warn(f"{self.config.env_id}: replaying the running episode did not reproduce its "
+                          "observation; training continues from the replayed state", stacklevel=2)
+        self._raw_obs = raw
+        self._episode_actions = list(episode["actions"])
+        self._episode_return = float(episode["return"])
+        self._episode_length = int(episode["length"])
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> PPOTrainer:
+        """A trainer rebuilt from a ``state_dict()``."""
+        trainer = cls(make_config(state["config"]))
+        trainer.load_state_dict(state)
+        return trainer
+
+    def close(self) -> None:
+        self.env.close()
+        self.eval_env.close()
