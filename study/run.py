@@ -1,0 +1,386 @@
+"""``python -m study.run SEARCH_SPACE_FILE``: run a study's tune and threshold stages on Ray Tune.
+
+Embedded defaults: a local Ray with the machine's cores, MLflow at ``sqlite:///mlflow.db`` in the working
+directory (a plain ``mlflow ui`` there shows the study) and Tune storage in ``./ray_results`` (so an
+interrupted study can be resumed with ``--resume``). ``--smoke`` is the local two-core test mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# Tune's default CSV/JSON/TensorBoard loggers would duplicate what MLflow records (and TensorBoard cannot
+# take the per-update history list); the snapshot warning fires on every tiny smoke trial.
+os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
+os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+
+from study import names as N  # noqa: E402
+from study.spec import SpecError, StudySpec, load_study, smoke_variant, steps_text  # noqa: E402
+
+MAX_CHECKPOINTS_PER_TRIAL = 20
+"""A trial saves its state about this many times over its budget (and at the end)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m study.run", description=__doc__.split("\n")[0])
+    parser.add_argument("file", type=Path, help="search-space file, e.g. search_spaces/hopper.py")
+    parser.add_argument("--stage", choices=N.STAGES, help="run one stage only (default: both)")
+    parser.add_argument("--smoke", action="store_true",
+                        help="local two-core test mode: tiny budgets, a few trials of both stages")
+    parser.add_argument("--address", default=None,
+                        help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
+    parser.add_argument("--num-cpus", type=int, default=None,
+                        help="CPUs of the local Ray (default: all; --smoke: 2)")
+    parser.add_argument("--tracking-uri", default=None,
+                        help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {N.DEFAULT_TRACKING_URI})")
+    parser.add_argument("--storage-path", default=None,
+                        help="Tune storage: a folder every node can reach, or a URI such as s3://... "
+                             "(default: ./ray_results)")
+    parser.add_argument("--dry-run", action="store_true", help="print the plan and exit; Ray is not started")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted study")
+    return parser
+
+
+# ---------------------------------------------------------------------------------------------- plan
+@dataclass
+class StagePlan:
+    """What one stage will run."""
+
+    stage: str
+    trials: int
+    budget_steps: int
+    max_env_steps: int
+    notes: list[str] = field(default_factory=list)
+
+
+def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
+    plans = []
+    if "tune" in stages and spec.tune is not None:
+        t = spec.tune
+        notes = [f"sweeps {', '.join(f'{k} {d.kind} {list(d.values)}' for k, d in t.space.items())}",
+                 f"search {t.search} (seed {t.search_seed}), scheduler {t.scheduler}"
+                 + (f" (time attr env_steps, grace {steps_text(t.grace)}, reduction {t.reduction_factor:g})"
+                    if t.scheduler == "asha" else "")]
+        plans.append(StagePlan("tune", t.num_samples, t.budget_steps, t.num_samples * t.budget_steps, notes))
+    if "threshold" in stages and spec.threshold is not None:
+        th = spec.threshold
+        notes = [f"p grid {list(th.p_grid)} x seeds {list(th.seeds)}, no early stopping",
+                 "companion settings: the tune stage's best per p, else the paper table"]
+        plans.append(StagePlan("threshold", th.num_trials, th.budget_steps, th.num_trials * th.budget_steps, notes))
+    return plans
+
+
+def print_plan(spec: StudySpec, plans: list[StagePlan]) -> None:
+    print(f"study '{spec.name}' on {spec.env_id} (preset {spec.preset}) from {spec.path}")
+    for p in plans:
+        print(f"  stage {p.stage}: {p.trials} trials x up to {steps_text(p.budget_steps)} env steps "
+              f"= at most {steps_text(p.max_env_steps)} env steps")
+        for note in p.notes:
+            print(f"    {note}")
+    for warning in spec.warnings:
+        print(f"  warning: {warning}")
+
+
+# ------------------------------------------------------------------------------------------ progress
+class Progress:
+    """Console progress of a stage: a line per finished trial and a status line every ``every`` seconds."""
+
+    def __init__(self, stage: str, total: int, every: float = 30.0) -> None:
+        self.stage, self.total, self.every = stage, total, every
+        self.start = time.monotonic()
+        self.last = self.start
+        self.finished = 0
+
+    def trial_finished(self, trial: Any, status: str, final: dict[str, Any]) -> None:
+        self.finished += 1
+        c = trial.config
+        swept = ", ".join(f"{k}={v}" for k, v in sorted(c.items())
+                          if k in ("subsample_fraction", "update_epochs", "d_model", "seed") or k.endswith("_lr"))
+        eval_return = final.get("eval_return")
+        print(f"[{self.stage}] {self.finished}/{self.total} {trial.trial_id} {status}: {swept} -> "
+              f"eval_return {eval_return if eval_return is None else round(eval_return, 2)} at "
+              f"{steps_text(final.get('env_steps') or 0)} steps", flush=True)
+
+    def tick(self, trials: list) -> None:
+        now = time.monotonic()
+        if now - self.last < self.every:
+            return
+        self.last = now
+        running = sum(1 for t in trials if t.status == "RUNNING")
+        steps = sum((t.last_result or {}).get("env_steps", 0) for t in trials)
+        print(f"[{self.stage}] {self.finished}/{self.total} done, {running} running, "
+              f"{steps_text(steps)} env steps, {(now - self.start) / 60:.1f} min", flush=True)
+
+
+# ------------------------------------------------------------------------------------------- stages
+def _tune_domain(domain: Any) -> Any:
+    from ray import tune
+
+    kind, values = domain.kind, list(domain.values)
+    if kind == "choice":
+        return tune.choice(values)
+    if kind == "uniform":
+        return tune.uniform(values[0], values[1])
+    if kind == "loguniform":
+        return tune.loguniform(values[0], values[1])
+    return tune.randint(values[0], values[1] + 1)  # inclusive upper bound in the file
+
+
+def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_config: Any,
+               storage: str, tracking_uri: str, experiment_id: str, resume: bool, budget: int,
+               total: int) -> tuple[Any, Any, str]:
+    from mlflow.tracking import MlflowClient
+    from ray import tune
+
+    from study.tracking import MlflowTrialLogger, stage_run
+    from trainables.tune_trainable import PPOTrainable
+
+    client = MlflowClient(tracking_uri)
+    run_name = f"{spec.name}-{stage}"
+    parent = stage_run(client, experiment_id, stage, resume, {
+        "study_file": str(spec.path), "env_id": spec.env_id, "preset": spec.preset,
+        "trials": total, "budget_steps": budget})
+    progress = Progress(stage, total)
+    logger = MlflowTrialLogger(tracking_uri, experiment_id, parent, stage, progress=progress)
+
+    class _Tick(tune.Callback):
+        def on_step(self, iteration: int, trials: list, **info: Any) -> None:
+            progress.tick(trials)
+
+    trainable = tune.with_resources(PPOTrainable, {"cpu": spec.cpus_per_trial})
+    # With a searcher Tune keeps one trial pending at a time by default, which starts trials one by one;
+    # allow as many pending trials as can run at once.
+    import ray
+
+    slots = max(1, int(ray.cluster_resources().get("CPU", 1)) // spec.cpus_per_trial)
+    os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", str(slots))
+    rollout = spec.rollout_steps()
+    every = max(1, math.ceil(budget / rollout / MAX_CHECKPOINTS_PER_TRIAL))
+    path = f"{storage.rstrip('/')}/{run_name}"
+    if resume and tune.Tuner.can_restore(path):
+        print(f"[{stage}] resuming from {path}")
+        tuner = tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True)
+        # The restored run config carries the pickled logger; give it this session's progress printer.
+        for cb in tuner._local_tuner.get_run_config().callbacks or []:
+            if isinstance(cb, MlflowTrialLogger):
+                cb.progress = progress
+    else:
+        if resume:
+            print(f"[{stage}] nothing to resume at {path}; starting the stage")
+        run_config = tune.RunConfig(
+            name=run_name, storage_path=storage, verbose=0,
+            callbacks=[logger, _Tick()],
+            checkpoint_config=tune.CheckpointConfig(checkpoint_frequency=every, checkpoint_at_end=True,
+                                                    num_to_keep=2),
+        )
+        tuner = tune.Tuner(trainable, param_space=param_space, tune_config=tune_config, run_config=run_config)
+    results = tuner.fit()
+    return results, client, parent
+
+
+def best_per_p(results: Any) -> dict[str, dict[str, Any]]:
+    """For each p tried in the tune stage, the trial that got furthest (env steps), then scored best."""
+    from trainables.tune_trainable import p_key
+
+    best: dict[str, tuple[tuple[float, float], dict[str, Any]]] = {}
+    for result in results:
+        if result.metrics is None or result.config is None:
+            continue
+        p = float(result.config.get("subsample_fraction", 1.0))
+        eval_return = result.metrics.get("eval_return")
+        score = (float(result.metrics.get("env_steps", 0)),
+                 -math.inf if eval_return is None or math.isnan(eval_return) else float(eval_return))
+        if p_key(p) not in best or score > best[p_key(p)][0]:
+            best[p_key(p)] = (score, {"config": dict(result.config), "eval_return": score[1],
+                                      "env_steps": score[0]})
+    return {k: v[1] for k, v in sorted(best.items(), key=lambda kv: -float(kv[0]))}
+
+
+def run_tune(spec: StudySpec, storage: str, tracking_uri: str, experiment_id: str,
+             resume: bool) -> dict[str, dict[str, Any]]:
+    from ray import tune
+    from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
+    from ray.tune.search.optuna import OptunaSearch
+
+    t = spec.tune
+    assert t is not None
+    param_space = {**spec.base_params(), "total_steps": t.budget_steps, "seed": t.seed,
+                   **{k: _tune_domain(d) for k, d in t.space.items()}}
+    scheduler = (ASHAScheduler(time_attr="env_steps", max_t=t.budget_steps, grace_period=t.grace,
+                               reduction_factor=t.reduction_factor)
+                 if t.scheduler == "asha" else FIFOScheduler())
+    # Optuna's TPE, seeded; NaN results are reported as trial failures by Tune, not crashes.
+    search_alg = OptunaSearch(seed=t.search_seed) if t.search == "optuna" else None
+    tune_config = tune.TuneConfig(metric="eval_return", mode="max", scheduler=scheduler,
+                                  search_alg=search_alg, num_samples=t.num_samples, reuse_actors=True,
+                                  trial_dirname_creator=lambda trial: trial.trial_id)
+    results, client, parent = _run_stage(spec, "tune", param_space, tune_config, storage, tracking_uri,
+                                         experiment_id, resume, t.budget_steps, t.num_samples)
+    best = best_per_p(results)
+    swept = set(t.space) - {"subsample_fraction"}
+    chosen = {p: {k: v for k, v in b["config"].items() if k in swept} for p, b in best.items()}
+    client.set_tag(parent, "best_per_p", json.dumps(chosen))
+    client.set_terminated(parent, "FINISHED" if _all_terminated(results) else "KILLED")
+    print("\nbest settings per p (tune stage):")
+    print(f"  {'p':>5}  {'eval_return':>11}  {'env_steps':>9}  settings")
+    for p, b in best.items():
+        print(f"  {p:>5}  {b['eval_return']:11.2f}  {steps_text(b['env_steps']):>9}  {chosen[p]}")
+    return chosen
+
+
+def latest_tune_choice(tracking_uri: str, experiment_id: str) -> dict[str, dict[str, Any]] | None:
+    """The best-per-p settings of the latest finished tune stage of this experiment, if any."""
+    from mlflow.tracking import MlflowClient
+
+    runs = MlflowClient(tracking_uri).search_runs(
+        [experiment_id], filter_string=f"tags.{N.TAG_ROLE} = '{N.ROLE_STAGE}' and tags.{N.TAG_STAGE} = 'tune'",
+        order_by=["attributes.start_time DESC"])
+    for run in runs:
+        if "best_per_p" in run.data.tags:
+            return json.loads(run.data.tags["best_per_p"])
+    return None
+
+
+def run_threshold(spec: StudySpec, storage: str, tracking_uri: str, experiment_id: str, resume: bool,
+                  companions: dict[str, dict[str, Any]] | None) -> Any:
+    from ray import tune
+
+    th = spec.threshold
+    assert th is not None
+    from trainables.tune_trainable import p_key
+
+    used = {p_key(p): (companions or {}).get(p_key(p), {}) for p in th.p_grid}
+    source = {p: ("tune stage" if v else "paper table") for p, v in used.items()}
+    print(f"[threshold] companion settings per p: " + ", ".join(
+        f"{p}: {used[p] or 'paper'}" for p in used) + f" ({', '.join(sorted(set(source.values())))})")
+    param_space = {**spec.base_params(), "total_steps": th.budget_steps,
+                   "subsample_fraction": tune.grid_search(list(th.p_grid)),
+                   "seed": tune.grid_search(list(th.seeds)), "companions": used}
+    tune_config = tune.TuneConfig(num_samples=1, reuse_actors=True,
+                                  trial_dirname_creator=lambda trial: trial.trial_id)
+    results, client, parent = _run_stage(spec, "threshold", param_space, tune_config, storage,
+                                         tracking_uri, experiment_id, resume, th.budget_steps, th.num_trials)
+    client.set_terminated(parent, "FINISHED" if _all_terminated(results) else "KILLED")
+    print("\nthreshold stage, final eval_return per p (mean ± sd over seeds):")
+    by_p: dict[float, list[float]] = {}
+    for result in results:
+        if result.metrics and result.config:
+            by_p.setdefault(float(result.config["subsample_fraction"]), []).append(
+                float(result.metrics.get("eval_return", math.nan)))
+    for p in sorted(by_p, reverse=True):
+        values = by_p[p]
+        mean = sum(values) / len(values)
+        sd = math.sqrt(sum((v - mean) ** 2 for v in values) / max(1, len(values) - 1))
+        print(f"  p={p:<5g} {mean:9.2f} ± {sd:7.2f}  ({len(values)} seeds)")
+    return results
+
+
+def _all_terminated(results: Any) -> bool:
+    return all(r.error is None for r in results) and len(results) > 0
+
+
+# --------------------------------------------------------------------------------------------- main
+def _init_ray(args: argparse.Namespace) -> None:
+    import ray
+
+    address = args.address or os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, logging_level="WARNING", log_to_driver=False)
+    else:
+        num_cpus = args.num_cpus or (2 if args.smoke else None)
+        ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
+
+
+def absolute_sqlite(uri: str) -> str:
+    """``sqlite:///mlflow.db`` -> ``sqlite:////abs/dir/mlflow.db`` so every printout names one file."""
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not uri[len(prefix):].startswith("/"):
+        return prefix + str(Path(uri[len(prefix):]).resolve())
+    return uri
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        spec = load_study(args.file)
+    except SpecError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.smoke:
+        spec = smoke_variant(spec)
+    stages = (args.stage,) if args.stage else spec.stages
+    if args.stage == "tune" and spec.tune is None:
+        print(f"error: {spec.path} has no 'tune' stage; stages there: {', '.join(spec.stages)}", file=sys.stderr)
+        return 2
+    if args.stage == "threshold" and spec.threshold is None:
+        print(f"error: {spec.path} has no 'threshold' stage; stages there: {', '.join(spec.stages)}",
+              file=sys.stderr)
+        return 2
+    print_plan(spec, plan(spec, stages))
+    if args.dry_run:
+        return 0
+
+    tracking_uri = absolute_sqlite(args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
+                                   or N.DEFAULT_TRACKING_URI)
+    storage = args.storage_path or str(Path("ray_results").resolve())
+    if "://" not in storage:
+        storage = str(Path(storage).resolve())
+    from mlflow.tracking import MlflowClient
+
+    from study.tracking import get_or_create_experiment
+
+    experiment_id = get_or_create_experiment(MlflowClient(tracking_uri), spec.name)
+    start = time.monotonic()
+    _init_ray(args)
+    try:
+        companions = None
+        if "tune" in stages:
+            companions = run_tune(spec, storage, tracking_uri, experiment_id, args.resume)
+        if "threshold" in stages:
+            if companions is None:
+                companions = latest_tune_choice(tracking_uri, experiment_id)
+            run_threshold(spec, storage, tracking_uri, experiment_id, args.resume, companions)
+            _report(spec, tracking_uri)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; continue with: python -m study.run {args.file} --resume"
+              + (" --smoke" if args.smoke else ""), file=sys.stderr)
+        return 130
+    finally:
+        import ray
+
+        ray.shutdown()
+    _summary(spec, tracking_uri, storage, time.monotonic() - start)
+    return 0
+
+
+def _report(spec: StudySpec, tracking_uri: str) -> None:
+    """The threshold analysis, when the report module is there (study.report)."""
+    try:
+        from study.report import write_report
+    except ImportError:
+        return
+    out = Path("reports") / spec.name
+    result = write_report(spec.name, tracking_uri, out)
+    print(f"report: {result.report_path} (p* per environment: {result.p_star})")
+
+
+def _summary(spec: StudySpec, tracking_uri: str, storage: str, seconds: float) -> None:
+    print(f"\nstudy '{spec.name}' finished in {seconds / 60:.1f} min")
+    print(f"  MLflow: {tracking_uri} (experiment '{spec.name}')")
+    print(f"  Tune results and checkpoints: {storage}")
+    if tracking_uri.startswith("sqlite:///"):
+        print(f"  look at it: mlflow ui --backend-store-uri {tracking_uri}   (then open http://127.0.0.1:5000)")
+    else:
+        print(f"  look at it: open the MLflow UI of {tracking_uri}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

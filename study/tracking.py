@@ -1,0 +1,182 @@
+"""MLflow wiring: experiment and stage runs, and a Tune callback that logs every trial from the driver.
+
+Logging happens only in the driver (one writer for sqlite) and is batched: metrics are buffered and sent
+with ``MlflowClient.log_batch`` (at most 1000 metrics a call), not one call per metric. The layout is
+described in ``study/names.py``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+from mlflow.entities import Metric, Param, RunTag
+from mlflow.tracking import MlflowClient
+from ray import tune
+
+from study import names as N
+from trainables.ppo.metrics import ENV_STEPS, EVAL_RETURN, METRIC_NAMES
+from trainables.tune_trainable import HISTORY, resolve_config
+
+MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch call
+
+
+def get_or_create_experiment(client: MlflowClient, name: str) -> str:
+    """The id of the experiment ``name``, created (or restored from deleted) if needed."""
+    experiment = client.get_experiment_by_name(name)
+    if experiment is None:
+        return client.create_experiment(name)
+    if experiment.lifecycle_stage == "deleted":
+        client.restore_experiment(experiment.experiment_id)
+    return experiment.experiment_id
+
+
+def stage_run(client: MlflowClient, experiment_id: str, stage: str, resume: bool,
+              params: dict[str, Any]) -> str:
+    """The parent run of a stage: the latest unfinished one when resuming, else a new one."""
+    if resume:
+        runs = client.search_runs([experiment_id], filter_string=(
+            f"tags.{N.TAG_ROLE} = '{N.ROLE_STAGE}' and tags.{N.TAG_STAGE} = '{stage}'"),
+            order_by=["attributes.start_time DESC"], max_results=1)
+        if runs and runs[0].info.status != "FINISHED":
+            client.update_run(runs[0].info.run_id, status="RUNNING")
+            return runs[0].info.run_id
+    run = client.create_run(experiment_id, run_name=stage,
+                            tags={N.TAG_ROLE: N.ROLE_STAGE, N.TAG_STAGE: stage})
+    client.log_batch(run.info.run_id, params=[Param(k, str(v)[:6000]) for k, v in params.items()])
+    return run.info.run_id
+
+
+def _finite_metrics(row: dict[str, Any], step: int, timestamp: int) -> list[Metric]:
+    return [Metric(key, float(row[key]), timestamp, step) for key in METRIC_NAMES
+            if key in row and row[key] is not None and not (isinstance(row[key], float) and math.isnan(row[key]))]
+
+
+class MlflowTrialLogger(tune.Callback):
+    """Creates one nested MLflow run per trial and logs its params, tags and metric histories.
+
+    On resume, a trial that already has a run keeps it, and results at env steps already logged (reported
+    again after restoring an older checkpoint) are skipped, so no history is duplicated.
+    """
+
+    def __init__(self, tracking_uri: str, experiment_id: str, parent_run_id: str, stage: str,
+                 flush_seconds: float = 5.0, progress: Any = None) -> None:
+        self.tracking_uri = tracking_uri
+        self.experiment_id = experiment_id
+        self.parent_run_id = parent_run_id
+        self.stage = stage
+        self.flush_seconds = flush_seconds
+        self.progress = progress
+        self._client: MlflowClient | None = None
+        self._runs: dict[str, str] = {}
+        self._last_step: dict[str, int] = {}
+        self._buffer: dict[str, list[Metric]] = {}
+        self._last_flush = time.monotonic()
+        self.final: dict[str, dict[str, Any]] = {}
+
+    @property
+    def client(self) -> MlflowClient:
+        if self._client is None:
+            self._client = MlflowClient(self.tracking_uri)
+        return self._client
+
+    # Tune pickles callbacks with the experiment state; the client is rebuilt on demand.
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_client"] = None
+        state["progress"] = None
+        return state
+
+    def _existing_run(self, trial_id: str) -> str | None:
+        runs = self.client.search_runs([self.experiment_id], filter_string=(
+            f"tags.{N.TAG_PARENT} = '{self.parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial_id}'"),
+            max_results=1)
+        return runs[0].info.run_id if runs else None
+
+    def _run_for(self, trial: Any) -> str:
+        trial_id = trial.trial_id
+        if trial_id in self._runs:
+            return self._runs[trial_id]
+        run_id = self._existing_run(trial_id)
+        if run_id is not None:
+            history = self.client.get_metric_history(run_id, ENV_STEPS)
+            self._last_step[trial_id] = max((int(m.step) for m in history), default=-1)
+            self.client.update_run(run_id, status="RUNNING")
+        else:
+            config = resolve_config(trial.config)
+            tags = {
+                N.TAG_PARENT: self.parent_run_id, N.TAG_ROLE: N.ROLE_TRIAL, N.TAG_STAGE: self.stage,
+                N.TAG_ENV: config.env_id, N.TAG_METHOD: config.method,
+                N.TAG_P: f"{config.subsample_fraction:g}", N.TAG_SEED: str(config.seed),
+                N.TAG_TRIAL_ID: trial_id,
+            }
+            run = self.client.create_run(self.experiment_id, run_name=f"{self.stage}-{trial_id}", tags=tags)
+            run_id = run.info.run_id
+            params = {**config.to_dict(), "preset": trial.config.get("preset", "paper")}
+            self.client.log_batch(run_id, params=[Param(k, str(v)) for k, v in params.items()])
+            self._last_step[trial_id] = -1
+        self._runs[trial_id] = run_id
+        return run_id
+
+    def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self._run_for(trial)
+
+    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: dict, **info: Any) -> None:
+        run_id = self._run_for(trial)
+        timestamp = int(time.time() * 1000)
+        rows = result.get(HISTORY) or [result]
+        buffer = self._buffer.setdefault(run_id, [])
+        for row in rows:
+            step = int(row[ENV_STEPS])
+            if step <= self._last_step.get(trial.trial_id, -1):
+                continue  # already logged before an interruption
+            self._last_step[trial.trial_id] = step
+            buffer.extend(_finite_metrics(row, step, timestamp))
+        self.final[trial.trial_id] = {k: result.get(k) for k in METRIC_NAMES}
+        if time.monotonic() - self._last_flush > self.flush_seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send every buffered metric, in batches of at most MAX_BATCH."""
+        for run_id, metrics in self._buffer.items():
+            for start in range(0, len(metrics), MAX_BATCH):
+                self.client.log_batch(run_id, metrics=metrics[start:start + MAX_BATCH])
+        self._buffer = {}
+        self._last_flush = time.monotonic()
+
+    def _finish(self, trial: Any, status: str, trial_status: str, error: str | None = None) -> None:
+        run_id = self._run_for(trial)
+        self.flush()
+        tags = [RunTag(N.TAG_TRIAL_STATUS, trial_status)]
+        if error:
+            tags.append(RunTag("error", error[:5000]))
+        self.client.log_batch(run_id, tags=tags)
+        self.client.set_terminated(run_id, status)
+        if self.progress is not None:
+            self.progress.trial_finished(trial, trial_status, self.final.get(trial.trial_id, {}))
+
+    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        last = trial.last_result or {}
+        done = bool(last.get("done")) or (
+            last.get(ENV_STEPS, 0) >= resolve_config(trial.config).total_steps)
+        self._finish(trial, "FINISHED", N.STATUS_COMPLETED if done else N.STATUS_STOPPED)
+
+    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        error = None
+        if getattr(trial, "error_file", None):
+            try:
+                with open(trial.error_file) as handle:
+                    error = handle.read()
+            except OSError:
+                error = None
+        self._finish(trial, "FAILED", "failed", error)
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        self.flush()
+
+
+def best_score(final: dict[str, Any]) -> float:
+    """Score of a trial for ranking: its last eval_return (NaN ranks last)."""
+    value = final.get(EVAL_RETURN)
+    return -math.inf if value is None or (isinstance(value, float) and math.isnan(value)) else float(value)

@@ -1,0 +1,97 @@
+"""Every search-space file loads, validates and yields its planned trials; bad files fail before Ray."""
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from study.run import plan
+from study.spec import SpecError, load_study, smoke_variant
+
+ROOT = Path(__file__).resolve().parents[1]
+FILES = sorted(p for p in (ROOT / "search_spaces").glob("*.py") if p.name != "__init__.py")
+ENVS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1", "lunarlander": "LunarLander-v3",
+        "halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5"}
+
+
+def test_the_five_paper_environments_have_a_file() -> None:
+    assert sorted(p.stem for p in FILES) == sorted(ENVS)
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: p.stem)
+def test_file_loads_and_plans(path: Path) -> None:
+    spec = load_study(path)
+    assert spec.env_id == ENVS[path.stem] and spec.warnings == ()
+    assert {"subsample_fraction", "update_epochs", "d_model"} <= set(spec.tune.space)
+    assert spec.tune.scheduler == "asha" and spec.tune.search == "optuna"
+    stages = {p.stage: p for p in plan(spec, spec.stages)}
+    assert stages["tune"].trials == spec.tune.num_samples
+    assert stages["threshold"].trials == 8 * 5  # the p grid times 5 seeds
+    assert {1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5} <= set(spec.threshold.p_grid)
+    smoke = smoke_variant(spec)
+    assert smoke.tune.num_samples == 4 and smoke.threshold.num_trials == 4
+    assert smoke.tune.budget_steps == 3 * spec.rollout_steps()
+
+
+def write(tmp_path: Path, body: str) -> Path:
+    path = tmp_path / "my_search_space.py"  # not study.py: it would shadow the package
+    path.write_text(textwrap.dedent(body))
+    return path
+
+
+GOOD = """
+STUDY = {
+    "name": "demo", "env_id": "CartPole-v1",
+    "tune": {"space": {SPACE}, "num_samples": 2, "budget_steps": 2800},
+    "threshold": {"p_grid": GRID, "seeds": [0, 1], "budget_steps": 2800},
+}
+"""
+
+
+def variant(space: str = '"subsample_fraction": {"choice": [1.0, 0.75]}', grid: str = "[1.0, 0.75]") -> str:
+    return GOOD.replace("SPACE", space).replace("GRID", grid)
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    (variant(space='"subsample_fractoin": {"choice": [1.0]}'),
+     "tune: space: unknown config key 'subsample_fractoin'; did you mean 'subsample_fraction'"),
+    (variant(grid="[0.75, 0.5]"), "p_grid must include 1.0"),
+    (variant(grid="[1.0, 1.5]"), r"p_grid: 1.5 is not a fraction in \(0, 1\]"),
+    (variant(space='"actor_lr": {"logunifrom": [1e-5, 1e-3]}'), "unknown domain 'logunifrom'; did you mean 'loguniform'"),
+    (variant(space='"subsample_fraction": {"choice": [1.0, 0.01]}'),
+     r"tune.space.subsample_fraction=0.01: floor\(subsample_fraction \* rollout_steps\) = floor\(0.01 \* 1400\) = 14 is smaller than minibatch_size=96"),
+    (variant(space='"actor_lr": {"loguniform": [0, 1e-3]}'), "loguniform needs low > 0"),
+    (GOOD.replace('"num_samples": 2', '"num_sampels": 2').replace("SPACE", '"d_model": {"choice": [64]}').replace("GRID", "[1.0]"),
+     "tune: unknown key 'num_sampels'; did you mean 'num_samples'"),
+    ("STUDY = {'name': 'x', 'env_id': 'CartPole-v1'}", "has neither a 'tune' nor a 'threshold' stage"),
+    ("X = 1", "defines no STUDY dict"),
+    ("STUDY = {'name': 'x', 'env_id': 'CartPole-v1', 'preset': 'paper', 'base': {'clip': 0.1},"
+     " 'threshold': {'p_grid': [1.0], 'seeds': [0], 'budget_steps': 2800}}",
+     "base: unknown config key 'clip'; did you mean 'clip_coef'"),
+])
+def test_bad_files_name_the_problem(tmp_path: Path, body: str, message: str) -> None:
+    with pytest.raises(SpecError, match=message):
+        load_study(write(tmp_path, body))
+
+
+def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "study.run", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=120)
+
+
+def test_cli_reports_file_errors_before_ray_starts(tmp_path: Path) -> None:
+    path = write(tmp_path, variant(grid="[0.9]"))
+    result = run_cli(str(path), cwd=tmp_path)
+    assert result.returncode == 2 and "p_grid must include 1.0" in result.stderr
+    assert "Traceback" not in result.stderr and "Ray" not in result.stdout + result.stderr
+    assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
+
+
+def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> None:
+    result = run_cli(str(ROOT / "search_spaces" / "hopper.py"), "--dry-run", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "stage tune: 32 trials x up to 600k env steps" in result.stdout
+    assert "stage threshold: 40 trials x up to 1.2M env steps = at most 48M env steps" in result.stdout
+    assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()

@@ -1,0 +1,112 @@
+"""The Ray Tune trainable around the PPO core: trial params in, metrics and checkpoints out.
+
+The only trainable code that imports Ray. A trial's params are flat config names (DESIGN.md) plus
+three trainable-level keys:
+
+- ``preset``: ``paper`` (default) or ``tuned``: the base settings for ``env_id`` and p (``None`` for an
+  environment without a preset: then the PPOConfig defaults are the base);
+- ``companions``: ``{"<p>": {key: value}}``: settings chosen per p (the threshold stage's "best companion
+  settings" from the tune stage), applied over the preset for the trial's p;
+- ``min_report_seconds``: run PPO updates for at least this long per Tune iteration (default 0: one
+  update per iteration). Every update's metrics are still reported, in the result's ``history`` list.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from ray import tune
+
+from trainables.ppo.config import PPOConfig, check_keys, make_config
+from trainables.ppo.presets import PAPER_ENVS, PRESETS
+from trainables.ppo.trainer import PPOTrainer
+
+TRAINABLE_KEYS: tuple[str, ...] = ("preset", "companions", "min_report_seconds")
+HISTORY = "history"
+"""Result key: the metrics of every update since the previous report, oldest first."""
+STATE_FILE = "ppo_state.pt"
+
+
+def p_key(p: float) -> str:
+    """The ``companions`` key of fraction p (``f"{p:g}"``: 0.75 -> "0.75", 1.0 -> "1")."""
+    return f"{float(p):g}"
+
+
+def resolve_config(params: dict[str, Any]) -> PPOConfig:
+    """The full PPOConfig of a trial: preset(env_id, p, method), then companions[p], then params.
+
+    Raises ConfigError naming the closest valid key for an unknown key.
+    """
+    params = dict(params)
+    preset = params.pop("preset", "paper")
+    companions = params.pop("companions", None) or {}
+    params.pop("min_report_seconds", None)
+    check_keys(params)
+    env_id = params.get("env_id", PPOConfig.env_id)
+    p = float(params.get("subsample_fraction", 1.0))
+    if preset is None:
+        resolved: dict[str, Any] = {}
+    elif preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is not one of {', '.join(sorted(PRESETS))} or None")
+    elif env_id not in PAPER_ENVS:
+        raise ValueError(f"preset={preset!r} has no settings for env '{env_id}' (it has "
+                         f"{', '.join(PAPER_ENVS)}); use preset=None and give the settings")
+    else:
+        resolved = PRESETS[preset](env_id, p, params.get("method"))
+    extra = companions.get(p_key(p), {})
+    check_keys(extra)
+    resolved.update(extra)
+    resolved.update(params)
+    return make_config(resolved)
+
+
+class PPOTrainable(tune.Trainable):
+    """Runs PPO updates per Tune iteration; saves and restores the core's full state."""
+
+    def setup(self, config: dict[str, Any]) -> None:
+        self._build(config)
+
+    def reset_config(self, new_config: dict[str, Any]) -> bool:
+        """Reuse this actor for another trial (Tune's ``reuse_actors``): no new process, no re-import."""
+        self.trainer.close()
+        self._build(new_config)
+        return True
+
+    def _build(self, config: dict[str, Any]) -> None:
+        # Unknown keys raise here, which fails the trial with the message naming the key.
+        self.ppo_config = resolve_config(config)
+        self.min_report_seconds = float(config.get("min_report_seconds", 0.0))
+        cpus = 1
+        resources = getattr(self, "trial_resources", None)
+        if resources is not None:
+            cpus = max(1, int(math.floor(resources.required_resources.get("CPU", 1))))
+        # One torch thread per CPU the trial holds, so concurrent trials do not oversubscribe cores.
+        torch.set_num_threads(cpus)
+        os.environ["OMP_NUM_THREADS"] = str(cpus)
+        self.trainer = PPOTrainer(self.ppo_config)
+
+    def step(self) -> dict[str, Any]:
+        history: list[dict[str, float]] = []
+        elapsed = 0.0
+        while not self.trainer.done and (not history or elapsed < self.min_report_seconds):
+            row = self.trainer.train_iteration()
+            history.append(row)
+            elapsed += sum(self.trainer.last_timings.values())
+        result: dict[str, Any] = dict(history[-1])
+        result[HISTORY] = history
+        result["done"] = self.trainer.done
+        return result
+
+    def save_checkpoint(self, checkpoint_dir: str) -> None:
+        torch.save(self.trainer.state_dict(), Path(checkpoint_dir) / STATE_FILE)
+
+    def load_checkpoint(self, checkpoint: str | dict | None) -> None:
+        state = torch.load(Path(str(checkpoint)) / STATE_FILE, weights_only=False)
+        self.trainer.load_state_dict(state)
+
+    def cleanup(self) -> None:
+        self.trainer.close()
