@@ -18,8 +18,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m trainables.ppo CartPole-v1 --total-steps 60000 --metrics-out runs/demo_metrics.jsonl
-	@echo "metrics of every update: runs/demo_metrics.jsonl (one JSON object per line)"
+	$(PY) -m study.run search_spaces/demo/cartpole_quick.py
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -17,8 +17,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-# Tune's default CSV/JSON/TensorBoard loggers would duplicate what MLflow records (and TensorBoard cannot
-# take the per-update history list); the snapshot warning fires on every tiny smoke trial.
+# Tune's default CSV and TensorBoard loggers would duplicate what MLflow records (and TensorBoard cannot
+# take the per-update history list); only the JSON logger is kept (Tune's ResultGrid reads it). The
+# snapshot warning fires on every tiny smoke trial.
 os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
 os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
 
@@ -139,6 +140,7 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
                total: int) -> tuple[Any, Any, str]:
     from mlflow.tracking import MlflowClient
     from ray import tune
+    from ray.tune.logger import JsonLoggerCallback
 
     from study.tracking import MlflowTrialLogger, stage_run
     from trainables.tune_trainable import PPOTrainable
@@ -177,13 +179,19 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
             print(f"[{stage}] nothing to resume at {path}; starting the stage")
         run_config = tune.RunConfig(
             name=run_name, storage_path=storage, verbose=0,
-            callbacks=[logger, _Tick()],
+            callbacks=[logger, _Tick(), JsonLoggerCallback()],
             checkpoint_config=tune.CheckpointConfig(checkpoint_frequency=every, checkpoint_at_end=True,
                                                     num_to_keep=2),
         )
         tuner = tune.Tuner(trainable, param_space=param_space, tune_config=tune_config, run_config=run_config)
     results = tuner.fit()
     return results, client, parent
+
+
+def _print_failures(stage: str, results: Any) -> None:
+    failed = _failures(results)
+    if failed:
+        print(f"[{stage}] {len(failed)} trial(s) failed (p/seed: error):", *failed, sep="\n  ", file=sys.stderr)
 
 
 def best_per_p(results: Any) -> dict[str, dict[str, Any]]:
@@ -224,11 +232,15 @@ def run_tune(spec: StudySpec, storage: str, tracking_uri: str, experiment_id: st
                                   trial_dirname_creator=lambda trial: trial.trial_id)
     results, client, parent = _run_stage(spec, "tune", param_space, tune_config, storage, tracking_uri,
                                          experiment_id, resume, t.budget_steps, t.num_samples)
+    _check_finished("tune", results, t.num_samples)
+    if isinstance(scheduler, ASHAScheduler):
+        print(f"[tune] {scheduler.debug_string()}")
     best = best_per_p(results)
     swept = set(t.space) - {"subsample_fraction"}
     chosen = {p: {k: v for k, v in b["config"].items() if k in swept} for p, b in best.items()}
     client.set_tag(parent, "best_per_p", json.dumps(chosen))
-    client.set_terminated(parent, "FINISHED" if _all_terminated(results) else "KILLED")
+    client.set_terminated(parent, "FINISHED")
+    _print_failures("tune", results)
     print("\nbest settings per p (tune stage):")
     print(f"  {'p':>5}  {'eval_return':>11}  {'env_steps':>9}  settings")
     for p, b in best.items():
@@ -268,7 +280,9 @@ def run_threshold(spec: StudySpec, storage: str, tracking_uri: str, experiment_i
                                   trial_dirname_creator=lambda trial: trial.trial_id)
     results, client, parent = _run_stage(spec, "threshold", param_space, tune_config, storage,
                                          tracking_uri, experiment_id, resume, th.budget_steps, th.num_trials)
-    client.set_terminated(parent, "FINISHED" if _all_terminated(results) else "KILLED")
+    _check_finished("threshold", results, th.num_trials)
+    client.set_terminated(parent, "FINISHED")
+    _print_failures("threshold", results)
     print("\nthreshold stage, final eval_return per p (mean ± sd over seeds):")
     by_p: dict[float, list[float]] = {}
     for result in results:
@@ -283,8 +297,24 @@ def run_threshold(spec: StudySpec, storage: str, tracking_uri: str, experiment_i
     return results
 
 
-def _all_terminated(results: Any) -> bool:
-    return all(r.error is None for r in results) and len(results) > 0
+class StudyInterrupted(Exception):
+    """A stage stopped before all its trials ended (Ctrl-C); its state is saved for --resume."""
+
+
+def _check_finished(stage: str, results: Any, total: int) -> None:
+    """Raise StudyInterrupted unless every trial ended (completed, stopped by ASHA, or failed).
+
+    Tune marks the last result of every ended trial with done=True, whether it completed or its
+    scheduler stopped it; a trial cut short by an interruption lacks it.
+    """
+    ended = sum(1 for r in results if r.error is not None or (r.metrics or {}).get("done"))
+    if ended < total:
+        raise StudyInterrupted(f"stage {stage}: {ended} of {total} trials ended")
+
+
+def _failures(results: Any) -> list[str]:
+    return [f"{r.config.get('subsample_fraction')}/{r.config.get('seed')}: {str(r.error).splitlines()[-1]}"
+            for r in results if r.error is not None]
 
 
 # --------------------------------------------------------------------------------------------- main
@@ -349,8 +379,8 @@ def main(argv: list[str] | None = None) -> int:
                 companions = latest_tune_choice(tracking_uri, experiment_id)
             run_threshold(spec, storage, tracking_uri, experiment_id, args.resume, companions)
             _report(spec, tracking_uri)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted; continue with: python -m study.run {args.file} --resume"
+    except (KeyboardInterrupt, StudyInterrupted) as exc:
+        print(f"\ninterrupted ({exc or 'Ctrl-C'}); continue with: python -m study.run {args.file} --resume"
               + (" --smoke" if args.smoke else ""), file=sys.stderr)
         return 130
     finally:
@@ -367,9 +397,12 @@ def _report(spec: StudySpec, tracking_uri: str) -> None:
         from study.report import write_report
     except ImportError:
         return
-    out = Path("reports") / spec.name
-    result = write_report(spec.name, tracking_uri, out)
-    print(f"report: {result.report_path} (p* per environment: {result.p_star})")
+    try:
+        result = write_report(spec.name, tracking_uri, Path("reports") / spec.name)
+    except ValueError as exc:  # ReportError / ThresholdError: the runs are kept; say why there is no report
+        print(f"warning: no threshold report: {exc}", file=sys.stderr)
+        return
+    print(f"report: {result.report_path.resolve()} (p* per environment: {result.p_star})")
 
 
 def _summary(spec: StudySpec, tracking_uri: str, storage: str, seconds: float) -> None:

@@ -157,9 +157,10 @@ class MlflowTrialLogger(tune.Callback):
             self.progress.trial_finished(trial, trial_status, self.final.get(trial.trial_id, {}))
 
     def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        # Tune marks the last result of a trial its scheduler stopped with done=True as well, so
+        # completion is read from the env steps reached, not from "done".
         last = trial.last_result or {}
-        done = bool(last.get("done")) or (
-            last.get(ENV_STEPS, 0) >= resolve_config(trial.config).total_steps)
+        done = last.get(ENV_STEPS, 0) >= resolve_config(trial.config).total_steps
         self._finish(trial, "FINISHED", N.STATUS_COMPLETED if done else N.STATUS_STOPPED)
 
     def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:

@@ -1,0 +1,71 @@
+"""An interrupted study continues with --resume: no trial or metric point lost, none duplicated."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+from study import names as N
+from tests.study_helpers import ROOT, run_study, study_runs
+
+BUDGET = 140_000  # 100 CartPole rollouts per trial: long enough to interrupt
+
+STUDY = f"""
+STUDY = {{
+    "name": "resume",
+    "env_id": "CartPole-v1",
+    "base": {{"eval_interval": 14_000}},
+    "threshold": {{"p_grid": [1.0, 0.75], "seeds": [0], "budget_steps": {BUDGET}}},
+}}
+"""
+
+
+def logged_steps(db: Path) -> int:
+    """Env steps logged so far over all trial runs (0 while nothing is there)."""
+    if not db.exists():
+        return 0
+    client = MlflowClient(f"sqlite:///{db}")
+    exp = client.get_experiment_by_name("resume")
+    if exp is None:
+        return 0
+    return sum(int(r.data.metrics.get("env_steps", 0)) for r in client.search_runs([exp.experiment_id])
+               if r.data.tags.get(N.TAG_ROLE) == N.ROLE_TRIAL)
+
+
+def test_interrupt_then_resume(tmp_path: Path) -> None:
+    path = tmp_path / "resume_space.py"
+    path.write_text(textwrap.dedent(STUDY))
+    # Create the store's tables first: two processes migrating one new sqlite file at once collide.
+    MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "PYTHONPATH": str(ROOT)}
+    env.pop("RAY_ADDRESS", None)
+    proc = subprocess.Popen([sys.executable, "-m", "study.run", str(path)], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 400
+    while logged_steps(tmp_path / "mlflow.db") < 5600 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(1.0)
+    assert proc.poll() is None, "the study ended before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, out[-2000:] + err[-2000:]
+    assert "--resume" in err
+    interrupted_at = logged_steps(tmp_path / "mlflow.db")
+    assert 0 < interrupted_at < 2 * BUDGET
+
+    result = run_study(str(path), "--resume", cwd=tmp_path)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    runs = study_runs(tmp_path, "resume")
+    assert len(runs[N.ROLE_STAGE]) == 1  # the interrupted stage run was continued, not duplicated
+    trials = runs[N.ROLE_TRIAL]
+    assert len(trials) == 2
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    for run in trials:
+        steps = [m.step for m in client.get_metric_history(run.info.run_id, "env_steps")]
+        assert steps == sorted(set(steps)), "a metric point was logged twice"
+        assert steps[-1] == BUDGET and steps == list(range(1400, BUDGET + 1, 1400)), "a metric point is missing"
+        assert run.info.status == "FINISHED"
