@@ -46,3 +46,60 @@ def test_continuous_numpy_actor_matches_torch_and_batched_log_probs() -> None:
     env_action = actor.to_env(u[0])
     assert np.all(env_action >= trainer.low) and np.all(env_action <= trainer.high)
     trainer.close()
+
+
+# The per-step code reuses scratch arrays and works in place; these references are the plain
+# formulas it replaces, and the fast path must give the same bits for a fixed seed.
+def plain_sample(actor: NumpyActor, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray | int:
+    out = actor.mlp.forward_plain(obs)
+    if actor.continuous:
+        return out + actor.std * rng.standard_normal(out.shape[0]).astype(np.float32)
+    z = np.exp(out - out.max())
+    cdf = np.cumsum(z)
+    return int(min(np.searchsorted(cdf, rng.random() * cdf[-1], side="right"), len(cdf) - 1))
+
+
+def plain_to_env(actor: NumpyActor, u: np.ndarray) -> np.ndarray:
+    return actor.low + (np.tanh(u.astype(np.float64)) + 1.0) * actor.half_range
+
+
+def test_discrete_fast_path_is_bitwise_the_plain_one() -> None:
+    trainer = PPOTrainer(PPOConfig(env_id="LunarLander-v3", seed=6))
+    actor = NumpyActor(trainer.actor)
+    obs = (3.0 * np.random.default_rng(3).standard_normal((500, 8))).astype(np.float32)
+    for o in obs:
+        np.testing.assert_array_equal(actor.mlp(o), actor.mlp.forward_plain(o))
+    rng_fast, rng_plain = np.random.default_rng(4), np.random.default_rng(4)
+    fast = [actor.sample(o, rng_fast) for o in obs]
+    assert fast == [plain_sample(actor, o, rng_plain) for o in obs]
+    assert all(isinstance(a, int) for a in fast) and len(set(fast)) > 1
+    assert [actor.deterministic(o) for o in obs] == [int(np.argmax(actor.mlp.forward_plain(o))) for o in obs]
+    trainer.close()
+
+
+def test_continuous_fast_path_is_bitwise_the_plain_one() -> None:
+    trainer = PPOTrainer(PPOConfig(**paper_preset("Hopper-v5", 0.75) | {"seed": 7}))
+    actor = NumpyActor(trainer.actor, trainer.low, trainer.high)
+    obs = (3.0 * np.random.default_rng(5).standard_normal((500, trainer.obs_dim))).astype(np.float32)
+    rng_fast, rng_plain = np.random.default_rng(6), np.random.default_rng(6)
+    for o in obs:
+        u_fast, u_plain = actor.sample(o, rng_fast), plain_sample(actor, o, rng_plain)
+        assert u_fast.dtype == np.float32
+        np.testing.assert_array_equal(u_fast, u_plain)
+        np.testing.assert_array_equal(actor.to_env(u_fast), plain_to_env(actor, u_plain))
+        np.testing.assert_array_equal(actor.deterministic(o), actor.mlp.forward_plain(o))
+    trainer.close()
+
+
+def test_numpy_mlp_outputs_are_not_scratch_buffers() -> None:
+    trainer = PPOTrainer(PPOConfig(seed=8))
+    mlp = NumpyActor(trainer.actor).mlp
+    a, b = np.ones(4, dtype=np.float32), np.full(4, -2.0, dtype=np.float32)
+    out_a = mlp(a)
+    kept = out_a.copy()
+    out_b = mlp(b)
+    assert out_a is not out_b
+    np.testing.assert_array_equal(out_a, kept)  # the second call did not overwrite the first output
+    batch = mlp(np.stack([a, b]))  # a batch takes the plain path
+    assert batch.shape == (2, 2)
+    trainer.close()

@@ -45,3 +45,23 @@ def test_normalize_zero_mean_unit_std() -> None:
     adv = normalize(np.array([1.0, 2.0, 3.0, 10.0]))
     assert adv.mean() == pytest.approx(0.0, abs=1e-12)
     assert adv.std() == pytest.approx(1.0, rel=1e-6)
+
+
+def test_gae_recursion_is_bitwise_the_numpy_element_loop() -> None:
+    # compute_gae runs its recursion on Python floats; it must give the bits of the plain numpy loop.
+    rng = np.random.default_rng(0)
+    T = 500
+    rewards, values, next_values = rng.standard_normal(T), rng.standard_normal(T), rng.standard_normal(T)
+    episode_end = rng.random(T) < 0.05
+    terminated = episode_end & (rng.random(T) < 0.5)
+    gamma, lam = 0.995, 0.96
+    deltas = rewards + gamma * next_values * (1.0 - terminated.astype(np.float64)) - values
+    carry = 1.0 - episode_end.astype(np.float64)
+    expected = np.empty(T)
+    last = 0.0
+    for t in range(T - 1, -1, -1):
+        last = deltas[t] + gamma * lam * carry[t] * last
+        expected[t] = last
+    result = compute_gae(rewards, values, next_values, terminated, episode_end, gamma, lam)
+    np.testing.assert_array_equal(result.advantages, expected)
+    np.testing.assert_array_equal(result.returns, expected + values)

@@ -36,12 +36,16 @@ def compute_gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray
     not_terminal = 1.0 - terminated.astype(np.float64)
     carry = 1.0 - episode_end.astype(np.float64)
     deltas = rewards + gamma * next_values * not_terminal - values
-    advantages = np.empty(T, dtype=np.float64)
+    # The backward recursion runs on Python floats (IEEE doubles, the same arithmetic as numpy float64
+    # scalars), several times faster than indexing numpy arrays element by element.
+    out = [0.0] * T
     last = 0.0
     decay = gamma * gae_lambda
+    delta_list, carry_list = deltas.tolist(), carry.tolist()
     for t in range(T - 1, -1, -1):
-        last = deltas[t] + decay * carry[t] * last
-        advantages[t] = last
+        last = delta_list[t] + decay * carry_list[t] * last
+        out[t] = last
+    advantages = np.array(out, dtype=np.float64)
     return GAEResult(advantages, advantages + values)
 
 

@@ -96,7 +96,9 @@ class TanhGaussianActor(nn.Module):
         """
         mean = self.net(obs)
         log_std = self.clamped_log_std()
-        dist = torch.distributions.Normal(mean, log_std.exp())
+        # No argument validation: it checks every sample's support and scale on every minibatch (a host
+        # sync each); the computed log-prob and entropy are the same.
+        dist = torch.distributions.Normal(mean, log_std.exp(), validate_args=False)
         log_prob = dist.log_prob(pre_tanh).sum(-1) - log1m_tanh_sq(pre_tanh).sum(-1)
         log_prob = log_prob - self.log_half_range_sum
         entropy = dist.entropy().sum(-1)
@@ -115,15 +117,35 @@ class Critic(nn.Module):
 
 
 class NumpyMLP:
-    """A float32 numpy copy of an ``mlp`` (ReLU between layers); forward of one obs (obs_dim,)."""
+    """A float32 numpy copy of an ``mlp`` (ReLU between layers); forward of one obs (obs_dim,).
+
+    The hidden layers write into scratch arrays allocated once (no allocation per step); the output
+    layer returns a new array, so callers may keep or modify it. The arithmetic is that of the plain
+    loop ``x = relu(x @ w + b)`` (:meth:`forward_plain`), operation for operation.
+    """
 
     def __init__(self, net: nn.Sequential) -> None:
         linears = [m for m in net if isinstance(m, nn.Linear)]
         self.weights = [np.ascontiguousarray(m.weight.detach().cpu().numpy().T, dtype=np.float32)
                         for m in linears]
         self.biases = [m.bias.detach().cpu().numpy().astype(np.float32) for m in linears]
+        self._hidden = [(w, b, np.empty(w.shape[1], dtype=np.float32))
+                        for w, b in zip(self.weights[:-1], self.biases[:-1])]
+        self._out_w, self._out_b = self.weights[-1], self.biases[-1]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
+        if x.ndim != 1:
+            return self.forward_plain(x)
+        matmul, add, maximum = np.matmul, np.add, np.maximum
+        for w, b, h in self._hidden:
+            matmul(x, w, out=h)
+            add(h, b, out=h)
+            maximum(h, 0.0, out=h)
+            x = h
+        return x @ self._out_w + self._out_b
+
+    def forward_plain(self, x: np.ndarray) -> np.ndarray:
+        """The reference forward, allocating every layer's output; x (obs_dim,) or (B, obs_dim)."""
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             x = x @ w + b
@@ -143,6 +165,7 @@ class NumpyActor:
                  high: np.ndarray | None = None) -> None:
         self.mlp = NumpyMLP(actor.net)
         self.continuous = isinstance(actor, TanhGaussianActor)
+        self._last_action = self.mlp.weights[-1].shape[1] - 1
         if self.continuous:
             assert low is not None and high is not None
             self.std = actor.clamped_log_std().detach().cpu().exp().numpy().astype(np.float32)
@@ -151,20 +174,31 @@ class NumpyActor:
 
     def sample(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray | int:
         """One stochastic action: an int (discrete) or the pre-tanh sample u (act_dim,) float32."""
-        out = self.mlp(obs)
+        out = self.mlp(obs)  # a new array, safe to modify in place
         if self.continuous:
-            return out + self.std * rng.standard_normal(out.shape[0]).astype(np.float32)
-        z = np.exp(out - out.max())
-        cdf = np.cumsum(z)
-        return int(min(np.searchsorted(cdf, rng.random() * cdf[-1], side="right"), len(cdf) - 1))
+            # mean + std * float32(N(0, 1) draw in float64); the cast happens inside the multiply.
+            out += np.multiply(self.std, rng.standard_normal(out.shape[0]), dtype=np.float32)
+            return out
+        out -= np.maximum.reduce(out)
+        np.exp(out, out=out)
+        cdf = out.cumsum()
+        index = int(cdf.searchsorted(rng.random() * cdf[-1], side="right"))
+        return index if index < self._last_action else self._last_action
 
     def deterministic(self, obs: np.ndarray) -> np.ndarray | int:
         """Evaluation action: argmax (discrete) or the mean as pre-tanh u (continuous)."""
         out = self.mlp(obs)
-        return out if self.continuous else int(np.argmax(out))
+        return out if self.continuous else int(out.argmax())
 
     def to_env(self, action: np.ndarray | int) -> np.ndarray | int:
-        """The environment's action: tanh(u) rescaled to the bounds (continuous), unchanged otherwise."""
+        """The environment's action: tanh(u) rescaled to the bounds (continuous), unchanged otherwise.
+
+        Computes low + (tanh(u) + 1) * half_range in float64, in place on the tanh output.
+        """
         if self.continuous:
-            return self.low + (np.tanh(action.astype(np.float64)) + 1.0) * self.half_range
+            env_action = np.tanh(action, dtype=np.float64)
+            env_action += 1.0
+            env_action *= self.half_range
+            env_action += self.low
+            return env_action
         return action

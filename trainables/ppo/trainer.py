@@ -106,9 +106,15 @@ class PPOTrainer:
             raise ValueError(f"{c.env_id}: action space {act_space} is neither Discrete nor Box")
         self.actor.to(self.device)
         self.critic.to(self.device)
+        # Parameter lists built once: ``module.parameters()`` walks the module tree on every call.
+        self._actor_params = list(self.actor.parameters())
+        self._critic_params = list(self.critic.parameters())
         opt_cls = torch.optim.AdamW if c.optimizer == "adamw" else torch.optim.Adam
-        self.actor_opt = opt_cls(self.actor.parameters(), lr=c.actor_lr)
-        self.critic_opt = opt_cls(self.critic.parameters(), lr=c.critic_lr)
+        # foreach: one multi-tensor kernel per update step instead of a Python loop over parameters
+        # (torch picks it by default only on CUDA); on CPU it gives the same numbers as the
+        # single-tensor loop (tests/test_update_fast_path.py), unlike ``fused``.
+        self.actor_opt = opt_cls(self._actor_params, lr=c.actor_lr, foreach=True)
+        self.critic_opt = opt_cls(self._critic_params, lr=c.critic_lr, foreach=True)
         amp = c.mixed_precision
         self.actor_scaler = torch.amp.GradScaler("cuda", enabled=amp)
         self.critic_scaler = torch.amp.GradScaler("cuda", enabled=amp)
@@ -179,45 +185,62 @@ class PPOTrainer:
         every_step = c.method in ("vanilla", "subsample")
         obs_buf, next_buf, act_buf = self._obs, self._next_obs, self._actions
         rew_buf, term_buf, end_buf = self._rewards, self._terminated, self._episode_end
-        env, rng, scaler = self.env, self.rng_act, self.reward_scaler
+        # The hot loop reads locals only (no attribute lookups per step); the running-episode state is
+        # written back to the trainer at episode ends and after the loop.
+        env_step, rng, scaler, obs_norm = self.env.step, self.rng_act, self.reward_scaler, self.obs_norm
+        sample, to_env = actor.sample, (actor.to_env if actor.continuous else None)
+        asarray, float32 = np.asarray, np.float32
+        raw, episode_actions = self._raw_obs, self._episode_actions
+        episode_return, episode_length = self._episode_return, self._episode_length
+        pending, countdown = self._pending_reward, self._countdown
         finished: list[float] = []
         n = 0
         for _ in range(c.rollout_steps):
-            obs = self._normalize_obs(self._raw_obs, update=True)
-            store = every_step or self._countdown == 0
-            action = actor.sample(obs, rng)
-            env_action = actor.to_env(action)
-            raw_next, reward, terminated, truncated, _ = env.step(env_action)
-            self._episode_actions.append(env_action)
-            self._episode_return += float(reward)
-            self._episode_length += 1
+            obs = asarray(raw, dtype=float32) if obs_norm is None else obs_norm(raw, True)
+            store = every_step or countdown == 0
+            action = sample(obs, rng)
+            env_action = to_env(action) if to_env else action
+            raw_next, reward, terminated, truncated, _ = env_step(env_action)
+            episode_actions.append(env_action)
+            reward = float(reward)
+            episode_return += reward
+            episode_length += 1
             episode_end = terminated or truncated
-            self._pending_reward += scaler(float(reward), episode_end) if scaler else float(reward)
+            pending += scaler(reward, episode_end) if scaler else reward
             if store or episode_end:
-                if n > 0 and not end_buf[n - 1]:
-                    next_buf[n - 1] = obs  # the previous stored transition leads to this state
+                # next_obs of a transition followed by another of the same episode is that one's obs;
+                # it is filled in after the loop, in one vectorised copy.
                 obs_buf[n] = obs
                 act_buf[n] = action
-                rew_buf[n] = self._pending_reward
+                rew_buf[n] = pending
                 term_buf[n] = terminated
                 end_buf[n] = episode_end
-                self._pending_reward = 0.0
+                pending = 0.0
                 n += 1
                 if not every_step:
-                    self._countdown = self._next_gap() - 1
+                    countdown = self._next_gap() - 1
             elif not every_step:
-                self._countdown -= 1
+                countdown -= 1
             if episode_end:
                 # The final observation, not the reset one: truncation bootstraps from it (gae.py).
                 next_buf[n - 1] = self._normalize_obs(raw_next, update=False)
-                finished.append(self._episode_return)
+                finished.append(episode_return)
                 self.episodes += 1
-                self._countdown = 0  # the first step of the next episode is always stored
+                countdown = 0  # the first step of the next episode is always stored
                 self._start_episode()
+                raw, episode_actions = self._raw_obs, self._episode_actions
+                episode_return, episode_length = self._episode_return, self._episode_length
             else:
-                self._raw_obs = raw_next
+                raw = raw_next
+        self._raw_obs, self._episode_actions = raw, episode_actions
+        self._episode_return, self._episode_length = episode_return, episode_length
+        self._pending_reward, self._countdown = pending, countdown
+        if n > 1:
+            # The stored transition i < n - 1 that did not end its episode leads to stored state i + 1.
+            follows = ~end_buf[:n - 1]
+            next_buf[:n - 1][follows] = obs_buf[1:n][follows]
         if n > 0 and not end_buf[n - 1]:
-            next_buf[n - 1] = self._normalize_obs(self._raw_obs, update=False)
+            next_buf[n - 1] = self._normalize_obs(raw, update=False)
         self.env_steps += c.rollout_steps
         rollout = Rollout(obs_buf[:n].copy(), act_buf[:n].copy(), rew_buf[:n].copy(),
                           next_buf[:n].copy(), term_buf[:n].copy(), end_buf[:n].copy())
@@ -280,45 +303,66 @@ class PPOTrainer:
                 group["lr"] = lr * lr_factor
         autocast = (torch.autocast(device_type="cuda", dtype=torch.float16)
                     if c.mixed_precision else nullcontext())
-        sums = {M.KL: 0.0, M.ENTROPY: 0.0, M.CRITIC_LOSS: 0.0, M.POLICY_LOSS: 0.0, M.CLIP_FRACTION: 0.0}
-        steps = 0
+        actor, critic, mb_size = self.actor, self.critic, c.minibatch_size
+        clip_low, clip_high = 1 - c.clip_coef, 1 + c.clip_coef
+        # Per-minibatch statistics stay tensors until the end of the update: one host sync per update
+        # instead of five per minibatch (on CUDA each float(tensor) waits for the device).
+        stats: list[torch.Tensor] = []
         for _ in range(c.update_epochs):
-            order = self.rng_update.permutation(indices)
-            for start in range(0, len(order), c.minibatch_size):
-                mb = self._tensor(order[start:start + c.minibatch_size])
-                obs, adv = batch.obs[mb], batch.advantages[mb]
+            order = self._tensor(self.rng_update.permutation(indices))
+            # One gather per epoch; every minibatch is then a contiguous slice (a view, no copy) of it,
+            # holding exactly the rows batch[order[start:start + mb_size]] would give.
+            obs_e = batch.obs[order]
+            act_e, old_e = batch.actions[order], batch.old_log_prob[order]
+            adv_e, ret_e = batch.advantages[order], batch.returns[order]
+            for start in range(0, len(order), mb_size):
+                mb = slice(start, start + mb_size)
+                obs, adv = obs_e[mb], adv_e[mb]
                 with autocast:
-                    out = self.actor.evaluate(obs, batch.actions[mb])
-                    log_ratio = out.log_prob.float() - batch.old_log_prob[mb]
+                    out = actor.evaluate(obs, act_e[mb])
+                    log_ratio = out.log_prob.float() - old_e[mb]
                     ratio = log_ratio.exp()
-                    surrogate = torch.min(ratio * adv, ratio.clamp(1 - c.clip_coef, 1 + c.clip_coef) * adv)
+                    surrogate = torch.min(ratio * adv, ratio.clamp(clip_low, clip_high) * adv)
                     policy_loss = -surrogate.mean()
                     entropy = out.entropy.float().mean()
                     actor_loss = policy_loss - ent_coef * entropy
-                self._step(self.actor, self.actor_opt, self.actor_scaler, actor_loss, c.actor_max_grad_norm)
+                self._step(self._actor_params, self.actor_opt, self.actor_scaler, actor_loss,
+                           c.actor_max_grad_norm)
                 with autocast:
-                    critic_loss = ((self.critic(obs).float() - batch.returns[mb]) ** 2).mean()
-                self._step(self.critic, self.critic_opt, self.critic_scaler, critic_loss,
+                    critic_loss = ((critic(obs).float() - ret_e[mb]) ** 2).mean()
+                self._step(self._critic_params, self.critic_opt, self.critic_scaler, critic_loss,
                            c.critic_max_grad_norm)
                 with torch.no_grad():
                     # KL(old || new) with the plain estimator mean(old_logp - new_logp) ("k1"), as the
                     # author's notebooks log it; it is unbiased but can be negative on a minibatch.
-                    sums[M.KL] += float(-log_ratio.mean())
-                    sums[M.ENTROPY] += float(entropy)
-                    sums[M.CRITIC_LOSS] += float(critic_loss)
-                    sums[M.POLICY_LOSS] += float(policy_loss)
-                    sums[M.CLIP_FRACTION] += float(((ratio - 1.0).abs() > c.clip_coef).float().mean())
-                steps += 1
-        return {k: v / steps for k, v in sums.items()}
+                    stats.append(torch.stack([
+                        -log_ratio.mean(), entropy, critic_loss, policy_loss,
+                        ((ratio - 1.0).abs() > c.clip_coef).float().mean()]).float())
+        # Summed in Python, minibatch by minibatch, so the means are exactly those of float-by-float sums.
+        sums = [0.0] * 5
+        for row in torch.stack(stats).tolist():
+            for i, value in enumerate(row):
+                sums[i] += value
+        names = (M.KL, M.ENTROPY, M.CRITIC_LOSS, M.POLICY_LOSS, M.CLIP_FRACTION)
+        return {name: total / len(stats) for name, total in zip(names, sums)}
 
     @staticmethod
-    def _step(net: nn.Module, opt: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
+    def _step(params: list[nn.Parameter], opt: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
               loss: torch.Tensor, max_norm: float) -> None:
+        """One gradient step on ``loss`` for the network whose parameters are ``params``."""
         opt.zero_grad(set_to_none=True)
+        if not scaler.is_enabled():
+            # Without fp16 the scaler is the identity (scale, unscale_ and update do nothing); skipping
+            # it saves its per-call bookkeeping on every minibatch.
+            loss.backward()
+            if max_norm > 0:
+                nn.utils.clip_grad_norm_(params, max_norm)
+            opt.step()
+            return
         scaler.scale(loss).backward()
         if max_norm > 0:
             scaler.unscale_(opt)
-            nn.utils.clip_grad_norm_(net.parameters(), max_norm)
+            nn.utils.clip_grad_norm_(params, max_norm)
         scaler.step(opt)
         scaler.update()
 
@@ -330,13 +374,15 @@ class PPOTrainer:
         """
         c = self.config
         actor = NumpyActor(self.actor, self.low, self.high)
+        deterministic, to_env = actor.deterministic, (actor.to_env if actor.continuous else None)
+        env_step, normalize_obs = self.eval_env.step, self._normalize_obs
         returns = []
         for k in range(episodes or c.eval_episodes):
             raw, _ = self.eval_env.reset(seed=EVAL_SEED_OFFSET + 1000 * c.seed + k)
             total, finished = 0.0, False
             while not finished:
-                action = actor.to_env(actor.deterministic(self._normalize_obs(raw, update=False)))
-                raw, reward, terminated, truncated, _ = self.eval_env.step(action)
+                action = deterministic(normalize_obs(raw, update=False))
+                raw, reward, terminated, truncated, _ = env_step(to_env(action) if to_env else action)
                 total += float(reward)
                 finished = terminated or truncated
             returns.append(total)
