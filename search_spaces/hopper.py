@@ -16,9 +16,8 @@ STUDY = {
         "scheduler": {"type": "asha", "grace_steps": 75_000, "reduction_factor": 3},
         "search": {"type": "optuna", "seed": 0},
     },
+    # Default grid (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5) and seeds (0-4), full budget.
     "threshold": {
-        "p_grid": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5],
-        "seeds": [0, 1, 2, 3, 4],
         "budget_steps": 1_200_000,
     },
 }

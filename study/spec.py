@@ -15,8 +15,9 @@ A search-space file is plain Python that defines one dict, ``STUDY``::
             "scheduler": {"type": "asha", "grace_steps": 100_000, "reduction_factor": 3},
             "search": {"type": "optuna", "seed": 0},
         },
-        "threshold": {"p_grid": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5],
-                      "seeds": [0, 1, 2, 3, 4], "budget_steps": 1_200_000},
+        "threshold": {"budget_steps": 1_200_000,
+                      "p_grid": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5],   # the default
+                      "seeds": [0, 1, 2, 3, 4]},                               # the default
     }
 
 Domains: ``choice`` (list), ``uniform`` / ``loguniform`` ([low, high]), ``int`` ([low, high], inclusive).
@@ -39,7 +40,9 @@ DOMAINS: tuple[str, ...] = ("choice", "uniform", "loguniform", "int")
 SCHEDULERS: tuple[str, ...] = ("asha", "none")
 SEARCHERS: tuple[str, ...] = ("optuna", "random")
 THRESHOLD_GRID_MIN: tuple[float, ...] = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
-"""The p values every threshold stage should cover (a warning names any that are missing)."""
+"""The p values every threshold stage should cover (a warning names any that are missing); the default grid."""
+DEFAULT_SEEDS: tuple[int, ...] = (0, 1, 2, 3, 4)
+"""Seeds of every p in a threshold stage unless the file names others."""
 
 
 class SpecError(ValueError):
@@ -284,7 +287,8 @@ def parse_study(data: Any, path: Path) -> StudySpec:
     threshold_spec = None
     if "threshold" in data:
         th = _Reader(path, "threshold", data["threshold"], ("p_grid", "seeds", "budget_steps"))
-        grid = th.get("p_grid", (list, tuple), check=lambda v: len(v) > 0, rule="a non-empty list of p")
+        grid = th.get("p_grid", (list, tuple), list(THRESHOLD_GRID_MIN), check=lambda v: len(v) > 0,
+                      rule="a non-empty list of p")
         for p in grid:
             if not isinstance(p, (int, float)) or not 0 < p <= 1:
                 th.fail(f"p_grid: {p!r} is not a fraction in (0, 1]")
@@ -292,7 +296,7 @@ def parse_study(data: Any, path: Path) -> StudySpec:
             th.fail("p_grid must include 1.0: the vanilla baseline every p is compared with")
         if len(set(float(p) for p in grid)) != len(grid):
             th.fail(f"p_grid has duplicates: {list(grid)}")
-        seeds = th.get("seeds", (list, tuple), check=lambda v: len(v) > 0 and all(
+        seeds = th.get("seeds", (list, tuple), list(DEFAULT_SEEDS), check=lambda v: len(v) > 0 and all(
             isinstance(s, int) and not isinstance(s, bool) for s in v) and len(set(v)) == len(v),
             rule="a non-empty list of distinct integers")
         budget = th.get("budget_steps", int, check=lambda v: v >= rollout,

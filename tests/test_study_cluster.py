@@ -1,4 +1,5 @@
-"""The same command against a real Ray cluster (``ray start --head`` on loopback) with --address."""
+"""The same command against a real Ray cluster (``ray start --head`` on loopback) with --address, logging
+to an MLflow store named by --tracking-uri."""
 
 import os
 import shutil
@@ -43,9 +44,12 @@ def cluster(tmp_path: Path):
 def test_study_runs_on_an_existing_cluster(cluster: str, tmp_path: Path) -> None:
     work = tmp_path / "work"
     work.mkdir()
+    store = tmp_path / "tracking"  # --tracking-uri: MLflow somewhere other than the working directory
+    store.mkdir()
     result = run_study(str(ROOT / "search_spaces" / "cartpole.py"), "--smoke", "--stage", "threshold",
-                       "--address", cluster, cwd=work)
+                       "--address", cluster, "--tracking-uri", f"sqlite:///{store / 'mlflow.db'}", cwd=work)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    runs = study_runs(work, "cartpole-smoke")
+    assert not (work / "mlflow.db").exists()
+    runs = study_runs(store, "cartpole-smoke")
     assert len(runs[N.ROLE_TRIAL]) == 4 and len(runs[N.ROLE_STAGE]) == 1
     assert all(r.info.status == "FINISHED" for r in runs[N.ROLE_TRIAL])
