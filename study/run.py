@@ -135,28 +135,28 @@ def _tune_domain(domain: Any) -> Any:
     return tune.randint(values[0], values[1] + 1)  # inclusive upper bound in the file
 
 
+class StageAlreadyDone(Exception):
+    """--resume found this stage finished; nothing to run."""
+
+
 def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_config: Any,
                storage: str, tracking_uri: str, experiment_id: str, resume: bool, budget: int,
                total: int) -> tuple[Any, Any, str]:
+    """Run (or, with ``resume``, continue) one stage on Tune; returns (results, MLflow client, stage run).
+
+    Each fresh stage gets its own Tune experiment folder, recorded on the MLflow stage run as the tag
+    ``tune_path``; --resume continues the latest unfinished stage run from that folder, and raises
+    StageAlreadyDone when the latest stage run finished.
+    """
     from mlflow.tracking import MlflowClient
     from ray import tune
     from ray.tune.logger import JsonLoggerCallback
 
-    from study.tracking import MlflowTrialLogger, stage_run
+    from study.tracking import MlflowTrialLogger, latest_stage_run, new_stage_run
     from trainables.tune_trainable import PPOTrainable
 
     client = MlflowClient(tracking_uri)
-    run_name = f"{spec.name}-{stage}"
-    parent = stage_run(client, experiment_id, stage, resume, {
-        "study_file": str(spec.path), "env_id": spec.env_id, "preset": spec.preset,
-        "trials": total, "budget_steps": budget})
     progress = Progress(stage, total)
-    logger = MlflowTrialLogger(tracking_uri, experiment_id, parent, stage, progress=progress)
-
-    class _Tick(tune.Callback):
-        def on_step(self, iteration: int, trials: list, **info: Any) -> None:
-            progress.tick(trials)
-
     trainable = tune.with_resources(PPOTrainable, {"cpu": spec.cpus_per_trial})
     # With a searcher Tune keeps one trial pending at a time by default, which starts trials one by one;
     # allow as many pending trials as can run at once.
@@ -164,19 +164,35 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
 
     slots = max(1, int(ray.cluster_resources().get("CPU", 1)) // spec.cpus_per_trial)
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", str(slots))
-    rollout = spec.rollout_steps()
-    every = max(1, math.ceil(budget / rollout / MAX_CHECKPOINTS_PER_TRIAL))
-    path = f"{storage.rstrip('/')}/{run_name}"
-    if resume and tune.Tuner.can_restore(path):
+
+    previous = latest_stage_run(client, experiment_id, stage) if resume else None
+    if previous is not None and previous.info.status == "FINISHED":
+        raise StageAlreadyDone(previous.info.run_id)
+    path = previous.data.tags.get(N.TAG_TUNE_PATH) if previous is not None else None
+    if path and tune.Tuner.can_restore(path):
         print(f"[{stage}] resuming from {path}")
+        parent = previous.info.run_id
+        client.update_run(parent, status="RUNNING")
         tuner = tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True)
-        # The restored run config carries the pickled logger; give it this session's progress printer.
+        # The restored run config carries the pickled logger; give it this session's progress printer
+        # (a private attribute of Tuner: Ray has no public accessor for the restored run config).
         for cb in tuner._local_tuner.get_run_config().callbacks or []:
             if isinstance(cb, MlflowTrialLogger):
                 cb.progress = progress
     else:
         if resume:
-            print(f"[{stage}] nothing to resume at {path}; starting the stage")
+            print(f"[{stage}] nothing to resume; starting the stage")
+        run_name = f"{spec.name}-{stage}-{time.strftime('%Y%m%d-%H%M%S')}"
+        parent = new_stage_run(client, experiment_id, stage, f"{storage.rstrip('/')}/{run_name}", {
+            "study_file": str(spec.path), "env_id": spec.env_id, "preset": spec.preset,
+            "trials": total, "budget_steps": budget})
+        logger = MlflowTrialLogger(tracking_uri, experiment_id, parent, stage, progress=progress)
+
+        class _Tick(tune.Callback):
+            def on_step(self, iteration: int, trials: list, **info: Any) -> None:
+                progress.tick(trials)
+
+        every = max(1, math.ceil(budget / spec.rollout_steps() / MAX_CHECKPOINTS_PER_TRIAL))
         run_config = tune.RunConfig(
             name=run_name, storage_path=storage, verbose=0,
             callbacks=[logger, _Tick(), JsonLoggerCallback()],
@@ -373,11 +389,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         companions = None
         if "tune" in stages:
-            companions = run_tune(spec, storage, tracking_uri, experiment_id, args.resume)
+            try:
+                companions = run_tune(spec, storage, tracking_uri, experiment_id, args.resume)
+            except StageAlreadyDone as done:
+                print(f"[tune] finished before (MLflow run {done}); using its best settings per p")
         if "threshold" in stages:
             if companions is None:
                 companions = latest_tune_choice(tracking_uri, experiment_id)
-            run_threshold(spec, storage, tracking_uri, experiment_id, args.resume, companions)
+            try:
+                run_threshold(spec, storage, tracking_uri, experiment_id, args.resume, companions)
+            except StageAlreadyDone as done:
+                print(f"[threshold] finished before (MLflow run {done}); nothing to run")
             _report(spec, tracking_uri)
     except (KeyboardInterrupt, StudyInterrupted) as exc:
         print(f"\ninterrupted ({exc or 'Ctrl-C'}); continue with: python -m study.run {args.file} --resume"

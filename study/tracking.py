@@ -32,18 +32,19 @@ def get_or_create_experiment(client: MlflowClient, name: str) -> str:
     return experiment.experiment_id
 
 
-def stage_run(client: MlflowClient, experiment_id: str, stage: str, resume: bool,
-              params: dict[str, Any]) -> str:
-    """The parent run of a stage: the latest unfinished one when resuming, else a new one."""
-    if resume:
-        runs = client.search_runs([experiment_id], filter_string=(
-            f"tags.{N.TAG_ROLE} = '{N.ROLE_STAGE}' and tags.{N.TAG_STAGE} = '{stage}'"),
-            order_by=["attributes.start_time DESC"], max_results=1)
-        if runs and runs[0].info.status != "FINISHED":
-            client.update_run(runs[0].info.run_id, status="RUNNING")
-            return runs[0].info.run_id
-    run = client.create_run(experiment_id, run_name=stage,
-                            tags={N.TAG_ROLE: N.ROLE_STAGE, N.TAG_STAGE: stage})
+def latest_stage_run(client: MlflowClient, experiment_id: str, stage: str) -> Any | None:
+    """The most recently started parent run of ``stage`` in the experiment, or None."""
+    runs = client.search_runs([experiment_id], filter_string=(
+        f"tags.{N.TAG_ROLE} = '{N.ROLE_STAGE}' and tags.{N.TAG_STAGE} = '{stage}'"),
+        order_by=["attributes.start_time DESC"], max_results=1)
+    return runs[0] if runs else None
+
+
+def new_stage_run(client: MlflowClient, experiment_id: str, stage: str, tune_path: str,
+                  params: dict[str, Any]) -> str:
+    """A new parent run for a stage whose Tune experiment lives at ``tune_path``."""
+    run = client.create_run(experiment_id, run_name=stage, tags={
+        N.TAG_ROLE: N.ROLE_STAGE, N.TAG_STAGE: stage, N.TAG_TUNE_PATH: tune_path})
     client.log_batch(run.info.run_id, params=[Param(k, str(v)[:6000]) for k, v in params.items()])
     return run.info.run_id
 

@@ -69,3 +69,8 @@ def test_interrupt_then_resume(tmp_path: Path) -> None:
         assert steps == sorted(set(steps)), "a metric point was logged twice"
         assert steps[-1] == BUDGET and steps == list(range(1400, BUDGET + 1, 1400)), "a metric point is missing"
         assert run.info.status == "FINISHED"
+
+    # Resuming a finished study runs nothing again.
+    again = run_study(str(path), "--resume", cwd=tmp_path)
+    assert again.returncode == 0 and "[threshold] finished before" in again.stdout
+    assert len(study_runs(tmp_path, "resume")[N.ROLE_TRIAL]) == 2
