@@ -1,0 +1,126 @@
+"""Helpers shared by the benchmark scripts: the machine-load warning and memory readings (Linux)."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+LOAD_LIMIT = 0.5
+"""A 1-minute load average above this means other work shares the CPUs and the figures are low."""
+
+
+def load_warning(limit: float = LOAD_LIMIT, note: str = "") -> str | None:
+    """A warning line when the 1-minute load average is above ``limit`` (with ``note`` appended)."""
+    load = os.getloadavg()[0]
+    if load > limit:
+        return (f"warning: the 1-minute load average is {load:.2f} (> {limit}): other processes share the "
+                f"CPUs, so these figures understate an idle machine{note}")
+    return None
+
+
+def load_line() -> str:
+    """The load averages (1, 5, 15 minutes) as one line."""
+    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far, MiB.
+
+    Linux: ``VmHWM`` of /proc/self/status, the high-water mark of this program's own memory. Not
+    ``getrusage``'s ``ru_maxrss`` there: it carries over the RSS of the process before ``exec``, so a
+    child started by a large parent (``subprocess`` forks, then execs) reports at least the parent's size.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux, bytes on macOS
+
+
+def _children_map() -> dict[int, list[int]]:
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        # Field 4 is the parent pid; the command name (field 2) may contain spaces, so split after ')'.
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+    return children
+
+
+def process_tree(root: int | None = None) -> list[int]:
+    """``root`` (default: this process) and all its descendants, read from /proc."""
+    root = os.getpid() if root is None else root
+    children = _children_map()
+    tree, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        tree.append(pid)
+        todo.extend(children.get(pid, []))
+    return tree
+
+
+def tree_memory_mib(root: int | None = None) -> tuple[float, float]:
+    """(sum of RSS, sum of PSS) in MiB over ``root`` and its descendants.
+
+    RSS counts shared pages (the torch and Ray libraries) once per process; PSS splits them between
+    the processes that share them, so its sum is the memory the whole run holds.
+    """
+    rss = pss = 0.0
+    for pid in process_tree(root):
+        try:
+            for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Rss:"):
+                    rss += int(line.split()[1])
+                elif line.startswith("Pss:"):
+                    pss += int(line.split()[1])
+        except OSError:
+            continue  # exited meanwhile, or not ours to read
+    return rss / 1024.0, pss / 1024.0
+
+
+def run_core(config: dict[str, Any]) -> dict[str, float]:
+    """Train the standalone core on a full PPOConfig dict, one torch thread; rate and peak RSS."""
+    import torch
+
+    from trainables.ppo.config import PPOConfig
+    from trainables.ppo.trainer import PPOTrainer
+
+    torch.set_num_threads(1)
+    trainer = PPOTrainer(PPOConfig(**config))
+    start = time.perf_counter()
+    while not trainer.done:
+        trainer.train_iteration()
+    elapsed = time.perf_counter() - start
+    steps = trainer.env_steps
+    trainer.close()
+    return {"steps": float(steps), "seconds": elapsed, "peak_rss_mib": peak_rss_mib()}
+
+
+def core_in_subprocess(config: dict[str, Any]) -> dict[str, float]:
+    """:func:`run_core` in a fresh Python process (only the core imported: no Ray, no MLflow)."""
+    proc = subprocess.run([sys.executable, __file__, "core", json.dumps(config)], capture_output=True,
+                          text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the standalone core failed:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+if __name__ == "__main__":
+    # ``python benchmarks/common.py core CONFIG_JSON``: what core_in_subprocess runs.
+    if len(sys.argv) != 3 or sys.argv[1] != "core":
+        sys.exit("usage: python benchmarks/common.py core CONFIG_JSON")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    print(json.dumps(run_core(json.loads(sys.argv[2]))))
