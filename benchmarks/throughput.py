@@ -1,7 +1,7 @@
 """Throughput of the standalone PPO core against the raw environment, run by hand (not CI).
 
-    python benchmarks/throughput.py                      # Hopper-v5 p=1, p=0.75, CartPole-v1; 20,480 steps
-    python benchmarks/throughput.py --steps 4096 --cases cartpole
+    python benchmarks/throughput.py                      # Hopper-v5 p=1, p=0.75, CartPole-v1 (~25 s)
+    python benchmarks/throughput.py --steps 4096 --raw-seconds 0.5 --cases cartpole
 
 For every case, measured in this run on this machine:
 
@@ -51,12 +51,14 @@ class Case:
     """Gymnasium id."""
     p: float
     """Subsampling fraction (1.0 is vanilla PPO)."""
+    steps: int
+    """Default training budget of the case (about 5 s on one core; ``--steps`` overrides it)."""
 
 
 CASES: tuple[Case, ...] = (
-    Case("hopper", "Hopper-v5", 1.0),
-    Case("hopper-p0.75", "Hopper-v5", 0.75),
-    Case("cartpole", "CartPole-v1", 1.0),
+    Case("hopper", "Hopper-v5", 1.0, 20_480),
+    Case("hopper-p0.75", "Hopper-v5", 0.75, 20_480),
+    Case("cartpole", "CartPole-v1", 1.0, 56_000),
 )
 
 
@@ -77,17 +79,20 @@ class TrainResult:
         return self.steps / self.seconds
 
 
-def raw_sps(env_id: str, steps: int, seed: int = 0) -> float:
-    """Random-action environment steps per second of one ``gym.make`` environment, resets included."""
+def raw_sps(env_id: str, seconds: float, seed: int = 0) -> float:
+    """Random-action environment steps per second of one ``gym.make`` environment, resets included,
+    stepped in chunks of 1000 until at least ``seconds`` have passed."""
     env = gym.make(env_id)
     env.reset(seed=seed)
     env.action_space.seed(seed)
     sample, step, reset = env.action_space.sample, env.step, env.reset
-    start = time.perf_counter()
-    for _ in range(steps):
-        _, _, terminated, truncated, _ = step(sample())
-        if terminated or truncated:
-            reset()
+    steps, start = 0, time.perf_counter()
+    while steps == 0 or time.perf_counter() - start < seconds:
+        for _ in range(1000):
+            _, _, terminated, truncated, _ = step(sample())
+            if terminated or truncated:
+                reset()
+        steps += 1000
     elapsed = time.perf_counter() - start
     env.close()
     return steps / elapsed
@@ -112,11 +117,11 @@ def train_sps(env_id: str, p: float, steps: int, seed: int = 0) -> TrainResult:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=20_480,
-                        help="training env steps per case (rounded up to whole rollouts; default 20480)")
-    parser.add_argument("--raw-steps", type=int, default=None,
-                        help="random-action env steps for the raw rate (default: the larger of --steps "
-                             "and 20000)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="training env steps per case, rounded up to whole rollouts (default: " +
+                             ", ".join(f"{c.name} {c.steps}" for c in CASES) + ")")
+    parser.add_argument("--raw-seconds", type=float, default=2.0,
+                        help="seconds of random-action stepping for each raw rate (default 2)")
     parser.add_argument("--cases", nargs="+", choices=[c.name for c in CASES],
                         default=[c.name for c in CASES], help="which cases to run (default: all)")
     parser.add_argument("--seed", type=int, default=0)
@@ -130,13 +135,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{os.cpu_count()} CPUs")
 
     chosen = [c for c in CASES if c.name in args.cases]
-    raw_steps = args.raw_steps or max(args.steps, 20_000)
     raw: dict[str, float] = {}
     results: dict[str, TrainResult] = {}
     for case in chosen:
         if case.env_id not in raw:
-            raw[case.env_id] = raw_sps(case.env_id, raw_steps, args.seed)
-        results[case.name] = train_sps(case.env_id, case.p, args.steps, args.seed)
+            raw[case.env_id] = raw_sps(case.env_id, args.raw_seconds, args.seed)
+        results[case.name] = train_sps(case.env_id, case.p, args.steps or case.steps, args.seed)
         r = results[case.name]
         print(f"  {case.name}: {r.steps} steps in {r.seconds:.1f}s", flush=True)
 
