@@ -1,6 +1,6 @@
 """Scaling of PPO trials on real Ray Tune with MLflow logging, run by hand (not CI).
 
-    python benchmarks/scaling.py                                   # CartPole-v1 and Hopper-v5, default budgets
+    python benchmarks/scaling.py                                   # CartPole-v1, Hopper-v5
     python benchmarks/scaling.py --envs CartPole-v1 --steps 4200   # a quick check that it runs
 
 Per environment (paper preset, vanilla PPO, seed 0), measured in this run on a local Ray with
@@ -306,13 +306,15 @@ def report(results: list[EnvResult]) -> str:
         own = ", ".join(f"{t.end - t.start:.1f}s" for t in r.pair)
         in_step = single.steps / (single.end - single.start - single.outside)
         pair_cpu = ", ".join(f"{100 * t.cpu_share:.0f}%" for t in r.pair)
+        own_time = single.end - single.start
+        driver = 100 * r.single_driver_cpu / r.single_wall
         notes.append(
-            f"{r.env_id}: core {r.core['seconds']:.1f}s. One trial: {single.end - single.start:.1f}s from its "
-            f"first step ({r.single_wall:.1f}s of Tune incl. start-up), {100 * single.outside_fraction:.1f}% of "
-            f"it between steps (Tune's result round trip), {in_step:.0f} steps/s inside step(), its process "
-            f"at {100 * single.cpu_share:.0f}% of a core and the driver at "
-            f"{100 * r.single_driver_cpu / r.single_wall:.0f}%. Two trials: together for {r.pair_window:.1f}s "
-            f"of their {own} ({r.pair_wall:.1f}s of Tune), their processes at {pair_cpu} of a core.")
+            f"{r.env_id}: core {r.core['seconds']:.1f}s. One trial: {own_time:.1f}s from its first step "
+            f"({r.single_wall:.1f}s of Tune incl. start-up), {100 * single.outside_fraction:.1f}% of it "
+            f"between steps (Tune's result round trip), {in_step:.0f} steps/s inside step(), its process "
+            f"at {100 * single.cpu_share:.0f}% of a core and the driver at {driver:.0f}%. Two trials: "
+            f"together for {r.pair_window:.1f}s of their {own} ({r.pair_wall:.1f}s of Tune), their "
+            f"processes at {pair_cpu} of a core.")
     return "\n".join(lines + [""] + notes)
 
 

@@ -45,7 +45,8 @@ def plain_update(trainer: PPOTrainer, batch: Batch, indices: np.ndarray) -> dict
             step(trainer.actor, trainer.actor_opt, trainer.actor_scaler, policy_loss - ent_coef * entropy,
                  c.actor_max_grad_norm)
             critic_loss = ((trainer.critic(obs).float() - batch.returns[mb]) ** 2).mean()
-            step(trainer.critic, trainer.critic_opt, trainer.critic_scaler, critic_loss, c.critic_max_grad_norm)
+            step(trainer.critic, trainer.critic_opt, trainer.critic_scaler, critic_loss,
+                 c.critic_max_grad_norm)
             with torch.no_grad():
                 sums[M.KL] += float(-log_ratio.mean())
                 sums[M.ENTROPY] += float(entropy)
