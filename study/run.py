@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--storage-path", default=None,
                         help="Tune storage: a folder every node can reach, or a URI such as s3://... "
                              "(default: ./ray_results)")
-    parser.add_argument("--dry-run", action="store_true", help="print the plan and exit; Ray is not started")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print the plan and a wall-time estimate from a 3 s measured rate; no Ray")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted study")
     return parser
 
@@ -77,6 +78,52 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
                  "companion settings: the tune stage's best per p, else the paper table"]
         plans.append(StagePlan("threshold", th.num_trials, th.budget_steps, th.num_trials * th.budget_steps, notes))
     return plans
+
+
+def measure_rate(spec: StudySpec, seconds: float = 3.0) -> float:
+    """Env steps per second of one trial of the study's base config at p = 1, measured on this machine.
+
+    Runs the real core (no Ray) for about ``seconds``, evaluation included, with the trial's torch
+    threads. p < 1 trains faster (fewer transitions in the update), so this bounds the rate from below.
+    """
+    import torch
+
+    from trainables.ppo.trainer import PPOTrainer
+    from trainables.tune_trainable import resolve_config
+
+    torch.set_num_threads(spec.cpus_per_trial)
+    config = resolve_config({**spec.base_params(), "total_steps": 10**12, "seed": 0})
+    trainer = PPOTrainer(config)
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        trainer.train_iteration()
+    rate = trainer.env_steps / (time.perf_counter() - start)
+    trainer.close()
+    return rate
+
+
+def duration_text(seconds: float) -> str:
+    """42 -> '42 s', 600 -> '10 min', 9000 -> '2.5 h'."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> None:
+    """Wall-time estimate per stage from a short measured rate: env steps / (rate x trials at once)."""
+    rate = measure_rate(spec)
+    slots = max(1, num_cpus // spec.cpus_per_trial)
+    print(f"  rough estimate: one trial trains {spec.env_id} at {rate:,.0f} env steps/s here (3 s alone, "
+          f"p = 1, early training); {slots} trial(s) at a time on {num_cpus} CPUs")
+    total = 0.0
+    for p in plans:
+        seconds = p.max_env_steps / (rate * min(slots, p.trials))
+        total += seconds
+        bound = " at most (ASHA stops weak trials earlier)" if p.stage == "tune" else ""
+        print(f"    stage {p.stage}: about {duration_text(seconds)}{bound}")
+    print(f"    whole study: about {duration_text(total)}, plus Ray start-up and Tune's overhead (a few %)")
 
 
 def print_plan(spec: StudySpec, plans: list[StagePlan]) -> None:
@@ -370,8 +417,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {spec.path} has no 'threshold' stage; stages there: {', '.join(spec.stages)}",
               file=sys.stderr)
         return 2
-    print_plan(spec, plan(spec, stages))
+    plans = plan(spec, stages)
+    print_plan(spec, plans)
     if args.dry_run:
+        address = args.address or os.environ.get("RAY_ADDRESS")
+        num_cpus = args.num_cpus or (2 if args.smoke else os.cpu_count() or 1)
+        if address:
+            print(f"  (cluster at {address}: its size is not queried in a dry run; the estimate assumes "
+                  f"{num_cpus} CPUs, set --num-cpus to the cluster's)")
+        print_estimate(spec, plans, num_cpus)
         return 0
 
     tracking_uri = absolute_sqlite(args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")

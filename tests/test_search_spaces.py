@@ -94,4 +94,5 @@ def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> No
     assert result.returncode == 0, result.stderr
     assert "stage tune: 32 trials x up to 600k env steps" in result.stdout
     assert "stage threshold: 40 trials x up to 1.2M env steps = at most 48M env steps" in result.stdout
+    assert "rough estimate: one trial trains Hopper-v5 at" in result.stdout and "whole study: about" in result.stdout
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
