@@ -288,7 +288,7 @@ def run_tune(spec: StudySpec, storage: str, tracking_uri: str, experiment_id: st
     scheduler = (ASHAScheduler(time_attr="env_steps", max_t=t.budget_steps, grace_period=t.grace,
                                reduction_factor=t.reduction_factor)
                  if t.scheduler == "asha" else FIFOScheduler())
-    # Optuna's TPE, seeded; NaN results are reported as trial failures by Tune, not crashes.
+    # Optuna's TPE, seeded (its first proposals are seeded random draws, then TPE).
     search_alg = OptunaSearch(seed=t.search_seed) if t.search == "optuna" else None
     tune_config = tune.TuneConfig(metric="eval_return", mode="max", scheduler=scheduler,
                                   search_alg=search_alg, num_samples=t.num_samples, reuse_actors=True,
@@ -296,8 +296,9 @@ def run_tune(spec: StudySpec, storage: str, tracking_uri: str, experiment_id: st
     results, client, parent = _run_stage(spec, "tune", param_space, tune_config, storage, tracking_uri,
                                          experiment_id, resume, t.budget_steps, t.num_samples)
     _check_finished("tune", results, t.num_samples)
-    if isinstance(scheduler, ASHAScheduler):
-        print(f"[tune] {scheduler.debug_string()}")
+    if t.scheduler == "asha":
+        stopped = sum(1 for r in results if r.metrics and r.metrics.get("env_steps", 0) < t.budget_steps)
+        print(f"[tune] ASHA stopped {stopped} of {len(results)} trials before {steps_text(t.budget_steps)} steps")
     best = best_per_p(results)
     swept = set(t.space) - {"subsample_fraction"}
     chosen = {p: {k: v for k, v in b["config"].items() if k in swept} for p, b in best.items()}

@@ -47,4 +47,4 @@ def test_asha_stops_at_least_one_trial(tmp_path: Path) -> None:
     assert stopped, "ASHA stopped no trial"
     assert all(last_step[r.info.run_id] < BUDGET for r in stopped)
     assert completed and all(last_step[r.info.run_id] == BUDGET for r in completed)
-    assert "stopped" in result.stdout and "num_stopped=0" not in result.stdout
+    assert f"ASHA stopped {len(stopped)} of 8 trials" in result.stdout
