@@ -59,8 +59,6 @@ DEFAULT_STEPS: dict[str, int] = {"CartPole-v1": 140_000, "Hopper-v5": 61_440}
 """Default budget per environment: about 10-15 s of training each on one core."""
 EXPERIMENT = "scaling-benchmark"
 """MLflow experiment the trials log to (in a temporary sqlite store)."""
-MAX_CHECKPOINTS_PER_TRIAL = 20
-"""As study.run: a trial saves its state about this many times over its budget."""
 
 
 # -------------------------------------------------------------------------------------------- trials
@@ -196,23 +194,21 @@ def run_trials(params: dict[str, Any], seeds: list[int], name: str, storage: str
     from mlflow.tracking import MlflowClient
 
     from study import names as N
-    from study.tracking import MlflowTrialLogger
+    from study.run import checkpoint_every
+    from study.tracking import MlflowTrialLogger, get_or_create_experiment, new_stage_run
 
     # A fresh store per run of this script: an experiment and a stage parent run as a study has them.
     client = MlflowClient(tracking_uri)
-    experiment = client.get_experiment_by_name(EXPERIMENT)
-    experiment_id = (experiment.experiment_id if experiment is not None
-                     else client.create_experiment(EXPERIMENT))
-    parent = client.create_run(experiment_id, run_name=name,
-                               tags={N.TAG_ROLE: N.ROLE_STAGE, N.TAG_STAGE: N.STAGE_TUNE}).info.run_id
+    experiment_id = get_or_create_experiment(client, EXPERIMENT)
+    parent = new_stage_run(client, experiment_id, N.STAGE_TUNE, f"{storage}/{name}", {"benchmark": name})
     logger = MlflowTrialLogger(tracking_uri, experiment_id, parent, N.STAGE_TUNE)
     recorder = TimelineRecorder()
     config = resolve_config(params)
-    # study.run checkpoints a trial about MAX_CHECKPOINTS_PER_TRIAL times over its budget; a benchmark
-    # budget is much smaller than a study's, so the interval is that of a trial with the preset's full
-    # budget, which keeps the checkpoint cost per env step what a study pays.
+    # A benchmark budget is much smaller than a study's, so the checkpoint interval is that of a trial
+    # with the preset's full budget (as study.run sets it), which keeps the checkpoint cost per env
+    # step what a study pays.
     full_budget = resolve_config({k: v for k, v in params.items() if k != "total_steps"}).total_steps
-    every = max(1, math.ceil(full_budget / config.rollout_steps / MAX_CHECKPOINTS_PER_TRIAL))
+    every = checkpoint_every(full_budget, config.rollout_steps)
     seed_space: Any = tune.grid_search(seeds) if len(seeds) > 1 else seeds[0]
     tuner = tune.Tuner(
         tune.with_resources(TimedTrainable, {"cpu": 1}),

@@ -157,6 +157,11 @@ def load_threshold_runs(
 
 # -- figures -------------------------------------------------------------------------------------------
 
+def default_out_dir(experiment: str) -> Path:
+    """Where a report goes unless told otherwise: ``reports/<experiment>``."""
+    return Path("reports") / _file_stem(experiment)
+
+
 def _file_stem(text: str) -> str:
     """A file-name-safe version of an env id or experiment name ("ALE/Pong-v5" -> "ALE_Pong-v5")."""
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "unnamed"
@@ -392,7 +397,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         experiment = args.experiment
         if experiment is None:
             experiment = find_experiment(MlflowClient(tracking_uri=args.tracking_uri), None).name
-        out = args.out or Path("reports") / _file_stem(experiment)
+        out = args.out or default_out_dir(experiment)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             result = write_report(experiment, args.tracking_uri, out)

@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import os
+import statistics
 import sys
 import time
 from dataclasses import dataclass, field
@@ -139,23 +140,25 @@ def print_plan(spec: StudySpec, plans: list[StagePlan]) -> None:
 
 # ------------------------------------------------------------------------------------------ progress
 class Progress:
-    """Console progress of a stage: a line per finished trial and a status line every ``every`` seconds."""
+    """Console progress of a stage: a line per finished trial and a status line every ``every`` seconds.
 
-    def __init__(self, stage: str, total: int, every: float = 30.0) -> None:
-        self.stage, self.total, self.every = stage, total, every
+    A finished trial's line shows the trial params named in ``keys`` (what the stage varies).
+    """
+
+    def __init__(self, stage: str, total: int, keys: tuple[str, ...], every: float = 30.0) -> None:
+        self.stage, self.total, self.keys, self.every = stage, total, keys, every
         self.start = time.monotonic()
         self.last = self.start
         self.finished = 0
 
-    def trial_finished(self, trial: Any, status: str, final: dict[str, Any]) -> None:
+    def trial_finished(self, trial: Any, status: str) -> None:
         self.finished += 1
-        c = trial.config
-        swept = ", ".join(f"{k}={v}" for k, v in sorted(c.items())
-                          if k in ("subsample_fraction", "update_epochs", "d_model", "seed") or k.endswith("_lr"))
-        eval_return = final.get("eval_return")
-        print(f"[{self.stage}] {self.finished}/{self.total} {trial.trial_id} {status}: {swept} -> "
+        varied = ", ".join(f"{k}={trial.config[k]}" for k in self.keys if k in trial.config)
+        last = trial.last_result or {}
+        eval_return = last.get("eval_return")
+        print(f"[{self.stage}] {self.finished}/{self.total} {trial.trial_id} {status}: {varied} -> "
               f"eval_return {eval_return if eval_return is None else round(eval_return, 2)} at "
-              f"{steps_text(final.get('env_steps') or 0)} steps", flush=True)
+              f"{steps_text(last.get('env_steps') or 0)} steps", flush=True)
 
     def tick(self, trials: list) -> None:
         now = time.monotonic()
@@ -186,10 +189,17 @@ class StageAlreadyDone(Exception):
     """--resume found this stage finished; nothing to run."""
 
 
+def checkpoint_every(budget_steps: int, rollout_steps: int) -> int:
+    """Tune iterations (PPO updates) between two checkpoints of a trial with this budget."""
+    return max(1, math.ceil(budget_steps / rollout_steps / MAX_CHECKPOINTS_PER_TRIAL))
+
+
 def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_config: Any,
                storage: str, tracking_uri: str, experiment_id: str, resume: bool, budget: int,
-               total: int) -> tuple[Any, Any, str]:
+               total: int, varied: tuple[str, ...]) -> tuple[Any, Any, str]:
     """Run (or, with ``resume``, continue) one stage on Tune; returns (results, MLflow client, stage run).
+
+    Raises StudyInterrupted when the stage stopped before all its trials ended, and lists failed trials.
 
     Each fresh stage gets its own Tune experiment folder, recorded on the MLflow stage run as the tag
     ``tune_path``; --resume continues the latest unfinished stage run from that folder, and raises
@@ -203,7 +213,7 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
     from trainables.tune_trainable import PPOTrainable
 
     client = MlflowClient(tracking_uri)
-    progress = Progress(stage, total)
+    progress = Progress(stage, total, varied)
     trainable = tune.with_resources(PPOTrainable, {"cpu": spec.cpus_per_trial})
     # With a searcher Tune keeps one trial pending at a time by default, which starts trials one by one;
     # allow as many pending trials as can run at once.
@@ -239,7 +249,7 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
             def on_step(self, iteration: int, trials: list, **info: Any) -> None:
                 progress.tick(trials)
 
-        every = max(1, math.ceil(budget / spec.rollout_steps() / MAX_CHECKPOINTS_PER_TRIAL))
+        every = checkpoint_every(budget, spec.rollout_steps())
         run_config = tune.RunConfig(
             name=run_name, storage_path=storage, verbose=0,
             callbacks=[logger, _Tick(), JsonLoggerCallback()],
@@ -248,6 +258,8 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
         )
         tuner = tune.Tuner(trainable, param_space=param_space, tune_config=tune_config, run_config=run_config)
     results = tuner.fit()
+    _check_finished(stage, results, total)
+    _print_failures(stage, results)
     return results, client, parent
 
 
@@ -294,8 +306,8 @@ def run_tune(spec: StudySpec, storage: str, tracking_uri: str, experiment_id: st
                                   search_alg=search_alg, num_samples=t.num_samples, reuse_actors=True,
                                   trial_dirname_creator=lambda trial: trial.trial_id)
     results, client, parent = _run_stage(spec, "tune", param_space, tune_config, storage, tracking_uri,
-                                         experiment_id, resume, t.budget_steps, t.num_samples)
-    _check_finished("tune", results, t.num_samples)
+                                         experiment_id, resume, t.budget_steps, t.num_samples,
+                                         (*t.space, "seed"))
     if t.scheduler == "asha":
         stopped = sum(1 for r in results if r.metrics and r.metrics.get("env_steps", 0) < t.budget_steps)
         print(f"[tune] ASHA stopped {stopped} of {len(results)} trials before {steps_text(t.budget_steps)} steps")
@@ -304,7 +316,6 @@ def run_tune(spec: StudySpec, storage: str, tracking_uri: str, experiment_id: st
     chosen = {p: {k: v for k, v in b["config"].items() if k in swept} for p, b in best.items()}
     client.set_tag(parent, "best_per_p", json.dumps(chosen))
     client.set_terminated(parent, "FINISHED")
-    _print_failures("tune", results)
     print("\nbest settings per p (tune stage):")
     print(f"  {'p':>5}  {'eval_return':>11}  {'env_steps':>9}  settings")
     for p, b in best.items():
@@ -334,19 +345,17 @@ def run_threshold(spec: StudySpec, storage: str, tracking_uri: str, experiment_i
     from trainables.tune_trainable import p_key
 
     used = {p_key(p): (companions or {}).get(p_key(p), {}) for p in th.p_grid}
-    source = {p: ("tune stage" if v else "paper table") for p, v in used.items()}
-    print(f"[threshold] companion settings per p: " + ", ".join(
-        f"{p}: {used[p] or 'paper'}" for p in used) + f" ({', '.join(sorted(set(source.values())))})")
+    print("[threshold] companion settings per p (tune stage's best, or 'paper' for the paper table): "
+          + ", ".join(f"{p}: {settings or 'paper'}" for p, settings in used.items()))
     param_space = {**spec.base_params(), "total_steps": th.budget_steps,
                    "subsample_fraction": tune.grid_search(list(th.p_grid)),
                    "seed": tune.grid_search(list(th.seeds)), "companions": used}
     tune_config = tune.TuneConfig(num_samples=1, reuse_actors=True,
                                   trial_dirname_creator=lambda trial: trial.trial_id)
     results, client, parent = _run_stage(spec, "threshold", param_space, tune_config, storage,
-                                         tracking_uri, experiment_id, resume, th.budget_steps, th.num_trials)
-    _check_finished("threshold", results, th.num_trials)
+                                         tracking_uri, experiment_id, resume, th.budget_steps, th.num_trials,
+                                         ("subsample_fraction", "seed"))
     client.set_terminated(parent, "FINISHED")
-    _print_failures("threshold", results)
     print("\nthreshold stage, final eval_return per p (mean ± sd over seeds):")
     by_p: dict[float, list[float]] = {}
     for result in results:
@@ -355,9 +364,8 @@ def run_threshold(spec: StudySpec, storage: str, tracking_uri: str, experiment_i
                 float(result.metrics.get("eval_return", math.nan)))
     for p in sorted(by_p, reverse=True):
         values = by_p[p]
-        mean = sum(values) / len(values)
-        sd = math.sqrt(sum((v - mean) ** 2 for v in values) / max(1, len(values) - 1))
-        print(f"  p={p:<5g} {mean:9.2f} ± {sd:7.2f}  ({len(values)} seeds)")
+        sd = statistics.stdev(values) if len(values) > 1 else 0.0
+        print(f"  p={p:<5g} {statistics.fmean(values):9.2f} ± {sd:7.2f}  ({len(values)} seeds)")
     return results
 
 
@@ -411,11 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.smoke:
         spec = smoke_variant(spec)
     stages = (args.stage,) if args.stage else spec.stages
-    if args.stage == "tune" and spec.tune is None:
-        print(f"error: {spec.path} has no 'tune' stage; stages there: {', '.join(spec.stages)}", file=sys.stderr)
-        return 2
-    if args.stage == "threshold" and spec.threshold is None:
-        print(f"error: {spec.path} has no 'threshold' stage; stages there: {', '.join(spec.stages)}",
+    if args.stage and args.stage not in spec.stages:
+        print(f"error: {spec.path} has no '{args.stage}' stage; stages there: {', '.join(spec.stages)}",
               file=sys.stderr)
         return 2
     plans = plan(spec, stages)
@@ -431,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tracking_uri = absolute_sqlite(args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
                                    or N.DEFAULT_TRACKING_URI)
-    storage = args.storage_path or str(Path("ray_results").resolve())
+    storage = args.storage_path or "ray_results"
     if "://" not in storage:
         storage = str(Path(storage).resolve())
     from mlflow.tracking import MlflowClient
@@ -469,13 +474,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _report(spec: StudySpec, tracking_uri: str) -> None:
-    """The threshold analysis, when the report module is there (study.report)."""
+    """The threshold analysis (study.report) of the study's experiment."""
+    from study.report import default_out_dir, write_report
+
     try:
-        from study.report import write_report
-    except ImportError:
-        return
-    try:
-        result = write_report(spec.name, tracking_uri, Path("reports") / spec.name)
+        result = write_report(spec.name, tracking_uri, default_out_dir(spec.name))
     except ValueError as exc:  # ReportError / ThresholdError: the runs are kept; say why there is no report
         print(f"warning: no threshold report: {exc}", file=sys.stderr)
         return

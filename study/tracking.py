@@ -16,7 +16,7 @@ from mlflow.tracking import MlflowClient
 from ray import tune
 
 from study import names as N
-from trainables.ppo.metrics import ENV_STEPS, EVAL_RETURN, METRIC_NAMES
+from trainables.ppo.metrics import ENV_STEPS, METRIC_NAMES
 from trainables.tune_trainable import HISTORY, resolve_config
 
 MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch call
@@ -74,7 +74,6 @@ class MlflowTrialLogger(tune.Callback):
         self._last_step: dict[str, int] = {}
         self._buffer: dict[str, list[Metric]] = {}
         self._last_flush = time.monotonic()
-        self.final: dict[str, dict[str, Any]] = {}
 
     @property
     def client(self) -> MlflowClient:
@@ -134,7 +133,6 @@ class MlflowTrialLogger(tune.Callback):
                 continue  # already logged before an interruption
             self._last_step[trial.trial_id] = step
             buffer.extend(_finite_metrics(row, step, timestamp))
-        self.final[trial.trial_id] = {k: result.get(k) for k in METRIC_NAMES}
         if time.monotonic() - self._last_flush > self.flush_seconds:
             self.flush()
 
@@ -155,7 +153,7 @@ class MlflowTrialLogger(tune.Callback):
         self.client.log_batch(run_id, tags=tags)
         self.client.set_terminated(run_id, status)
         if self.progress is not None:
-            self.progress.trial_finished(trial, trial_status, self.final.get(trial.trial_id, {}))
+            self.progress.trial_finished(trial, trial_status)
 
     def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
         # Tune marks the last result of a trial its scheduler stopped with done=True as well, so
@@ -176,9 +174,3 @@ class MlflowTrialLogger(tune.Callback):
 
     def on_experiment_end(self, trials: list, **info: Any) -> None:
         self.flush()
-
-
-def best_score(final: dict[str, Any]) -> float:
-    """Score of a trial for ranking: its last eval_return (NaN ranks last)."""
-    value = final.get(EVAL_RETURN)
-    return -math.inf if value is None or (isinstance(value, float) and math.isnan(value)) else float(value)
