@@ -27,13 +27,12 @@ Every key is checked against the config names; a misspelling names the closest v
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import runpy
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from trainables.ppo.config import ConfigError, config_keys
+from trainables.ppo.config import ConfigError, PPOConfig, closest_hint, config_keys
 from trainables.tune_trainable import resolve_config
 
 DOMAINS: tuple[str, ...] = ("choice", "uniform", "loguniform", "int")
@@ -57,10 +56,6 @@ class Domain:
     """choice, uniform, loguniform or int."""
     values: tuple[Any, ...]
     """The choices, or (low, high)."""
-
-    def extremes(self) -> tuple[Any, ...]:
-        """Values worth checking before Ray starts: every choice, or both ends of a range."""
-        return self.values
 
 
 @dataclass(frozen=True)
@@ -149,8 +144,7 @@ class StudySpec:
 
 
 def _closest(key: str, valid: tuple[str, ...] | list[str]) -> str:
-    close = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
-    return f"; did you mean '{close[0]}'?" if close else f"; allowed: {', '.join(valid)}"
+    return closest_hint(key, valid, fallback="allowed")
 
 
 class _Reader:
@@ -201,9 +195,10 @@ def _domain(path: Path, key: str, raw: Any) -> Domain:
     return Domain(kind, tuple(values))
 
 
-def _check_params(path: Path, where: str, params: dict[str, Any]) -> None:
+def _check_params(path: Path, where: str, params: dict[str, Any]) -> PPOConfig:
+    """The resolved config of ``params``, or a SpecError saying where in the file it fails."""
     try:
-        resolve_config(params)
+        return resolve_config(params)
     except (ConfigError, ValueError) as exc:
         raise SpecError(f"{path}: {where}: {exc}") from None
 
@@ -233,16 +228,13 @@ def parse_study(data: Any, path: Path) -> StudySpec:
     base = top.get("base", dict, {})
     cpus = top.get("cpus_per_trial", int, 1, check=lambda v: v >= 1, rule="an integer >= 1")
     min_report = top.get("min_report_seconds", (int, float), 0.0, check=lambda v: v >= 0, rule=">= 0")
-    for key in base:
-        if key not in config_keys():
-            top.fail(f"base: unknown config key '{key}'{_closest(key, config_keys())}")
     for key in ("env_id", "seed", "total_steps"):
         if key in base:
             top.fail(f"base: '{key}' is set by the study itself (env_id, the stage's seeds and budget)")
     spec_warnings: list[str] = []
     common = {"env_id": env_id, "preset": preset, **base}
-    _check_params(path, "base", common)
-    rollout = resolve_config(common).rollout_steps
+    # Unknown keys in base fail here, naming the closest config key.
+    rollout = _check_params(path, "base", common).rollout_steps
 
     tune_spec = None
     if "tune" in data:
@@ -278,9 +270,10 @@ def parse_study(data: Any, path: Path) -> StudySpec:
                               rule=f"one of {', '.join(SEARCHERS)}"),
             search_seed=search.get("seed", int, 0),
         )
-        # Every choice and both ends of every range must make a valid config on their own.
+        # Every choice and both ends of every range (a range's values are its ends) must make a valid
+        # config on their own.
         for key, dom in space.items():
-            for value in dom.extremes():
+            for value in dom.values:
                 value = int(value) if dom.kind == "int" else value
                 _check_params(path, f"tune.space.{key}={value!r}", {**common, key: value})
 
@@ -292,23 +285,24 @@ def parse_study(data: Any, path: Path) -> StudySpec:
         for p in grid:
             if not isinstance(p, (int, float)) or not 0 < p <= 1:
                 th.fail(f"p_grid: {p!r} is not a fraction in (0, 1]")
-        if 1.0 not in [float(p) for p in grid]:
-            th.fail("p_grid must include 1.0: the vanilla baseline every p is compared with")
-        if len(set(float(p) for p in grid)) != len(grid):
+        if len(set(grid)) != len(grid):
             th.fail(f"p_grid has duplicates: {list(grid)}")
+        grid = tuple(float(p) for p in grid)
+        if 1.0 not in grid:
+            th.fail("p_grid must include 1.0: the vanilla baseline every p is compared with")
         seeds = th.get("seeds", (list, tuple), list(DEFAULT_SEEDS), check=lambda v: len(v) > 0 and all(
             isinstance(s, int) and not isinstance(s, bool) for s in v) and len(set(v)) == len(v),
             rule="a non-empty list of distinct integers")
         budget = th.get("budget_steps", int, check=lambda v: v >= rollout,
                         rule=f"at least one rollout ({rollout} env steps)")
         for p in grid:
-            _check_params(path, f"threshold.p_grid={p}", {**common, "subsample_fraction": float(p)})
-        missing = [p for p in THRESHOLD_GRID_MIN if p not in [float(q) for q in grid]]
+            _check_params(path, f"threshold.p_grid={p}", {**common, "subsample_fraction": p})
+        missing = [p for p in THRESHOLD_GRID_MIN if p not in grid]
         if missing:
             spec_warnings.append(f"threshold.p_grid lacks {missing} of the recommended grid {list(THRESHOLD_GRID_MIN)}")
         if len(seeds) < 2:
             spec_warnings.append("threshold.seeds has one seed: confidence intervals need at least 2")
-        threshold_spec = ThresholdStageSpec(tuple(float(p) for p in grid), tuple(seeds), budget)
+        threshold_spec = ThresholdStageSpec(grid, tuple(seeds), budget)
     if tune_spec is None and threshold_spec is None:
         top.fail("has neither a 'tune' nor a 'threshold' stage")
     return StudySpec(name=name, env_id=env_id, path=path, preset=preset, base=dict(base),
@@ -328,7 +322,7 @@ def smoke_variant(spec: StudySpec) -> StudySpec:
     if tune_spec is None:
         tune_spec = TuneStageSpec(space={"subsample_fraction": Domain("choice", (1.0, 0.75))},
                                   num_samples=4, budget_steps=3 * rollout)
-    tune_spec = dataclasses.replace(tune_spec, num_samples=min(4, tune_spec.num_samples) if spec.tune else 4,
+    tune_spec = dataclasses.replace(tune_spec, num_samples=min(4, tune_spec.num_samples),
                                     budget_steps=3 * rollout, grace_steps=rollout, reduction_factor=2.0)
     grid = (1.0, 0.75)
     threshold_spec = ThresholdStageSpec(grid, (0, 1), 2 * rollout)

@@ -14,18 +14,16 @@ three trainable-level keys:
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 from ray import tune
 
-from trainables.ppo.config import PPOConfig, check_keys, make_config
+from trainables.ppo.config import PPOConfig, make_config
 from trainables.ppo.presets import PAPER_ENVS, PRESETS
 from trainables.ppo.trainer import PPOTrainer
 
-TRAINABLE_KEYS: tuple[str, ...] = ("preset", "companions", "min_report_seconds")
 HISTORY = "history"
 """Result key: the metrics of every update since the previous report, oldest first."""
 STATE_FILE = "ppo_state.pt"
@@ -39,13 +37,13 @@ def p_key(p: float) -> str:
 def resolve_config(params: dict[str, Any]) -> PPOConfig:
     """The full PPOConfig of a trial: preset(env_id, p, method), then companions[p], then params.
 
-    Raises ConfigError naming the closest valid key for an unknown key.
+    Raises ConfigError naming the closest valid key for an unknown key (``make_config`` checks the
+    merged settings, companions included).
     """
     params = dict(params)
     preset = params.pop("preset", "paper")
     companions = params.pop("companions", None) or {}
     params.pop("min_report_seconds", None)
-    check_keys(params)
     env_id = params.get("env_id", PPOConfig.env_id)
     p = float(params.get("subsample_fraction", 1.0))
     if preset is None:
@@ -57,9 +55,7 @@ def resolve_config(params: dict[str, Any]) -> PPOConfig:
                          f"{', '.join(PAPER_ENVS)}); use preset=None and give the settings")
     else:
         resolved = PRESETS[preset](env_id, p, params.get("method"))
-    extra = companions.get(p_key(p), {})
-    check_keys(extra)
-    resolved.update(extra)
+    resolved.update(companions.get(p_key(p), {}))
     resolved.update(params)
     return make_config(resolved)
 
@@ -86,7 +82,6 @@ class PPOTrainable(tune.Trainable):
             cpus = max(1, int(math.floor(resources.required_resources.get("CPU", 1))))
         # One torch thread per CPU the trial holds, so concurrent trials do not oversubscribe cores.
         torch.set_num_threads(cpus)
-        os.environ["OMP_NUM_THREADS"] = str(cpus)
         self.trainer = PPOTrainer(self.ppo_config)
 
     def step(self) -> dict[str, Any]:

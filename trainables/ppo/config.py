@@ -141,14 +141,18 @@ def config_keys() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(PPOConfig))
 
 
+def closest_hint(word: str, choices: tuple[str, ...] | list[str], fallback: str = "valid keys are") -> str:
+    """"; did you mean 'x'?" for the closest of ``choices``, else "; <fallback>: a, b, c"."""
+    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.5)
+    return f"; did you mean '{close[0]}'?" if close else f"; {fallback}: {', '.join(choices)}"
+
+
 def check_keys(params: dict[str, Any]) -> None:
     """Raise ConfigError naming the closest valid key for every unknown key in ``params``."""
     valid = config_keys()
     for key in params:
         if key not in valid:
-            close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
-            hint = f"; did you mean '{close[0]}'?" if close else f"; valid keys are: {', '.join(valid)}"
-            raise ConfigError(f"unknown config key '{key}'{hint}")
+            raise ConfigError(f"unknown config key '{key}'{closest_hint(key, valid)}")
 
 
 def make_config(params: dict[str, Any]) -> PPOConfig:
