@@ -14,12 +14,22 @@ from study import names as N
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_study(*args: str, cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
-    """``python -m study.run ARGS`` in ``cwd`` (its MLflow db and Tune storage land there)."""
+def study_env() -> dict[str, str]:
+    """The environment of a study subprocess: local Ray unless told otherwise, no auth warning."""
     env = {**os.environ, "RAY_AUTH_MODE": "disabled", "PYTHONPATH": str(ROOT)}
     env.pop("RAY_ADDRESS", None)
-    return subprocess.run([sys.executable, "-m", "study.run", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=timeout, env=env)
+    return env
+
+
+def study_command(*args: str) -> list[str]:
+    """``python -m study.run ARGS``."""
+    return [sys.executable, "-m", "study.run", *args]
+
+
+def run_study(*args: str, cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
+    """``python -m study.run ARGS`` in ``cwd`` (its MLflow db and Tune storage land there)."""
+    return subprocess.run(study_command(*args), capture_output=True, text=True, cwd=cwd, timeout=timeout,
+                          env=study_env())
 
 
 def study_runs(cwd: Path, experiment: str) -> dict[str, list]:

@@ -1,7 +1,5 @@
 """Every search-space file loads, validates and yields its planned trials; bad files fail before Ray."""
 
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -9,8 +7,8 @@ import pytest
 
 from study.run import plan
 from study.spec import SpecError, load_study, smoke_variant
+from tests.study_helpers import ROOT, run_study
 
-ROOT = Path(__file__).resolve().parents[1]
 FILES = sorted(p for p in (ROOT / "search_spaces").glob("*.py") if p.name != "__init__.py")
 ENVS = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1", "lunarlander": "LunarLander-v3",
         "halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5"}
@@ -76,21 +74,16 @@ def test_bad_files_name_the_problem(tmp_path: Path, body: str, message: str) -> 
         load_study(write(tmp_path, body))
 
 
-def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "study.run", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=120)
-
-
 def test_cli_reports_file_errors_before_ray_starts(tmp_path: Path) -> None:
     path = write(tmp_path, variant(grid="[0.9]"))
-    result = run_cli(str(path), cwd=tmp_path)
+    result = run_study(str(path), cwd=tmp_path, timeout=120)
     assert result.returncode == 2 and "p_grid must include 1.0" in result.stderr
     assert "Traceback" not in result.stderr and "Ray" not in result.stdout + result.stderr
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
 
 
 def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> None:
-    result = run_cli(str(ROOT / "search_spaces" / "hopper.py"), "--dry-run", cwd=tmp_path)
+    result = run_study(str(ROOT / "search_spaces" / "hopper.py"), "--dry-run", cwd=tmp_path, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "stage tune: 32 trials x up to 600k env steps" in result.stdout
     assert "stage threshold: 40 trials x up to 1.2M env steps = at most 48M env steps" in result.stdout

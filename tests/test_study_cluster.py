@@ -1,7 +1,6 @@
 """The same command against a real Ray cluster (``ray start --head`` on loopback) with --address, logging
 to an MLflow store named by --tracking-uri."""
 
-import os
 import shutil
 import tempfile
 import socket
@@ -12,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from study import names as N
-from tests.study_helpers import ROOT, run_study, study_runs
+from tests.study_helpers import ROOT, run_study, study_env, study_runs
 
 RAY = str(Path(sys.executable).with_name("ray"))
 
@@ -26,8 +25,7 @@ def free_port() -> int:
 @pytest.fixture()
 def cluster(tmp_path: Path):
     port = free_port()
-    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
-    env.pop("RAY_ADDRESS", None)
+    env = study_env()
     temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay under 107 bytes
     start = subprocess.run([RAY, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats",

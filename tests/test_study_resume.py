@@ -1,9 +1,7 @@
 """An interrupted study continues with --resume: no trial or metric point lost, none duplicated."""
 
-import os
 import signal
 import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
@@ -11,7 +9,7 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from study import names as N
-from tests.study_helpers import ROOT, run_study, study_runs
+from tests.study_helpers import run_study, study_command, study_env, study_runs
 
 BUDGET = 140_000  # 100 CartPole rollouts per trial: long enough to interrupt
 
@@ -42,9 +40,7 @@ def test_interrupt_then_resume(tmp_path: Path) -> None:
     path.write_text(textwrap.dedent(STUDY))
     # Create the store's tables first: two processes migrating one new sqlite file at once collide.
     MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()
-    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "PYTHONPATH": str(ROOT)}
-    env.pop("RAY_ADDRESS", None)
-    proc = subprocess.Popen([sys.executable, "-m", "study.run", str(path)], cwd=tmp_path, env=env,
+    proc = subprocess.Popen(study_command(str(path)), cwd=tmp_path, env=study_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 400
     while logged_steps(tmp_path / "mlflow.db") < 5600 and time.monotonic() < deadline and proc.poll() is None:
