@@ -9,11 +9,15 @@ Per environment (paper preset, vanilla PPO, seed 0), measured in this run on a l
 1. core: the standalone ``PPOTrainer`` on the trial's exact config, in a separate process, one torch
    thread (as a trial gets): env steps/s and the process's peak RSS;
 2. one trial: ``PPOTrainable`` alone on Tune, with ``study.tracking.MlflowTrialLogger`` writing to a
-   sqlite store in a temporary folder, and checkpoints at the interval ``study.run`` uses for the
-   preset's full budget (so their cost per env step is a study's). Its rate is
-   env steps over the trial's own wall time from its first ``step()`` to its last result (start-up of
-   the Ray actor excluded); "Tune+MLflow cost" is 1 - trial rate / core rate, and the same in
-   microseconds per env step;
+   sqlite store in a temporary folder, with the report interval (``report_every_steps``) and checkpoint
+   interval a study uses for the preset's full budget (so their cost per env step is a study's). Its
+   rate is env steps over the trial's own wall time from its first ``step()`` to its last result
+   (start-up of the Ray actor excluded); "Tune+MLflow cost" is 1 - trial rate / core rate, and the same
+   in microseconds per env step. The machine's speed drifts by several % from one run to the next, so
+   core and trial alternate ``--repeats`` times (core first, then trial first) and the cost is the
+   median of the paired costs, with its quartiles. "Between steps" is the share of the trial's time
+   outside ``step()`` (Tune's round trips and checkpoints), measured inside the trial and so free of
+   that drift;
 3. two trials: two seeds at once; their aggregate rate over the window in which both ran, divided by
    the one-trial rate (ideal: 2 on 2 free cores).
 
@@ -208,7 +212,7 @@ def run_trials(params: dict[str, Any], seeds: list[int], name: str, storage: str
     # with the preset's full budget (as study.run sets it), which keeps the checkpoint cost per env
     # step what a study pays.
     full_budget = resolve_config({k: v for k, v in params.items() if k != "total_steps"}).total_steps
-    every = checkpoint_every(full_budget, config.rollout_steps)
+    every = checkpoint_every(full_budget, config.rollout_steps, params.get("report_every_steps", 0))
     seed_space: Any = tune.grid_search(seeds) if len(seeds) > 1 else seeds[0]
     tuner = tune.Tuner(
         tune.with_resources(TimedTrainable, {"cpu": 1}),
@@ -245,10 +249,13 @@ class EnvResult:
 
     env_id: str
     steps: int
-    core: dict[str, float]
-    single: TrialTimeline
-    single_wall: float
-    single_driver_cpu: float
+    report_every_steps: int
+    cores: list[dict[str, float]]
+    """The standalone core, once per repeat."""
+    singles: list[TrialTimeline]
+    """One trial alone, once per repeat (each right after the core of the same repeat)."""
+    single_walls: list[float]
+    single_driver_cpus: list[float]
     pair: list[TrialTimeline]
     pair_rate: float
     pair_window: float
@@ -257,26 +264,78 @@ class EnvResult:
     peak_pss: float
 
     @property
+    def core_rates(self) -> list[float]:
+        return [c["steps"] / c["seconds"] for c in self.cores]
+
+    @property
     def core_rate(self) -> float:
-        return self.core["steps"] / self.core["seconds"]
+        return float(np.median(self.core_rates))
+
+    @property
+    def single_rate(self) -> float:
+        return float(np.median([t.rate for t in self.singles]))
+
+    @property
+    def costs(self) -> list[float]:
+        """1 - trial rate / core rate of each repeat (the two measured back to back)."""
+        return [1.0 - t.rate / c for t, c in zip(self.singles, self.core_rates)]
+
+    @property
+    def cost(self) -> float:
+        """Tune+MLflow cost: the median over repeats of the paired cost."""
+        return float(np.median(self.costs))
+
+    @property
+    def cost_quartiles(self) -> tuple[float, float]:
+        """The 25th and 75th percentiles of the paired costs: how much the machine's speed moved."""
+        low, high = np.percentile(self.costs, [25, 75])
+        return float(low), float(high)
+
+    @property
+    def between_steps(self) -> float:
+        """Median share of a trial's time spent outside ``step()``: Tune's round trips and checkpoints,
+        measured inside the trial, so free of the drift between runs."""
+        return float(np.median([t.outside_fraction for t in self.singles]))
+
+    @property
+    def median_single(self) -> TrialTimeline:
+        """The repeat whose trial rate is the median (for the notes)."""
+        return sorted(self.singles, key=lambda t: t.rate)[len(self.singles) // 2]
 
 
-def measure(env_id: str, steps: int, storage: str, tracking_uri: str,
-            min_report_seconds: float) -> EnvResult:
-    params: dict[str, Any] = {"env_id": env_id, "total_steps": steps, "seed": 0}
-    if min_report_seconds > 0:
-        params["min_report_seconds"] = min_report_seconds
-    print(f"[{env_id}] core ...", flush=True)
-    core = core_in_subprocess(resolve_config(params).to_dict())  # min_report_seconds is Tune's only
-    print(f"[{env_id}] one Tune trial ...", flush=True)
+def study_report_steps(env_id: str) -> int:
+    """The study's default report interval for the preset's full budget (study.spec.REPORTS_PER_TRIAL)."""
+    from study.spec import REPORTS_PER_TRIAL
+
+    return resolve_config({"env_id": env_id}).total_steps // REPORTS_PER_TRIAL
+
+
+def measure(env_id: str, steps: int, storage: str, tracking_uri: str, report_every_steps: int,
+            repeats: int) -> EnvResult:
+    params: dict[str, Any] = {"env_id": env_id, "total_steps": steps, "seed": 0,
+                              "report_every_steps": report_every_steps}
+    config = resolve_config(params).to_dict()  # report_every_steps is the trainable's only
+    cores, singles, walls, driver_cpus = [], [], [], []
     with MemorySampler() as memory:
-        (single,), single_wall, driver_cpu = run_trials(params, [0], f"{env_id}-single", storage,
-                                                        tracking_uri)
+        for i in range(repeats):
+            # Core first in even repeats, trial first in odd ones: a drift of the machine's speed over
+            # the run then favours neither side.
+            for part in ("core", "trial") if i % 2 == 0 else ("trial", "core"):
+                print(f"[{env_id}] repeat {i + 1}/{repeats}: {'core' if part == 'core' else 'one Tune trial'} ...",
+                      flush=True)
+                if part == "core":
+                    cores.append(core_in_subprocess(config))
+                    continue
+                (single,), wall, driver_cpu = run_trials(params, [0], f"{env_id}-single-{i}", storage,
+                                                         tracking_uri)
+                singles.append(single)
+                walls.append(wall)
+                driver_cpus.append(driver_cpu)
         print(f"[{env_id}] two concurrent Tune trials ...", flush=True)
         pair, pair_wall, _ = run_trials(params, [0, 1], f"{env_id}-pair", storage, tracking_uri)
     pair_rate, window = concurrent_rate(pair)
-    return EnvResult(env_id, steps, core, single, single_wall, driver_cpu, pair, pair_rate, window,
-                     pair_wall, memory.peak_rss, memory.peak_pss)
+    return EnvResult(env_id, steps, report_every_steps, cores, singles, walls, driver_cpus, pair, pair_rate,
+                     window, pair_wall, memory.peak_rss, memory.peak_pss)
 
 
 def _fmt(value: float, spec: str) -> str:
@@ -284,33 +343,39 @@ def _fmt(value: float, spec: str) -> str:
 
 
 def report(results: list[EnvResult]) -> str:
-    lines = ["| env | steps/trial | core steps/s | 1 trial steps/s | Tune+MLflow cost | cost us/step | "
-             "2 trials aggregate steps/s | 2 trials / 1 trial | trial peak RSS MiB | core peak RSS MiB | "
-             "run peak RSS / PSS MiB |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| env | steps/trial | steps/report | core steps/s | 1 trial steps/s | Tune+MLflow cost, median "
+             "[quartiles] | of it between steps | cost us/step | 2 trials aggregate steps/s | 2 trials / 1 trial | "
+             "trial peak RSS MiB | core peak RSS MiB | run peak RSS / PSS MiB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        cost = 1.0 - r.single.rate / r.core_rate
-        cost_us = 1e6 * (1.0 / r.single.rate - 1.0 / r.core_rate)
-        trial_rss = max([r.single.peak_rss_mib] + [t.peak_rss_mib for t in r.pair])
+        cost_us = 1e6 * (1.0 / r.single_rate - 1.0 / r.core_rate)
+        trial_rss = max(t.peak_rss_mib for t in r.singles + r.pair)
+        core_rss = max(c["peak_rss_mib"] for c in r.cores)
+        low, high = r.cost_quartiles
         lines.append(
-            f"| {r.env_id} | {r.steps} | {r.core_rate:.0f} | {r.single.rate:.0f} | {100 * cost:.1f}% | "
-            f"{cost_us:.1f} | {_fmt(r.pair_rate, '.0f')} | {_fmt(r.pair_rate / r.single.rate, '.2f')} | "
-            f"{trial_rss:.0f} | "
-            f"{r.core['peak_rss_mib']:.0f} | {r.peak_rss:.0f} / {r.peak_pss:.0f} |")
+            f"| {r.env_id} | {r.steps} | {r.report_every_steps} | {r.core_rate:.0f} | {r.single_rate:.0f} | "
+            f"{100 * r.cost:.1f}% [{100 * low:.1f}, {100 * high:.1f}] | {100 * r.between_steps:.1f}% | "
+            f"{cost_us:.1f} | {_fmt(r.pair_rate, '.0f')} | "
+            f"{_fmt(r.pair_rate / r.single_rate, '.2f')} | {trial_rss:.0f} | {core_rss:.0f} | "
+            f"{r.peak_rss:.0f} / {r.peak_pss:.0f} |")
     notes = []
     for r in results:
-        single = r.single
+        single = r.median_single
+        i = r.singles.index(single)
         own = ", ".join(f"{t.end - t.start:.1f}s" for t in r.pair)
         in_step = single.steps / (single.end - single.start - single.outside)
         pair_cpu = ", ".join(f"{100 * t.cpu_share:.0f}%" for t in r.pair)
         own_time = single.end - single.start
-        driver = 100 * r.single_driver_cpu / r.single_wall
+        driver = 100 * r.single_driver_cpus[i] / r.single_walls[i]
         notes.append(
-            f"{r.env_id}: core {r.core['seconds']:.1f}s. One trial: {own_time:.1f}s from its first step "
-            f"({r.single_wall:.1f}s of Tune incl. start-up), {100 * single.outside_fraction:.1f}% of it "
-            f"between steps (Tune's result round trip), {in_step:.0f} steps/s inside step(), its process "
-            f"at {100 * single.cpu_share:.0f}% of a core and the driver at {driver:.0f}%. Two trials: "
-            f"together for {r.pair_window:.1f}s of their {own} ({r.pair_wall:.1f}s of Tune), their "
-            f"processes at {pair_cpu} of a core.")
+            f"{r.env_id}: paired costs {', '.join(f'{100 * c:.1f}%' for c in r.costs)}; core "
+            f"{', '.join(f'{c:.0f}' for c in r.core_rates)} steps/s over the repeats. "
+            f"Median trial: {own_time:.1f}s from its first step ({r.single_walls[i]:.1f}s of Tune incl. "
+            f"start-up), {len(single.points)} reports, {100 * single.outside_fraction:.1f}% of it between "
+            f"steps (Tune's result round trip), {in_step:.0f} steps/s inside step(), its process at "
+            f"{100 * single.cpu_share:.0f}% of a core and the driver at {driver:.0f}%. Two trials: together "
+            f"for {r.pair_window:.1f}s of their {own} ({r.pair_wall:.1f}s of Tune), their processes at "
+            f"{pair_cpu} of a core.")
     return "\n".join(lines + [""] + notes)
 
 
@@ -322,9 +387,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="env-step budget per trial (default: " +
                              ", ".join(f"{k} {v}" for k, v in DEFAULT_STEPS.items()) + ")")
     parser.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray (default 2)")
-    parser.add_argument("--min-report-seconds", type=float, default=0.0,
-                        help="the trainable's min_report_seconds: PPO updates per Tune iteration last at "
-                             "least this long (default 0: one update per iteration, the study's default)")
+    parser.add_argument("--report-every-steps", type=int, default=None,
+                        help="the trainable's report_every_steps (0: a Tune report per update; default: "
+                             "what a study uses for the preset's full budget, budget/50)")
+    parser.add_argument("--repeats", type=int, default=7,
+                        help="core and one-trial runs, alternated; the cost is the median (default 7)")
     parser.add_argument("--settle-seconds", type=float, default=5.0,
                         help="wait this long after starting Ray before measuring (default 5)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
@@ -333,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     if warning:
         print(warning)
     print(f"at start: {load_line()}; {os.cpu_count()} CPUs, local Ray with {args.num_cpus}; "
-          f"min_report_seconds={args.min_report_seconds:g}")
+          f"{args.repeats} repeat(s)")
 
     import logging
 
@@ -356,8 +423,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for env_id in args.envs:
                 steps = args.steps or DEFAULT_STEPS.get(env_id, 50_000)
+                report_steps = (study_report_steps(env_id) if args.report_every_steps is None
+                                else args.report_every_steps)
                 results.append(measure(env_id, steps, str(Path(tmp) / "ray_results"), tracking_uri,
-                                      args.min_report_seconds))
+                                       report_steps, args.repeats))
         finally:
             ray.shutdown()
     print()
@@ -365,10 +434,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"at end: {load_line()}")
     if args.json:
         args.json.write_text(json.dumps([{
-            "env_id": r.env_id, "steps": r.steps, "core_sps": r.core_rate, "trial_sps": r.single.rate,
+            "env_id": r.env_id, "steps": r.steps, "report_every_steps": r.report_every_steps,
+            "core_sps": r.core_rate, "trial_sps": r.single_rate, "tune_mlflow_cost": r.cost,
+            "tune_mlflow_cost_per_repeat": r.costs, "between_steps_share": r.between_steps,
             "pair_aggregate_sps": r.pair_rate, "pair_window_s": r.pair_window,
-            "trial_peak_rss_mib": max([r.single.peak_rss_mib] + [t.peak_rss_mib for t in r.pair]),
-            "core_peak_rss_mib": r.core["peak_rss_mib"], "run_peak_rss_mib": r.peak_rss,
+            "trial_peak_rss_mib": max(t.peak_rss_mib for t in r.singles + r.pair),
+            "core_peak_rss_mib": max(c["peak_rss_mib"] for c in r.cores), "run_peak_rss_mib": r.peak_rss,
             "run_peak_pss_mib": r.peak_pss} for r in results], indent=1))
     return 0
 

@@ -72,13 +72,27 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
                  f"search {t.search} (seed {t.search_seed}), scheduler {t.scheduler}"
                  + (f" (time attr env_steps, grace {steps_text(t.grace)}, reduction {t.reduction_factor:g})"
                     if t.scheduler == "asha" else "")]
+        notes.append(report_note(spec, t.budget_steps))
         plans.append(StagePlan("tune", t.num_samples, t.budget_steps, t.num_samples * t.budget_steps, notes))
     if "threshold" in stages and spec.threshold is not None:
         th = spec.threshold
         notes = [f"p grid {list(th.p_grid)} x seeds {list(th.seeds)}, no early stopping",
-                 "companion settings: the tune stage's best per p, else the paper table"]
+                 "companion settings: the tune stage's best per p, else the paper table",
+                 report_note(spec, th.budget_steps)]
         plans.append(StagePlan("threshold", th.num_trials, th.budget_steps, th.num_trials * th.budget_steps, notes))
     return plans
+
+
+def report_note(spec: StudySpec, budget_steps: int) -> str:
+    """How often a stage's trials report to Tune (and are checkpointed), as a plan line."""
+    from trainables.tune_trainable import updates_per_report
+
+    rollout = spec.rollout_steps()
+    report_steps = spec.report_steps(budget_steps)
+    updates = updates_per_report(report_steps, rollout)
+    every = checkpoint_every(budget_steps, rollout, report_steps)
+    return (f"a Tune report every {updates} update(s) ({steps_text(updates * rollout)} env steps), "
+            f"a checkpoint every {every} report(s)")
 
 
 def measure_rate(spec: StudySpec, seconds: float = 3.0) -> float:
@@ -189,9 +203,12 @@ class StageAlreadyDone(Exception):
     """--resume found this stage finished; nothing to run."""
 
 
-def checkpoint_every(budget_steps: int, rollout_steps: int) -> int:
-    """Tune iterations (PPO updates) between two checkpoints of a trial with this budget."""
-    return max(1, math.ceil(budget_steps / rollout_steps / MAX_CHECKPOINTS_PER_TRIAL))
+def checkpoint_every(budget_steps: int, rollout_steps: int, report_every_steps: int = 0) -> int:
+    """Tune iterations between two checkpoints of a trial with this budget and report interval."""
+    from trainables.tune_trainable import updates_per_report
+
+    steps_per_iteration = updates_per_report(report_every_steps, rollout_steps) * rollout_steps
+    return max(1, math.ceil(budget_steps / steps_per_iteration / MAX_CHECKPOINTS_PER_TRIAL))
 
 
 def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_config: Any,
@@ -214,6 +231,8 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
 
     client = MlflowClient(tracking_uri)
     progress = Progress(stage, total, varied)
+    report_steps = spec.report_steps(budget)
+    param_space = {**param_space, "report_every_steps": report_steps}
     trainable = tune.with_resources(PPOTrainable, {"cpu": spec.cpus_per_trial})
     # With a searcher Tune keeps one trial pending at a time by default, which starts trials one by one;
     # allow as many pending trials as can run at once.
@@ -249,7 +268,7 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
             def on_step(self, iteration: int, trials: list, **info: Any) -> None:
                 progress.tick(trials)
 
-        every = checkpoint_every(budget, spec.rollout_steps())
+        every = checkpoint_every(budget, spec.rollout_steps(), report_steps)
         run_config = tune.RunConfig(
             name=run_name, storage_path=storage, verbose=0,
             callbacks=[logger, _Tick(), JsonLoggerCallback()],

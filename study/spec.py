@@ -8,6 +8,7 @@ A search-space file is plain Python that defines one dict, ``STUDY``::
         "preset": "paper",                     # base settings: paper | tuned | None
         "base": {},                            # fixed overrides of the preset (config names)
         "cpus_per_trial": 1,
+        "report_every_steps": 12_000,          # optional: env steps per Tune report (default: budget/50)
         "tune": {                              # optional stage: ASHA + Optuna
             "space": {"subsample_fraction": {"choice": [1.0, 0.75, 0.5]},
                       "update_epochs": {"int": [4, 10]}, "actor_lr": {"loguniform": [3e-5, 3e-4]}},
@@ -42,6 +43,10 @@ THRESHOLD_GRID_MIN: tuple[float, ...] = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0
 """The p values every threshold stage should cover (a warning names any that are missing); the default grid."""
 DEFAULT_SEEDS: tuple[int, ...] = (0, 1, 2, 3, 4)
 """Seeds of every p in a threshold stage unless the file names others."""
+REPORTS_PER_TRIAL = 50
+"""Tune reports per trial when the file sets no ``report_every_steps``: a report every 2% of the budget
+(whole PPO updates, so a budget under 50 rollouts reports every update). Enough for ASHA rungs and
+progress; few enough that Tune's round trip per report is a small cost (see tune_trainable)."""
 
 
 class SpecError(ValueError):
@@ -123,17 +128,21 @@ class StudySpec:
     """The tune stage, if the file has one."""
     threshold: ThresholdStageSpec | None = None
     """The threshold stage."""
-    min_report_seconds: float = 0.0
-    """Trainable: run updates for at least this long per Tune report (0: every update)."""
+    report_every_steps: int | None = None
+    """Env steps per Tune report, rounded up to whole updates by the trainable (None: a stage's
+    budget / REPORTS_PER_TRIAL; 0: every update)."""
     warnings: tuple[str, ...] = ()
     """Things worth knowing that do not stop the study."""
 
     def base_params(self) -> dict[str, Any]:
         """Trial params shared by every trial of the study (before stage-specific keys)."""
-        params: dict[str, Any] = {"env_id": self.env_id, "preset": self.preset, **self.base}
-        if self.min_report_seconds:
-            params["min_report_seconds"] = self.min_report_seconds
-        return params
+        return {"env_id": self.env_id, "preset": self.preset, **self.base}
+
+    def report_steps(self, budget_steps: int) -> int:
+        """The trainable's ``report_every_steps`` in a stage whose trials run ``budget_steps``."""
+        if self.report_every_steps is not None:
+            return self.report_every_steps
+        return budget_steps // REPORTS_PER_TRIAL
 
     @property
     def stages(self) -> tuple[str, ...]:
@@ -220,14 +229,15 @@ def load_study(path: str | Path) -> StudySpec:
 def parse_study(data: Any, path: Path) -> StudySpec:
     """Validate a STUDY dict (see the module docstring)."""
     top = _Reader(path, "", data, ("name", "env_id", "preset", "base", "cpus_per_trial", "tune",
-                                   "threshold", "min_report_seconds"))
+                                   "threshold", "report_every_steps"))
     name = top.get("name", str, check=lambda v: v.replace("-", "").replace("_", "").isalnum(),
                    rule="letters, digits, - and _ only")
     env_id = top.get("env_id", str)
     preset = top.get("preset", (str, type(None)), "paper")
     base = top.get("base", dict, {})
     cpus = top.get("cpus_per_trial", int, 1, check=lambda v: v >= 1, rule="an integer >= 1")
-    min_report = top.get("min_report_seconds", (int, float), 0.0, check=lambda v: v >= 0, rule=">= 0")
+    report_every = top.get("report_every_steps", int, None, check=lambda v: v >= 0,
+                           rule="an integer >= 0 (env steps per Tune report; 0: every update)")
     for key in ("env_id", "seed", "total_steps"):
         if key in base:
             top.fail(f"base: '{key}' is set by the study itself (env_id, the stage's seeds and budget)")
@@ -307,14 +317,15 @@ def parse_study(data: Any, path: Path) -> StudySpec:
         top.fail("has neither a 'tune' nor a 'threshold' stage")
     return StudySpec(name=name, env_id=env_id, path=path, preset=preset, base=dict(base),
                      cpus_per_trial=cpus, tune=tune_spec, threshold=threshold_spec,
-                     min_report_seconds=float(min_report), warnings=tuple(spec_warnings))
+                     report_every_steps=report_every, warnings=tuple(spec_warnings))
 
 
 def smoke_variant(spec: StudySpec) -> StudySpec:
     """The local two-core test mode: same code path, tiny budgets, a few trials of both stages.
 
     Tune: 4 trials of at most 3 rollouts, ASHA grace one rollout and reduction factor 2. Threshold:
-    p in {1.0, 0.75}, 2 seeds, 2 rollouts. One evaluation episode; evaluation after every update.
+    p in {1.0, 0.75}, 2 seeds, 2 rollouts. One evaluation episode; evaluation and a Tune report after
+    every update.
     """
     rollout = spec.rollout_steps()
     base = {**spec.base, "eval_episodes": 1, "eval_interval": rollout}
@@ -327,7 +338,7 @@ def smoke_variant(spec: StudySpec) -> StudySpec:
     grid = (1.0, 0.75)
     threshold_spec = ThresholdStageSpec(grid, (0, 1), 2 * rollout)
     return dataclasses.replace(spec, name=f"{spec.name}-smoke", base=base, tune=tune_spec,
-                               threshold=threshold_spec, cpus_per_trial=1, min_report_seconds=0.0)
+                               threshold=threshold_spec, cpus_per_trial=1, report_every_steps=None)
 
 
 def steps_text(steps: float) -> str:

@@ -3,11 +3,18 @@
 Logging happens only in the driver (one writer for sqlite) and is batched: metrics are buffered and sent
 with ``MlflowClient.log_batch`` (at most 1000 metrics a call), not one call per metric. The layout is
 described in ``study/names.py``.
+
+Metric batches are written by a background thread of the driver. Tune hands a trial its next iteration
+only after the driver has run every callback on its last result, so a synchronous write (about 50 ms for
+a 1000-metric batch on sqlite here) would stall a running trial; the thread lets trials go on while
+MLflow writes. A trial's metrics are all written before its run is marked finished.
 """
 
 from __future__ import annotations
 
+import collections
 import math
+import threading
 import time
 from typing import Any
 
@@ -74,6 +81,15 @@ class MlflowTrialLogger(tune.Callback):
         self._last_step: dict[str, int] = {}
         self._buffer: dict[str, list[Metric]] = {}
         self._last_flush = time.monotonic()
+        self._start_writer_state()
+
+    def _start_writer_state(self) -> None:
+        # Batches handed to the writer thread, oldest first; a batch leaves the deque once written, so
+        # a pickled logger still holds every batch not yet written (see __getstate__).
+        self._pending: collections.deque[tuple[str, list[Metric]]] = collections.deque()
+        self._cond = threading.Condition()
+        self._writer: threading.Thread | None = None
+        self._write_error: BaseException | None = None
 
     @property
     def client(self) -> MlflowClient:
@@ -81,12 +97,25 @@ class MlflowTrialLogger(tune.Callback):
             self._client = MlflowClient(self.tracking_uri)
         return self._client
 
-    # Tune pickles callbacks with the experiment state; the client is rebuilt on demand.
+    # Tune pickles callbacks with the experiment state; the client and the writer are rebuilt on demand.
+    # Batches not yet written go back into the buffer, to be written after a restore. A batch written
+    # twice (in flight while pickled) is harmless: MLflow skips a metric row identical to a logged one.
     def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_client"] = None
-        state["progress"] = None
+        with self._cond:
+            pending = list(self._pending)
+        state = {k: v for k, v in self.__dict__.items()
+                 if k not in ("_pending", "_cond", "_writer", "_write_error")}
+        buffer: dict[str, list[Metric]] = {}
+        for run_id, metrics in pending:
+            buffer.setdefault(run_id, []).extend(metrics)
+        for run_id, metrics in self._buffer.items():
+            buffer.setdefault(run_id, []).extend(metrics)
+        state.update(_client=None, progress=None, _buffer=buffer)
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._start_writer_state()
 
     def _existing_run(self, trial_id: str) -> str | None:
         runs = self.client.search_runs([self.experiment_id], filter_string=(
@@ -136,17 +165,52 @@ class MlflowTrialLogger(tune.Callback):
         if time.monotonic() - self._last_flush > self.flush_seconds:
             self.flush()
 
-    def flush(self) -> None:
-        """Send every buffered metric, in batches of at most MAX_BATCH."""
-        for run_id, metrics in self._buffer.items():
-            for start in range(0, len(metrics), MAX_BATCH):
-                self.client.log_batch(run_id, metrics=metrics[start:start + MAX_BATCH])
-        self._buffer = {}
-        self._last_flush = time.monotonic()
+    def flush(self, wait: bool = False) -> None:
+        """Hand every buffered metric to the writer thread, in batches of at most MAX_BATCH.
+
+        With ``wait``, return once everything is written. Raises RuntimeError when a write failed.
+        """
+        self._raise_write_error()
+        with self._cond:
+            for run_id, metrics in self._buffer.items():
+                for start in range(0, len(metrics), MAX_BATCH):
+                    self._pending.append((run_id, metrics[start:start + MAX_BATCH]))
+            self._buffer = {}
+            self._last_flush = time.monotonic()
+            if self._pending and (self._writer is None or not self._writer.is_alive()):
+                self._writer = threading.Thread(target=self._write_pending, name="mlflow-writer", daemon=True)
+                self._writer.start()
+            self._cond.notify_all()
+            if wait:
+                self._cond.wait_for(lambda: not self._pending or self._write_error is not None)
+        self._raise_write_error()
+
+    def _write_pending(self) -> None:
+        """The writer thread: writes batches oldest first until none is left, then ends."""
+        while True:
+            with self._cond:
+                if not self._pending:
+                    return
+                run_id, metrics = self._pending[0]
+            try:
+                self.client.log_batch(run_id, metrics=metrics)
+            except BaseException as exc:  # noqa: BLE001 - handed to the driver's thread, raised there
+                with self._cond:
+                    self._write_error = exc
+                    self._cond.notify_all()
+                return
+            with self._cond:
+                self._pending.popleft()
+                self._cond.notify_all()
+
+    def _raise_write_error(self) -> None:
+        if self._write_error is not None:
+            raise RuntimeError(f"writing metrics to MLflow at {self.tracking_uri} failed: "
+                               f"{type(self._write_error).__name__}: {self._write_error}") from self._write_error
 
     def _finish(self, trial: Any, status: str, trial_status: str, error: str | None = None) -> None:
         run_id = self._run_for(trial)
-        self.flush()
+        self.flush(wait=True)
         tags = [RunTag(N.TAG_TRIAL_STATUS, trial_status)]
         if error:
             tags.append(RunTag("error", error[:5000]))
@@ -173,4 +237,4 @@ class MlflowTrialLogger(tune.Callback):
         self._finish(trial, "FAILED", "failed", error)
 
     def on_experiment_end(self, trials: list, **info: Any) -> None:
-        self.flush()
+        self.flush(wait=True)

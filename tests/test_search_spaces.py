@@ -65,6 +65,9 @@ def variant(space: str = '"subsample_fraction": {"choice": [1.0, 0.75]}', grid: 
      "tune: unknown key 'num_sampels'; did you mean 'num_samples'"),
     ("STUDY = {'name': 'x', 'env_id': 'CartPole-v1'}", "has neither a 'tune' nor a 'threshold' stage"),
     ("X = 1", "defines no STUDY dict"),
+    (GOOD.replace('"name": "demo",', '"name": "demo", "report_every_steps": -5,').replace(
+        "SPACE", '"d_model": {"choice": [64]}').replace("GRID", "[1.0]"),
+     r"report_every_steps=-5 is not allowed: an integer >= 0 \(env steps per Tune report; 0: every update\)"),
     ("STUDY = {'name': 'x', 'env_id': 'CartPole-v1', 'preset': 'paper', 'base': {'clip': 0.1},"
      " 'threshold': {'p_grid': [1.0], 'seeds': [0], 'budget_steps': 2800}}",
      "base: unknown config key 'clip'; did you mean 'clip_coef'"),
@@ -72,6 +75,17 @@ def variant(space: str = '"subsample_fraction": {"choice": [1.0, 0.75]}', grid: 
 def test_bad_files_name_the_problem(tmp_path: Path, body: str, message: str) -> None:
     with pytest.raises(SpecError, match=message):
         load_study(write(tmp_path, body))
+
+
+def test_report_interval_defaults_to_a_fiftieth_of_the_budget(tmp_path: Path) -> None:
+    spec = load_study(ROOT / "search_spaces" / "cartpole.py")
+    assert spec.report_every_steps is None
+    assert spec.report_steps(500_000) == 10_000 and spec.report_steps(2800) == 56  # the trainable: 8 updates, 1
+    assert "a Tune report every 8 update(s) (11.2k env steps), a checkpoint every 3 report(s)" in plan(
+        spec, ("threshold",))[0].notes
+    fixed = load_study(write(tmp_path, variant().replace('"name": "demo",', '"name": "demo", "report_every_steps": 0,')))
+    assert fixed.report_steps(500_000) == 0  # every update
+    assert smoke_variant(fixed).report_every_steps is None
 
 
 def test_cli_reports_file_errors_before_ray_starts(tmp_path: Path) -> None:

@@ -6,7 +6,7 @@ import pytest
 
 from trainables.ppo.config import ConfigError
 from trainables.ppo.metrics import METRIC_NAMES
-from trainables.tune_trainable import HISTORY, PPOTrainable, resolve_config
+from trainables.tune_trainable import HISTORY, PPOTrainable, resolve_config, updates_per_report
 
 
 def test_resolve_applies_preset_then_companions_then_params() -> None:
@@ -42,3 +42,24 @@ def test_trainable_reports_metrics_and_round_trips_a_checkpoint(tmp_path: Path) 
             assert restored[key] == expected[key], key
     first.stop()
     second.stop()
+
+
+def test_report_every_steps_runs_whole_updates_per_iteration() -> None:
+    assert [updates_per_report(n, 1400) for n in (0, 1, 1400, 1401, 5000)] == [1, 1, 1, 2, 4]
+    params = {"env_id": "CartPole-v1", "total_steps": 7000, "seed": 0, "eval_interval": 1400,
+              "report_every_steps": 2000}
+    trainable = PPOTrainable(config=params, storage=None)
+    first, second, last = trainable.train(), trainable.train(), trainable.train()
+    # Two updates per report; the last report holds the one update left of the budget.
+    assert [len(r[HISTORY]) for r in (first, second, last)] == [2, 2, 1]
+    assert [row["env_steps"] for row in first[HISTORY] + second[HISTORY] + last[HISTORY]] == [
+        1400, 2800, 4200, 5600, 7000]
+    assert first["env_steps"] == 2800 and not second["done"] and last["done"]
+    # The same run reported per update gives the same metrics: batching changes only when Tune hears.
+    single = PPOTrainable(config={**params, "report_every_steps": 0}, storage=None)
+    rows = [single.train() for _ in range(5)]
+    for key in METRIC_NAMES:
+        if key != "sps":
+            assert [r[key] for r in rows] == [r[key] for r in first[HISTORY] + second[HISTORY] + last[HISTORY]], key
+    trainable.stop()
+    single.stop()

@@ -7,8 +7,16 @@ three trainable-level keys:
   environment without a preset: then the PPOConfig defaults are the base);
 - ``companions``: ``{"<p>": {key: value}}``: settings chosen per p (the threshold stage's "best companion
   settings" from the tune stage), applied over the preset for the trial's p;
-- ``min_report_seconds``: run PPO updates for at least this long per Tune iteration (default 0: one
-  update per iteration). Every update's metrics are still reported, in the result's ``history`` list.
+- ``report_every_steps``: env steps per Tune iteration, rounded up to whole PPO updates (default 0: one
+  update per iteration). Every update's metrics are still reported, in the result's ``history`` list;
+  the top-level metrics of a result are those of its last update.
+
+Why batch updates per report: a Tune iteration is a round trip through the driver (result processing,
+callbacks, the MLflow logger). On CartPole an update lasts about 60-80 ms; with a report per update a
+trial spent 6.5% of its time between steps here, with a report every 8 updates 1.0%
+(benchmarks/scaling.py).
+The batch is a fixed number of updates, not a duration, so a trial's reports, and so ASHA's decisions and
+checkpoints, do not depend on timing.
 """
 
 from __future__ import annotations
@@ -34,6 +42,11 @@ def p_key(p: float) -> str:
     return f"{float(p):g}"
 
 
+def updates_per_report(report_every_steps: int, rollout_steps: int) -> int:
+    """PPO updates per Tune iteration: ``report_every_steps`` rounded up to whole rollouts, at least 1."""
+    return max(1, math.ceil(report_every_steps / rollout_steps))
+
+
 def resolve_config(params: dict[str, Any]) -> PPOConfig:
     """The full PPOConfig of a trial: preset(env_id, p, method), then companions[p], then params.
 
@@ -43,7 +56,7 @@ def resolve_config(params: dict[str, Any]) -> PPOConfig:
     params = dict(params)
     preset = params.pop("preset", "paper")
     companions = params.pop("companions", None) or {}
-    params.pop("min_report_seconds", None)
+    params.pop("report_every_steps", None)
     env_id = params.get("env_id", PPOConfig.env_id)
     p = float(params.get("subsample_fraction", 1.0))
     if preset is None:
@@ -75,7 +88,8 @@ class PPOTrainable(tune.Trainable):
     def _build(self, config: dict[str, Any]) -> None:
         # Unknown keys raise here, which fails the trial with the message naming the key.
         self.ppo_config = resolve_config(config)
-        self.min_report_seconds = float(config.get("min_report_seconds", 0.0))
+        self.updates_per_report = updates_per_report(int(config.get("report_every_steps", 0)),
+                                                     self.ppo_config.rollout_steps)
         cpus = 1
         resources = getattr(self, "trial_resources", None)
         if resources is not None:
@@ -86,11 +100,8 @@ class PPOTrainable(tune.Trainable):
 
     def step(self) -> dict[str, Any]:
         history: list[dict[str, float]] = []
-        elapsed = 0.0
-        while not self.trainer.done and (not history or elapsed < self.min_report_seconds):
-            row = self.trainer.train_iteration()
-            history.append(row)
-            elapsed += sum(self.trainer.last_timings.values())
+        while not self.trainer.done and len(history) < self.updates_per_report:
+            history.append(self.trainer.train_iteration())
         result: dict[str, Any] = dict(history[-1])
         result[HISTORY] = history
         result["done"] = self.trainer.done
