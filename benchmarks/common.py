@@ -29,6 +29,36 @@ def load_line() -> str:
     return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
+def _cpu_busy_idle() -> tuple[int, int]:
+    """(busy, idle) clock ticks of all CPUs since boot, from /proc/stat (Linux)."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = fields[3] + fields[4]  # idle + iowait
+    return sum(fields) - idle, idle
+
+
+def wait_until_quiet(busy_cpus: float = 0.1, window: float = 0.5, timeout: float = 20.0) -> float:
+    """Wait until the machine runs less than ``busy_cpus`` CPUs' worth of work over ``window`` seconds.
+
+    After a Tune run, Ray tears down the trial's worker process and starts idle ones in its place, which
+    takes a CPU for a second or two; a run measured meanwhile shares the machine with it. Returns the
+    seconds waited (``timeout`` at most); on a machine without /proc/stat it returns at once.
+    """
+    start = time.monotonic()
+    try:
+        before = _cpu_busy_idle()
+    except OSError:
+        return 0.0
+    cpus = os.cpu_count() or 1
+    while time.monotonic() - start < timeout:
+        time.sleep(window)
+        after = _cpu_busy_idle()
+        busy, idle = after[0] - before[0], after[1] - before[1]
+        before = after
+        if busy + idle and cpus * busy / (busy + idle) < busy_cpus:
+            break
+    return time.monotonic() - start
+
+
 def peak_rss_mib() -> float:
     """Peak resident memory of this process so far, MiB.
 

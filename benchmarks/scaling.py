@@ -15,7 +15,8 @@ Per environment (paper preset, vanilla PPO, seed 0), measured in this run on a l
    (start-up of the Ray actor excluded); "Tune+MLflow cost" is 1 - trial rate / core rate, and the same
    in microseconds per env step. The machine's speed drifts by several % from one run to the next, so
    core and trial alternate ``--repeats`` times (core first, then trial first) and the cost is the
-   median of the paired costs, with its quartiles. "Between steps" is the share of the trial's time
+   median of the paired costs, with its quartiles. Each run starts once the machine is quiet (Ray
+   starts idle workers after a Tune run, which takes a CPU for a second or two). "Between steps" is the share of the trial's time
    outside ``step()`` (Tune's round trips and checkpoints), measured inside the trial and so free of
    that drift;
 3. two trials: two seeds at once; their aggregate rate over the window in which both ran, divided by
@@ -56,7 +57,8 @@ import numpy as np  # noqa: E402
 
 from ray import tune  # noqa: E402
 
-from benchmarks.common import core_in_subprocess, load_line, load_warning, tree_memory_mib  # noqa: E402
+from benchmarks.common import (core_in_subprocess, load_line, load_warning, tree_memory_mib,  # noqa: E402
+                               wait_until_quiet)
 from trainables.tune_trainable import PPOTrainable, resolve_config  # noqa: E402
 
 DEFAULT_STEPS: dict[str, int] = {"CartPole-v1": 140_000, "Hopper-v5": 61_440}
@@ -321,6 +323,7 @@ def measure(env_id: str, steps: int, storage: str, tracking_uri: str, report_eve
             # Core first in even repeats, trial first in odd ones: a drift of the machine's speed over
             # the run then favours neither side.
             for part in ("core", "trial") if i % 2 == 0 else ("trial", "core"):
+                wait_until_quiet()  # Ray's worker start-ups after the previous run
                 print(f"[{env_id}] repeat {i + 1}/{repeats}: {'core' if part == 'core' else 'one Tune trial'} ...",
                       flush=True)
                 if part == "core":
@@ -332,6 +335,7 @@ def measure(env_id: str, steps: int, storage: str, tracking_uri: str, report_eve
                 walls.append(wall)
                 driver_cpus.append(driver_cpu)
         print(f"[{env_id}] two concurrent Tune trials ...", flush=True)
+        wait_until_quiet()
         pair, pair_wall, _ = run_trials(params, [0, 1], f"{env_id}-pair", storage, tracking_uri)
     pair_rate, window = concurrent_rate(pair)
     return EnvResult(env_id, steps, report_every_steps, cores, singles, walls, driver_cpus, pair, pair_rate,
@@ -390,8 +394,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report-every-steps", type=int, default=None,
                         help="the trainable's report_every_steps (0: a Tune report per update; default: "
                              "what a study uses for the preset's full budget, budget/50)")
-    parser.add_argument("--repeats", type=int, default=7,
-                        help="core and one-trial runs, alternated; the cost is the median (default 7)")
+    parser.add_argument("--repeats", type=int, default=9,
+                        help="core and one-trial runs, alternated; the cost is the median (default 9)")
     parser.add_argument("--settle-seconds", type=float, default=5.0,
                         help="wait this long after starting Ray before measuring (default 5)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
