@@ -16,9 +16,9 @@ Per environment (paper preset, vanilla PPO, seed 0), measured in this run on a l
    in microseconds per env step. The machine's speed drifts by several % from one run to the next, so
    core and trial alternate ``--repeats`` times (core first, then trial first) and the cost is the
    median of the paired costs, with its quartiles. Each run starts once the machine is quiet (Ray
-   starts idle workers after a Tune run, which takes a CPU for a second or two). "Between steps" is the share of the trial's time
-   outside ``step()`` (Tune's round trips and checkpoints), measured inside the trial and so free of
-   that drift;
+   starts idle workers after a Tune run, which takes a CPU for a second or two). "Between steps" is
+   the share of the trial's time outside ``step()`` (Tune's round trips and checkpoints), measured
+   inside the trial and so free of that drift;
 3. two trials: two seeds at once; their aggregate rate over the window in which both ran, divided by
    the one-trial rate (ideal: 2 on 2 free cores).
 
@@ -255,7 +255,7 @@ class EnvResult:
     cores: list[dict[str, float]]
     """The standalone core, once per repeat."""
     singles: list[TrialTimeline]
-    """One trial alone, once per repeat (each right after the core of the same repeat)."""
+    """One trial alone, once per repeat (paired with the core of the same repeat)."""
     single_walls: list[float]
     single_driver_cpus: list[float]
     pair: list[TrialTimeline]

@@ -13,10 +13,9 @@ three trainable-level keys:
 
 Why batch updates per report: a Tune iteration is a round trip through the driver (result processing,
 callbacks, the MLflow logger). On CartPole an update lasts about 60-80 ms; with a report per update a
-trial spent 6.5% of its time between steps here, with a report every 8 updates 1.0%
-(benchmarks/scaling.py).
-The batch is a fixed number of updates, not a duration, so a trial's reports, and so ASHA's decisions and
-checkpoints, do not depend on timing.
+trial spent 3.9% of its time between steps here, with a report every 8 updates 1.1%
+(benchmarks/scaling.py). The batch is a fixed number of updates, not a duration, so a trial's reports,
+and so ASHA's decisions and checkpoints, do not depend on timing.
 """
 
 from __future__ import annotations
