@@ -7,6 +7,7 @@ import os
 import resource
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -102,23 +103,61 @@ def process_tree(root: int | None = None) -> list[int]:
     return tree
 
 
+def process_memory_mib(pid: int) -> tuple[str, float, float] | None:
+    """(command name, RSS, PSS) of one process in MiB, or None when it is gone or not ours to read."""
+    try:
+        name = Path(f"/proc/{pid}/comm").read_text().strip()
+        rss = pss = 0.0
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Rss:"):
+                rss = int(line.split()[1]) / 1024.0
+            elif line.startswith("Pss:"):
+                pss = int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return name, rss, pss
+
+
 def tree_memory_mib(root: int | None = None) -> tuple[float, float]:
     """(sum of RSS, sum of PSS) in MiB over ``root`` and its descendants.
 
     RSS counts shared pages (the torch and Ray libraries) once per process; PSS splits them between
     the processes that share them, so its sum is the memory the whole run holds.
     """
-    rss = pss = 0.0
-    for pid in process_tree(root):
-        try:
-            for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-                if line.startswith("Rss:"):
-                    rss += int(line.split()[1])
-                elif line.startswith("Pss:"):
-                    pss += int(line.split()[1])
-        except OSError:
-            continue  # exited meanwhile, or not ours to read
-    return rss / 1024.0, pss / 1024.0
+    readings = [m for m in map(process_memory_mib, process_tree(root)) if m is not None]
+    return sum(m[1] for m in readings), sum(m[2] for m in readings)
+
+
+class MemorySampler:
+    """Samples the memory of a process tree (default: this process's) in a background thread.
+
+    Keeps the peaks of the RSS and PSS sums over the tree and the largest RSS of a single process.
+    """
+
+    def __init__(self, interval: float = 1.0, root: int | None = None) -> None:
+        self.interval, self.root = interval, root
+        self.peak_rss = self.peak_pss = self.peak_process_rss = 0.0
+        self.peak_process_name = ""
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            readings = [m for m in map(process_memory_mib, process_tree(self.root)) if m is not None]
+            self.peak_rss = max(self.peak_rss, sum(m[1] for m in readings))
+            self.peak_pss = max(self.peak_pss, sum(m[2] for m in readings))
+            for name, rss, _ in readings:
+                if rss > self.peak_process_rss:
+                    self.peak_process_rss, self.peak_process_name = rss, name
+            self._stop.wait(self.interval)
+
+    def __enter__(self) -> MemorySampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def run_core(config: dict[str, Any]) -> dict[str, float]:

@@ -39,7 +39,6 @@ import os
 import resource
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,7 +56,7 @@ import numpy as np  # noqa: E402
 
 from ray import tune  # noqa: E402
 
-from benchmarks.common import (core_in_subprocess, load_line, load_warning, tree_memory_mib,  # noqa: E402
+from benchmarks.common import (MemorySampler, core_in_subprocess, load_line, load_warning,  # noqa: E402
                                wait_until_quiet)
 from trainables.tune_trainable import PPOTrainable, resolve_config  # noqa: E402
 
@@ -165,30 +164,6 @@ class TimelineRecorder(tune.Callback):
         timeline.peak_rss_mib = max(timeline.peak_rss_mib, result["bench_peak_rss_mib"])
         timeline.outside = float(result["bench_outside"])
         timeline.cpu = float(result["bench_cpu"])
-
-
-class MemorySampler:
-    """Samples the RSS and PSS sums of this process tree once a second in a background thread."""
-
-    def __init__(self, interval: float = 1.0) -> None:
-        self.interval = interval
-        self.peak_rss = self.peak_pss = 0.0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            rss, pss = tree_memory_mib()
-            self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
-            self._stop.wait(self.interval)
-
-    def __enter__(self) -> MemorySampler:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self._stop.set()
-        self._thread.join()
 
 
 def run_trials(params: dict[str, Any], seeds: list[int], name: str, storage: str,
