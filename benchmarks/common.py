@@ -118,20 +118,12 @@ def process_memory_mib(pid: int) -> tuple[str, float, float] | None:
     return name, rss, pss
 
 
-def tree_memory_mib(root: int | None = None) -> tuple[float, float]:
-    """(sum of RSS, sum of PSS) in MiB over ``root`` and its descendants.
-
-    RSS counts shared pages (the torch and Ray libraries) once per process; PSS splits them between
-    the processes that share them, so its sum is the memory the whole run holds.
-    """
-    readings = [m for m in map(process_memory_mib, process_tree(root)) if m is not None]
-    return sum(m[1] for m in readings), sum(m[2] for m in readings)
-
-
 class MemorySampler:
     """Samples the memory of a process tree (default: this process's) in a background thread.
 
-    Keeps the peaks of the RSS and PSS sums over the tree and the largest RSS of a single process.
+    Keeps the peaks of the RSS and PSS sums over the tree and the largest RSS of a single process. RSS
+    counts shared pages (the torch and Ray libraries) once per process; PSS splits them between the
+    processes that share them, so its sum is the memory the whole run holds.
     """
 
     def __init__(self, interval: float = 1.0, root: int | None = None) -> None:

@@ -281,10 +281,10 @@ class EnvResult:
 
 
 def study_report_steps(env_id: str) -> int:
-    """The study's default report interval for the preset's full budget (study.spec.REPORTS_PER_TRIAL)."""
-    from study.spec import REPORTS_PER_TRIAL
+    """The study's default report interval for the preset's full budget."""
+    from study.spec import default_report_steps
 
-    return resolve_config({"env_id": env_id}).total_steps // REPORTS_PER_TRIAL
+    return default_report_steps(resolve_config({"env_id": env_id}).total_steps)
 
 
 def measure(env_id: str, steps: int, storage: str, tracking_uri: str, report_every_steps: int,

@@ -88,9 +88,8 @@ def report_note(spec: StudySpec, budget_steps: int) -> str:
     from trainables.tune_trainable import updates_per_report
 
     rollout = spec.rollout_steps()
-    report_steps = spec.report_steps(budget_steps)
+    report_steps, every = stage_intervals(spec, budget_steps)
     updates = updates_per_report(report_steps, rollout)
-    every = checkpoint_every(budget_steps, rollout, report_steps)
     return (f"a Tune report every {updates} update(s) ({steps_text(updates * rollout)} env steps), "
             f"a checkpoint every {every} report(s)")
 
@@ -211,6 +210,12 @@ def checkpoint_every(budget_steps: int, rollout_steps: int, report_every_steps: 
     return max(1, math.ceil(budget_steps / steps_per_iteration / MAX_CHECKPOINTS_PER_TRIAL))
 
 
+def stage_intervals(spec: StudySpec, budget_steps: int) -> tuple[int, int]:
+    """(the trainable's report_every_steps, Tune iterations between checkpoints) of a stage."""
+    report_steps = spec.report_steps(budget_steps)
+    return report_steps, checkpoint_every(budget_steps, spec.rollout_steps(), report_steps)
+
+
 def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_config: Any,
                storage: str, tracking_uri: str, experiment_id: str, resume: bool, budget: int,
                total: int, varied: tuple[str, ...]) -> tuple[Any, Any, str]:
@@ -231,7 +236,7 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
 
     client = MlflowClient(tracking_uri)
     progress = Progress(stage, total, varied)
-    report_steps = spec.report_steps(budget)
+    report_steps, every = stage_intervals(spec, budget)
     param_space = {**param_space, "report_every_steps": report_steps}
     trainable = tune.with_resources(PPOTrainable, {"cpu": spec.cpus_per_trial})
     # With a searcher Tune keeps one trial pending at a time by default, which starts trials one by one;
@@ -268,7 +273,6 @@ def _run_stage(spec: StudySpec, stage: str, param_space: dict[str, Any], tune_co
             def on_step(self, iteration: int, trials: list, **info: Any) -> None:
                 progress.tick(trials)
 
-        every = checkpoint_every(budget, spec.rollout_steps(), report_steps)
         run_config = tune.RunConfig(
             name=run_name, storage_path=storage, verbose=0,
             callbacks=[logger, _Tick(), JsonLoggerCallback()],

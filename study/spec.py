@@ -49,6 +49,11 @@ REPORTS_PER_TRIAL = 50
 progress; few enough that Tune's round trip per report is a small cost (see tune_trainable)."""
 
 
+def default_report_steps(budget_steps: int) -> int:
+    """Env steps per Tune report of a trial with this budget when the file sets no report_every_steps."""
+    return budget_steps // REPORTS_PER_TRIAL
+
+
 class SpecError(ValueError):
     """A search-space file that cannot run; the message names the file, the key and what is allowed."""
 
@@ -142,7 +147,7 @@ class StudySpec:
         """The trainable's ``report_every_steps`` in a stage whose trials run ``budget_steps``."""
         if self.report_every_steps is not None:
             return self.report_every_steps
-        return budget_steps // REPORTS_PER_TRIAL
+        return default_report_steps(budget_steps)
 
     @property
     def stages(self) -> tuple[str, ...]:
