@@ -13,8 +13,29 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
-METHODS: tuple[str, ...] = ("vanilla", "subsample", "skip_k", "random_skip_k")
+METHODS: tuple[str, ...] = ("vanilla", "subsample", "steps_matched", "skip_k", "random_skip_k")
+P_METHODS: tuple[str, ...] = ("subsample", "steps_matched")
+"""The methods whose ``subsample_fraction`` p is a setting (docs/metrics.md, "Config names")."""
+EVERY_STEP_METHODS: tuple[str, ...] = ("vanilla", "subsample", "steps_matched")
+"""The methods that store every environment step of a rollout (Methods 1 and 2 skip steps)."""
 OPTIMIZERS: tuple[str, ...] = ("adam", "adamw")
+
+
+def check_fraction(p: object) -> float:
+    """p as a float, or ConfigError unless it is a number in (0, 1]: the one place the range is checked."""
+    if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 < p <= 1.0:
+        raise ConfigError(f"subsample_fraction={p!r} must be in (0, 1] (1 keeps every transition)")
+    return float(p)
+
+
+def default_method(p: float) -> str:
+    """The method a fraction implies when none is named: ``vanilla`` for p = 1, else ``subsample``."""
+    return "vanilla" if float(p) == 1.0 else "subsample"
+
+
+def kept_count(p: float, n: int) -> int:
+    """floor(p * n): the transitions Method 3 keeps of a rollout of n (paper, Algorithm 1, line 6)."""
+    return int(math.floor(p * n))
 
 
 class ConfigError(ValueError):
@@ -28,15 +49,18 @@ class PPOConfig:
     env_id: str = "CartPole-v1"
     """Gymnasium environment id, e.g. ``CartPole-v1`` or ``Hopper-v5``."""
 
-    method: Literal["vanilla", "subsample", "skip_k", "random_skip_k"] = "vanilla"
-    """Training variant: ``vanilla`` PPO, ``subsample`` (paper's Method 3), ``skip_k`` (Method 1) or
-    ``random_skip_k`` (Method 2)."""
+    method: Literal["vanilla", "subsample", "steps_matched", "skip_k", "random_skip_k"] = "vanilla"
+    """Training variant: ``vanilla`` PPO, ``subsample`` (paper's Method 3), ``steps_matched`` (every
+    transition, as many optimizer steps as Method 3 at p), ``skip_k`` (Method 1) or ``random_skip_k``
+    (Method 2); see docs/metrics.md."""
 
     subsample_fraction: float = 1.0
-    """p: fraction of each rollout's transitions that enter the gradient update (Method 3), in (0, 1]."""
+    """p: fraction of each rollout's transitions that enter the gradient update (Method 3; for
+    ``steps_matched`` it sets the number of optimizer steps), in (0, 1]."""
 
-    skip_k: int = 2
-    """K: store every K-th transition (Method 1) or gaps of K or K+1 (Method 2); at least 1."""
+    skip_k: int = 3
+    """K: store every K-th transition (Method 1) or gaps of K or K+1 (Method 2); at least 1. The
+    author's notebooks use 3."""
 
     rollout_steps: int = 1400
     """T: environment steps collected per update (for every method, so env-step budgets compare)."""
@@ -111,15 +135,24 @@ class PPOConfig:
     log_std_init: float = -0.5
     """Initial state-independent log-std of the continuous actor (author's code: -0.5, clamped to [-2, 2])."""
 
+    truncation_bootstrap: bool = True
+    """GAE bootstraps from the final observation at a time-limit truncation (correct); False treats a
+    truncation as a termination, as the author's notebooks do."""
+
+    gradient_diagnostics: bool = False
+    """Log the gradient noise scale and minibatch-gradient cosines every update (docs/metrics.md); costs
+    extra backward passes, so off by default."""
+
     def __post_init__(self) -> None:
         _validate(self)
 
     # Derived values are properties, not fields (DESIGN.md).
     @property
     def kept_per_update(self) -> int:
-        """floor(p * T) for Method 3, T for vanilla; the stored count of Methods 1/2 varies per rollout."""
+        """floor(p * T) for Method 3, T for vanilla and steps_matched; the stored count of Methods 1/2
+        varies per rollout."""
         if self.method == "subsample":
-            return int(math.floor(self.subsample_fraction * self.rollout_steps))
+            return kept_count(self.subsample_fraction, self.rollout_steps)
         if self.method == "skip_k":
             return self.rollout_steps // self.skip_k
         if self.method == "random_skip_k":
@@ -171,14 +204,11 @@ def _validate(c: PPOConfig) -> None:
     _require(
         c.optimizer in OPTIMIZERS, f"optimizer={c.optimizer!r} is not one of {', '.join(OPTIMIZERS)}"
     )
+    check_fraction(c.subsample_fraction)
     _require(
-        isinstance(c.subsample_fraction, (int, float)) and 0.0 < c.subsample_fraction <= 1.0,
-        f"subsample_fraction={c.subsample_fraction!r} must be in (0, 1] (1 keeps every transition)",
-    )
-    _require(
-        c.method in ("subsample", "vanilla") or c.subsample_fraction == 1.0,
-        f"subsample_fraction={c.subsample_fraction} only applies to method='subsample'; "
-        f"method={c.method!r} needs subsample_fraction=1.0",
+        c.method in P_METHODS or c.method == "vanilla" or c.subsample_fraction == 1.0,
+        f"subsample_fraction={c.subsample_fraction} only applies to method "
+        f"{' or '.join(repr(m) for m in P_METHODS)}; method={c.method!r} needs subsample_fraction=1.0",
     )
     _require(
         c.method != "vanilla" or c.subsample_fraction == 1.0,
@@ -207,7 +237,8 @@ def _validate(c: PPOConfig) -> None:
     _require(not c.mixed_precision or c.device.startswith("cuda"),
              "mixed_precision=True needs device='cuda' (fp16 autocast is GPU only, as in the paper)")
     kept = c.kept_per_update
-    if c.method == "subsample":
+    if c.method in P_METHODS:
+        kept = kept_count(c.subsample_fraction, c.rollout_steps)
         _require(
             kept >= c.minibatch_size,
             f"floor(subsample_fraction * rollout_steps) = floor({c.subsample_fraction} * "

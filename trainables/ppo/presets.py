@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from trainables.ppo.config import check_fraction, default_method
+
 DISCRETE_ENVS: tuple[str, ...] = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
 MUJOCO_ENVS: tuple[str, ...] = ("HalfCheetah-v5", "Hopper-v5")
 PAPER_ENVS: tuple[str, ...] = DISCRETE_ENVS + MUJOCO_ENVS
@@ -64,11 +66,10 @@ def nearest_column(p: float, columns: tuple[float, ...] | list[float]) -> float:
     return min(columns, key=lambda col: (round(abs(col - p), 9), -col))
 
 
-def _check(env_id: str, p: float) -> None:
+def _check(env_id: str, p: float) -> float:
     if env_id not in PAPER_ENVS:
         raise ValueError(f"no paper preset for env '{env_id}'; presets exist for {', '.join(PAPER_ENVS)}")
-    if not 0.0 < p <= 1.0:
-        raise ValueError(f"subsample_fraction={p} must be in (0, 1]")
+    return check_fraction(p)
 
 
 def paper_preset(env_id: str, subsample_fraction: float = 1.0, method: str | None = None) -> dict[str, Any]:
@@ -78,9 +79,8 @@ def paper_preset(env_id: str, subsample_fraction: float = 1.0, method: str | Non
     ``random_skip_k`` take the p = 1 column. For MuJoCo, a p between the table's columns takes the
     nearest column's epochs, d_model and clip (see :func:`nearest_column`).
     """
-    p = float(subsample_fraction)
-    _check(env_id, p)
-    method = method or ("vanilla" if p == 1.0 else "subsample")
+    p = _check(env_id, subsample_fraction)
+    method = method or default_method(p)
     if env_id in _DISCRETE:
         params = {**_DISCRETE_COMMON, **_DISCRETE[env_id]}
     else:

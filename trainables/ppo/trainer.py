@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from trainables.ppo import metrics as M
-from trainables.ppo.config import PPOConfig, make_config
+from trainables.ppo.config import EVERY_STEP_METHODS, PPOConfig, kept_count, make_config
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.networks import (Critic, DiscreteActor, NumpyActor, TanhGaussianActor,
                                      discrete_hidden)
@@ -182,7 +182,7 @@ class PPOTrainer:
         """
         c = self.config
         actor = actor or NumpyActor(self.actor, self.low, self.high)
-        every_step = c.method in ("vanilla", "subsample")
+        every_step = c.method in EVERY_STEP_METHODS
         obs_buf, next_buf, act_buf = self._obs, self._next_obs, self._actions
         rew_buf, term_buf, end_buf = self._rewards, self._terminated, self._episode_end
         # The hot loop reads locals only (no attribute lookups per step); the running-episode state is
@@ -281,7 +281,7 @@ class PPOTrainer:
         if c.method == "subsample":
             # Paper, Algorithm 1, line 6: after GAE on the full rollout, draw floor(p * T) indices
             # uniformly without replacement, once per update; every epoch reuses this subset.
-            keep = int(math.floor(c.subsample_fraction * n))
+            keep = kept_count(c.subsample_fraction, n)
             return np.sort(self.rng_update.choice(n, size=keep, replace=False))
         return np.arange(n)
 
