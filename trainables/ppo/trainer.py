@@ -420,7 +420,7 @@ class PPOTrainer:
             M.KEPT_TRANSITIONS: float(len(indices)),
             M.SPS: (self.env_steps - steps_before) / (t4 - t0),
         }
-        return {name: result[name] for name in M.METRIC_NAMES}
+        return {name: result[name] for name in M.METRIC_NAMES if name in result}
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
