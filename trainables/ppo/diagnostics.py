@@ -1,0 +1,65 @@
+"""Gradient-noise diagnostics of one update: the noise scale B_simple and minibatch-gradient cosines.
+
+Pure numpy, shared by every learner. The learner computes, at the pre-update parameters, the actor's
+policy-loss gradient on each minibatch of the update's first epoch (a partition of the kept transitions)
+and on all kept transitions together; this module turns them into the metrics of docs/metrics.md.
+
+The noise scale follows McCandlish et al., "An Empirical Model of Large-Batch Training" (2018):
+B_simple = tr(Sigma) / |G|^2, with Sigma the per-transition gradient covariance and G the true gradient.
+Their Appendix A.1 estimates both from the squared norms of a small and a big batch gradient drawn
+independently. Here the minibatches partition the big batch (sampling without replacement from it), so
+the estimate uses the finite-population form instead:
+
+- E|g_i - G_B|^2 = (S^2 / b_i) (1 - b_i / B) for a minibatch of b_i of the B kept transitions, so
+  tr(Sigma) ~ S^2 = mean_i |g_i - G_B|^2 b_i / (1 - b_i / B);
+- E|G_B|^2 = |G|^2 + tr(Sigma) / B, so |G|^2 ~ |G_B|^2 - S^2 / B.
+
+Both treat the kept transitions as independent draws; transitions of one rollout are correlated (the
+paper's premise), which makes the true noise of G_B larger than S^2 / B, so |G|^2 is overestimated and
+B_simple underestimated when that correlation is strong.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from trainables.ppo.metrics import GRAD_COSINE_BATCH, GRAD_COSINE_SUCCESSIVE, GRAD_NOISE_SCALE
+
+
+def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cosine of a (n, P) with b (n, P) or (P,); 0 where a norm is 0."""
+    dot = np.sum(a * b, axis=-1)
+    norms = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
+    return np.divide(dot, norms, out=np.zeros_like(dot), where=norms > 0)
+
+
+def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray, full_grad: np.ndarray) -> dict[str, float]:
+    """The gradient diagnostics of one update (docs/metrics.md).
+
+    Args:
+        minibatch_grads: (n, P) flattened gradients g_i of the n minibatches, in the epoch's order.
+        sizes: (n,) transitions in each minibatch; they partition the B = sizes.sum() kept transitions.
+        full_grad: (P,) gradient G_B on all kept transitions.
+
+    Returns ``grad_cosine_batch`` always, ``grad_cosine_successive`` when n >= 2, and
+    ``grad_noise_scale`` when n >= 2 and the |G|^2 estimate is positive (with few minibatches and a
+    small signal it can come out <= 0, and a ratio with it means nothing).
+    """
+    g = np.asarray(minibatch_grads, dtype=np.float64)
+    b = np.asarray(sizes, dtype=np.float64)
+    full = np.asarray(full_grad, dtype=np.float64)
+    if g.ndim != 2 or b.shape != (g.shape[0],) or full.shape != (g.shape[1],) or g.shape[0] < 1:
+        raise ValueError(f"expected minibatch_grads (n, P), sizes (n,), full_grad (P,); got "
+                         f"{g.shape}, {b.shape}, {full.shape}")
+    out = {GRAD_COSINE_BATCH: float(np.mean(_cosine(g, full)))}
+    n = g.shape[0]
+    if n < 2:
+        return out
+    out[GRAD_COSINE_SUCCESSIVE] = float(np.mean(_cosine(g[:-1], g[1:])))
+    total = float(b.sum())
+    deviation = np.sum((g - full) ** 2, axis=1)
+    trace_sigma = float(np.mean(deviation * b / (1.0 - b / total)))
+    signal = float(full @ full) - trace_sigma / total
+    if signal > 0:
+        out[GRAD_NOISE_SCALE] = trace_sigma / signal
+    return out
