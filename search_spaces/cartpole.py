@@ -1,23 +1,17 @@
-"""CartPole-v1: the paper's Table 1 column as the base; sweep p, epochs and width (paper: 1 epoch, 64-128-64)."""
+"""CartPole-v1: the paper preset (Table 1's CartPole-v1 column as the base); the tune stage sweeps p, update epochs and d_model.
+
+Everything else is the default of study/spec.py: the preset's budget for the threshold stage (half of it
+per tune trial), the default p grid (1.0 ... 0.5) in both stages, 5 seeds per trial, and threshold seeds
+in waves of 5 up to 20 where the answer is still open; every p of the threshold stage runs the p = 1
+settings, so only p changes.
+"""
 
 STUDY = {
     "name": "cartpole",
     "env_id": "CartPole-v1",
-    "preset": "paper",
     "tune": {
-        "space": {
-            "subsample_fraction": {"choice": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5]},
-            "update_epochs": {"choice": [1, 2, 4]},
-            "d_model": {"choice": [64, 128, 256]},
-        },
+        "space": {"update_epochs": {"choice": [1, 2, 4]}, "d_model": {"choice": [64, 128, 256]}},
         "num_samples": 24,
-        "budget_steps": 250_000,
-        "seed": 0,
-        "scheduler": {"type": "asha", "grace_steps": 30_000, "reduction_factor": 3},
-        "search": {"type": "optuna", "seed": 0},
     },
-    # Default grid (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5) and seeds (0-4), full budget.
-    "threshold": {
-        "budget_steps": 500_000,
-    },
+    "threshold": {},
 }

@@ -1,23 +1,17 @@
-"""HalfCheetah-v5: Table 2 as the base (its p columns change epochs, d_model and clip); sweep p, epochs, d_model."""
+"""HalfCheetah-v5: the paper preset (Table 2 as the base); the tune stage sweeps p, update epochs and d_model.
+
+Everything else is the default of study/spec.py: the preset's budget for the threshold stage (half of it
+per tune trial), the default p grid (1.0 ... 0.5) in both stages, 5 seeds per trial, and threshold seeds
+in waves of 5 up to 20 where the answer is still open; every p of the threshold stage runs the p = 1
+settings, so only p changes.
+"""
 
 STUDY = {
     "name": "halfcheetah",
     "env_id": "HalfCheetah-v5",
-    "preset": "paper",
     "tune": {
-        "space": {
-            "subsample_fraction": {"choice": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5]},
-            "update_epochs": {"choice": [4, 6, 8, 10]},
-            "d_model": {"choice": [64, 96, 128]},
-        },
+        "space": {"update_epochs": {"choice": [4, 6, 8, 10]}, "d_model": {"choice": [64, 96, 128]}},
         "num_samples": 32,
-        "budget_steps": 600_000,
-        "seed": 0,
-        "scheduler": {"type": "asha", "grace_steps": 75_000, "reduction_factor": 3},
-        "search": {"type": "optuna", "seed": 0},
     },
-    # Default grid (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5) and seeds (0-4), full budget.
-    "threshold": {
-        "budget_steps": 1_200_000,
-    },
+    "threshold": {},
 }

@@ -1,23 +1,17 @@
-"""LunarLander-v3 (the paper's LunarLander-v2): Table 1 as the base; sweep p, epochs and width."""
+"""LunarLander-v3: the paper preset (Table 1's LunarLander column as the base); the tune stage sweeps p, update epochs and d_model.
+
+Everything else is the default of study/spec.py: the preset's budget for the threshold stage (half of it
+per tune trial), the default p grid (1.0 ... 0.5) in both stages, 5 seeds per trial, and threshold seeds
+in waves of 5 up to 20 where the answer is still open; every p of the threshold stage runs the p = 1
+settings, so only p changes.
+"""
 
 STUDY = {
     "name": "lunarlander",
     "env_id": "LunarLander-v3",
-    "preset": "paper",
     "tune": {
-        "space": {
-            "subsample_fraction": {"choice": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5]},
-            "update_epochs": {"choice": [1, 2, 4]},
-            "d_model": {"choice": [64, 128, 256]},
-        },
+        "space": {"update_epochs": {"choice": [1, 2, 4]}, "d_model": {"choice": [64, 128, 256]}},
         "num_samples": 24,
-        "budget_steps": 500_000,
-        "seed": 0,
-        "scheduler": {"type": "asha", "grace_steps": 60_000, "reduction_factor": 3},
-        "search": {"type": "optuna", "seed": 0},
     },
-    # Default grid (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5) and seeds (0-4), full budget.
-    "threshold": {
-        "budget_steps": 1_000_000,
-    },
+    "threshold": {},
 }

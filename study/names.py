@@ -1,13 +1,18 @@
 """MLflow layout of a study: the names the runner writes and the analysis reads (defined once).
 
+docs/mlflow.md describes the layout; in short:
+
 - One MLflow experiment per study, named by the search-space file's ``name``.
-- One parent run per stage (tag ``role=stage``, ``stage=tune|threshold``, ``tune_path`` = its Tune
-  experiment folder), run name = the stage.
-- One nested run per trial (tag ``role=trial``; ``mlflow.parentRunId`` = its stage run), with the fully
-  resolved PPOConfig as params (config names), tags ``env_id``, ``method``, ``subsample_fraction``,
-  ``seed``, ``stage``, ``trial_id`` and ``trial_status`` (``completed`` or ``stopped`` by the scheduler),
-  and the full history of every metric in ``trainables.ppo.metrics.METRIC_NAMES`` with step = env_steps.
-- Analysis runs (tag ``role=analysis``) hold the report's PNG and Markdown files as artifacts.
+- One parent run per stage (tag ``role=stage``, ``stage=tune|threshold``), run name = the stage; at the
+  end it holds the stage's summary metrics (``STAGE_METRICS``) and its status (FINISHED, or FAILED with
+  tag ``error``).
+- One nested run per (trial, seed) (tag ``role=trial``; ``mlflow.parentRunId`` = its stage run), named
+  for what it is (``threshold p=0.75 seed=3``, ``tune p=0.75 epochs=8 d_model=96 #a1b2c seed=0``), with
+  the fully resolved PPOConfig as params (config names; p written as in the tags), tags ``env_id``,
+  ``method``, ``subsample_fraction``, ``seed``, ``stage``, ``trial_id``, ``trial_status``, the
+  reproducibility record (``repro.*``), and the full history of every metric a row holds with step =
+  env_steps, each update once.
+- Analysis runs (tag ``role=analysis``), nested under their threshold stage run, hold the report.
 """
 
 from __future__ import annotations
@@ -29,10 +34,32 @@ TAG_SEED = "seed"
 TAG_TRIAL_ID = "trial_id"
 TAG_TRIAL_STATUS = "trial_status"
 STATUS_COMPLETED = "completed"
+"""The seed trained its whole budget."""
 STATUS_STOPPED = "stopped"
+"""The scheduler (ASHA) stopped the trial early."""
+STATUS_DIVERGED = "diverged"
+"""A non-finite loss, gradient or metric ended the seed (tags ``diverged_*`` say where)."""
+STATUS_FAILED = "failed"
+"""The trial's process failed for good (after its retries); tag ``error`` says why."""
+TRIAL_STATUSES: tuple[str, ...] = (STATUS_COMPLETED, STATUS_STOPPED, STATUS_DIVERGED, STATUS_FAILED)
 
-TAG_TUNE_PATH = "tune_path"  # on a stage run: its Tune experiment folder (for --resume)
+TAG_ERROR = "error"
+TAG_DIVERGED_METRIC = "diverged_metric"
+TAG_DIVERGED_UPDATE = "diverged_update"
+TAG_DIVERGED_VALUE = "diverged_value"
+
+TAG_REPRO_COMMAND = "repro.command"
+"""The standalone command that reruns the seed: ``python -m trainables.ppo ...``."""
+TAG_REPRO_COMMIT = "repro.git_commit"
+TAG_REPRO_DIRTY = "repro.git_dirty"
+TAG_REPRO_PREFIX = "repro.version."
+"""Followed by a package name: its installed version."""
+
+STAGE_METRICS: tuple[str, ...] = ("trials", "seed_runs", "env_steps", "wall_time_s", "best_eval_return",
+                                  "failed_trials", "diverged_seeds")
+"""Summary metrics of a stage run, logged when the stage ends."""
 
 TAG_PARENT = "mlflow.parentRunId"  # MLflow's own tag for nested runs
+TAG_NOTE = "mlflow.note.content"  # MLflow's own tag for a run's description
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"

@@ -1,52 +1,84 @@
 """Loading and validating a search-space file into a study spec, before Ray starts.
 
-A search-space file is plain Python that defines one dict, ``STUDY``::
+A search-space file is plain Python that defines one dict, ``STUDY``; it says only what differs from the
+preset and the defaults below. Every key::
 
     STUDY = {
-        "name": "hopper",                      # MLflow experiment and Tune run name
-        "env_id": "Hopper-v5",
-        "preset": "paper",                     # base settings: paper | tuned | None
+        "name": "hopper",                      # MLflow experiment and Tune run name (required)
+        "env_id": "Hopper-v5",                 # gymnasium id (required)
+        "preset": "paper",                     # base settings: paper (default) | tuned | None
         "base": {},                            # fixed overrides of the preset (config names)
-        "cpus_per_trial": 1,
-        "report_every_steps": 12_000,          # optional: env steps per Tune report (default: budget/50)
+        "cpus_per_trial": 1,                   # CPUs (and threads) each trial holds
+        "seeds_per_trial": 5,                  # seeds a trial trains together (default DEFAULT_SEEDS_PER_TRIAL)
+        "max_failures": 2,                     # retries of a trial whose process dies (default 2)
+        "max_concurrent": 0,                   # trials at once (0: as many as the CPUs allow)
+        "report_every_steps": 12_000,          # env steps per Tune report (default: a stage's budget / 50)
         "tune": {                              # optional stage: ASHA + Optuna
-            "space": {"subsample_fraction": {"choice": [1.0, 0.75, 0.5]},
-                      "update_epochs": {"int": [4, 10]}, "actor_lr": {"loguniform": [3e-5, 3e-4]}},
-            "num_samples": 32, "budget_steps": 600_000, "seed": 0,
-            "scheduler": {"type": "asha", "grace_steps": 100_000, "reduction_factor": 3},
+            "space": {"update_epochs": {"choice": [4, 6, 8, 10]},
+                      "actor_lr": {"loguniform": [3e-5, 3e-4]}},  # p: the default grid unless named
+            "num_samples": 32,
+            "budget_steps": 600_000,           # default: half the threshold budget
+            "seed": 0,                         # first seed of every tune trial (default 0)
+            "scheduler": {"type": "asha", "grace_steps": 75_000, "reduction_factor": 3},  # grace: budget/8
             "search": {"type": "optuna", "seed": 0},
         },
-        "threshold": {"budget_steps": 1_200_000,
-                      "p_grid": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5],   # the default
-                      "seeds": [0, 1, 2, 3, 4]},                               # the default
+        "threshold": {                         # optional stage (default: the whole default below)
+            "budget_steps": 1_200_000,         # default: the preset's budget (total_steps)
+            "p_grid": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5],     # the default
+            "seeds": {"initial": 5, "step": 5, "max": 20},              # the default; or a list [0, 1, 2]
+            "settings": "baseline",            # baseline (default) | paper_table | per_p
+            "margins": {"eval_return": 0.1},   # overrides of the declared margins (study.margins)
+        },
     }
 
 Domains: ``choice`` (list), ``uniform`` / ``loguniform`` ([low, high]), ``int`` ([low, high], inclusive).
-Every key is checked against the config names; a misspelling names the closest valid key.
+Every key is checked against the config names; a misspelling names the closest valid key. Command-line
+overrides (``--budget-steps`` and friends) are applied to this dict before it is checked, so they get the
+same checks and messages, naming the option instead of the file.
+
+Threshold settings: ``baseline``: every p runs the p = 1 baseline's settings (the preset's p = 1 column,
+and the tune stage's best at p = 1 when there is one), so only p changes; ``paper_table``: the preset's
+column for each p (for MuJoCo the paper's table changes epochs, d_model and clip with p: a confound);
+``per_p``: each p with the tune stage's best settings for that p.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import math
 import runpy
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from trainables.ppo.config import ConfigError, PPOConfig, closest_hint, config_keys
-from trainables.tune_trainable import resolve_config
+from trainables.ppo.config import ConfigError, PPOConfig, check_fraction, closest_hint, config_keys
+from trainables.trial_config import resolve_config
 
 DOMAINS: tuple[str, ...] = ("choice", "uniform", "loguniform", "int")
 SCHEDULERS: tuple[str, ...] = ("asha", "none")
 SEARCHERS: tuple[str, ...] = ("optuna", "random")
-THRESHOLD_GRID_MIN: tuple[float, ...] = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
-"""The p values every threshold stage should cover (a warning names any that are missing); the default grid."""
-DEFAULT_SEEDS: tuple[int, ...] = (0, 1, 2, 3, 4)
-"""Seeds of every p in a threshold stage unless the file names others."""
+THRESHOLD_SETTINGS: tuple[str, ...] = ("baseline", "paper_table", "per_p")
+DEFAULT_P_GRID: tuple[float, ...] = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
+"""The p values every threshold stage should cover (a warning names any that are missing), the default
+grid, and the default p choice of a tune space that names none."""
+DEFAULT_SEEDS = {"initial": 5, "step": 5, "max": 20}
+"""The threshold stage's default seeds plan: 5 seeds per p, then 5 more for the p values whose verdict is
+still open, up to 20."""
+DEFAULT_SEEDS_PER_TRIAL = 5
+"""Seeds a trial trains together unless the file says otherwise (benchmarks/throughput.py: the
+seed-batched learner's throughput per seed levels off around there)."""
+DEFAULT_MAX_FAILURES = 2
+"""Retries of a trial whose process dies, from its last checkpoint."""
 REPORTS_PER_TRIAL = 50
 """Tune reports per trial when the file sets no ``report_every_steps``: a report every 2% of the budget
 (whole PPO updates, so a budget under 50 rollouts reports every update). Enough for ASHA rungs and
 progress; few enough that Tune's round trip per report is a small cost (see tune_trainable)."""
+GRACE_FRACTION = 8
+"""ASHA's default grace period is the tune budget divided by this."""
+SET_BY_STUDY: tuple[str, ...] = ("env_id", "seed", "total_steps", "subsample_fraction")
+"""Config names the study sets itself (env_id, the stage's seeds, budget and p): not allowed in ``base``."""
 
 
 def default_report_steps(budget_steps: int) -> int:
@@ -55,7 +87,8 @@ def default_report_steps(budget_steps: int) -> int:
 
 
 class SpecError(ValueError):
-    """A search-space file that cannot run; the message names the file, the key and what is allowed."""
+    """A search-space file that cannot run; the message names the file (or option), the key and what is
+    allowed."""
 
 
 @dataclass(frozen=True)
@@ -67,10 +100,20 @@ class Domain:
     values: tuple[Any, ...]
     """The choices, or (low, high)."""
 
+    @property
+    def size(self) -> float:
+        """Number of distinct values (inf for a continuous range)."""
+        if self.kind == "choice":
+            return float(len(self.values))
+        if self.kind == "int":
+            return float(self.values[1] - self.values[0] + 1)
+        return math.inf
+
 
 @dataclass(frozen=True)
 class TuneStageSpec:
-    """The tune stage: ASHA (time attribute env_steps, metric eval_return) with a seeded searcher."""
+    """The tune stage: ASHA (time attribute env_steps, metric: the seed-mean eval_return) with a seeded
+    searcher."""
 
     space: dict[str, Domain]
     """Swept keys and their domains."""
@@ -79,11 +122,11 @@ class TuneStageSpec:
     budget_steps: int
     """Env steps of a trial that ASHA never stops."""
     seed: int = 0
-    """Seed of every tune trial's PPO run."""
+    """First seed of every tune trial (a trial of S seeds trains seed .. seed + S - 1)."""
     scheduler: str = "asha"
     """asha or none."""
     grace_steps: int = 0
-    """ASHA grace period in env steps (0: a tenth of the budget)."""
+    """ASHA grace period in env steps (0: the budget / GRACE_FRACTION)."""
     reduction_factor: float = 3.0
     """ASHA reduction factor."""
     search: str = "optuna"
@@ -94,7 +137,50 @@ class TuneStageSpec:
     @property
     def grace(self) -> int:
         """The grace period actually used, in env steps."""
-        return self.grace_steps or max(1, self.budget_steps // 10)
+        return self.grace_steps or max(1, self.budget_steps // GRACE_FRACTION)
+
+    @property
+    def space_size(self) -> float:
+        """Distinct configurations in the space (inf when a range is continuous)."""
+        return math.prod(d.size for d in self.space.values())
+
+
+@dataclass(frozen=True)
+class SeedPlan:
+    """The threshold stage's seeds: a fixed list, or waves (``initial`` seeds per p, then ``step`` more for
+    the p values whose verdict is still open, up to ``max``)."""
+
+    initial: int
+    """Seeds per p of the first wave (all of them for a fixed list)."""
+    step: int = 0
+    """Seeds added per later wave (0: no later waves)."""
+    max: int = 0
+    """Most seeds per p (= initial for a fixed list)."""
+    fixed: tuple[int, ...] = ()
+    """The seeds of a fixed list (empty: seeds 0, 1, 2, ... in wave order)."""
+
+    @property
+    def looks(self) -> int:
+        """Planned analyses: 1 for a fixed list, 1 + ceil((max - initial) / step) for waves."""
+        if not self.step or self.max <= self.initial:
+            return 1
+        return 1 + math.ceil((self.max - self.initial) / self.step)
+
+    def wave(self, k: int) -> tuple[int, ...]:
+        """The seeds wave ``k`` (0-based) adds to each open p."""
+        if self.fixed:
+            return self.fixed if k == 0 else ()
+        if k == 0:
+            return tuple(range(self.initial))
+        start = self.initial + (k - 1) * self.step
+        return tuple(range(start, min(self.max, start + self.step)))
+
+    def describe(self) -> str:
+        if self.fixed:
+            return f"seeds {list(self.fixed)}"
+        if self.looks == 1:
+            return f"{self.initial} seeds"
+        return f"{self.initial} seeds, then +{self.step} per wave for open p up to {self.max} ({self.looks} looks)"
 
 
 @dataclass(frozen=True)
@@ -102,15 +188,25 @@ class ThresholdStageSpec:
     """The threshold stage: every p of the grid times every seed, full budget, no early stopping."""
 
     p_grid: tuple[float, ...]
-    """Fractions p to run; must include 1.0, the baseline."""
-    seeds: tuple[int, ...]
-    """Seeds of every p."""
+    """Fractions p to run; includes 1.0, the baseline."""
+    seeds: SeedPlan
+    """Seeds per p."""
     budget_steps: int
     """Env steps of every run."""
+    settings: str = "baseline"
+    """baseline, paper_table or per_p (module docstring)."""
+    margins: Mapping[str, Any] = field(default_factory=dict)
+    """Overrides of the declared margins, as the file gives them (checked by ``study.margins``)."""
 
     @property
     def num_trials(self) -> int:
-        return len(self.p_grid) * len(self.seeds)
+        """Seed runs of the first wave (all of them for a fixed list)."""
+        return len(self.p_grid) * len(self.seeds.wave(0))
+
+    @property
+    def max_seed_runs(self) -> int:
+        """Seed runs if every wave runs for every p."""
+        return len(self.p_grid) * (len(self.seeds.fixed) or max(self.seeds.max, self.seeds.initial))
 
 
 @dataclass(frozen=True)
@@ -118,7 +214,7 @@ class StudySpec:
     """A validated study."""
 
     name: str
-    """Experiment name (MLflow) and Tune run name."""
+    """Experiment name (MLflow) and the study's folder in the Tune storage."""
     env_id: str
     """Gymnasium environment id."""
     path: Path
@@ -128,11 +224,17 @@ class StudySpec:
     base: dict[str, Any] = field(default_factory=dict)
     """Fixed overrides of the preset."""
     cpus_per_trial: int = 1
-    """CPUs each trial holds (and torch threads it uses)."""
+    """CPUs each trial holds (and threads it uses)."""
+    seeds_per_trial: int = DEFAULT_SEEDS_PER_TRIAL
+    """Seeds a trial trains together."""
+    max_failures: int = DEFAULT_MAX_FAILURES
+    """Retries of a trial whose process dies."""
+    max_concurrent: int = 0
+    """Trials at once (0: as many as the CPUs allow)."""
     tune: TuneStageSpec | None = None
     """The tune stage, if the file has one."""
     threshold: ThresholdStageSpec | None = None
-    """The threshold stage."""
+    """The threshold stage, if the file has one."""
     report_every_steps: int | None = None
     """Env steps per Tune report, rounded up to whole updates by the trainable (None: a stage's
     budget / REPORTS_PER_TRIAL; 0: every update)."""
@@ -142,6 +244,10 @@ class StudySpec:
     def base_params(self) -> dict[str, Any]:
         """Trial params shared by every trial of the study (before stage-specific keys)."""
         return {"env_id": self.env_id, "preset": self.preset, **self.base}
+
+    def base_config(self) -> PPOConfig:
+        """The resolved config of the study's base at p = 1, seed 0."""
+        return resolve_config(self.base_params())
 
     def report_steps(self, budget_steps: int) -> int:
         """The trainable's ``report_every_steps`` in a stage whose trials run ``budget_steps``."""
@@ -154,18 +260,69 @@ class StudySpec:
         return tuple(s for s, v in (("tune", self.tune), ("threshold", self.threshold)) if v is not None)
 
     def rollout_steps(self) -> int:
-        return resolve_config(self.base_params()).rollout_steps
+        return self.base_config().rollout_steps
 
+
+# -- command-line overrides -------------------------------------------------------------------------------
+
+OVERRIDES: dict[str, tuple[str, ...]] = {
+    "name": ("name",),
+    "max_concurrent": ("max_concurrent",),
+    "seeds_per_trial": ("seeds_per_trial",),
+    "num_samples": ("tune", "num_samples"),
+    "p_grid": ("threshold", "p_grid"),
+    "seeds": ("threshold", "seeds"),
+}
+"""Command-line option (``--num-samples`` etc.) -> where it goes in the STUDY dict. ``budget_steps`` goes
+to every stage the run includes."""
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any],
+                    stages: tuple[str, ...] | None = None) -> tuple[dict[str, Any], dict[str, str]]:
+    """A copy of a STUDY dict with command-line values put in place, and where each came from.
+
+    Returns (the new dict, {"<section>.<key>": "--option"}) so that a value the checks refuse is reported
+    against the option, not the file. ``stages``: the stages this run includes (for ``budget_steps``).
+    """
+    out = copy.deepcopy(dict(data)) if isinstance(data, Mapping) else data
+    sources: dict[str, str] = {}
+    if not isinstance(out, dict):
+        return out, sources
+    for option, value in overrides.items():
+        if value is None:
+            continue
+        flag = "--" + option.replace("_", "-")
+        if option == "budget_steps":
+            targets = [(stage, "budget_steps") for stage in ("tune", "threshold")
+                       if stage in out and (stages is None or stage in stages)]
+        else:
+            targets = [OVERRIDES[option]]
+        for path in targets:
+            where = out
+            for part in path[:-1]:
+                if not isinstance(where.get(part), dict):
+                    where[part] = {} if part not in where else where[part]
+                where = where[part]
+                if not isinstance(where, dict):
+                    break
+            else:
+                where[path[-1]] = value
+                sources[".".join(path)] = flag
+    return out, sources
+
+
+# -- reading the file -------------------------------------------------------------------------------------
 
 def _closest(key: str, valid: tuple[str, ...] | list[str]) -> str:
     return closest_hint(key, valid, fallback="allowed")
 
 
 class _Reader:
-    """Reads one section of the file, naming the file and the section in every error."""
+    """Reads one section of the file, naming the file (or the command-line option) in every error."""
 
-    def __init__(self, path: Path, section: str, data: Any, allowed: tuple[str, ...]) -> None:
-        self.path, self.section = path, section
+    def __init__(self, path: Path, section: str, data: Any, allowed: tuple[str, ...],
+                 sources: Mapping[str, str] | None = None) -> None:
+        self.path, self.section, self.sources = path, section, dict(sources or {})
         if not isinstance(data, dict):
             self.fail(f"must be a dict, got {type(data).__name__}")
         for key in data:
@@ -173,19 +330,22 @@ class _Reader:
                 self.fail(f"unknown key '{key}'{_closest(key, allowed)}")
         self.data = data
 
-    def fail(self, message: str) -> None:
+    def fail(self, message: str, key: str | None = None) -> None:
+        dotted = f"{self.section}.{key}" if self.section and key else (key or "")
+        if dotted in self.sources:
+            raise SpecError(f"{self.sources[dotted]}: {message}")
         where = f"{self.section}: " if self.section else ""
         raise SpecError(f"{self.path}: {where}{message}")
 
     def get(self, key: str, kind: type | tuple[type, ...], default: Any = ..., check=None, rule: str = "") -> Any:
         if key not in self.data:
             if default is ...:
-                self.fail(f"missing required key '{key}'")
+                self.fail(f"missing required key '{key}'", key)
             return default
         value = self.data[key]
         ok = isinstance(value, kind) and not (isinstance(value, bool) and kind in (int, (int, float)))
         if not ok or (check is not None and not check(value)):
-            self.fail(f"{key}={value!r} is not allowed{': ' + rule if rule else ''}")
+            self.fail(f"{key}={value!r} is not allowed{': ' + rule if rule else ''}", key)
         return value
 
 
@@ -206,6 +366,8 @@ def _domain(path: Path, key: str, raw: Any) -> Domain:
             raise SpecError(f"{path}: {section}: loguniform needs low > 0, got {values!r}")
         if kind == "int" and not all(isinstance(v, int) for v in values):
             raise SpecError(f"{path}: {section}: int needs integer bounds, got {values!r}")
+    elif len(set(map(repr, values))) != len(values):
+        raise SpecError(f"{path}: {section}: choice has duplicates: {list(values)}")
     return Domain(kind, tuple(values))
 
 
@@ -217,47 +379,115 @@ def _check_params(path: Path, where: str, params: dict[str, Any]) -> PPOConfig:
         raise SpecError(f"{path}: {where}: {exc}") from None
 
 
-def load_study(path: str | Path) -> StudySpec:
-    """Run the file, read ``STUDY`` and validate every part of it; raises SpecError."""
+def load_study(path: str | Path, overrides: Mapping[str, Any] | None = None,
+               stages: tuple[str, ...] | None = None) -> StudySpec:
+    """Run the file, read ``STUDY``, apply command-line ``overrides`` and validate every part; raises
+    SpecError."""
     path = Path(path)
+    if path.is_dir():
+        raise SpecError(f"{path}: is a directory; give a search-space file such as search_spaces/hopper.py")
     if not path.is_file():
         raise SpecError(f"{path}: no such search-space file")
     try:
         namespace = runpy.run_path(str(path))
+    except SystemExit as exc:  # a study file that calls sys.exit() must not end the runner
+        raise SpecError(f"{path}: the file called sys.exit({exc.code!r}); a study file only defines STUDY") from None
     except Exception as exc:  # the file is user code: report its error, not ours
         raise SpecError(f"{path}: the file raised {type(exc).__name__}: {exc}") from None
     if "STUDY" not in namespace:
         raise SpecError(f"{path}: defines no STUDY dict (see study/spec.py for the format)")
-    return parse_study(namespace["STUDY"], path)
+    data, sources = apply_overrides(namespace["STUDY"], overrides or {}, stages)
+    return parse_study(data, path, sources)
 
 
-def parse_study(data: Any, path: Path) -> StudySpec:
-    """Validate a STUDY dict (see the module docstring)."""
-    top = _Reader(path, "", data, ("name", "env_id", "preset", "base", "cpus_per_trial", "tune",
-                                   "threshold", "report_every_steps"))
-    name = top.get("name", str, check=lambda v: v.replace("-", "").replace("_", "").isalnum(),
+def _seed_plan(th: _Reader, seeds_per_trial: int) -> SeedPlan:
+    raw = th.data.get("seeds", DEFAULT_SEEDS)
+    if isinstance(raw, (list, tuple)):
+        ok = len(raw) > 0 and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in raw)
+        if not ok or len(set(raw)) != len(raw):
+            th.fail(f"seeds={raw!r} is not allowed: a non-empty list of distinct integers >= 0, or "
+                    "{'initial': N, 'step': N, 'max': N}", "seeds")
+        return SeedPlan(initial=len(raw), max=len(raw), fixed=tuple(raw))
+    plan = _Reader(th.path, "threshold.seeds", raw, ("initial", "step", "max"), th.sources)
+    initial = plan.get("initial", int, DEFAULT_SEEDS["initial"], check=lambda v: v >= 1, rule="an integer >= 1")
+    step = plan.get("step", int, DEFAULT_SEEDS["step"], check=lambda v: v >= 0, rule="an integer >= 0")
+    most = plan.get("max", int, max(initial, DEFAULT_SEEDS["max"]), check=lambda v: v >= initial,
+                    rule=f"an integer >= initial ({initial})")
+    for key, value in (("initial", initial), ("step", step)):
+        if value % seeds_per_trial:
+            plan.fail(f"{key}={value} must be a multiple of seeds_per_trial={seeds_per_trial} (waves add "
+                      "whole trials)", key)
+    return SeedPlan(initial=initial, step=step, max=most)
+
+
+def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None) -> StudySpec:
+    """Validate a STUDY dict (see the module docstring); ``sources``: keys set by command-line options."""
+    top = _Reader(path, "", data, ("name", "env_id", "preset", "base", "cpus_per_trial", "seeds_per_trial",
+                                   "max_failures", "max_concurrent", "tune", "threshold",
+                                   "report_every_steps"), sources)
+    name = top.get("name", str, check=lambda v: bool(v) and v.replace("-", "").replace("_", "").isalnum(),
                    rule="letters, digits, - and _ only")
     env_id = top.get("env_id", str)
     preset = top.get("preset", (str, type(None)), "paper")
     base = top.get("base", dict, {})
     cpus = top.get("cpus_per_trial", int, 1, check=lambda v: v >= 1, rule="an integer >= 1")
+    per_trial = top.get("seeds_per_trial", int, DEFAULT_SEEDS_PER_TRIAL, check=lambda v: v >= 1,
+                        rule="an integer >= 1")
+    max_failures = top.get("max_failures", int, DEFAULT_MAX_FAILURES, check=lambda v: v >= 0,
+                           rule="an integer >= 0")
+    max_concurrent = top.get("max_concurrent", int, 0, check=lambda v: v >= 0,
+                             rule="an integer >= 0 (0: as many trials as the CPUs allow)")
     report_every = top.get("report_every_steps", int, None, check=lambda v: v >= 0,
                            rule="an integer >= 0 (env steps per Tune report; 0: every update)")
-    for key in ("env_id", "seed", "total_steps"):
+    for key in SET_BY_STUDY:
         if key in base:
-            top.fail(f"base: '{key}' is set by the study itself (env_id, the stage's seeds and budget)")
+            top.fail(f"base: '{key}' is set by the study itself (env_id, the stage's seeds, budget and p)")
     spec_warnings: list[str] = []
     common = {"env_id": env_id, "preset": preset, **base}
     # Unknown keys in base fail here, naming the closest config key.
-    rollout = _check_params(path, "base", common).rollout_steps
+    base_config = _check_params(path, "base", common)
+    rollout = base_config.rollout_steps
+    threshold_budget = base_config.total_steps  # the preset's budget
+
+    threshold_spec = None
+    if "threshold" in data:
+        th = _Reader(path, "threshold", data["threshold"], ("p_grid", "seeds", "budget_steps", "settings",
+                                                             "margins"), sources)
+        grid = th.get("p_grid", (list, tuple), list(DEFAULT_P_GRID), check=lambda v: len(v) > 0,
+                      rule="a non-empty list of p")
+        for p in grid:
+            try:
+                check_fraction(p)
+            except ConfigError:
+                th.fail(f"p_grid: {p!r} is not a fraction in (0, 1]", "p_grid")
+        if len(set(grid)) != len(grid):
+            th.fail(f"p_grid has duplicates: {list(grid)}", "p_grid")
+        grid = tuple(sorted((float(p) for p in grid), reverse=True))
+        if 1.0 not in grid:
+            th.fail("p_grid must include 1.0: the vanilla baseline every p is compared with", "p_grid")
+        seeds = _seed_plan(th, per_trial)
+        threshold_budget = th.get("budget_steps", int, threshold_budget, check=lambda v: v >= rollout,
+                                  rule=f"at least one rollout ({rollout} env steps)")
+        settings = th.get("settings", str, "baseline", check=lambda v: v in THRESHOLD_SETTINGS,
+                          rule=f"one of {', '.join(THRESHOLD_SETTINGS)}")
+        margins = th.get("margins", dict, {})
+        for p in grid:
+            _check_params(path, f"threshold.p_grid={p:g}", {**common, "subsample_fraction": p})
+        missing = [p for p in DEFAULT_P_GRID if p not in grid]
+        if missing:
+            spec_warnings.append(f"threshold.p_grid lacks {missing} of the recommended grid {list(DEFAULT_P_GRID)}")
+        if seeds.max < 3:
+            spec_warnings.append(f"threshold: {seeds.max} seed(s) per p; every verdict needs at least 3 seeds "
+                                 "on each side and will say 'insufficient'")
+        threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, dict(margins))
 
     tune_spec = None
     if "tune" in data:
         t = _Reader(path, "tune", data["tune"], ("space", "num_samples", "budget_steps", "seed",
-                                                  "scheduler", "search"))
+                                                  "scheduler", "search"), sources)
         space_raw = t.get("space", dict)
         if not space_raw:
-            t.fail("space is empty; name at least one config key to sweep")
+            t.fail("space is empty; name at least one config key to sweep", "space")
         space = {}
         for key, raw in space_raw.items():
             if key not in config_keys():
@@ -265,11 +495,13 @@ def parse_study(data: Any, path: Path) -> StudySpec:
             if key in ("env_id", "seed", "total_steps"):
                 t.fail(f"space: '{key}' cannot be swept")
             space[key] = _domain(path, key, raw)
-        budget = t.get("budget_steps", int, check=lambda v: v >= rollout,
+        if "subsample_fraction" not in space:
+            space = {"subsample_fraction": Domain("choice", DEFAULT_P_GRID), **space}
+        budget = t.get("budget_steps", int, max(rollout, threshold_budget // 2), check=lambda v: v >= rollout,
                        rule=f"at least one rollout ({rollout} env steps)")
         sched = _Reader(path, "tune.scheduler", t.data.get("scheduler", {}),
-                        ("type", "grace_steps", "reduction_factor"))
-        search = _Reader(path, "tune.search", t.data.get("search", {}), ("type", "seed"))
+                        ("type", "grace_steps", "reduction_factor"), sources)
+        search = _Reader(path, "tune.search", t.data.get("search", {}), ("type", "seed"), sources)
         tune_spec = TuneStageSpec(
             space=space,
             num_samples=t.get("num_samples", int, check=lambda v: v >= 1, rule="an integer >= 1"),
@@ -291,37 +523,11 @@ def parse_study(data: Any, path: Path) -> StudySpec:
             for value in dom.values:
                 value = int(value) if dom.kind == "int" else value
                 _check_params(path, f"tune.space.{key}={value!r}", {**common, key: value})
-
-    threshold_spec = None
-    if "threshold" in data:
-        th = _Reader(path, "threshold", data["threshold"], ("p_grid", "seeds", "budget_steps"))
-        grid = th.get("p_grid", (list, tuple), list(THRESHOLD_GRID_MIN), check=lambda v: len(v) > 0,
-                      rule="a non-empty list of p")
-        for p in grid:
-            if not isinstance(p, (int, float)) or not 0 < p <= 1:
-                th.fail(f"p_grid: {p!r} is not a fraction in (0, 1]")
-        if len(set(grid)) != len(grid):
-            th.fail(f"p_grid has duplicates: {list(grid)}")
-        grid = tuple(float(p) for p in grid)
-        if 1.0 not in grid:
-            th.fail("p_grid must include 1.0: the vanilla baseline every p is compared with")
-        seeds = th.get("seeds", (list, tuple), list(DEFAULT_SEEDS), check=lambda v: len(v) > 0 and all(
-            isinstance(s, int) and not isinstance(s, bool) for s in v) and len(set(v)) == len(v),
-            rule="a non-empty list of distinct integers")
-        budget = th.get("budget_steps", int, check=lambda v: v >= rollout,
-                        rule=f"at least one rollout ({rollout} env steps)")
-        for p in grid:
-            _check_params(path, f"threshold.p_grid={p}", {**common, "subsample_fraction": p})
-        missing = [p for p in THRESHOLD_GRID_MIN if p not in grid]
-        if missing:
-            spec_warnings.append(f"threshold.p_grid lacks {missing} of the recommended grid {list(THRESHOLD_GRID_MIN)}")
-        if len(seeds) < 2:
-            spec_warnings.append("threshold.seeds has one seed: confidence intervals need at least 2")
-        threshold_spec = ThresholdStageSpec(grid, tuple(seeds), budget)
     if tune_spec is None and threshold_spec is None:
         top.fail("has neither a 'tune' nor a 'threshold' stage")
     return StudySpec(name=name, env_id=env_id, path=path, preset=preset, base=dict(base),
-                     cpus_per_trial=cpus, tune=tune_spec, threshold=threshold_spec,
+                     cpus_per_trial=cpus, seeds_per_trial=per_trial, max_failures=max_failures,
+                     max_concurrent=max_concurrent, tune=tune_spec, threshold=threshold_spec,
                      report_every_steps=report_every, warnings=tuple(spec_warnings))
 
 
@@ -329,8 +535,8 @@ def smoke_variant(spec: StudySpec) -> StudySpec:
     """The local two-core test mode: same code path, tiny budgets, a few trials of both stages.
 
     Tune: 4 trials of at most 3 rollouts, ASHA grace one rollout and reduction factor 2. Threshold:
-    p in {1.0, 0.75}, 2 seeds, 2 rollouts. One evaluation episode; evaluation and a Tune report after
-    every update.
+    p in {1.0, 0.75}, 2 seeds in one trial per p, 2 rollouts. One evaluation episode; evaluation and a
+    Tune report after every update.
     """
     rollout = spec.rollout_steps()
     base = {**spec.base, "eval_episodes": 1, "eval_interval": rollout}
@@ -340,10 +546,12 @@ def smoke_variant(spec: StudySpec) -> StudySpec:
                                   num_samples=4, budget_steps=3 * rollout)
     tune_spec = dataclasses.replace(tune_spec, num_samples=min(4, tune_spec.num_samples),
                                     budget_steps=3 * rollout, grace_steps=rollout, reduction_factor=2.0)
-    grid = (1.0, 0.75)
-    threshold_spec = ThresholdStageSpec(grid, (0, 1), 2 * rollout)
+    margins = spec.threshold.margins if spec.threshold is not None else {}
+    threshold_spec = ThresholdStageSpec((1.0, 0.75), SeedPlan(initial=2, max=2, fixed=(0, 1)), 2 * rollout,
+                                        margins=margins)
     return dataclasses.replace(spec, name=f"{spec.name}-smoke", base=base, tune=tune_spec,
-                               threshold=threshold_spec, cpus_per_trial=1, report_every_steps=None)
+                               threshold=threshold_spec, cpus_per_trial=1, seeds_per_trial=2,
+                               report_every_steps=None)
 
 
 def steps_text(steps: float) -> str:
@@ -353,4 +561,3 @@ def steps_text(steps: float) -> str:
     if steps >= 1e3:
         return f"{steps / 1e3:.3g}k"
     return f"{int(steps)}"
-

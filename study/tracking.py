@@ -1,21 +1,31 @@
-"""MLflow wiring: experiment and stage runs, and a Tune callback that logs every trial from the driver.
+"""MLflow wiring: the tracking-URI rule, experiment and stage runs, and the Tune callback that logs
+every seed of every trial from the driver. The layout is in ``study/names.py`` and docs/mlflow.md.
 
-Logging happens only in the driver (one writer for sqlite) and is batched: metrics are buffered and sent
-with ``MlflowClient.log_batch`` (at most 1000 metrics a call), not one call per metric. The layout is
-described in ``study/names.py``.
+Logging happens only in the driver (one writer for sqlite) and is batched: rows are buffered and sent
+with ``MlflowClient.log_batch`` (at most 1000 metrics a call, whole rows only, so a row is written in
+one transaction or not at all), not one call per metric. Batches are written by a background thread of
+the driver: Tune hands a trial its next iteration only after the driver has run every callback on its
+last result, so a synchronous write (about 50 ms for a 1000-metric batch on sqlite here) would stall a
+running trial.
 
-Metric batches are written by a background thread of the driver. Tune hands a trial its next iteration
-only after the driver has run every callback on its last result, so a synchronous write (about 50 ms for
-a 1000-metric batch on sqlite here) would stall a running trial; the thread lets trials go on while
-MLflow writes. A trial's metrics are all written before its run is marked finished.
+Nothing is lost or doubled, whatever kills the driver: each run knows which env_steps it holds (read
+from MLflow when a resumed study first meets the run) and writes a row only if its step is new; a
+trial restored from a checkpoint repeats every row the checkpoint holds (``trainables.tune_trainable``)
+and the rows after it are trained again, deterministically, so a gap left by rows that died in the
+driver's buffer is filled and a row already written is not written twice. After each Tune run,
+:func:`reconcile` compares every seed's MLflow history with the final checkpoint of its trial (the
+durable record on the Tune storage) and writes what is missing.
 """
 
 from __future__ import annotations
 
 import collections
-import math
+import os
+import pickle
 import threading
 import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from mlflow.entities import Metric, Param, RunTag
@@ -23,10 +33,22 @@ from mlflow.tracking import MlflowClient
 from ray import tune
 
 from study import names as N
-from trainables.ppo.metrics import ENV_STEPS, METRIC_NAMES
-from trainables.tune_trainable import HISTORY, resolve_config
+from trainables.ppo.metrics import ENV_STEPS
+from trainables.trial_config import p_key, split_params, trial_configs
+from trainables.tune_trainable import DIVERGENCE, HISTORY, HISTORY_FILE
 
 MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch call
+
+
+def resolve_tracking_uri(uri: str | None) -> str:
+    """The one tracking-URI rule of every command: ``--tracking-uri``, else ``$MLFLOW_TRACKING_URI``,
+    else ``sqlite:///mlflow.db`` in the working directory; a relative sqlite path made absolute, so that
+    every printout names one file."""
+    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or N.DEFAULT_TRACKING_URI
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not uri[len(prefix):].startswith("/"):
+        return prefix + str(Path(uri[len(prefix):]).resolve())
+    return uri
 
 
 def get_or_create_experiment(client: MlflowClient, name: str) -> str:
@@ -39,57 +61,117 @@ def get_or_create_experiment(client: MlflowClient, name: str) -> str:
     return experiment.experiment_id
 
 
-def latest_stage_run(client: MlflowClient, experiment_id: str, stage: str) -> Any | None:
-    """The most recently started parent run of ``stage`` in the experiment, or None."""
-    runs = client.search_runs([experiment_id], filter_string=(
-        f"tags.{N.TAG_ROLE} = '{N.ROLE_STAGE}' and tags.{N.TAG_STAGE} = '{stage}'"),
-        order_by=["attributes.start_time DESC"], max_results=1)
-    return runs[0] if runs else None
-
-
-def new_stage_run(client: MlflowClient, experiment_id: str, stage: str, tune_path: str,
-                  params: dict[str, Any]) -> str:
-    """A new parent run for a stage whose Tune experiment lives at ``tune_path``."""
-    run = client.create_run(experiment_id, run_name=stage, tags={
-        N.TAG_ROLE: N.ROLE_STAGE, N.TAG_STAGE: stage, N.TAG_TUNE_PATH: tune_path})
+def new_stage_run(client: MlflowClient, experiment_id: str, stage: str, params: Mapping[str, Any]) -> str:
+    """A new parent run for a stage, with the stage's settings as params."""
+    run = client.create_run(experiment_id, run_name=stage, tags={N.TAG_ROLE: N.ROLE_STAGE, N.TAG_STAGE: stage})
     client.log_batch(run.info.run_id, params=[Param(k, str(v)[:6000]) for k, v in params.items()])
     return run.info.run_id
 
 
-def _finite_metrics(row: dict[str, Any], step: int, timestamp: int) -> list[Metric]:
-    return [Metric(key, float(row[key]), timestamp, step) for key in METRIC_NAMES
-            if key in row and row[key] is not None and not (isinstance(row[key], float) and math.isnan(row[key]))]
+def end_stage_run(client: MlflowClient, run_id: str, status: str, metrics: Mapping[str, float] | None = None,
+                  error: str | None = None) -> None:
+    """Mark a stage run ended: FINISHED with its summary metrics, or FAILED (KILLED) with the reason."""
+    timestamp = int(time.time() * 1000)
+    client.log_batch(run_id, metrics=[Metric(k, float(v), timestamp, 0) for k, v in (metrics or {}).items()],
+                     tags=[RunTag(N.TAG_ERROR, error[:5000])] if error else [])
+    client.set_terminated(run_id, status)
+
+
+def reopen_run(client: MlflowClient, run_id: str) -> None:
+    """Mark a run RUNNING again (a resumed stage)."""
+    client.update_run(run_id, status="RUNNING")
+
+
+def _short(key: str) -> str:
+    return {"subsample_fraction": "p", "update_epochs": "epochs"}.get(key, key)
+
+
+def _text(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def run_name(stage: str, trial_id: str, config: Any, keys: Sequence[str], several_seeds: bool) -> str:
+    """``threshold p=0.75 seed=3`` / ``tune p=0.75 epochs=8 d_model=96 #a1b2c seed=0``: the varied
+    settings (``keys``), then for the tune stage the trial's short id, then the seed."""
+    parts = [stage] + [f"{_short(k)}={_text(getattr(config, k))}" for k in keys]
+    if stage == N.STAGE_TUNE:
+        parts.append(f"#{trial_id.split('_')[-1]}")
+    if stage != N.STAGE_TUNE or several_seeds:
+        parts.append(f"seed={config.seed}")
+    return " ".join(parts)
+
+
+def _params(config: Any, preset: str | None) -> list[Param]:
+    values = {**config.to_dict(), "preset": preset}
+    values["subsample_fraction"] = p_key(config.subsample_fraction)  # as the tag writes it
+    return [Param(k, str(v)) for k, v in values.items()]
+
+
+def rows_to_metrics(rows: Sequence[Mapping[str, float]], timestamp: int) -> list[list[Metric]]:
+    """Rows -> metric batches of at most MAX_BATCH metrics, each holding whole rows (step = env_steps).
+
+    Every value a row holds is logged, non-finite ones too: absent means "not measured", and a present
+    NaN or inf is a divergence that must stay visible (docs/metrics.md).
+    """
+    batches: list[list[Metric]] = []
+    batch: list[Metric] = []
+    for row in rows:
+        step = int(row[ENV_STEPS])
+        metrics = [Metric(key, float(value), timestamp, step) for key, value in row.items()]
+        if batch and len(batch) + len(metrics) > MAX_BATCH:
+            batches.append(batch)
+            batch = []
+        batch.extend(metrics)
+    if batch:
+        batches.append(batch)
+    return batches
 
 
 class MlflowTrialLogger(tune.Callback):
-    """Creates one nested MLflow run per trial and logs its params, tags and metric histories.
+    """Creates one nested MLflow run per (trial, seed) and logs its params, tags and metric histories.
 
-    On resume, a trial that already has a run keeps it, and results at env steps already logged (reported
-    again after restoring an older checkpoint) are skipped, so no history is duplicated.
+    A run is found again by its tags (stage run, trial id, seed) when a resumed study meets it, so a
+    trial that resumes keeps its runs.
     """
 
     def __init__(self, tracking_uri: str, experiment_id: str, parent_run_id: str, stage: str,
-                 flush_seconds: float = 5.0, progress: Any = None) -> None:
+                 name_keys: Sequence[str], record: Mapping[str, str] | None = None,
+                 command: Callable[[Any, str | None], str] | None = None, flush_seconds: float = 5.0) -> None:
+        """``name_keys``: the config names a run's name shows; ``record``: reproducibility tags shared by
+        every run; ``command(config, preset)``: the standalone command of one seed."""
         self.tracking_uri = tracking_uri
         self.experiment_id = experiment_id
         self.parent_run_id = parent_run_id
         self.stage = stage
+        self.name_keys = tuple(name_keys)
+        self.record = dict(record or {})
+        self.command = command
         self.flush_seconds = flush_seconds
-        self.progress = progress
-        self._client: MlflowClient | None = None
-        self._runs: dict[str, str] = {}
-        self._last_step: dict[str, int] = {}
-        self._buffer: dict[str, list[Metric]] = {}
-        self._last_flush = time.monotonic()
-        self._start_writer_state()
+        self._init_session()
 
-    def _start_writer_state(self) -> None:
-        # Batches handed to the writer thread, oldest first; a batch leaves the deque once written, so
-        # a pickled logger still holds every batch not yet written (see __getstate__).
+    def _init_session(self) -> None:
+        """State of this driver session only: rebuilt after a pickle (Tune saves callbacks with the
+        experiment state) from MLflow, which is the truth about what is written."""
+        self._client: MlflowClient | None = None
+        self._runs: dict[tuple[str, int], str] = {}
+        self._logged: dict[str, set[int]] = {}
+        self._ended: set[str] = set()
+        self._buffer: list[tuple[str, list[Mapping[str, float]]]] = []
+        self._last_flush = time.monotonic()
+        # Batches handed to the writer thread, oldest first.
         self._pending: collections.deque[tuple[str, list[Metric]]] = collections.deque()
         self._cond = threading.Condition()
         self._writer: threading.Thread | None = None
         self._write_error: BaseException | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        keep = ("tracking_uri", "experiment_id", "parent_run_id", "stage", "name_keys", "record", "command",
+                "flush_seconds")
+        return {k: self.__dict__[k] for k in keep}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._init_session()
 
     @property
     def client(self) -> MlflowClient:
@@ -97,85 +179,106 @@ class MlflowTrialLogger(tune.Callback):
             self._client = MlflowClient(self.tracking_uri)
         return self._client
 
-    # Tune pickles callbacks with the experiment state; the client and the writer are rebuilt on demand.
-    # Batches not yet written go back into the buffer, to be written after a restore. A batch written
-    # twice (in flight while pickled) is harmless: MLflow skips a metric row identical to a logged one.
-    def __getstate__(self) -> dict[str, Any]:
-        with self._cond:
-            pending = list(self._pending)
-        state = {k: v for k, v in self.__dict__.items()
-                 if k not in ("_pending", "_cond", "_writer", "_write_error")}
-        buffer: dict[str, list[Metric]] = {}
-        for run_id, metrics in pending:
-            buffer.setdefault(run_id, []).extend(metrics)
-        for run_id, metrics in self._buffer.items():
-            buffer.setdefault(run_id, []).extend(metrics)
-        state.update(_client=None, progress=None, _buffer=buffer)
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._start_writer_state()
-
-    def _existing_run(self, trial_id: str) -> str | None:
-        runs = self.client.search_runs([self.experiment_id], filter_string=(
-            f"tags.{N.TAG_PARENT} = '{self.parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial_id}'"),
-            max_results=1)
-        return runs[0].info.run_id if runs else None
-
-    def _run_for(self, trial: Any) -> str:
-        trial_id = trial.trial_id
-        if trial_id in self._runs:
-            return self._runs[trial_id]
-        run_id = self._existing_run(trial_id)
-        if run_id is not None:
-            history = self.client.get_metric_history(run_id, ENV_STEPS)
-            self._last_step[trial_id] = max((int(m.step) for m in history), default=-1)
-            self.client.update_run(run_id, status="RUNNING")
+    # -- runs ------------------------------------------------------------------------------------------
+    def _run_for(self, trial: Any, seed: int) -> str:
+        key = (trial.trial_id, seed)
+        if key in self._runs:
+            return self._runs[key]
+        found = self.client.search_runs([self.experiment_id], filter_string=(
+            f"tags.{N.TAG_PARENT} = '{self.parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial.trial_id}' "
+            f"and tags.{N.TAG_SEED} = '{seed}'"), max_results=1)
+        if found:
+            run_id = found[0].info.run_id
+            self._logged[run_id] = {int(m.step) for m in self.client.get_metric_history(run_id, ENV_STEPS)}
+            if found[0].info.status != "RUNNING" and found[0].data.tags.get(N.TAG_TRIAL_STATUS) in (
+                    N.STATUS_DIVERGED, N.STATUS_COMPLETED):
+                self._ended.add(run_id)
+            else:
+                self.client.update_run(run_id, status="RUNNING")
         else:
-            config = resolve_config(trial.config)
+            configs = {c.seed: c for c in trial_configs(trial.config)}
+            config = configs[seed]
+            preset = split_params(trial.config)[1].preset
             tags = {
                 N.TAG_PARENT: self.parent_run_id, N.TAG_ROLE: N.ROLE_TRIAL, N.TAG_STAGE: self.stage,
-                N.TAG_ENV: config.env_id, N.TAG_METHOD: config.method,
-                N.TAG_P: f"{config.subsample_fraction:g}", N.TAG_SEED: str(config.seed),
-                N.TAG_TRIAL_ID: trial_id,
+                N.TAG_ENV: config.env_id, N.TAG_METHOD: config.method, N.TAG_P: p_key(config.subsample_fraction),
+                N.TAG_SEED: str(config.seed), N.TAG_TRIAL_ID: trial.trial_id, **self.record,
             }
-            run = self.client.create_run(self.experiment_id, run_name=f"{self.stage}-{trial_id}", tags=tags)
-            run_id = run.info.run_id
-            params = {**config.to_dict(), "preset": trial.config.get("preset", "paper")}
-            self.client.log_batch(run_id, params=[Param(k, str(v)) for k, v in params.items()])
-            self._last_step[trial_id] = -1
-        self._runs[trial_id] = run_id
+            if self.command is not None:
+                tags[N.TAG_REPRO_COMMAND] = self.command(config, preset)
+            name = run_name(self.stage, trial.trial_id, config, self.name_keys, len(configs) > 1)
+            run_id = self.client.create_run(self.experiment_id, run_name=name, tags=tags).info.run_id
+            self.client.log_batch(run_id, params=_params(config, preset))
+            self._logged[run_id] = set()
+        self._runs[key] = run_id
         return run_id
 
+    def _seeds(self, trial: Any) -> list[int]:
+        return [c.seed for c in trial_configs(trial.config)]
+
     def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self._run_for(trial)
+        for seed in self._seeds(trial):
+            self._run_for(trial, seed)
 
     def on_trial_result(self, iteration: int, trials: list, trial: Any, result: dict, **info: Any) -> None:
-        run_id = self._run_for(trial)
-        timestamp = int(time.time() * 1000)
-        rows = result.get(HISTORY) or [result]
-        buffer = self._buffer.setdefault(run_id, [])
-        for row in rows:
-            step = int(row[ENV_STEPS])
-            if step <= self._last_step.get(trial.trial_id, -1):
-                continue  # already logged before an interruption
-            self._last_step[trial.trial_id] = step
-            buffer.extend(_finite_metrics(row, step, timestamp))
+        for seed_text, rows in (result.get(HISTORY) or {}).items():
+            run_id = self._run_for(trial, int(seed_text))
+            logged = self._logged[run_id]
+            new = [row for row in rows if int(row[ENV_STEPS]) not in logged]
+            logged.update(int(row[ENV_STEPS]) for row in new)
+            if new:
+                self._buffer.append((run_id, new))
+        diverged = result.get(DIVERGENCE) or {}
+        for seed_text, where in diverged.items():
+            run_id = self._run_for(trial, int(seed_text))
+            if run_id not in self._ended:
+                self._end_run(run_id, "FAILED", N.STATUS_DIVERGED, {
+                    N.TAG_DIVERGED_METRIC: where["metric"], N.TAG_DIVERGED_UPDATE: str(where["update"]),
+                    N.TAG_DIVERGED_VALUE: str(where["value"])})
         if time.monotonic() - self._last_flush > self.flush_seconds:
             self.flush()
 
+    def _end_run(self, run_id: str, status: str, trial_status: str, tags: Mapping[str, str] | None = None) -> None:
+        self.flush(wait=True)
+        self.client.log_batch(run_id, tags=[RunTag(k, v) for k, v in {N.TAG_TRIAL_STATUS: trial_status,
+                                                                         **(tags or {})}.items()])
+        self.client.set_terminated(run_id, status)
+        self._ended.add(run_id)
+
+    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        # Tune marks the last result of a trial its scheduler stopped with done=True as well, so
+        # completion is read from the env steps reached, not from "done".
+        last = trial.last_result or {}
+        for config in trial_configs(trial.config):
+            run_id = self._run_for(trial, config.seed)
+            if run_id in self._ended:
+                continue
+            done = last.get(ENV_STEPS, 0) >= config.total_steps
+            self._end_run(run_id, "FINISHED", N.STATUS_COMPLETED if done else N.STATUS_STOPPED)
+
+    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        """The trial failed for good (Tune calls ``on_trial_recover`` instead while retries are left)."""
+        reason = trial_error(trial)
+        for seed in self._seeds(trial):
+            run_id = self._run_for(trial, seed)
+            if run_id not in self._ended:
+                self._end_run(run_id, "FAILED", N.STATUS_FAILED, {N.TAG_ERROR: reason[:5000]})
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        self.flush(wait=True)
+
+    # -- writing ---------------------------------------------------------------------------------------
     def flush(self, wait: bool = False) -> None:
-        """Hand every buffered metric to the writer thread, in batches of at most MAX_BATCH.
+        """Hand every buffered row to the writer thread, in whole-row batches of at most MAX_BATCH.
 
         With ``wait``, return once everything is written. Raises RuntimeError when a write failed.
         """
         self._raise_write_error()
+        timestamp = int(time.time() * 1000)
         with self._cond:
-            for run_id, metrics in self._buffer.items():
-                for start in range(0, len(metrics), MAX_BATCH):
-                    self._pending.append((run_id, metrics[start:start + MAX_BATCH]))
-            self._buffer = {}
+            for run_id, rows in self._buffer:
+                self._pending.extend((run_id, batch) for batch in rows_to_metrics(rows, timestamp))
+            self._buffer = []
             self._last_flush = time.monotonic()
             if self._pending and (self._writer is None or not self._writer.is_alive()):
                 self._writer = threading.Thread(target=self._write_pending, name="mlflow-writer", daemon=True)
@@ -208,33 +311,53 @@ class MlflowTrialLogger(tune.Callback):
             raise RuntimeError(f"writing metrics to MLflow at {self.tracking_uri} failed: "
                                f"{type(self._write_error).__name__}: {self._write_error}") from self._write_error
 
-    def _finish(self, trial: Any, status: str, trial_status: str, error: str | None = None) -> None:
-        run_id = self._run_for(trial)
-        self.flush(wait=True)
-        tags = [RunTag(N.TAG_TRIAL_STATUS, trial_status)]
-        if error:
-            tags.append(RunTag("error", error[:5000]))
-        self.client.log_batch(run_id, tags=tags)
-        self.client.set_terminated(run_id, status)
-        if self.progress is not None:
-            self.progress.trial_finished(trial, trial_status)
 
-    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        # Tune marks the last result of a trial its scheduler stopped with done=True as well, so
-        # completion is read from the env steps reached, not from "done".
-        last = trial.last_result or {}
-        done = last.get(ENV_STEPS, 0) >= resolve_config(trial.config).total_steps
-        self._finish(trial, "FINISHED", N.STATUS_COMPLETED if done else N.STATUS_STOPPED)
+def trial_error(trial: Any) -> str:
+    """The last line of a failed trial's error (its error file), or a generic reason."""
+    path = getattr(trial, "error_file", None)
+    if path:
+        try:
+            lines = [line for line in Path(path).read_text().splitlines() if line.strip()]
+            if lines:
+                return lines[-1]
+        except OSError:
+            pass
+    return "the trial failed (no error file)"
 
-    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        error = None
-        if getattr(trial, "error_file", None):
-            try:
-                with open(trial.error_file) as handle:
-                    error = handle.read()
-            except OSError:
-                error = None
-        self._finish(trial, "FAILED", "failed", error)
 
-    def on_experiment_end(self, trials: list, **info: Any) -> None:
-        self.flush(wait=True)
+def reconcile(tracking_uri: str, experiment_id: str, parent_run_id: str, results: Any) -> list[str]:
+    """Fill every seed run's MLflow history from its trial's latest checkpoint on the Tune storage.
+
+    The checkpoint holds every row the trial trained up to it; a row whose env_steps the run lacks is
+    written, none twice. Returns a line per run that was missing rows (what was written).
+    """
+    client = MlflowClient(tracking_uri)
+    notes = []
+    for result in results:
+        checkpoint = getattr(result, "checkpoint", None)
+        if checkpoint is None or result.config is None:
+            continue
+        with checkpoint.as_directory() as folder:
+            path = Path(folder) / HISTORY_FILE
+            if not path.exists():
+                continue
+            with open(path, "rb") as handle:
+                rows_per_seed = pickle.load(handle)
+        trial_id = result.metrics.get("trial_id") if result.metrics else None
+        if trial_id is None:
+            continue
+        for config, rows in zip(trial_configs(result.config), rows_per_seed):
+            found = client.search_runs([experiment_id], filter_string=(
+                f"tags.{N.TAG_PARENT} = '{parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial_id}' "
+                f"and tags.{N.TAG_SEED} = '{config.seed}'"), max_results=1)
+            if not found:
+                continue
+            run_id = found[0].info.run_id
+            logged = {int(m.step) for m in client.get_metric_history(run_id, ENV_STEPS)}
+            missing = [row for row in rows if int(row[ENV_STEPS]) not in logged]
+            if missing:
+                for batch in rows_to_metrics(missing, int(time.time() * 1000)):
+                    client.log_batch(run_id, metrics=batch)
+                notes.append(f"trial {trial_id} seed {config.seed}: {len(missing)} update(s) written from "
+                             "its checkpoint")
+    return notes

@@ -26,8 +26,12 @@ def test_file_loads_and_plans(path: Path) -> None:
     assert spec.tune.scheduler == "asha" and spec.tune.search == "optuna"
     stages = {p.stage: p for p in plan(spec, spec.stages)}
     assert stages["tune"].trials == spec.tune.num_samples
-    assert stages["threshold"].trials == 8 * 5  # the p grid times 5 seeds
-    assert {1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5} <= set(spec.threshold.p_grid)
+    # The defaults: the grid of 8 p, 5 seeds each in one seed-batched trial, waves of 5 up to 20.
+    assert stages["threshold"].trials == 8 and stages["threshold"].seed_runs == 8 * 5
+    assert spec.threshold.p_grid == (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
+    assert spec.threshold.seeds.looks == 4 and spec.threshold.settings == "baseline"
+    # Budgets come from the preset: the threshold stage its whole budget, a tune trial half of it.
+    assert spec.threshold.budget_steps == spec.base_config().total_steps == 2 * spec.tune.budget_steps
     smoke = smoke_variant(spec)
     assert smoke.tune.num_samples == 4 and smoke.threshold.num_trials == 4
     assert smoke.tune.budget_steps == 3 * spec.rollout_steps()
@@ -56,6 +60,10 @@ def variant(space: str = '"subsample_fraction": {"choice": [1.0, 0.75]}', grid: 
     (variant(space='"subsample_fractoin": {"choice": [1.0]}'),
      "tune: space: unknown config key 'subsample_fractoin'; did you mean 'subsample_fraction'"),
     (variant(grid="[0.75, 0.5]"), "p_grid must include 1.0"),
+    (GOOD.replace("[0, 1]", "{'initial': 3, 'step': 2}").replace("SPACE", '"d_model": {"choice": [64]}').replace(
+        "GRID", "[1.0]"), r"threshold.seeds: initial=3 must be a multiple of seeds_per_trial=5"),
+    (variant().replace('"threshold": {', '"threshold": {"settings": "tuned", '),
+     "settings='tuned' is not allowed: one of baseline, paper_table, per_p"),
     (variant(grid="[1.0, 1.5]"), r"p_grid: 1.5 is not a fraction in \(0, 1\]"),
     (variant(space='"actor_lr": {"logunifrom": [1e-5, 1e-3]}'), "unknown domain 'logunifrom'; did you mean 'loguniform'"),
     (variant(space='"subsample_fraction": {"choice": [1.0, 0.01]}'),
@@ -99,7 +107,43 @@ def test_cli_reports_file_errors_before_ray_starts(tmp_path: Path) -> None:
 def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> None:
     result = run_study(str(ROOT / "search_spaces" / "hopper.py"), "--dry-run", cwd=tmp_path, timeout=120)
     assert result.returncode == 0, result.stderr
-    assert "stage tune: 32 trials x up to 600k env steps" in result.stdout
-    assert "stage threshold: 40 trials x up to 1.2M env steps = at most 48M env steps" in result.stdout
-    assert "rough estimate: one trial trains Hopper-v5 at" in result.stdout and "whole study: about" in result.stdout
+    assert "stage tune: 32 trials (160 seed runs) x up to 600k env steps" in result.stdout
+    assert "stage threshold: 8 trials (40 seed runs) x up to 1.2M env steps = at most 192M env steps" in result.stdout
+    assert "rough estimate: one trial of 5 seed(s) trains Hopper-v5 at" in result.stdout
+    assert "whole study: about" in result.stdout
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
+
+
+def test_command_line_overrides_are_checked_like_the_file(tmp_path: Path) -> None:
+    path = write(tmp_path, variant())
+    spec = load_study(path, {"budget_steps": 4200, "p_grid": [1.0, 0.5], "seeds": [0, 1, 2], "name": "other",
+                             "num_samples": 3})
+    assert (spec.name, spec.tune.budget_steps, spec.threshold.budget_steps) == ("other", 4200, 4200)
+    assert spec.threshold.p_grid == (1.0, 0.5) and spec.threshold.seeds.fixed == (0, 1, 2)
+    assert spec.tune.num_samples == 3
+    only = load_study(path, {"budget_steps": 4200}, stages=("threshold",))
+    assert (only.tune.budget_steps, only.threshold.budget_steps) == (2800, 4200)
+    with pytest.raises(SpecError, match=r"^--p-grid: p_grid must include 1.0"):
+        load_study(path, {"p_grid": [0.5]})
+    with pytest.raises(SpecError, match=r"^--budget-steps: budget_steps=5 is not allowed: at least one rollout"):
+        load_study(path, {"budget_steps": 5})
+    result = run_study(str(path), "--num-samples", "0", "--dry-run", cwd=tmp_path, timeout=120)
+    assert result.returncode == 2 and "error: --num-samples: num_samples=0 is not allowed: an integer >= 1" in result.stderr
+    result = run_study(str(path), "--num-cpus", "0", cwd=tmp_path, timeout=120)
+    assert result.returncode == 2 and "--num-cpus: 0 is not allowed: an integer >= 1" in result.stderr
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    ("import sys\nsys.exit(3)\n", r"the file called sys.exit\(3\); a study file only defines STUDY"),
+])
+def test_a_study_file_cannot_end_the_runner(tmp_path: Path, body: str, message: str) -> None:
+    with pytest.raises(SpecError, match=message):
+        load_study(write(tmp_path, body))
+    with pytest.raises(SpecError, match="is a directory"):
+        load_study(tmp_path)
+
+
+def test_without_a_preset_the_method_follows_p(tmp_path: Path) -> None:
+    body = variant().replace('"env_id": "CartPole-v1",', '"env_id": "CartPole-v1", "preset": None,')
+    spec = load_study(write(tmp_path, body))
+    assert spec.threshold.p_grid == (1.0, 0.75)  # p = 0.75 resolves to method subsample with no preset

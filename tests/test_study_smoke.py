@@ -1,5 +1,6 @@
 """A smoke study through the command line: real Ray (two CPUs), real sqlite MLflow in tmp_path."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -26,11 +27,18 @@ def test_stage_runs_and_nested_trial_runs(smoke) -> None:
     assert set(stages) == {"tune", "threshold"}
     trials = runs[N.ROLE_TRIAL]
     per_stage = {s: [t for t in trials if t.data.tags[N.TAG_PARENT] == stages[s].info.run_id] for s in stages}
-    assert len(per_stage["tune"]) == 4 and len(per_stage["threshold"]) == 4
+    # Smoke trials hold two seeds each, and every seed has its own run: 4 tune trials, 2 threshold trials.
+    assert len(per_stage["tune"]) == 8 and len(per_stage["threshold"]) == 4
+    assert len({t.data.tags[N.TAG_TRIAL_ID] for t in per_stage["threshold"]}) == 2
     assert all(r.info.status == "FINISHED" for r in trials + list(stages.values()))
     # The threshold stage: p in {1, 0.75} x seeds {0, 1}.
     cells = sorted((t.data.tags[N.TAG_P], t.data.tags[N.TAG_SEED]) for t in per_stage["threshold"])
     assert cells == [("0.75", "0"), ("0.75", "1"), ("1", "0"), ("1", "1")]
+    names = sorted(t.info.run_name for t in per_stage["threshold"])
+    assert names == ["threshold p=0.75 seed=0", "threshold p=0.75 seed=1", "threshold p=1 seed=0",
+                     "threshold p=1 seed=1"]
+    # Stage runs carry the stage's summary metrics.
+    assert stages["threshold"].data.metrics["seed_runs"] == 4 and stages["tune"].data.metrics["trials"] == 4
 
 
 def test_trial_runs_have_params_tags_and_metric_histories(smoke) -> None:
@@ -42,23 +50,40 @@ def test_trial_runs_have_params_tags_and_metric_histories(smoke) -> None:
         for tag in (N.TAG_ENV, N.TAG_METHOD, N.TAG_P, N.TAG_SEED, N.TAG_STAGE, N.TAG_TRIAL_STATUS):
             assert tag in run.data.tags
         env_steps = [m.step for m in client.get_metric_history(run.info.run_id, "env_steps")]
-        assert env_steps == sorted(env_steps) and env_steps[0] == 1400 and len(set(env_steps)) == len(env_steps)
+        assert env_steps == list(range(1400, env_steps[-1] + 1, 1400))  # every update once, in order
         for metric in STABILITY_METRICS:
             history = client.get_metric_history(run.info.run_id, metric)
-            assert [m.step for m in history] == env_steps, metric  # one point per update, step = env_steps
+            assert {m.step for m in history} <= set(env_steps), metric  # step = env_steps
+            if metric in ("kl", "entropy", "value_bias", "critic_loss"):
+                assert [m.step for m in history] == env_steps, metric  # measured every update
+        assert run.data.tags[N.TAG_REPRO_COMMAND].startswith("python -m trainables.ppo CartPole-v1 --preset paper")
+        assert N.TAG_REPRO_COMMIT in run.data.tags and run.data.tags[N.TAG_REPRO_PREFIX + "torch"]
 
 
 def test_optuna_proposes_distinct_configs(smoke) -> None:
     cwd, _ = smoke
     runs = study_runs(cwd, "cartpole-smoke")
     tune = [r for r in runs[N.ROLE_TRIAL] if r.data.tags[N.TAG_STAGE] == "tune"]
-    proposals = {(r.data.params["subsample_fraction"], r.data.params["update_epochs"], r.data.params["d_model"])
-                 for r in tune}
-    assert len(proposals) == len(tune) == 4
+    proposals = {(r.data.tags[N.TAG_TRIAL_ID], r.data.params["subsample_fraction"], r.data.params["update_epochs"],
+                  r.data.params["d_model"]) for r in tune}
+    assert len({p[1:] for p in proposals}) == len(proposals) == 4  # four trials, four distinct configs
 
 
 def test_summary_says_where_to_look(smoke) -> None:
     cwd, stdout = smoke
-    assert "best settings per p (tune stage):" in stdout
+    assert "best settings per p (tune stage; score = seed-mean eval_return):" in stdout
     assert f"mlflow ui --backend-store-uri sqlite:///{cwd / 'mlflow.db'}" in stdout
-    assert "[threshold] 4/4" in stdout and "[tune] 4/4" in stdout
+    assert "[tune] trials 4 done / 0 running / 0 pending" in stdout
+    assert "[threshold] trials 2 done / 0 running / 0 pending; env steps 5.6k of 5.6k (100%)" in stdout
+    assert "Configuration for experiment" not in stdout and "A new study created" not in stdout
+
+
+def test_best_config_and_optuna_study_are_written(smoke) -> None:
+    cwd, _ = smoke
+    best = json.loads((cwd / "reports" / "cartpole-smoke" / "best_config.json").read_text())
+    assert best["per_p"] and all("settings" in v and "score" in v for v in best["per_p"].values())
+    import optuna
+
+    storage = f"sqlite:///{cwd / 'ray_results' / 'cartpole-smoke' / 'optuna.db'}"
+    studies = optuna.get_all_study_summaries(storage)
+    assert len(studies) == 1 and studies[0].n_trials >= 4

@@ -1,25 +1,49 @@
-"""The Tune trainable: config resolution, metrics with env_steps, checkpoints through Tune's API."""
+"""The Tune trainable: trial params -> seed configs, per-seed rows, checkpoints that replay their rows."""
 
+import math
 from pathlib import Path
 
 import pytest
 
 from trainables.ppo.config import ConfigError
-from trainables.ppo.metrics import METRIC_NAMES
-
-MEASURED = tuple(m for m in METRIC_NAMES if m not in ("kl_after", "entropy_squashed", "return_mean",
-                                                     "grad_noise_scale", "grad_cosine_successive",
-                                                     "grad_cosine_batch"))
-from trainables.tune_trainable import HISTORY, PPOTrainable, resolve_config, updates_per_report
+from trainables.ppo.metrics import ENV_STEPS, EVAL_RETURN
+from trainables.trial_config import resolve_config, standalone_command, trial_configs, updates_per_report
+from trainables.tune_trainable import HISTORY, SCORE, PPOTrainable
 
 
-def test_resolve_applies_preset_then_companions_then_params() -> None:
+def test_resolve_applies_preset_then_per_p_settings_then_params() -> None:
     config = resolve_config({"env_id": "Hopper-v5", "subsample_fraction": 0.75, "seed": 3,
-                             "companions": {"0.75": {"update_epochs": 4, "d_model": 64}, "1": {"d_model": 32}},
+                             "per_p": {"0.75": {"update_epochs": 4, "d_model": 64}, "1": {"d_model": 32}},
                              "clip_coef": 0.1})
     assert (config.method, config.update_epochs, config.d_model, config.clip_coef, config.seed) == (
         "subsample", 4, 64, 0.1, 3)
     assert config.actor_lr == 9e-5  # from the paper preset
+
+
+def test_settings_p_runs_every_p_with_the_baseline_settings() -> None:
+    # Table 2 changes epochs, d_model and clip with p; settings_p=1 keeps the p = 1 column: only p changes.
+    table = resolve_config({"env_id": "Hopper-v5", "subsample_fraction": 0.65})
+    baseline = resolve_config({"env_id": "Hopper-v5", "subsample_fraction": 0.65, "settings_p": 1.0,
+                               "per_p": {"1": {"actor_lr": 1e-4}}})
+    assert (table.update_epochs, table.d_model, table.clip_coef) == (6, 96, 0.15)
+    assert (baseline.update_epochs, baseline.d_model, baseline.clip_coef, baseline.actor_lr) == (10, 128, 0.18, 1e-4)
+    assert baseline.subsample_fraction == 0.65 and baseline.method == "subsample"
+
+
+def test_method_follows_p_without_a_preset() -> None:
+    config = resolve_config({"env_id": "CartPole-v1", "preset": None, "subsample_fraction": 0.75})
+    assert config.method == "subsample"
+    assert resolve_config({"env_id": "CartPole-v1", "preset": None}).method == "vanilla"
+
+
+def test_seeds_give_one_config_per_seed() -> None:
+    configs = trial_configs({"env_id": "CartPole-v1", "seeds": [4, 2, 7]})
+    assert [c.seed for c in configs] == [4, 2, 7]
+    assert len({c.to_dict()["actor_lr"] for c in configs}) == 1
+    with pytest.raises(ConfigError, match=r"seeds=\[1, 1\] has duplicates"):
+        trial_configs({"env_id": "CartPole-v1", "seeds": [1, 1]})
+    with pytest.raises(ConfigError, match="give either seed=3 or seeds"):
+        trial_configs({"env_id": "CartPole-v1", "seeds": [1], "seed": 3})
 
 
 def test_unknown_key_names_the_closest() -> None:
@@ -29,21 +53,40 @@ def test_unknown_key_names_the_closest() -> None:
         resolve_config({"env_id": "MountainCar-v0"})
 
 
-def test_trainable_reports_metrics_and_round_trips_a_checkpoint(tmp_path: Path) -> None:
-    params = {"env_id": "CartPole-v1", "method": "subsample", "subsample_fraction": 0.75, "total_steps": 5600,
-              "seed": 1, "eval_interval": 1400}
-    first = PPOTrainable(config=params, storage=None)
+def test_standalone_command_names_what_differs_from_the_preset() -> None:
+    config = resolve_config({"env_id": "Hopper-v5", "subsample_fraction": 0.65, "settings_p": 1.0, "seed": 2,
+                             "total_steps": 4096})
+    command = standalone_command(config, "paper")
+    assert command.startswith("python -m trainables.ppo Hopper-v5 --preset paper --method subsample "
+                              "--subsample-fraction 0.65 --seed 2 --total-steps 4096")
+    # The p = 1 column's settings differ from the p = 0.65 column the preset gives the command.
+    assert "--set clip_coef=0.18" in command and "--set d_model=128" in command
+    assert "--set update_epochs=10" in command and "actor_lr" not in command
+
+
+PARAMS = {"env_id": "CartPole-v1", "method": "subsample", "subsample_fraction": 0.75, "total_steps": 5600,
+          "seeds": [1, 2], "eval_interval": 1400}
+
+
+def test_trainable_reports_per_seed_rows_and_replays_them_after_a_restore(tmp_path: Path) -> None:
+    first = PPOTrainable(config=PARAMS, storage=None)
     result = first.train()
-    assert set(MEASURED) <= set(result) and result["env_steps"] == 1400
-    assert len(result[HISTORY]) == 1 and not result["done"]
+    assert result[ENV_STEPS] == 1400 and not result["done"]
+    assert set(result[HISTORY]) == {"1", "2"} and all(len(rows) == 1 for rows in result[HISTORY].values())
+    rows = {seed: rows[0] for seed, rows in result[HISTORY].items()}
+    assert result[EVAL_RETURN] == pytest.approx((rows["1"][EVAL_RETURN] + rows["2"][EVAL_RETURN]) / 2)
+    assert result[SCORE] == result[EVAL_RETURN]
     checkpoint = first.save(str(tmp_path / "ckpt"))
     expected = first.train()
-    second = PPOTrainable(config=params, storage=None)
+    second = PPOTrainable(config=PARAMS, storage=None)
     second.restore(checkpoint)
     restored = second.train()
-    for key in MEASURED:
-        if key != "sps":
-            assert restored[key] == expected[key], key
+    # The first report after a restore repeats the checkpoint's rows, then the new update's.
+    for seed in ("1", "2"):
+        assert [r[ENV_STEPS] for r in restored[HISTORY][seed]] == [1400, 2800]
+        new, again = expected[HISTORY][seed][0], restored[HISTORY][seed][1]
+        assert {k: v for k, v in new.items() if k != "sps"} == {k: v for k, v in again.items() if k != "sps"}
+    assert [r[ENV_STEPS] for r in second.train()[HISTORY]["1"]] == [4200]  # no replay after the first
     first.stop()
     second.stop()
 
@@ -55,15 +98,28 @@ def test_report_every_steps_runs_whole_updates_per_iteration() -> None:
     trainable = PPOTrainable(config=params, storage=None)
     first, second, last = trainable.train(), trainable.train(), trainable.train()
     # Two updates per report; the last report holds the one update left of the budget.
-    assert [len(r[HISTORY]) for r in (first, second, last)] == [2, 2, 1]
-    assert [row["env_steps"] for row in first[HISTORY] + second[HISTORY] + last[HISTORY]] == [
-        1400, 2800, 4200, 5600, 7000]
-    assert first["env_steps"] == 2800 and not second["done"] and last["done"]
-    # The same run reported per update gives the same metrics: batching changes only when Tune hears.
+    batched = first[HISTORY]["0"] + second[HISTORY]["0"] + last[HISTORY]["0"]
+    assert [len(r[HISTORY]["0"]) for r in (first, second, last)] == [2, 2, 1]
+    assert [row[ENV_STEPS] for row in batched] == [1400, 2800, 4200, 5600, 7000]
+    assert first[ENV_STEPS] == 2800 and not second["done"] and last["done"]
+    # The same run reported per update gives the same rows: batching changes only when Tune hears.
     single = PPOTrainable(config={**params, "report_every_steps": 0}, storage=None)
-    rows = [single.train() for _ in range(5)]
-    for key in MEASURED:
-        if key != "sps":
-            assert [r[key] for r in rows] == [r[key] for r in first[HISTORY] + second[HISTORY] + last[HISTORY]], key
+    rows = [single.train()[HISTORY]["0"][0] for _ in range(5)]
+    strip = lambda row: {k: v for k, v in row.items() if k != "sps"}  # noqa: E731
+    assert [strip(r) for r in rows] == [strip(r) for r in batched]
     trainable.stop()
     single.stop()
+
+
+@pytest.mark.xfail(strict=True, reason="needs the core's divergence record (PPOTrainer.divergence), merged next")
+def test_a_diverging_seed_gives_the_worst_score_and_stops_a_tune_trial() -> None:
+    params = {"env_id": "CartPole-v1", "total_steps": 14_000, "seeds": [0, 1], "eval_interval": 1400,
+              "actor_lr": 1e6, "critic_lr": 1e6, "stop_on_divergence": True}
+    trainable = PPOTrainable(config=params, storage=None)
+    for _ in range(10):
+        result = trainable.train()
+        if result["done"]:
+            break
+    assert result["done"] and result[ENV_STEPS] < 14_000
+    assert result[SCORE] == -math.inf and result["divergence"]
+    trainable.stop()

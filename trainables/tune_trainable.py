@@ -1,15 +1,22 @@
-"""The Ray Tune trainable around the PPO core: trial params in, metrics and checkpoints out.
+"""The Ray Tune trainable around the learner: trial params in, per-seed metrics and checkpoints out.
 
-The only trainable code that imports Ray. A trial's params are flat config names (DESIGN.md) plus
-three trainable-level keys:
+The only trainable code that imports Ray; config resolution is ``trainables.trial_config`` and the
+learner ``trainables.learner`` (both Ray-free). A trial trains the seeds of one configuration together
+(``seeds`` in its params, or one ``seed``) and reports every ``report_every_steps`` env steps, in whole
+PPO updates. A result holds:
 
-- ``preset``: ``paper`` (default) or ``tuned``: the base settings for ``env_id`` and p (``None`` for an
-  environment without a preset: then the PPOConfig defaults are the base);
-- ``companions``: ``{"<p>": {key: value}}``: settings chosen per p (the threshold stage's "best companion
-  settings" from the tune stage), applied over the preset for the trial's p;
-- ``report_every_steps``: env steps per Tune iteration, rounded up to whole PPO updates (default 0: one
-  update per iteration). Every update's metrics are still reported, in the result's ``history`` list;
-  the top-level metrics of a result are those of its last update.
+- ``env_steps``: env steps each seed has collected (all seeds step in lockstep);
+- ``eval_return``: the seed mean of each seed's latest evaluation (seeds that diverged left out);
+- ``score``: what ASHA and the searcher rank by: ``eval_return``, or -inf once a seed diverged (a
+  config that diverges is the worst score; NaN would be invisible to ASHA, whose ``score < cutoff`` is
+  False for NaN);
+- ``history``: ``{"<seed>": [row, ...]}``, every update's row of every seed since the previous report
+  (docs/metrics.md rows); after a restore, the first result also repeats every row the checkpoint holds,
+  so that a logger which lost rows (a killed driver) can fill the gap: rows are keyed by env_steps, and
+  a logger writes each (seed, env_steps) once;
+- ``divergence``: ``{"<seed>": {update, env_steps, metric, value}}`` of the seeds that diverged so far;
+- ``done``: the learner finished (every seed reached the budget or diverged), or a seed diverged in a
+  trial with ``stop_on_divergence``.
 
 Why batch updates per report: a Tune iteration is a round trip through the driver (result processing,
 callbacks, the MLflow logger). On CartPole an update lasts about 60-80 ms; with a report per update a
@@ -21,97 +28,98 @@ and so ASHA's decisions and checkpoints, do not depend on timing.
 from __future__ import annotations
 
 import math
+import pickle
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import torch
 from ray import tune
+from threadpoolctl import threadpool_limits
 
-from trainables.ppo.config import PPOConfig, make_config
-from trainables.ppo.presets import PAPER_ENVS, PRESETS
-from trainables.ppo.trainer import PPOTrainer
+from trainables.ppo.learner import Learner, make_learner
+from trainables.ppo.metrics import ENV_STEPS
+from trainables.trial_config import split_params, trial_configs, updates_per_report
 
 HISTORY = "history"
-"""Result key: the metrics of every update since the previous report, oldest first."""
+"""Result key: per seed, the rows of every update since the previous report, oldest first."""
+DIVERGENCE = "divergence"
+"""Result key: per seed that diverged, where (``trainables.ppo.metrics.Divergence`` as a dict)."""
+SCORE = "score"
+"""Result key: the trial's score for ASHA and the searcher (seed-mean eval_return; -inf if a seed diverged)."""
 STATE_FILE = "ppo_state.pt"
-
-
-def p_key(p: float) -> str:
-    """The ``companions`` key of fraction p (``f"{p:g}"``: 0.75 -> "0.75", 1.0 -> "1")."""
-    return f"{float(p):g}"
-
-
-def updates_per_report(report_every_steps: int, rollout_steps: int) -> int:
-    """PPO updates per Tune iteration: ``report_every_steps`` rounded up to whole rollouts, at least 1."""
-    return max(1, math.ceil(report_every_steps / rollout_steps))
-
-
-def resolve_config(params: dict[str, Any]) -> PPOConfig:
-    """The full PPOConfig of a trial: preset(env_id, p, method), then companions[p], then params.
-
-    Raises ConfigError naming the closest valid key for an unknown key (``make_config`` checks the
-    merged settings, companions included).
-    """
-    params = dict(params)
-    preset = params.pop("preset", "paper")
-    companions = params.pop("companions", None) or {}
-    params.pop("report_every_steps", None)
-    env_id = params.get("env_id", PPOConfig.env_id)
-    p = float(params.get("subsample_fraction", 1.0))
-    if preset is None:
-        resolved: dict[str, Any] = {}
-    elif preset not in PRESETS:
-        raise ValueError(f"preset={preset!r} is not one of {', '.join(sorted(PRESETS))} or None")
-    elif env_id not in PAPER_ENVS:
-        raise ValueError(f"preset={preset!r} has no settings for env '{env_id}' (it has "
-                         f"{', '.join(PAPER_ENVS)}); use preset=None and give the settings")
-    else:
-        resolved = PRESETS[preset](env_id, p, params.get("method"))
-    resolved.update(companions.get(p_key(p), {}))
-    resolved.update(params)
-    return make_config(resolved)
+HISTORY_FILE = "history.pkl"
 
 
 class PPOTrainable(tune.Trainable):
-    """Runs PPO updates per Tune iteration; saves and restores the core's full state."""
+    """Runs PPO updates of S seeds per Tune iteration; saves and restores the learner and the rows."""
 
     def setup(self, config: dict[str, Any]) -> None:
         self._build(config)
 
     def reset_config(self, new_config: dict[str, Any]) -> bool:
         """Reuse this actor for another trial (Tune's ``reuse_actors``): no new process, no re-import."""
-        self.trainer.close()
+        self.learner.close()
         self._build(new_config)
         return True
 
     def _build(self, config: dict[str, Any]) -> None:
         # Unknown keys raise here, which fails the trial with the message naming the key.
-        self.ppo_config = resolve_config(config)
-        self.updates_per_report = updates_per_report(int(config.get("report_every_steps", 0)),
-                                                     self.ppo_config.rollout_steps)
+        self.configs = trial_configs(config)
+        _, self.settings = split_params(config)
+        self.seeds = [c.seed for c in self.configs]
+        self.updates_per_report = updates_per_report(self.settings.report_every_steps,
+                                                     self.configs[0].rollout_steps)
         cpus = 1
         resources = getattr(self, "trial_resources", None)
         if resources is not None:
             cpus = max(1, int(math.floor(resources.required_resources.get("CPU", 1))))
-        # One torch thread per CPU the trial holds, so concurrent trials do not oversubscribe cores.
+        # One thread per CPU the trial holds (torch and numpy's BLAS), so concurrent trials do not
+        # oversubscribe cores.
         torch.set_num_threads(cpus)
-        self.trainer = PPOTrainer(self.ppo_config)
+        threadpool_limits(limits=cpus, user_api="blas")  # process-wide, kept for the worker's life
+        self.learner: Learner = make_learner(self.configs)
+        self.rows: list[list[dict[str, float]]] = [[] for _ in self.seeds]
+        self._replay = False
 
     def step(self) -> dict[str, Any]:
-        history: list[dict[str, float]] = []
-        while not self.trainer.done and len(history) < self.updates_per_report:
-            history.append(self.trainer.train_iteration())
-        result: dict[str, Any] = dict(history[-1])
-        result[HISTORY] = history
-        result["done"] = self.trainer.done
-        return result
+        learner = self.learner
+        start = [len(r) for r in self.rows]
+        if self._replay:  # first report after a restore: repeat every row the checkpoint held
+            start = [0] * len(self.rows)
+            self._replay = False
+        updates = 0
+        while not learner.done and updates < self.updates_per_report and not self._stopped_by_divergence():
+            for rows, row in zip(self.rows, learner.train_iteration()):
+                if row is not None:
+                    rows.append(row)
+            updates += 1
+        divergence = {str(seed): asdict(d) for seed, d in zip(self.seeds, learner.divergence) if d is not None}
+        evals = [e for e, d in zip(learner.last_eval_return, learner.divergence) if d is None]
+        eval_return = sum(evals) / len(evals) if evals else -math.inf
+        return {
+            ENV_STEPS: float(learner.env_steps),
+            "eval_return": eval_return,
+            SCORE: -math.inf if divergence else eval_return,
+            HISTORY: {str(seed): rows[s:] for seed, rows, s in zip(self.seeds, self.rows, start)},
+            DIVERGENCE: divergence,
+            "done": learner.done or self._stopped_by_divergence(),
+        }
+
+    def _stopped_by_divergence(self) -> bool:
+        return self.settings.stop_on_divergence and any(d is not None for d in self.learner.divergence)
 
     def save_checkpoint(self, checkpoint_dir: str) -> None:
-        torch.save(self.trainer.state_dict(), Path(checkpoint_dir) / STATE_FILE)
+        torch.save(self.learner.state_dict(), Path(checkpoint_dir) / STATE_FILE)
+        with open(Path(checkpoint_dir) / HISTORY_FILE, "wb") as handle:
+            pickle.dump(self.rows, handle)
 
     def load_checkpoint(self, checkpoint: str | dict | None) -> None:
         state = torch.load(Path(str(checkpoint)) / STATE_FILE, weights_only=False)
-        self.trainer.load_state_dict(state)
+        self.learner.load_state_dict(state)
+        with open(Path(str(checkpoint)) / HISTORY_FILE, "rb") as handle:
+            self.rows = pickle.load(handle)
+        self._replay = True
 
     def cleanup(self) -> None:
-        self.trainer.close()
+        self.learner.close()

@@ -1,0 +1,566 @@
+"""The two stages of a study on Ray Tune: what each runs, how it resumes, what it leaves behind.
+
+- **tune**: ASHA (time attribute env_steps) stops weak configurations while seeded Optuna TPE proposes
+  them (``study.search``); every trial trains ``seeds_per_trial`` seeds and is ranked by their mean
+  eval_return (``score``: -inf once a seed diverges). It leaves the best settings per p in the state
+  file and ``best_config.json``, and the Optuna study for optuna-dashboard.
+- **threshold**: every p of the grid with the same settings (module ``study.spec``: ``settings``), in
+  trials of ``seeds_per_trial`` seeds, full budget, no early stopping; seeds come in waves where the
+  answer is still open. Then the threshold report.
+
+Each Tune run (the tune stage, each threshold wave) has its own folder under the study's folder in the
+Tune storage, recorded in the study state file (``study.state``) with the stage's fingerprint; resuming
+reads that file. A trial whose process dies is retried from its last checkpoint (``max_failures``
+times); one that still fails is marked failed, named, and left out; the stage is then "failed" and
+``--resume`` retries it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from study import names as N
+from study.spec import StudySpec, steps_text
+from study.state import FAILED, FINISHED, RUNNING, StageState, StudyState, Wave, fingerprint, study_folder
+from trainables.trial_config import p_key, resolve_config, updates_per_report
+
+MAX_CHECKPOINTS_PER_TRIAL = 20
+"""A trial saves its state about this many times over its budget (and at the end)."""
+
+
+class StudyInterrupted(Exception):
+    """A stage stopped before all its trials ended (Ctrl-C); its state is saved for --resume."""
+
+
+class PlanChanged(Exception):
+    """--resume of a stage whose resolved plan differs from the one it started with."""
+
+
+@dataclass
+class StageOutcome:
+    """What a stage run left: failed trials (after retries), notes for the summary."""
+
+    failed: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    result: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Context:
+    """What every stage needs: the spec, where things go, and the study's state."""
+
+    spec: StudySpec
+    storage: str
+    """Tune storage root (local absolute path or URI)."""
+    tracking_uri: str
+    experiment_id: str
+    state: StudyState
+    resume: bool
+    record: dict[str, str] = field(default_factory=dict)
+    """Reproducibility tags of every trial run (versions, git commit)."""
+    command: Callable[[Any, str | None], str] | None = None
+    """The standalone command of one seed's config."""
+    report_dir: Path = Path("reports")
+
+    @property
+    def folder(self) -> str:
+        return study_folder(self.storage, self.spec.name)
+
+    def save_state(self) -> None:
+        self.state.save(self.storage)
+
+
+# -- plans (fingerprinted) ----------------------------------------------------------------------------
+
+def checkpoint_every(budget_steps: int, rollout_steps: int, report_every_steps: int = 0) -> int:
+    """Tune iterations between two checkpoints of a trial with this budget and report interval."""
+    steps_per_iteration = updates_per_report(report_every_steps, rollout_steps) * rollout_steps
+    return max(1, math.ceil(budget_steps / steps_per_iteration / MAX_CHECKPOINTS_PER_TRIAL))
+
+
+def stage_intervals(spec: StudySpec, budget_steps: int) -> tuple[int, int]:
+    """(the trainable's report_every_steps, Tune iterations between checkpoints) of a stage."""
+    report_steps = spec.report_steps(budget_steps)
+    return report_steps, checkpoint_every(budget_steps, spec.rollout_steps(), report_steps)
+
+
+def tune_seeds(spec: StudySpec) -> list[int]:
+    """The seeds every tune trial trains."""
+    assert spec.tune is not None
+    return list(range(spec.tune.seed, spec.tune.seed + spec.seeds_per_trial))
+
+
+def tune_plan(spec: StudySpec) -> dict[str, Any]:
+    """Everything that decides what the tune stage's trials run (its fingerprint's input)."""
+    t = spec.tune
+    assert t is not None
+    return {"stage": N.STAGE_TUNE, "base_config": spec.base_config().to_dict(),
+            "space": {k: [d.kind, list(d.values)] for k, d in t.space.items()},
+            "num_samples": t.num_samples, "budget_steps": t.budget_steps, "seeds": tune_seeds(spec),
+            "scheduler": [t.scheduler, t.grace, t.reduction_factor], "search": [t.search, t.search_seed],
+            "report_every_steps": spec.report_steps(t.budget_steps)}
+
+
+def threshold_params(spec: StudySpec, choice: Mapping[str, Mapping[str, Any]] | None) -> dict[str, Any]:
+    """The trial params every threshold trial shares: the settings rule for p (``settings``)."""
+    th = spec.threshold
+    assert th is not None
+    choice = dict(choice or {})
+    if th.settings == "baseline":
+        settings = {"settings_p": 1.0, "per_p": {"1": dict(choice.get("1", {}))}}
+    elif th.settings == "per_p":
+        settings = {"per_p": {k: dict(v) for k, v in choice.items()}}
+    else:  # paper_table: the preset's column of each p
+        settings = {"per_p": {}}
+    return {**spec.base_params(), "total_steps": th.budget_steps,
+            "report_every_steps": spec.report_steps(th.budget_steps), **settings}
+
+
+def threshold_plan(spec: StudySpec, choice: Mapping[str, Mapping[str, Any]] | None) -> dict[str, Any]:
+    """Everything that decides what the threshold stage's trials run (its fingerprint's input).
+
+    The seeds *plan* is in it (initial, step, max), not the seeds the waves have added so far."""
+    th = spec.threshold
+    assert th is not None
+    params = threshold_params(spec, choice)
+    configs = {}
+    for p in th.p_grid:
+        config = resolve_config({**params, "subsample_fraction": p}).to_dict()
+        config.pop("seed")
+        configs[p_key(p)] = config
+    return {"stage": N.STAGE_THRESHOLD, "p_grid": list(th.p_grid), "budget_steps": th.budget_steps,
+            "seeds": [th.seeds.initial, th.seeds.step, th.seeds.max, list(th.seeds.fixed)],
+            "settings": th.settings, "seeds_per_trial": spec.seeds_per_trial, "configs": configs}
+
+
+def check_resumable(ctx: Context, stage: str, plan: dict[str, Any]) -> None:
+    """Raise PlanChanged when --resume meets a stage that started with another plan."""
+    from study.state import plan_diff
+
+    previous = ctx.state.stages.get(stage)
+    if not ctx.resume or previous is None or previous.fingerprint == fingerprint(plan):
+        return
+    lines = "\n  ".join(plan_diff(previous.plan, plan))
+    raise PlanChanged(
+        f"the {stage} stage of study '{ctx.spec.name}' started with another plan (fingerprint "
+        f"{previous.fingerprint}, now {fingerprint(plan)}); what changed:\n  {lines}\n"
+        f"--resume continues only the study as it was planned. To run the changed study, start it "
+        f"under a new name (--name NEW_NAME), or run without --resume to start the {stage} stage afresh "
+        "(the old runs stay in MLflow).")
+
+
+# -- one Tune run ---------------------------------------------------------------------------------------
+
+def _tune_domain(domain: Any) -> Any:
+    from ray import tune
+
+    kind, values = domain.kind, list(domain.values)
+    if kind == "choice":
+        return tune.choice(values)
+    if kind == "uniform":
+        return tune.uniform(values[0], values[1])
+    if kind == "loguniform":
+        return tune.loguniform(values[0], values[1])
+    return tune.randint(values[0], values[1] + 1)  # inclusive upper bound in the file
+
+
+def _trial_ended(result: Any) -> bool:
+    """Tune marks the last result of every ended trial with done=True, whether it completed or its
+    scheduler stopped it; a trial cut short by an interruption lacks it."""
+    return result.error is not None or bool((result.metrics or {}).get("done"))
+
+
+def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dict[str, Any], tune_config: Any,
+         budget: int, trials: int, name_keys: Sequence[str], describe: Callable[[Any], str]) -> Any:
+    """Run (or continue) one Tune run of a stage; returns its ResultGrid.
+
+    Raises StudyInterrupted when it stopped before all its trials ended.
+    """
+    import ray
+    from ray import tune
+    from ray.tune.logger import JsonLoggerCallback
+
+    from study.progress import StageProgress
+    from study.tracking import MlflowTrialLogger, reconcile
+    from trainables.tune_trainable import PPOTrainable
+
+    spec = ctx.spec
+    report_steps, every = stage_intervals(spec, budget)
+    trainable = tune.with_resources(PPOTrainable, {"cpu": spec.cpus_per_trial})
+    # With a searcher Tune keeps one trial pending at a time by default, which starts trials one by one;
+    # allow as many pending trials as can run at once.
+    slots = max(1, int(ray.cluster_resources().get("CPU", 1)) // spec.cpus_per_trial)
+    os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", str(slots))
+    if ctx.resume and tune.Tuner.can_restore(wave.path):
+        print(f"[{stage}] resuming from {wave.path}")
+        tuner = tune.Tuner.restore(wave.path, trainable=trainable, resume_unfinished=True,
+                                   resume_errored=True)
+    else:
+        logger = MlflowTrialLogger(ctx.tracking_uri, ctx.experiment_id, run.mlflow_run_id, stage, name_keys,
+                                   record=ctx.record, command=ctx.command)
+        progress = StageProgress(stage, trials, trials * budget, describe)
+        folder, name = wave.path.rsplit("/", 1)
+        run_config = tune.RunConfig(
+            name=name, storage_path=folder, verbose=0,
+            callbacks=[logger, progress, JsonLoggerCallback()],
+            failure_config=tune.FailureConfig(max_failures=spec.max_failures),
+            checkpoint_config=tune.CheckpointConfig(checkpoint_frequency=every, checkpoint_at_end=True,
+                                                    num_to_keep=2),
+        )
+        tuner = tune.Tuner(trainable, param_space={**param_space, "report_every_steps": report_steps},
+                           tune_config=tune_config, run_config=run_config)
+    results = tuner.fit()
+    notes = reconcile(ctx.tracking_uri, ctx.experiment_id, run.mlflow_run_id, results)
+    for note in notes:
+        print(f"[{stage}] {note}")
+    ended = sum(1 for r in results if _trial_ended(r))
+    if ended < trials:
+        raise StudyInterrupted(f"stage {stage}: {ended} of {trials} trials ended")
+    return results
+
+
+def failed_trials(results: Any) -> list[str]:
+    """"<trial id> (p=<p>, seeds <s>): <last line of its error>" for every trial that failed for good."""
+    out = []
+    for r in results:
+        if r.error is None:
+            continue
+        config = r.config or {}
+        reason = str(r.error).strip().splitlines()[-1] if str(r.error).strip() else type(r.error).__name__
+        trial_id = (r.metrics or {}).get("trial_id") or Path(r.path).name
+        out.append(f"{trial_id} (p={p_key(config.get('subsample_fraction', 1.0))}, seeds "
+                   f"{config.get('seeds') or config.get('seed')}): {reason}")
+    return out
+
+
+def _stage_run(ctx: Context, stage: str, plan: dict[str, Any], params: Mapping[str, Any]) -> StageState:
+    """The stage's state: the one to continue (--resume), else a new one with a new MLflow stage run."""
+    from mlflow.tracking import MlflowClient
+
+    from study.tracking import end_stage_run, new_stage_run, reopen_run
+
+    client = MlflowClient(ctx.tracking_uri)
+    previous = ctx.state.stages.get(stage)
+    if ctx.resume and previous is not None:
+        reopen_run(client, previous.mlflow_run_id)
+        return previous
+    if ctx.resume:
+        print(f"[{stage}] nothing to resume; starting the stage")
+    if previous is not None and previous.status == RUNNING:
+        # An unfinished run that will not be continued: say so in MLflow instead of leaving it RUNNING.
+        end_stage_run(client, previous.mlflow_run_id, "KILLED", error="superseded by a new run of the stage")
+    run_id = new_stage_run(client, ctx.experiment_id, stage, {
+        "study_file": str(ctx.spec.path), "env_id": ctx.spec.env_id, "preset": ctx.spec.preset,
+        "fingerprint": fingerprint(plan), **params})
+    state = StageState(status=RUNNING, fingerprint=fingerprint(plan), plan=plan, mlflow_run_id=run_id)
+    ctx.state.stages[stage] = state
+    ctx.save_state()
+    return state
+
+
+def _new_wave(ctx: Context, stage: str, run: StageState, trials: list[dict[str, Any]]) -> Wave:
+    suffix = f"-wave{len(run.waves) + 1}" if stage == N.STAGE_THRESHOLD else ""
+    wave = Wave(path=f"{ctx.folder}/{stage}-{time.strftime('%Y%m%d-%H%M%S')}{suffix}", trials=trials)
+    run.waves.append(wave)
+    ctx.save_state()
+    return wave
+
+
+def _finish(ctx: Context, stage: str, run: StageState, failed: list[str], metrics: Mapping[str, float],
+            started: float) -> None:
+    """Record the end of a stage: state file, MLflow stage run (summary metrics; FAILED if trials failed)."""
+    from mlflow.tracking import MlflowClient
+
+    from study.tracking import end_stage_run
+
+    run.failed_trials = failed
+    run.status = FAILED if failed else FINISHED
+    ctx.save_state()
+    summary = {"wall_time_s": time.monotonic() - started, "failed_trials": len(failed), **metrics}
+    end_stage_run(MlflowClient(ctx.tracking_uri), run.mlflow_run_id, "FAILED" if failed else "FINISHED",
+                  summary, error=("; ".join(failed)[:5000] if failed else None))
+
+
+def _seed_summary(results: Any) -> dict[str, float]:
+    """Stage metrics from a ResultGrid: trials, seed runs, env steps, best seed-mean eval_return, diverged."""
+    trials = seed_runs = diverged = 0
+    steps, best = 0.0, -math.inf
+    for r in results:
+        trials += 1
+        metrics, config = r.metrics or {}, r.config or {}
+        seeds = len(config.get("seeds") or [config.get("seed", 0)])
+        seed_runs += seeds
+        steps += float(metrics.get("env_steps", 0.0)) * seeds
+        diverged += len(metrics.get("divergence") or {})
+        score = metrics.get("eval_return")
+        if score is not None and math.isfinite(score):
+            best = max(best, float(score))
+    return {"trials": trials, "seed_runs": seed_runs, "env_steps": steps, "diverged_seeds": diverged,
+            **({"best_eval_return": best} if math.isfinite(best) else {})}
+
+
+# -- the tune stage -------------------------------------------------------------------------------------
+
+def best_per_p(results: Any, keys: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """For each p tried, the trial that got furthest (env steps), then scored best (seed mean)."""
+    best: dict[str, tuple[tuple[float, float], dict[str, Any]]] = {}
+    for result in results:
+        if result.metrics is None or result.config is None:
+            continue
+        p = p_key(result.config.get("subsample_fraction", 1.0))
+        score = result.metrics.get("score")
+        rank = (float(result.metrics.get("env_steps", 0)),
+                -math.inf if score is None or math.isnan(score) else float(score))
+        if p not in best or rank > best[p][0]:
+            best[p] = (rank, {"settings": {k: result.config[k] for k in keys if k in result.config},
+                              "score": rank[1], "env_steps": rank[0],
+                              "trial_id": result.metrics.get("trial_id")})
+    return {k: v[1] for k, v in sorted(best.items(), key=lambda kv: -float(kv[0]))}
+
+
+def _optuna_storage(ctx: Context) -> Any:
+    """The tune stage's persisted Optuna storage (sqlite in the study folder), or None for a URI storage."""
+    if "://" in ctx.storage:
+        return None
+    import optuna
+
+    Path(ctx.folder).mkdir(parents=True, exist_ok=True)
+    return optuna.storages.RDBStorage(f"sqlite:///{Path(ctx.folder) / 'optuna.db'}")
+
+
+def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
+    """Run (or continue) the tune stage; returns the best settings per p (``{"<p>": {key: value}}``)."""
+    from ray import tune
+    from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
+    from ray.tune.search.optuna import OptunaSearch
+
+    from study.search import DistinctConfigs
+
+    spec, t = ctx.spec, ctx.spec.tune
+    assert t is not None
+    plan = tune_plan(spec)
+    run = _stage_run(ctx, N.STAGE_TUNE, plan, {"trials": t.num_samples, "budget_steps": t.budget_steps,
+                                               "seeds_per_trial": spec.seeds_per_trial})
+    started = time.monotonic()
+    keys = tuple(t.space)
+    wave = run.waves[-1] if (ctx.resume and run.waves) else _new_wave(ctx, N.STAGE_TUNE, run, [])
+    run.result["optuna_study"] = f"{spec.name}-{wave.path.rsplit('/', 1)[-1]}"
+    enumerate_space = all(d.kind == "choice" for d in t.space.values()) and t.space_size <= t.num_samples
+    if enumerate_space:
+        space = {k: tune.grid_search(list(d.values)) for k, d in t.space.items()}
+        search_alg, samples, trials = None, 1, int(t.space_size)
+        print(f"[tune] the space has {trials} configurations (<= num_samples={t.num_samples}): each runs once")
+    else:
+        space = {k: _tune_domain(d) for k, d in t.space.items()}
+        searcher = None
+        if t.search == "optuna":
+            # Optuna's TPE, seeded (its first proposals are seeded random draws, then TPE); persisted so
+            # that optuna-dashboard and optuna.visualization can open it.
+            searcher = OptunaSearch(seed=t.search_seed, storage=_optuna_storage(ctx),
+                                    study_name=run.result["optuna_study"])
+        search_alg = DistinctConfigs(searcher, keys) if searcher is not None else None
+        samples = trials = t.num_samples
+    param_space = {**spec.base_params(), "total_steps": t.budget_steps, "seeds": tune_seeds(spec),
+                   "stop_on_divergence": True, **space}
+    scheduler = (ASHAScheduler(time_attr="env_steps", max_t=t.budget_steps, grace_period=t.grace,
+                               reduction_factor=t.reduction_factor)
+                 if t.scheduler == "asha" else FIFOScheduler())
+    tune_config = tune.TuneConfig(metric="score", mode="max", scheduler=scheduler, search_alg=search_alg,
+                                  num_samples=samples, reuse_actors=True,
+                                  max_concurrent_trials=spec.max_concurrent or None,
+                                  trial_dirname_creator=lambda trial: trial.trial_id)
+
+    def describe(trial: Any) -> str:
+        return ", ".join(f"{k}={trial.config.get(k)}" for k in keys)
+
+    results = _fit(ctx, N.STAGE_TUNE, run, wave, param_space, tune_config, t.budget_steps, trials,
+                   keys, describe)
+    wave.status = FINISHED
+    if t.scheduler == "asha":
+        stopped = sum(1 for r in results if r.metrics and r.metrics.get("env_steps", 0) < t.budget_steps)
+        print(f"[tune] ASHA stopped {stopped} of {len(results)} trials before {steps_text(t.budget_steps)} steps")
+    swept = tuple(k for k in keys if k != "subsample_fraction")
+    best = best_per_p(results, swept)
+    chosen = {p: b["settings"] for p, b in best.items()}
+    run.result["best_per_p"] = chosen
+    failed = failed_trials(results)
+    _finish(ctx, N.STAGE_TUNE, run, failed, _seed_summary(results), started)
+    write_best_config(ctx, best, t.space_size if enumerate_space else None)
+    print("\nbest settings per p (tune stage; score = seed-mean eval_return):")
+    print(f"  {'p':>5}  {'score':>9}  {'env_steps':>9}  settings")
+    for p, b in best.items():
+        print(f"  {p:>5}  {b['score']:9.2f}  {steps_text(b['env_steps']):>9}  {b['settings']}")
+    _print_failures(N.STAGE_TUNE, failed)
+    return chosen
+
+
+def write_best_config(ctx: Context, best: Mapping[str, Mapping[str, Any]], enumerated: float | None) -> Path:
+    """``reports/<study>/best_config.json``: best settings per p, seed-mean score, a search-space snippet;
+    with Optuna, its importance and history plots beside it. All logged to the tune stage run."""
+    from mlflow.tracking import MlflowClient
+
+    out = ctx.report_dir / ctx.spec.name
+    out.mkdir(parents=True, exist_ok=True)
+    top = max(best.items(), key=lambda kv: kv[1]["score"], default=None)
+    snippet = None
+    if "1" in best:
+        base = {**ctx.spec.base, **best["1"]["settings"]}
+        snippet = (f'STUDY = {{"name": "{ctx.spec.name}-best", "env_id": "{ctx.spec.env_id}", '
+                   f'"preset": {ctx.spec.preset!r}, "base": {base!r}, "threshold": {{}}}}')
+    document = {"study": ctx.spec.name, "env_id": ctx.spec.env_id,
+                "score": "seed-mean eval_return of the trial's seeds at its last report",
+                "per_p": dict(best), "best": {"p": top[0], **top[1]} if top else None,
+                "search_space_snippet": snippet}
+    path = out / "best_config.json"
+    path.write_text(json.dumps(document, indent=1, default=str) + "\n")
+    files = [path]
+    if ctx.spec.tune is not None and ctx.spec.tune.search == "optuna" and not enumerated:
+        files += optuna_plots(ctx, out)
+    client = MlflowClient(ctx.tracking_uri)
+    run_id = ctx.state.stages[N.STAGE_TUNE].mlflow_run_id
+    for file in files:
+        client.log_artifact(run_id, str(file))
+    print(f"[tune] best settings: {path.resolve()}")
+    return path
+
+
+def optuna_plots(ctx: Context, out: Path) -> list[Path]:
+    """Optimisation history and hyperparameter importance of the persisted Optuna study, as PNGs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+    from optuna.visualization import matplotlib as ovm
+
+    storage = _optuna_storage(ctx)
+    if storage is None:
+        return []
+    name = ctx.state.stages[N.STAGE_TUNE].result.get("optuna_study", "")
+    try:
+        study = optuna.load_study(study_name=name, storage=storage)
+    except KeyError:
+        return []
+    paths = []
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    plots = [("optuna_history.png", ovm.plot_optimization_history)]
+    if len(complete) >= 2 and len({tuple(sorted(t.params.items())) for t in complete}) >= 2:
+        plots.append(("optuna_importance.png", ovm.plot_param_importances))
+    for file, plot in plots:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # optuna marks its matplotlib plots experimental
+                ax = plot(study)
+        except (ValueError, RuntimeError) as exc:  # too few finished trials for this plot
+            print(f"[tune] no {file}: {exc}")
+            continue
+        figure = ax.figure if hasattr(ax, "figure") else ax[0].figure
+        figure.tight_layout()
+        figure.savefig(out / file, dpi=100)
+        plt.close(figure)
+        paths.append(out / file)
+    return paths
+
+
+# -- the threshold stage --------------------------------------------------------------------------------
+
+def seed_groups(seeds: Sequence[int], size: int) -> list[list[int]]:
+    """Seeds in trials of ``size`` (the last may be smaller)."""
+    return [list(seeds[i:i + size]) for i in range(0, len(seeds), size)]
+
+
+def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
+                  next_open: Callable[[int], Sequence[float]] | None = None) -> StageOutcome:
+    """Run (or continue) the threshold stage, wave by wave.
+
+    ``next_open(k)``: the p values that wave ``k`` (1-based, after the first) should add seeds to, from an
+    analysis of everything run so far (empty: the answer is settled). Without it only the first wave runs.
+    """
+    from ray import tune
+
+    spec, th = ctx.spec, ctx.spec.threshold
+    assert th is not None
+    plan = threshold_plan(spec, choice)
+    params = threshold_params(spec, choice)
+    used = params.get("per_p") or {}
+    print(f"[threshold] settings: {th.settings} "
+          + {"baseline": f"(every p runs the p = 1 settings: {used.get('1') or 'the preset'})",
+             "paper_table": "(the preset's column of each p)",
+             "per_p": f"(each p with the tune stage's best: {used or 'none: the preset'})"}[th.settings])
+    run = _stage_run(ctx, N.STAGE_THRESHOLD, plan, {"p_grid": list(th.p_grid), "seeds": th.seeds.describe(),
+                                                    "budget_steps": th.budget_steps, "settings": th.settings,
+                                                    "seeds_per_trial": spec.seeds_per_trial})
+    started = time.monotonic()
+    outcome = StageOutcome()
+    all_results: list[Any] = []
+    for k in range(th.seeds.looks):
+        if k < len(run.waves) and run.waves[k].status == FINISHED:
+            continue
+        if k < len(run.waves):
+            wave = run.waves[k]
+            ps = sorted({t["p"] for t in wave.trials}, reverse=True)
+            seeds = sorted({s for t in wave.trials for s in t["seeds"]})
+        else:
+            seeds = list(th.seeds.wave(k))
+            ps = list(th.p_grid) if k == 0 else list(next_open(k) if next_open else [])
+            if not seeds or not ps:
+                print(f"[threshold] wave {k + 1}: no p left open; the answer is settled" if not ps else
+                      f"[threshold] wave {k + 1}: no seeds left in the plan")
+                break
+            groups = seed_groups(seeds, spec.seeds_per_trial)
+            wave = _new_wave(ctx, N.STAGE_THRESHOLD, run, [{"p": p, "seeds": g} for p in ps for g in groups])
+            if k:
+                print(f"[threshold] wave {k + 1}: seeds {seeds[0]}-{seeds[-1]} for p = "
+                      + ", ".join(f"{p:g}" for p in ps) + " (their verdicts can still change p*)")
+        groups = seed_groups(seeds, spec.seeds_per_trial)
+        param_space = {**params, "subsample_fraction": tune.grid_search(ps), "seeds": tune.grid_search(groups)}
+        tune_config = tune.TuneConfig(num_samples=1, reuse_actors=True,
+                                      max_concurrent_trials=spec.max_concurrent or None,
+                                      trial_dirname_creator=lambda trial: trial.trial_id)
+        trials = len(ps) * len(groups)
+
+        def describe(trial: Any) -> str:
+            return f"p={p_key(trial.config['subsample_fraction'])}, seeds {trial.config['seeds']}"
+
+        results = _fit(ctx, N.STAGE_THRESHOLD, run, wave, param_space, tune_config, th.budget_steps, trials,
+                       ("subsample_fraction",), describe)
+        wave.status = FINISHED
+        ctx.save_state()
+        all_results.extend(results)
+        outcome.failed += failed_trials(results)
+        if not next_open:
+            break
+    _finish(ctx, N.STAGE_THRESHOLD, run, outcome.failed, _seed_summary(all_results), started)
+    _print_failures(N.STAGE_THRESHOLD, outcome.failed)
+    print_final_returns(all_results)
+    return outcome
+
+
+def print_final_returns(results: Sequence[Any]) -> None:
+    """Seed-mean final eval_return per p of the trials this session ran."""
+    by_p: dict[float, list[float]] = {}
+    for result in results:
+        if result.metrics and result.config:
+            value = result.metrics.get("eval_return")
+            if value is not None and math.isfinite(value):
+                by_p.setdefault(float(result.config["subsample_fraction"]), []).append(float(value))
+    if not by_p:
+        return
+    print("\nthreshold stage, final eval_return per p (mean over trials of their seed means):")
+    for p in sorted(by_p, reverse=True):
+        values = by_p[p]
+        print(f"  p={p:<5g} {sum(values) / len(values):9.2f}  ({len(values)} trial(s))")
+
+
+def _print_failures(stage: str, failed: Sequence[str]) -> None:
+    if failed:
+        print(f"[{stage}] {len(failed)} trial(s) failed for good (after their retries) and are left out:",
+              *failed, sep="\n  ")

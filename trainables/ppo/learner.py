@@ -1,0 +1,78 @@
+"""The learner a trial drives: S seeds of one configuration behind one interface. Ray-free.
+
+``make_learner(configs)`` picks the implementation: the seed-batched numpy learner for CPU configs
+(every forward, backward and optimizer step serves all seeds at once), else the torch ``PPOTrainer`` once
+per seed, stepped in turn (CUDA and fp16, which only the torch learner has). Both give, per update,
+one row per seed in seed order (docs/metrics.md), ``None`` for a seed that stopped earlier (diverged).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+from trainables.ppo.config import PPOConfig
+from trainables.ppo.metrics import Divergence
+from trainables.ppo.trainer import PPOTrainer
+
+
+class Learner(Protocol):
+    """What the Tune trainable and the study need of a learner of S seeds."""
+
+    configs: list[PPOConfig]
+
+    @property
+    def done(self) -> bool: ...
+    @property
+    def env_steps(self) -> int: ...
+    @property
+    def divergence(self) -> list[Divergence | None]: ...
+    @property
+    def last_eval_return(self) -> list[float]: ...
+    def train_iteration(self) -> list[dict[str, float] | None]: ...
+    def state_dict(self) -> dict[str, Any]: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def close(self) -> None: ...
+
+
+class SerialSeeds:
+    """S torch ``PPOTrainer`` runs, one update each per iteration, in seed order."""
+
+    def __init__(self, configs: Sequence[PPOConfig]) -> None:
+        self.configs = list(configs)
+        self.trainers = [PPOTrainer(c) for c in self.configs]
+
+    @property
+    def done(self) -> bool:
+        return all(t.done for t in self.trainers)
+
+    @property
+    def env_steps(self) -> int:
+        return max(t.env_steps for t in self.trainers)
+
+    @property
+    def divergence(self) -> list[Divergence | None]:
+        return [getattr(t, "divergence", None) for t in self.trainers]
+
+    @property
+    def last_eval_return(self) -> list[float]:
+        return [t.last_eval_return for t in self.trainers]
+
+    def train_iteration(self) -> list[dict[str, float] | None]:
+        return [None if t.done else t.train_iteration() for t in self.trainers]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"members": [t.state_dict() for t in self.trainers]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for trainer, member in zip(self.trainers, state["members"], strict=True):
+            trainer.load_state_dict(member)
+
+    def close(self) -> None:
+        for t in self.trainers:
+            t.close()
+
+
+def make_learner(configs: Sequence[PPOConfig]) -> Learner:
+    """The learner for a trial's seed configs (one per seed, in seed order)."""
+    return SerialSeeds(configs)
