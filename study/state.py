@@ -39,22 +39,25 @@ def fingerprint(plan: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(value, dict):
-        out: dict[str, Any] = {}
-        for key, item in value.items():
-            out.update(_flatten(item, f"{prefix}.{key}" if prefix else str(key)))
-        return out
-    return {prefix: value}
+def _diff(old: Any, new: Any, key: str, out: list[str]) -> None:
+    if isinstance(old, dict) and isinstance(new, dict):
+        # Plain values first, then nested sections, so the headline changes (grid, budget) lead.
+        for k in sorted(set(old) | set(new), key=lambda k: (isinstance(old.get(k, new.get(k)), dict), str(k))):
+            where = f"{key}.{k}" if key else str(k)
+            if k not in old:
+                out.append(f"{where}: added")
+            elif k not in new:
+                out.append(f"{where}: removed")
+            else:
+                _diff(old[k], new[k], where, out)
+    elif old != new:
+        out.append(f"{key}: {old!r} -> {new!r}")
 
 
 def plan_diff(old: dict[str, Any], new: dict[str, Any], limit: int = 12) -> list[str]:
-    """Lines "key: old -> new" for every leaf that differs (at most ``limit``, then a count)."""
-    a, b = _flatten(old), _flatten(new)
-    lines = []
-    for key in sorted(set(a) | set(b)):
-        if a.get(key, "(absent)") != b.get(key, "(absent)"):
-            lines.append(f"{key}: {a.get(key, '(absent)')!r} -> {b.get(key, '(absent)')!r}")
+    """Lines "key: old -> new" (or "key: added / removed") for what differs, at most ``limit``."""
+    lines: list[str] = []
+    _diff(old, new, "", lines)
     if len(lines) > limit:
         lines = lines[:limit] + [f"... and {len(lines) - limit} more"]
     return lines

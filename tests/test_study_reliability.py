@@ -1,0 +1,130 @@
+"""Nothing lost, nothing mixed up, with real processes: a killed driver, a killed trial worker, an edited
+study file. Real Ray (two CPUs), a real sqlite MLflow store in tmp_path."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import textwrap
+import time
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+from study import names as N
+from tests.study_helpers import run_study, study_command, study_env, study_runs
+
+BUDGET = 42_000  # 30 CartPole updates per seed
+
+STUDY = """
+STUDY = {{
+    "name": "{name}",
+    "env_id": "CartPole-v1",
+    "base": {{"eval_interval": 7_000, "eval_episodes": 2}},
+    "seeds_per_trial": 2,
+    "report_every_steps": 0,
+    "threshold": {{"p_grid": {grid}, "seeds": [0, 1], "budget_steps": {budget}}},
+}}
+"""
+
+
+def write_study(tmp_path: Path, name: str, grid: str = "[1.0, 0.75]", budget: int = BUDGET) -> Path:
+    path = tmp_path / f"{name}_space.py"
+    path.write_text(textwrap.dedent(STUDY.format(name=name, grid=grid, budget=budget)))
+    # Create the store's tables first: two processes migrating one new sqlite file at once collide.
+    MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()
+    return path
+
+
+def logged_steps(db: Path, experiment: str) -> int:
+    """Env steps logged so far over all seed runs (0 while nothing is there)."""
+    client = MlflowClient(f"sqlite:///{db}")
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return 0
+    return sum(int(r.data.metrics.get("env_steps", 0)) for r in client.search_runs([exp.experiment_id])
+               if r.data.tags.get(N.TAG_ROLE) == N.ROLE_TRIAL)
+
+
+def start(path: Path, cwd: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen(study_command(str(path), *args), cwd=cwd, env=study_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def wait_for(proc: subprocess.Popen, db: Path, experiment: str, steps: int, timeout: float = 300) -> None:
+    deadline = time.monotonic() + timeout
+    while logged_steps(db, experiment) < steps and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+    assert proc.poll() is None, "the study ended before it could be interrupted"
+
+
+def kill_driver(proc: subprocess.Popen) -> None:
+    """SIGKILL the driver alone (not its Ray processes), as a crash or an OOM kill would."""
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    # The driver's local Ray goes down with it; give its processes a moment to exit.
+    time.sleep(3)
+
+
+def assert_complete(tmp_path: Path, experiment: str, seed_runs: int) -> None:
+    runs = study_runs(tmp_path, experiment)
+    assert len(runs[N.ROLE_STAGE]) == 1  # the stage run was continued, not duplicated
+    trials = runs[N.ROLE_TRIAL]
+    assert len(trials) == seed_runs, [r.info.run_name for r in trials]  # one run per (trial, seed)
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    for run in trials:
+        for metric in ("env_steps", "kl", "critic_loss"):
+            steps = [m.step for m in client.get_metric_history(run.info.run_id, metric)]
+            assert steps == list(range(1400, BUDGET + 1, 1400)), (run.info.run_name, metric, steps)
+        assert run.info.status == "FINISHED" and run.data.tags[N.TAG_TRIAL_STATUS] == N.STATUS_COMPLETED
+
+
+def test_driver_killed_twice_then_resumed_gives_complete_histories(tmp_path: Path) -> None:
+    path = write_study(tmp_path, "killed")
+    db = tmp_path / "mlflow.db"
+    proc = start(path, tmp_path)
+    wait_for(proc, db, "killed", 4 * 1400)  # early: a few updates logged
+    kill_driver(proc)
+    proc = start(path, tmp_path, "--resume")
+    wait_for(proc, db, "killed", logged_steps(db, "killed") + 20 * 1400)  # later, mid-way
+    kill_driver(proc)
+    result = run_study(str(path), "--resume", cwd=tmp_path)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert_complete(tmp_path, "killed", seed_runs=4)
+
+
+def worker_pids() -> list[int]:
+    # Ray titles a trial worker after the class Tune wraps the trainable in, e.g. ray::ResourceTrainable.train.
+    out = subprocess.run(["pgrep", "-f", r"ray::\w*Trainable\.train"], capture_output=True, text=True).stdout
+    return [int(pid) for pid in out.split()]
+
+
+def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) -> None:
+    path = write_study(tmp_path, "worker")
+    db = tmp_path / "mlflow.db"
+    proc = start(path, tmp_path)
+    wait_for(proc, db, "worker", 4 * 10 * 1400)  # each seed about 10 updates in
+    pids = worker_pids()
+    assert pids, "no trial worker found"
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)
+    out, err = proc.communicate(timeout=400)
+    assert proc.returncode == 0, out[-3000:] + err[-3000:]
+    assert "lost its process; retrying from its last checkpoint" in out
+    assert_complete(tmp_path, "worker", seed_runs=4)
+
+
+def test_resume_refuses_an_edited_study(tmp_path: Path) -> None:
+    path = write_study(tmp_path, "edited", budget=2800)
+    first = run_study(str(path), cwd=tmp_path)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    write_study(tmp_path, "edited", grid="[1.0, 0.9, 0.75]", budget=4200)
+    started = time.monotonic()
+    again = run_study(str(path), "--resume", cwd=tmp_path)
+    assert again.returncode == 2, again.stdout[-2000:] + again.stderr[-2000:]
+    assert "error: the threshold stage of study 'edited' started with another plan" in again.stderr
+    assert "p_grid: [1.0, 0.75] -> [1.0, 0.9, 0.75]" in again.stderr
+    assert "budget_steps: 2800 -> 4200" in again.stderr and "--name" in again.stderr
+    assert "Traceback" not in again.stderr and time.monotonic() - started < 60  # before Ray starts
+    assert len(study_runs(tmp_path, "edited")[N.ROLE_TRIAL]) == 4  # nothing ran
