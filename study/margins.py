@@ -1,0 +1,252 @@
+"""Declared equivalence margins of the threshold analysis, and the per-environment facts they need.
+
+A margin is the largest change of a metric that does not matter, declared before the runs: seed noise
+never enters it (noise widens a confidence interval and leads to "inconclusive", never to "agrees").
+The defaults are justified in docs/analysis.md; a study overrides any of them with
+``"threshold": {"margins": {...}}`` in its search-space file, read by :meth:`Margins.from_dict`.
+
+Two facts per environment turn the declared rules into numbers: the return of a uniformly random
+policy (the floor the return margin is measured from) and the number of action dimensions (the
+entropy margin is per dimension). :data:`ENV_FACTS` holds the five studied environments, measured once
+by ``benchmarks/random_returns.py`` with :func:`measure_random_return`; any other environment is
+measured the same way when :func:`env_facts` is asked for it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from trainables.ppo.config import closest_hint
+from trainables.ppo.metrics import (
+    CRITIC_LOSS, ENTROPY, EVAL_RETURN, EXPLAINED_VARIANCE, KL, STABILITY_METRICS, VALUE_BIAS,
+)
+
+
+class MarginError(ValueError):
+    """A margin that cannot be used (unknown key, bad value); the one-line message says what is allowed."""
+
+
+RANDOM_EPISODES = 100
+"""Episodes of uniformly random actions behind every random-policy return."""
+RANDOM_SEED = 0
+"""Seed of those episodes: episode i resets with seed RANDOM_SEED + i, the action space is seeded with it."""
+
+
+@dataclass(frozen=True)
+class EnvFacts:
+    """What the margins need to know about an environment."""
+
+    random_return: float
+    """Mean episode return of uniformly random actions (RANDOM_EPISODES seeded episodes)."""
+    action_dims: int
+    """Action dimensions: 1 for a discrete action space, the Box's size for a continuous one."""
+    source: str = "table"
+    """``table`` (ENV_FACTS, measured once by benchmarks/random_returns.py) or ``measured`` (at report time)."""
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.random_return):
+            raise MarginError(f"EnvFacts.random_return must be finite, got {self.random_return}")
+        if self.action_dims < 1:
+            raise MarginError(f"EnvFacts.action_dims must be >= 1, got {self.action_dims}")
+
+
+@dataclass(frozen=True)
+class RandomReturn:
+    """One measurement of a random policy's return (what benchmarks/random_returns.py prints)."""
+
+    env_id: str
+    """The gymnasium id, made with ``gymnasium.make`` (its registered time limit)."""
+    mean: float
+    """Mean episode return."""
+    sd: float
+    """Across-episode SD of the return (ddof=1)."""
+    mean_length: float
+    """Mean episode length in steps."""
+    episodes: int
+    """Episodes measured."""
+    seed: int
+    """Seed of the first episode."""
+    action_dims: int
+    """Action dimensions (1 if discrete)."""
+
+
+def measure_random_return(env_id: str, episodes: int = RANDOM_EPISODES, seed: int = RANDOM_SEED) -> RandomReturn:
+    """Mean return of uniformly random actions over ``episodes`` seeded episodes of ``gymnasium.make(env_id)``.
+
+    Episode i resets with ``seed + i``; the action space is seeded once with ``seed`` and sampled with
+    ``action_space.sample()`` (uniform over a Discrete space or a bounded Box). Episodes end at
+    termination or at the registered time limit, as in training and evaluation.
+    """
+    import gymnasium as gym  # here, not at import: the analysis itself needs no environment
+
+    if episodes < 2:
+        raise MarginError(f"measure_random_return needs episodes >= 2, got {episodes}")
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as exc:
+        raise MarginError(f"cannot make environment {env_id!r} to measure its random-policy return: {exc}") \
+            from exc
+    try:
+        space = env.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            dims = 1
+        elif isinstance(space, gym.spaces.Box):
+            dims = int(np.prod(space.shape))
+        else:
+            raise MarginError(f"env {env_id!r}: action space {space} is neither Discrete nor Box")
+        space.seed(seed)
+        returns, lengths = [], []
+        for i in range(episodes):
+            env.reset(seed=seed + i)
+            total, steps, done = 0.0, 0, False
+            while not done:
+                _, reward, terminated, truncated, _ = env.step(space.sample())
+                total += float(reward)
+                steps += 1
+                done = terminated or truncated
+            returns.append(total)
+            lengths.append(steps)
+    finally:
+        env.close()
+    r = np.asarray(returns)
+    return RandomReturn(env_id, float(r.mean()), float(r.std(ddof=1)), float(np.mean(lengths)), episodes,
+                        seed, dims)
+
+
+ENV_FACTS: Mapping[str, EnvFacts] = {
+    # Measured with benchmarks/random_returns.py (measure_random_return: RANDOM_EPISODES = 100 episodes,
+    # reset seeds 0-99, uniformly random actions, gymnasium.make with its registered time limit;
+    # gymnasium 1.4, mujoco 4.0, box2d). Mean return (SD across episodes, standard error; mean length):
+    "CartPole-v1": EnvFacts(23.68, 1),        # SD 12.26, SE 1.23; 23.7 steps
+    "Acrobot-v1": EnvFacts(-497.08, 1),       # SD 19.18, SE 1.92; 497.1 steps (nearly all hit the limit)
+    "LunarLander-v3": EnvFacts(-191.96, 1),   # SD 115.13, SE 11.51; 90.0 steps
+    "HalfCheetah-v5": EnvFacts(-282.49, 6),   # SD 72.63, SE 7.26; 1000 steps (time limit only)
+    "Hopper-v5": EnvFacts(16.67, 3),          # SD 17.69, SE 1.77; 22.0 steps
+}
+"""Random-policy return and action dimensions of the five studied environments."""
+
+
+def env_facts(env_id: str) -> EnvFacts:
+    """The table's facts for ``env_id``, else measured now with :func:`measure_random_return` (seconds)."""
+    if env_id in ENV_FACTS:
+        return ENV_FACTS[env_id]
+    measured = measure_random_return(env_id)
+    return EnvFacts(measured.mean, measured.action_dims, source="measured")
+
+
+LOG_LEVEL_METRICS: tuple[str, ...] = (KL, CRITIC_LOSS)
+"""Metrics whose level is compared as a log ratio of per-seed levels (scale-free, positive quantities)."""
+DIFF_LEVEL_METRICS: tuple[str, ...] = (ENTROPY, EXPLAINED_VARIANCE, VALUE_BIAS)
+"""Metrics whose level is compared as a difference of per-seed levels."""
+LEVEL_METRICS: tuple[str, ...] = tuple(m for m in STABILITY_METRICS if m != EVAL_RETURN)
+"""The five non-return stability metrics (level and variability criteria)."""
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Declared material margins of the six stability metrics (defaults: docs/analysis.md says why).
+
+    Every margin is a declared number or a declared rule on the baseline's own level (never on seed
+    noise). Field names are the metric names, plus ``variability`` and ``value_bias_fallback``.
+    """
+
+    eval_return: float = 0.10
+    """Largest tolerated drop of final return, as a fraction of the baseline's gap over a random policy."""
+    kl: float = 1.5
+    """Largest tolerated factor between per-seed ``kl`` levels, either way (log ratio within +-log 1.5)."""
+    critic_loss: float = 1.5
+    """Largest tolerated factor between per-seed ``critic_loss`` levels, either way."""
+    entropy: float = 0.05
+    """Largest tolerated ``entropy`` level change in nats per action dimension (discrete: 1 dimension)."""
+    explained_variance: float = 0.1
+    """Largest tolerated ``explained_variance`` level change (absolute)."""
+    value_bias: float = 0.05
+    """Largest tolerated ``value_bias`` level change, as a fraction of the baseline's mean |return_mean|."""
+    value_bias_fallback: float | None = None
+    """Absolute ``value_bias`` margin used when a baseline run lacks ``return_mean`` (None: insufficient)."""
+    variability: float = 1.25
+    """Largest tolerated factor by which a metric's update-to-update variability may grow."""
+
+    def __post_init__(self) -> None:
+        for name in _FIELDS:
+            value = getattr(self, name)
+            if name == "value_bias_fallback" and value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise MarginError(f"margin {name!r} must be a finite number, got {value!r}")
+            low, high, allowed = _ALLOWED[name]
+            if not (low < value < high):
+                raise MarginError(f"margin {name!r} = {value!r} is out of range: {allowed}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], where: str) -> Margins:
+        """Margins from a study file's ``"margins"`` dict; unknown keys and bad values raise MarginError.
+
+        ``where`` names the place in the file for the message (e.g. ``"hopper.py: threshold.margins"``).
+        """
+        if not isinstance(d, Mapping):
+            raise MarginError(f"{where}: margins must be a dict of metric name -> margin, got "
+                              f"{type(d).__name__}")
+        for key in d:
+            if key not in _FIELDS:
+                raise MarginError(f"{where}: unknown margin {key!r}"
+                                  f"{closest_hint(str(key), list(_FIELDS), 'valid margins are')}")
+        try:
+            return cls(**{k: (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
+                          for k, v in d.items()})
+        except MarginError as exc:
+            raise MarginError(f"{where}: {exc}") from None
+
+    def to_dict(self) -> dict[str, float | None]:
+        """The margins as a plain dict (field name -> value), as from_dict reads them."""
+        return dataclasses.asdict(self)
+
+    # -- the numbers the criteria use --------------------------------------------------------------
+
+    def return_margin(self, baseline_final: float, random_return: float) -> float:
+        """Tolerated drop of final return: eval_return x (baseline final - random); NaN if the gap is <= 0."""
+        gap = baseline_final - random_return
+        return self.eval_return * gap if gap > 0 else math.nan
+
+    def level_margin(self, metric: str, facts: EnvFacts, return_scale: float | None) -> float:
+        """Level margin of a non-return metric, on the scale its criterion compares.
+
+        kl, critic_loss: log(factor) on the log ratio; entropy: per-dimension margin x action_dims;
+        explained_variance: absolute; value_bias: fraction x ``return_scale`` (the baseline's mean
+        |return_mean| over the window), or value_bias_fallback when return_scale is None (NaN if none).
+        """
+        if metric in LOG_LEVEL_METRICS:
+            return math.log(getattr(self, metric))
+        if metric == ENTROPY:
+            return self.entropy * facts.action_dims
+        if metric == EXPLAINED_VARIANCE:
+            return self.explained_variance
+        if metric == VALUE_BIAS:
+            if return_scale is not None:
+                return self.value_bias * return_scale
+            return self.value_bias_fallback if self.value_bias_fallback is not None else math.nan
+        raise MarginError(f"no level margin for metric {metric!r}; level metrics are {', '.join(LEVEL_METRICS)}")
+
+    @property
+    def variability_margin(self) -> float:
+        """log(variability): the largest tolerated log ratio of per-seed variabilities."""
+        return math.log(self.variability)
+
+
+_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Margins))
+_ALLOWED: dict[str, tuple[float, float, str]] = {
+    "eval_return": (0.0, 1.0, "a fraction of the baseline's gap over random, strictly between 0 and 1"),
+    "kl": (1.0, math.inf, "a factor > 1"),
+    "critic_loss": (1.0, math.inf, "a factor > 1"),
+    "entropy": (0.0, math.inf, "nats per action dimension, > 0"),
+    "explained_variance": (0.0, 2.0, "an absolute change, > 0 and < 2"),
+    "value_bias": (0.0, math.inf, "a fraction of the baseline's mean |return_mean|, > 0"),
+    "value_bias_fallback": (0.0, math.inf, "an absolute value-bias margin > 0, or None"),
+    "variability": (1.0, math.inf, "a factor > 1"),
+}
