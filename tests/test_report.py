@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -12,64 +13,88 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib import image as mpimg
-from mlflow.entities import Metric
+from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
 from study import names
-from study.report import ReportResult, main, write_report
-from trainables.ppo.metrics import ENTROPY, ENV_STEPS, STABILITY_METRICS
+from study.margins import ENV_FACTS, EnvFacts
+from study.report import (
+    TAG_NOTE, ReportResult, analysis_runs, find_experiment, grid_metrics, main, write_report,
+)
+from trainables.ppo.metrics import (
+    ENTROPY, ENTROPY_SQUASHED, ENV_STEPS, EVAL_RETURN, GRAD_NOISE_SCALE, KL_AFTER, RETURN_MEAN, STABILITY_METRICS,
+)
 
-ENV = "Synth-v0"
-PS = (1.0, 0.9, 0.8, 0.75, 0.7, 0.65, 0.5)
-T = 40  # updates per run
+ENV = "CartPole-v1"
+PS = (1.0, 0.9, 0.8, 0.7, 0.65, 0.5)
+T = 60  # updates per run, 1000 env steps each
+N_SEEDS = 5
+ROLLOUT = 1000
+STEPS = np.arange(1, T + 1) * 1000
+# One noise pattern shared by every run: every seed's update-to-update variability is then identical,
+# so the variability criteria are exactly equivalent and the known answer rests on levels and return.
+PATTERN = np.random.default_rng(123).normal(0.0, 0.02, T)
 
 
-def _histories(rng: np.random.Generator, p: float) -> dict[str, np.ndarray]:
-    """Trend + per-seed offset + white noise per metric; entropy drifts upward below p = 0.7."""
+def _histories(rng: np.random.Generator, p: float, mechanism: bool = False) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(steps, values) per metric: trend + per-seed offset + the shared pattern; entropy drifts upward
+    below p = 0.7; eval_return rises to 100 over the first 40% of training, one evaluation every 2 updates."""
     ramp = np.linspace(0.0, 1.0, T)
     out = {}
     for metric in STABILITY_METRICS:
-        values = 1.0 - 0.5 * ramp + rng.normal(0.0, 0.02) + rng.normal(0.0, 0.05, T)
+        if metric == EVAL_RETURN:
+            continue
+        values = 1.0 - 0.5 * ramp + rng.normal(0.0, 0.003) + PATTERN
         if metric == ENTROPY and p < 0.7:
             values = values + 0.5 * ramp
-        out[metric] = values
+        out[metric] = (STEPS, values)
+    out[RETURN_MEAN] = (STEPS, 40.0 + PATTERN)
+    eval_steps = STEPS[1::2]
+    out[EVAL_RETURN] = (eval_steps, 100.0 * np.minimum(eval_steps / (0.4 * T * 1000), 1.0) + rng.normal(0.0, 0.5))
+    if mechanism:
+        out[KL_AFTER] = (STEPS, 0.01 + 0.001 * ramp)
+        out[ENTROPY_SQUASHED] = (STEPS, 0.6 - 0.1 * ramp)
+        out[GRAD_NOISE_SCALE] = (STEPS, np.full(T, 250.0))
     return out
+
+
+def log_trial(
+    client: MlflowClient, exp_id: str, parent_id: str, p: float, seed: int,
+    histories: dict[str, tuple[np.ndarray, np.ndarray]], method: str, trial_id: str,
+    stage: str = names.STAGE_THRESHOLD, status: str | None = names.STATUS_COMPLETED, env_id: str = ENV,
+) -> str:
+    """One trial run: the runner's tags and params, every metric history logged with step = env_steps."""
+    tags = {names.TAG_ROLE: names.ROLE_TRIAL, names.TAG_STAGE: stage, names.TAG_ENV: env_id,
+            names.TAG_METHOD: method, names.TAG_P: str(p), names.TAG_SEED: str(seed),
+            names.TAG_TRIAL_ID: trial_id, names.TAG_PARENT: parent_id}
+    if status is not None:
+        tags[names.TAG_TRIAL_STATUS] = status
+    run = client.create_run(exp_id, run_name=trial_id, tags=tags)
+    metrics = [Metric(ENV_STEPS, float(step), 0, int(step)) for step in STEPS]
+    metrics += [Metric(name, float(v), 0, int(step)) for name, (steps, values) in histories.items()
+                for step, v in zip(steps, values)]
+    for i in range(0, len(metrics), 1000):  # MLflow's batch limit
+        client.log_batch(run.info.run_id, metrics=metrics[i:i + 1000],
+                         params=[Param("rollout_steps", str(ROLLOUT))] if i == 0 else [])
+    client.set_terminated(run.info.run_id)
+    return run.info.run_id
 
 
 def log_threshold_study(
     client: MlflowClient, root: Path, experiment: str, ps: tuple[float, ...], n_seeds: int, seed: int = 0,
-    method_at_1: str = "vanilla",
-) -> str:
-    """Create the experiment, a threshold stage run and one nested trial run per (p, seed); returns its id."""
+    envs: tuple[str, ...] = (ENV,), mechanism: bool = False,
+) -> tuple[str, str]:
+    """The experiment, a threshold stage run and one nested trial run per (env, p, seed); (exp id, stage id)."""
     rng = np.random.default_rng(seed)
-    artifacts = (root / "artifacts" / experiment).as_uri()
-    exp_id = client.create_experiment(experiment, artifact_location=artifacts)
+    exp_id = client.create_experiment(experiment, artifact_location=(root / "artifacts" / experiment).as_uri())
     stage = client.create_run(exp_id, run_name=names.STAGE_THRESHOLD,
                               tags={names.TAG_ROLE: names.ROLE_STAGE, names.TAG_STAGE: names.STAGE_THRESHOLD})
-    steps = np.arange(1, T + 1) * 1000
-    for i, (p, s) in enumerate((p, s) for p in ps for s in range(n_seeds)):
-        log_trial(client, exp_id, stage.info.run_id, p, s, _histories(rng, p), steps,
-                  method=method_at_1 if p == 1.0 else "subsample", trial_id=f"t{i:03d}")
+    for env_id in envs:
+        for i, (p, s) in enumerate((p, s) for p in ps for s in range(n_seeds)):
+            log_trial(client, exp_id, stage.info.run_id, p, s, _histories(rng, p, mechanism),
+                      method="vanilla" if p == 1.0 else "subsample", trial_id=f"t{i:03d}", env_id=env_id)
     client.set_terminated(stage.info.run_id)
-    return exp_id
-
-
-def log_trial(
-    client: MlflowClient, exp_id: str, parent_id: str, p: float, seed: int, histories: dict[str, np.ndarray],
-    steps: np.ndarray, method: str, trial_id: str, stage: str = names.STAGE_THRESHOLD,
-) -> None:
-    """One trial run: the runner's tags, and every metric history logged with step = env_steps."""
-    run = client.create_run(exp_id, run_name=trial_id, tags={
-        names.TAG_ROLE: names.ROLE_TRIAL, names.TAG_STAGE: stage, names.TAG_ENV: ENV,
-        names.TAG_METHOD: method,
-        names.TAG_P: str(p), names.TAG_SEED: str(seed), names.TAG_TRIAL_ID: trial_id,
-        names.TAG_TRIAL_STATUS: names.STATUS_COMPLETED, names.TAG_PARENT: parent_id,
-    })
-    metrics = [Metric(ENV_STEPS, float(step), 0, int(step)) for step in steps]
-    metrics += [Metric(name, float(v), 0, int(step)) for name, values in histories.items()
-                for step, v in zip(steps, values)]
-    client.log_batch(run.info.run_id, metrics=metrics)
-    client.set_terminated(run.info.run_id)
+    return exp_id, stage.info.run_id
 
 
 @pytest.fixture(scope="module")
@@ -86,30 +111,45 @@ def _copy_store(empty_db: Path, root: Path) -> str:
 
 
 @pytest.fixture(scope="module")
-def store(empty_db: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path]:
-    """Experiments: 'study' (answer p* = 0.7, entropy), 'no-baseline', 'tune-only'."""
+def store(empty_db: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path, str]:
+    """Experiments: 'study' (answer p* = 0.7, entropy; with every kind of extra run), 'no-baseline',
+    'tune-only'. Returns (uri, root, id of the latest threshold stage run of 'study')."""
     root = tmp_path_factory.mktemp("store")
     uri = _copy_store(empty_db, root)
     client = MlflowClient(tracking_uri=uri)
-    exp_id = log_threshold_study(client, root, "study", PS, n_seeds=5)
-    # Runs the analysis must not read: a skip_k run (it carries p = 1 too) and a tune-stage trial.
-    parent = client.search_runs([exp_id], f"tags.{names.TAG_ROLE} = '{names.ROLE_STAGE}'")[0].info.run_id
-    steps = np.arange(1, T + 1) * 1000
-    bogus = {m: np.full(T, 50.0) for m in STABILITY_METRICS}
-    log_trial(client, exp_id, parent, 1.0, 9, bogus, steps, method="skip_k", trial_id="skip")
-    log_trial(client, exp_id, parent, 1.0, 9, bogus, steps, method="vanilla", trial_id="tune",
-              stage=names.STAGE_TUNE)
-    log_threshold_study(client, root, "no-baseline", (0.9, 0.5), n_seeds=2)
+    exp_id, old_stage = log_threshold_study(client, root, "study", PS, n_seeds=N_SEEDS, mechanism=True)
+    # A later threshold stage run (a rerun of the stage): the analysis nests under this one.
+    stage = client.create_run(exp_id, run_name=names.STAGE_THRESHOLD,
+                              tags={names.TAG_ROLE: names.ROLE_STAGE, names.TAG_STAGE: names.STAGE_THRESHOLD})
+    client.set_terminated(stage.info.run_id)
+    rng = np.random.default_rng(99)
+    bogus = {m: (STEPS, np.full(T, 50.0)) for m in STABILITY_METRICS}
+    # Runs the analysis must not read: a skip_k run (it carries p = 1 too), a tune-stage trial, and
+    # threshold trials the scheduler stopped or that failed.
+    log_trial(client, exp_id, old_stage, 1.0, 9, bogus, method="skip_k", trial_id="skip")
+    log_trial(client, exp_id, old_stage, 1.0, 9, bogus, method="vanilla", trial_id="tune", stage=names.STAGE_TUNE)
+    log_trial(client, exp_id, old_stage, 0.9, 7, bogus, method="subsample", trial_id="stopped",
+              status=names.STATUS_STOPPED)
+    log_trial(client, exp_id, old_stage, 0.8, 8, bogus, method="subsample", trial_id="failed", status="failed")
+    # A seed of p = 0.5 (below the answer) that diverged a third of the way in.
+    diverged = {m: (s[s <= 20_000], v[s <= 20_000]) for m, (s, v) in _histories(rng, 0.5).items()}
+    log_trial(client, exp_id, old_stage, 0.5, 9, diverged, method="subsample", trial_id="div", status="diverged")
+    # The steps_matched arm at two p values.
+    for p in (1.0, 0.7):
+        for s in range(3):
+            log_trial(client, exp_id, old_stage, p, s, _histories(rng, 1.0), method="steps_matched",
+                      trial_id=f"sm{p}{s}")
+    log_threshold_study(client, root, "no-baseline", (0.9, 0.5), n_seeds=3)
     tune_id = client.create_experiment("tune-only", artifact_location=(root / "artifacts" / "tune").as_uri())
     tune_parent = client.create_run(tune_id, tags={names.TAG_ROLE: names.ROLE_STAGE, names.TAG_STAGE: "tune"})
-    log_trial(client, tune_id, tune_parent.info.run_id, 1.0, 0, bogus, steps, method="vanilla", trial_id="t",
+    log_trial(client, tune_id, tune_parent.info.run_id, 1.0, 0, bogus, method="vanilla", trial_id="t",
               stage=names.STAGE_TUNE)
-    return uri, root
+    return uri, root, stage.info.run_id
 
 
 @pytest.fixture(scope="module")
-def study_report(store: tuple[str, Path]) -> tuple[ReportResult, list[str]]:
-    uri, root = store
+def study_report(store: tuple[str, Path, str]) -> tuple[ReportResult, list[str]]:
+    uri, root, _ = store
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = write_report("study", uri, root / "report")
@@ -120,24 +160,65 @@ def test_report_finds_the_known_p_star(study_report: tuple[ReportResult, list[st
     result, _ = study_report
     assert result.p_star == {ENV: 0.7}
     env = result.analysis.envs[ENV]
-    assert env.first_breaking == (ENTROPY,) and env.breaking_p == 0.65
-    assert env.n_seeds == {p: 5 for p in PS}  # the skip_k and tune-stage runs were not read
+    assert (env.stop_p, env.stop_metric, env.stop_criterion, env.p_different) == (0.65, ENTROPY, "level_tail", 0.65)
+    assert env.n_seeds == {1.0: 5, 0.9: 5, 0.8: 5, 0.7: 5, 0.65: 5, 0.5: 6}  # extra runs were not read
+    assert env.facts == ENV_FACTS[ENV]
     text = result.report_path.read_text()
-    assert "| Synth-v0 | 0.7 | entropy (p = 0.65) | 0.75 |" in text
-    assert "| 0.65 | entropy | does not agree | level (does not agree) |" in text
+    assert re.search(r"^\| CartPole-v1 \| 0\.7 \| \[0\.65, 0\.7\] \| p = 0\.65: entropy level_tail different"
+                     r"[^|]* \| 0\.75 \|$", text, re.M), text[:2000]
+    assert re.search(r"^\| 0\.65 \| entropy \| level_tail \(deciding\) \| different \|", text, re.M)
 
 
-def test_skipped_runs_are_reported(study_report: tuple[ReportResult, list[str]]) -> None:
+def test_method_section_states_the_margins_and_alpha_used(study_report: tuple[ReportResult, list[str]]) -> None:
+    text = study_report[0].report_path.read_text()
+    assert "at level 0.9 (two one-sided tests at 0.05)" in text
+    assert "1 look (a fixed seed list): alpha is not split" in text
+    assert "| kl | level (log ratio) | factor 1.5 either way: log(1.5) = 0.4055 |" in text
+    assert "| eval_return | final_return (a drop hurts) | 0.1 x (baseline final return - random return) |" in text
+    assert "random-policy return 23.68 (from the table in study/margins.py)" in text
+    assert re.search(r"windows \(env_steps\): final \[48000, 60000\]; tail \[30000, 60000\]; learning \[0, \d+\]",
+                     text)
+
+
+def test_runs_left_out_skipped_and_diverged_are_listed(study_report: tuple[ReportResult, list[str]]) -> None:
     result, caught = study_report
-    assert any("method 'skip_k' is not one of vanilla, subsample" in w for w in caught)
-    assert "method 'skip_k' is not one of" in result.report_path.read_text()
+    text = result.report_path.read_text()
+    assert any("method 'skip_k' is not one of vanilla, subsample, steps_matched" in w for w in caught)
+    assert "## Runs left out by status" in text
+    assert re.search(r"env 'CartPole-v1' subsample p=0\.9 seed=7 \(run \w+\): trial_status 'stopped'", text)
+    assert re.search(r"env 'CartPole-v1' subsample p=0\.8 seed=8 \(run \w+\): trial_status 'failed'", text)
+    assert "- diverged seeds: p=0.5 seed 9 (at 20000)" in text
+    summary = json.loads(result.summary_path.read_text())
+    assert len(summary["left_out_runs"]) == 2
+    assert summary["envs"][ENV]["diverged"] == [{"p": 0.5, "seed": 9, "last_env_steps": 20000.0}]
+
+
+def test_summary_json_is_the_analysis_summary(study_report: tuple[ReportResult, list[str]]) -> None:
+    result, _ = study_report
+    summary = json.loads(result.summary_path.read_text())
+    expected = json.loads(json.dumps(result.analysis.to_summary("study")))
+    assert {k: v for k, v in summary.items() if k != "left_out_runs"} == expected
+    env = summary["envs"][ENV]
+    assert (env["p_star"], env["p_different"]) == (0.7, 0.65)
+    assert env["verdicts"]["0.65"]["entropy"]["verdict"] == "different"
+    assert env["verdicts"]["0.9"]["eval_return"]["verdict"] == "equivalent"
+
+
+def test_mechanism_inputs_and_the_steps_matched_arm_are_shown(study_report: tuple[ReportResult, list[str]]) -> None:
+    text = study_report[0].report_path.read_text()
+    assert "### Mechanism inputs (not judged)" in text
+    assert "| p | kl_after | entropy_squashed | grad_noise_scale |" in text
+    assert "B_simple / T at p = 1: 0.25 [0.25, 0.25] (B_simple 250, T = rollout_steps 1000), beside p* = 0.7" in text
+    assert "### steps_matched arm" in text
+    assert re.search(r"^\| 0\.7 \| [\d.]+ \[[\d.]+, [\d.]+\] \(5\) \| [\d.]+ \[[\d.]+, [\d.]+\] \(3\) \|$", text, re.M)
+    assert re.search(r"^\| 0\.9 \| [\d.]+ \[[\d.]+, [\d.]+\] \(5\) \| - \|$", text, re.M)
 
 
 def test_report_files_exist_and_pngs_are_valid_images(study_report: tuple[ReportResult, list[str]]) -> None:
     result, _ = study_report
     out = result.report_path.parent
     assert sorted(p.name for p in out.iterdir()) == [
-        "Synth-v0_agreement.png", "Synth-v0_curves.png", "report.md"]
+        "CartPole-v1_curves.png", "CartPole-v1_verdicts.png", "report.md", "summary.json"]
     text = result.report_path.read_text()
     for path in result.figure_paths:
         assert f"]({path.name})" in text  # embedded by a relative path
@@ -145,30 +226,74 @@ def test_report_files_exist_and_pngs_are_valid_images(study_report: tuple[Report
         pixels = mpimg.imread(path)
         assert pixels.ndim == 3 and min(pixels.shape[:2]) > 200
         assert pixels.std() > 0.01  # not a blank canvas
+    env = result.analysis.envs[ENV]
+    assert grid_metrics(env) == STABILITY_METRICS
+    grid = mpimg.imread(out / "CartPole-v1_verdicts.png")
+    assert grid.shape[1] == pytest.approx(100 * (1.9 * len(STABILITY_METRICS) + 2.5), abs=2)  # width from metrics
+    # The curves plot has a panel for each of the 6 stability metrics, return_mean and the 3 mechanism
+    # inputs: 10 panels in rows of 3 -> 4 rows (a fixed 2 x 3 grid would have dropped four).
+    curves = mpimg.imread(out / "CartPole-v1_curves.png")
+    assert curves.shape[0] == pytest.approx(100 * 3.6 * 4, abs=2)
 
 
-def test_analysis_run_holds_the_report_as_artifacts(
-    store: tuple[str, Path], study_report: tuple[ReportResult, list[str]]
+def test_analysis_run_is_nested_holds_p_star_and_the_files(
+    store: tuple[str, Path, str], study_report: tuple[ReportResult, list[str]]
 ) -> None:
     result, _ = study_report
-    run = MlflowClient(tracking_uri=store[0]).get_run(result.analysis_run_id)
+    client = MlflowClient(tracking_uri=store[0])
+    run = client.get_run(result.analysis_run_id)
     assert run.data.tags[names.TAG_ROLE] == names.ROLE_ANALYSIS
+    assert run.data.tags[names.TAG_STAGE] == names.STAGE_THRESHOLD
+    assert run.data.tags[names.TAG_PARENT] == store[2]  # the latest threshold stage run
+    assert run.data.tags["p_star"] == "0.7" and run.data.metrics["p_star"] == 0.7
+    assert "| CartPole-v1 | 0.7 | [0.65, 0.7] |" in run.data.tags[TAG_NOTE]
     assert run.info.run_name == "analysis" and run.info.status == "FINISHED"
-    artifacts = {a.path for a in MlflowClient(tracking_uri=store[0]).list_artifacts(result.analysis_run_id)}
-    assert artifacts == {"report.md", "Synth-v0_curves.png", "Synth-v0_agreement.png"}
+    artifacts = {a.path for a in client.list_artifacts(result.analysis_run_id)}
+    assert artifacts == {"report.md", "summary.json", "CartPole-v1_curves.png", "CartPole-v1_verdicts.png"}
+
+
+def test_a_rerun_replaces_the_previous_analysis_run(empty_db: Path, tmp_path: Path) -> None:
+    uri = _copy_store(empty_db, tmp_path)
+    client = MlflowClient(tracking_uri=uri)
+    log_threshold_study(client, tmp_path, "two-envs", (1.0, 0.9, 0.6), n_seeds=3, envs=(ENV, "Acrobot-v1"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        first = write_report("two-envs", uri, tmp_path / "r1")
+        second = write_report("two-envs", uri, tmp_path / "r2", alpha=0.1, looks=2)
+    assert second.replaced_runs == (first.analysis_run_id,)
+    assert client.get_run(first.analysis_run_id).info.lifecycle_stage == "deleted"
+    live = analysis_runs(client, find_experiment(client, "two-envs"))
+    assert [r.info.run_id for r in live] == [second.analysis_run_id]
+    run = client.get_run(second.analysis_run_id)
+    assert set(run.data.metrics) == {"p_star_CartPole-v1", "p_star_Acrobot-v1"}  # one per env
+    assert run.data.params == {"alpha": "0.1", "looks": "2"}
+    text = second.report_path.read_text()
+    assert "2 planned looks (seed waves): Bonferroni split, alpha / looks = 0.1 / 2 = 0.05 per look" in text
+    # Without mechanism inputs or a steps_matched arm the report says nothing about them.
+    assert "Mechanism inputs" not in text and "steps_matched arm" not in text
+
+
+def test_facts_can_be_given_for_an_env_outside_the_table(empty_db: Path, tmp_path: Path) -> None:
+    uri = _copy_store(empty_db, tmp_path)
+    log_threshold_study(MlflowClient(tracking_uri=uri), tmp_path, "synth", (1.0, 0.9), n_seeds=3, envs=("Synth-v0",))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = write_report("synth", uri, tmp_path / "r", facts={"Synth-v0": EnvFacts(-10.0, 2, "given")})
+    assert result.analysis.envs["Synth-v0"].facts.random_return == -10.0
+    assert json.loads(result.summary_path.read_text())["envs"]["Synth-v0"]["random_return_source"] == "given"
 
 
 @pytest.mark.parametrize(("experiment", "message"), [
     ("nope", r"error: unknown experiment 'nope' at sqlite:///.*; experiments: Default, no-baseline, study, "
              r"tune-only"),
     ("tune-only", r"error: experiment 'tune-only' has no threshold-stage runs"),
-    ("no-baseline", r"error: env 'Synth-v0': no baseline runs with p = 1; found p = 0.9, 0.5"),
+    ("no-baseline", r"error: env 'CartPole-v1': no baseline runs with p = 1; found p = 0.9, 0.5"),
     (None, r"error: several experiments have threshold-stage runs \(no-baseline, study\); pick one"),
 ])
 def test_bad_input_exits_2_with_a_message(
-    store: tuple[str, Path], capsys: pytest.CaptureFixture[str], experiment: str | None, message: str
+    store: tuple[str, Path, str], capsys: pytest.CaptureFixture[str], experiment: str | None, message: str
 ) -> None:
-    uri, root = store
+    uri, root, _ = store
     argv = ["--tracking-uri", uri, "--out", str(root / "unused")]
     argv += ["--experiment", experiment] if experiment else []
     assert main(argv) == 2
@@ -178,23 +303,23 @@ def test_bad_input_exits_2_with_a_message(
     assert not (root / "unused").exists()
 
 
-def test_single_seed_warns_and_still_writes_the_report(
+def test_two_seeds_warn_and_still_write_an_insufficient_report(
     empty_db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     uri = _copy_store(empty_db, tmp_path)
-    log_threshold_study(MlflowClient(tracking_uri=uri), tmp_path, "single", (1.0, 0.75), n_seeds=1)
+    log_threshold_study(MlflowClient(tracking_uri=uri), tmp_path, "few", (1.0, 0.75), n_seeds=2)
     monkeypatch.chdir(tmp_path)
     assert main(["--tracking-uri", uri]) == 0  # the only experiment with threshold runs; default --out
     captured = capsys.readouterr()
-    assert "warning: env 'Synth-v0': CIs need >= 2 seeds per p" in captured.err
-    summary_row = r"^Synth-v0\s+1\s+insufficient data at p = 0\.75\s+0\.75$"
+    assert "warning: env 'CartPole-v1': a verdict needs >= 3 seeds per side (p=1: 2, p=0.75: 2 seed(s))" in captured.err
+    summary_row = r"^CartPole-v1\s+1\s+\[none, 1\]\s+p = 0\.75: \w+ \w+ insufficient .*\s+0\.75$"
     assert re.search(summary_row, captured.out, re.M), captured.out
-    out = tmp_path / "reports" / "single"
-    assert (out / "report.md").is_file() and (out / "Synth-v0_agreement.png").is_file()
-    assert "insufficient data" in (out / "report.md").read_text()
+    out = tmp_path / "reports" / "few"
+    assert (out / "report.md").is_file() and (out / "CartPole-v1_verdicts.png").is_file()
+    assert json.loads((out / "summary.json").read_text())["envs"][ENV]["open_p"] == [1.0, 0.75]
 
 
-def test_module_entry_point_reports_errors_without_traceback(store: tuple[str, Path]) -> None:
+def test_module_entry_point_reports_errors_without_traceback(store: tuple[str, Path, str]) -> None:
     command = [sys.executable, "-m", "study.report", "--tracking-uri", store[0], "--experiment", "nope"]
     proc = subprocess.run(command, capture_output=True, text=True, timeout=120,
                           cwd=Path(__file__).resolve().parents[1])

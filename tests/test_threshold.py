@@ -1,185 +1,227 @@
-"""study.threshold on synthetic metric histories whose answer is known by construction."""
+"""study.threshold on synthetic studies whose answer is known by construction: verdicts, the walk, errors."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+import warnings
 
 import numpy as np
 import pytest
+from scipy import stats
 
+from study.margins import EnvFacts, Margins
 from study.threshold import (
-    AgreementCriteria, History, RunKey, ThresholdError, ThresholdWarning, Verdict, analyse, iqm, variability,
+    Harm, History, RunKey, SeedRun, ThresholdError, ThresholdWarning, Verdict, Windows, analyse, combine,
+    decide, open_p, variability, welch_interval,
 )
-from trainables.ppo.metrics import ENTROPY, EVAL_RETURN, KL, STABILITY_METRICS
-
-PS = (1.0, 0.9, 0.8, 0.75, 0.7, 0.65, 0.5)
-ENV = "Synth-v0"
-T = 60  # updates per run; the stability window (last half) holds 30
+from threshold_helpers import ENTROPY, ENV, EVAL_RETURN, FACTS, KL, PS, synthetic_runs
+from trainables.ppo.metrics import STABILITY_METRICS
 
 
-def no_change(p: float) -> float:
-    return 0.0
-
-
-def synthetic_runs(
-    seed: int,
-    *,
-    ps: tuple[float, ...] = PS,
-    n_seeds: int = 5,
-    entropy_drift: Callable[[float], float] = no_change,
-    kl_noise: Callable[[float], float] = lambda p: 1.0,
-    level_shift: Callable[[float], float] = no_change,
-    return_drop: Callable[[float], float] = no_change,
-) -> dict[RunKey, dict[str, History]]:
-    """Every metric = slow trend + per-seed offset (SD 0.02) + white noise (SD 0.05, varying 5% by seed).
-
-    entropy_drift(p): entropy gains a ramp reaching that value at the end of training (the paper's
-    "entropy drifting"); kl_noise(p) multiplies KL's noise SD; level_shift(p) shifts every metric's
-    level; return_drop(p) subtracts that fraction of the return (base return about 100).
-    """
-    rng = np.random.default_rng(seed)
-    steps = np.arange(1, T + 1) * 1000.0
-    ramp = np.linspace(0.0, 1.0, T)
-    runs: dict[RunKey, dict[str, History]] = {}
-    for p in ps:
-        for s in range(n_seeds):
-            metrics = {}
-            for metric in STABILITY_METRICS:
-                noise_sd = 0.05 * (1.0 + 0.05 * rng.normal()) * (kl_noise(p) if metric == KL else 1.0)
-                offset = rng.normal(0.0, 0.02) + level_shift(p)
-                values = 1.0 - 0.5 * ramp + offset + rng.normal(0.0, noise_sd, T)
-                if metric == ENTROPY:
-                    values = values + entropy_drift(p) * ramp
-                if metric == EVAL_RETURN:
-                    values = 100.0 * values * (1.0 - return_drop(p))
-                metrics[metric] = History(steps, values)
-            runs[RunKey(ENV, p, s)] = metrics
-    return runs
+def quiet_analyse(runs: dict[RunKey, SeedRun], **kwargs: object):  # type: ignore[no-untyped-def]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ThresholdWarning)
+        return analyse(runs, FACTS, **kwargs)  # type: ignore[arg-type]
 
 
 def drift_below_07(p: float) -> float:
     return 0.5 if p < 0.7 else 0.0
 
 
-@pytest.mark.parametrize(("seed", "sign"), [(0, 1.0), (1, -1.0)])
-def test_entropy_drift_below_07_gives_p_star_07_with_entropy_breaking_first(seed: int, sign: float) -> None:
-    env = analyse(synthetic_runs(seed, entropy_drift=lambda p: sign * drift_below_07(p))).envs[ENV]
-    assert env.p_star == 0.7
-    assert env.breaking_p == 0.65
-    assert env.first_breaking == (ENTROPY,)
-    assert not env.limited_by_data
-    level = env.verdicts[(0.5, ENTROPY)].comparisons[0]
-    assert level.criterion == "level" and level.verdict is Verdict.DISAGREES
-    # The drift is clearly past the margin, in its own direction (the level test is two-sided).
-    near_edge = level.ci_low if sign > 0 else -level.ci_high
-    assert near_edge > level.margin > 0
-    for p in (0.9, 0.8, 0.75, 0.7):
-        assert all(env.verdicts[(p, m)].verdict is Verdict.AGREES for m in STABILITY_METRICS)
+def test_same_distribution_with_small_noise_is_equivalent_everywhere() -> None:
+    for seed in range(30, 34):
+        env = quiet_analyse(synthetic_runs(seed, n_seeds=10)).envs[ENV]
+        assert env.p_star == 0.5, (seed, env.stop_reason)
+        assert env.stop_p is None and env.p_different is None and env.non_monotone == ()
+        assert {v.verdict for v in env.verdicts.values()} == {Verdict.EQUIVALENT}
+        assert open_p(env) == ()
+        assert env.stop_reason.startswith("every tested p is equivalent")
 
 
-def test_noise_within_tolerance_does_not_move_p_star() -> None:
-    # Every p < 1 is shifted by half a seed SD on every metric, KL is 10% noisier, the return 2% lower.
-    # Eight independent studies, because one lucky draw would prove little.
-    for seed in range(20, 28):
-        runs = synthetic_runs(seed, entropy_drift=drift_below_07, kl_noise=lambda p: 1.1 if p < 1 else 1.0,
-                              level_shift=lambda p: 0.01 if p < 1 else 0.0,
-                              return_drop=lambda p: 0.02 if p < 1 else 0.0)
-        env = analyse(runs).envs[ENV]
-        assert (env.p_star, env.first_breaking) == (0.7, (ENTROPY,)), f"study seed {seed}"
+def test_entropy_drift_below_07_stops_the_walk_there() -> None:
+    for seed in range(20, 24):
+        env = quiet_analyse(synthetic_runs(seed, n_seeds=10, entropy_drift=drift_below_07)).envs[ENV]
+        assert (env.p_star, env.stop_p, env.stop_metric) == (0.7, 0.65, ENTROPY), (seed, env.stop_reason)
+        assert env.stop_verdict is Verdict.DIFFERENT and env.p_different == 0.65
+        # The drift ramps up over training, so the tail level (mean +0.375) is far past the margin 0.05.
+        assert env.stop_criterion == "level_tail"
+        assert env.stop_reason.startswith("p = 0.65: entropy level_tail different")
+        assert open_p(env) == ()  # a different stop is settled
 
 
-def test_same_distribution_agrees_everywhere() -> None:
-    for seed in range(30, 36):
-        env = analyse(synthetic_runs(seed)).envs[ENV]
-        assert env.p_star == 0.5, f"study seed {seed}"
-        assert env.breaking_p is None and env.first_breaking == ()
-        assert all(abs(v.effect) < 1 for v in env.verdicts.values())
+def test_kl_noisier_below_08_is_caught_by_variability() -> None:
+    env = quiet_analyse(synthetic_runs(5, n_seeds=10, noise_factor=lambda p: 2.0 if p < 0.8 else 1.0)).envs[ENV]
+    assert (env.p_star, env.stop_p, env.stop_metric) == (0.8, 0.75, KL), env.stop_reason
+    tail = next(c for c in env.verdicts[(0.75, KL)].criteria if c.name == "variability_tail")
+    assert tail.verdict is Verdict.DIFFERENT and tail.scale == "log ratio"
+    assert tail.estimate == pytest.approx(math.log(2.0), abs=0.08)
+    # A steadier kl (half the noise) is never held against p.
+    env = quiet_analyse(synthetic_runs(6, n_seeds=10, noise_factor=lambda p: 0.5 if p < 1 else 1.0)).envs[ENV]
+    assert all(env.verdicts[(p, KL)].verdict is Verdict.EQUIVALENT for p in env.p_values)
 
 
-def test_kl_noisier_below_08_is_detected_as_variability() -> None:
-    env = analyse(synthetic_runs(5, kl_noise=lambda p: 3.0 if p < 0.8 else 1.0)).envs[ENV]
-    assert env.p_star == 0.8
-    assert env.first_breaking == (KL,)
-    var = env.verdicts[(0.75, KL)].comparisons[1]
-    assert var.criterion == "variability" and var.verdict is Verdict.DISAGREES
-    assert var.delta == pytest.approx(np.log(3.0), abs=0.2)
+def test_return_is_one_sided_higher_is_equivalent_lower_is_different() -> None:
+    runs = synthetic_runs(6, n_seeds=10, return_drop=lambda p: {0.9: -0.3, 0.8: 0.3}.get(p, 0.0))
+    env = quiet_analyse(runs).envs[ENV]
+    assert env.verdicts[(0.9, EVAL_RETURN)].verdict is Verdict.EQUIVALENT  # 30% better
+    worse = env.verdicts[(0.8, EVAL_RETURN)]
+    assert worse.verdict is Verdict.DIFFERENT and worse.deciding.harm is Harm.DECREASE
+    assert worse.estimate == pytest.approx(-30.0, abs=2.0)
+    assert worse.margin == pytest.approx(10.0, rel=0.02)  # 10% of the baseline's gap over random (0)
+    assert (env.p_star, env.stop_p, env.stop_metric) == (0.9, 0.8, EVAL_RETURN)
 
 
-def test_return_is_one_sided_higher_agrees_lower_does_not() -> None:
-    runs = synthetic_runs(6, return_drop=lambda p: {0.9: -0.3, 0.8: 0.3}.get(p, 0.0))
-    env = analyse(runs).envs[ENV]
-    assert env.verdicts[(0.9, EVAL_RETURN)].verdict is Verdict.AGREES  # 30% better
-    assert env.verdicts[(0.8, EVAL_RETURN)].verdict is Verdict.DISAGREES  # 30% worse
-    assert env.p_star == 0.9 and env.first_breaking == (EVAL_RETURN,)
+def test_p_different_and_non_monotone_flags() -> None:
+    # p = 0.8 clearly worse, p = 0.75 and below fine again: p* = 0.9, p_different = 0.8, the rest flagged.
+    runs = synthetic_runs(7, n_seeds=10, return_drop=lambda p: 0.4 if p == 0.8 else 0.0)
+    env = quiet_analyse(runs).envs[ENV]
+    assert (env.p_star, env.p_different, env.stop_p) == (0.9, 0.8, 0.8)
+    assert env.non_monotone == (0.75, 0.7, 0.65, 0.5)
+    # The largest p shown different is reported even when the walk stopped above it for lack of data.
+    runs = synthetic_runs(8, n_seeds=10, return_drop=lambda p: 0.4 if p <= 0.7 else 0.0)
+    runs = {k: v for k, v in runs.items() if not (k.p == 0.8 and k.seed >= 2)}
+    env = quiet_analyse(runs).envs[ENV]
+    assert (env.p_star, env.stop_p, env.stop_verdict, env.p_different) == (0.9, 0.8, Verdict.INSUFFICIENT, 0.7)
 
 
-def test_missing_baseline_is_a_clear_error() -> None:
-    runs = synthetic_runs(0, ps=(0.9, 0.5), n_seeds=2)
-    with pytest.raises(ThresholdError, match=r"env 'Synth-v0': no baseline runs with p = 1; "
-                                             r"found p = 0\.9, 0\.5"):
-        analyse(runs)
-
-
-def test_single_seed_warns_and_gives_insufficient_data() -> None:
-    with pytest.warns(ThresholdWarning, match=r"CIs need >= 2 seeds"):
-        result = analyse(synthetic_runs(0, n_seeds=1))
+def test_two_seeds_are_insufficient_and_open() -> None:
+    with pytest.warns(ThresholdWarning):
+        result = analyse(synthetic_runs(0, n_seeds=2, ps=(1.0, 0.9, 0.75)), FACTS)
     env = result.envs[ENV]
     assert {v.verdict for v in env.verdicts.values()} == {Verdict.INSUFFICIENT}
-    assert env.p_star == 1.0 and env.breaking_p == 0.9 and env.limited_by_data
-    assert any(">= 2 seeds" in w for w in result.warnings)
+    assert env.p_star == 1.0 and env.stop_p == 0.9 and env.stop_verdict is Verdict.INSUFFICIENT
+    assert "insufficient" in env.stop_reason
+    note = env.verdicts[(0.9, KL)].deciding.note
+    assert "2 seed(s) at p and 2 at the baseline" in note and ">= 3" in note
+    assert open_p(env) == (1.0, 0.9)
 
 
-def test_one_p_with_one_seed_stops_the_walk_there() -> None:
-    runs = {k: v for k, v in synthetic_runs(7).items() if not (k.p == 0.75 and k.seed > 0)}
-    with pytest.warns(ThresholdWarning, match=r"p=0\.75: 1"):
-        env = analyse(runs).envs[ENV]
+def test_one_p_with_too_few_seeds_stops_the_walk_there() -> None:
+    runs = {k: v for k, v in synthetic_runs(7, n_seeds=10).items() if not (k.p == 0.75 and k.seed > 1)}
+    env = quiet_analyse(runs).envs[ENV]
     assert env.verdicts[(0.75, KL)].verdict is Verdict.INSUFFICIENT
-    assert env.p_star == 0.8 and env.breaking_p == 0.75 and env.limited_by_data
+    assert (env.p_star, env.stop_p, env.stop_verdict) == (0.8, 0.75, Verdict.INSUFFICIENT)
+    assert open_p(env) == (1.0, 0.75)
+    assert env.non_monotone == (0.7, 0.65, 0.5)
 
 
-def test_metric_missing_everywhere_is_named_in_the_error() -> None:
-    runs = {k: {m: h for m, h in v.items() if m != KL} for k, v in synthetic_runs(0, n_seeds=2).items()}
-    with pytest.raises(ThresholdError, match=r"metric 'kl' is missing from every run"):
-        analyse(runs)
+def test_inconclusive_stop_is_open_and_says_how_many_seeds() -> None:
+    # A 5% drop with 20% seed noise and 5 seeds: neither inside nor beyond the 10% margin.
+    runs = synthetic_runs(3, n_seeds=5, ps=(1.0, 0.9), return_sd=0.2, return_drop=lambda p: 0.05 * (p < 1))
+    env = quiet_analyse(runs).envs[ENV]
+    v = env.verdicts[(0.9, EVAL_RETURN)]
+    assert v.verdict is Verdict.INCONCLUSIVE and env.stop_verdict is Verdict.INCONCLUSIVE
+    assert open_p(env) == (1.0, 0.9)
+    needed = v.deciding.seeds_needed
+    assert needed is not None and (needed.n is None or needed.n > 5), needed
 
 
-def test_metric_missing_from_one_run_warns_and_uses_the_other_seeds() -> None:
-    runs = synthetic_runs(8)
-    del runs[RunKey(ENV, 0.9, 2)][ENTROPY]
-    with pytest.warns(ThresholdWarning, match=r"p=0\.9 seed=2: metric\(s\) 'entropy' missing"):
-        env = analyse(runs).envs[ENV]
-    assert env.verdicts[(0.9, ENTROPY)].comparisons[0].n_p == 4
+def test_looks_split_alpha_and_widen_every_interval() -> None:
+    runs = synthetic_runs(9, n_seeds=5, ps=(1.0, 0.9))
+    one, four = quiet_analyse(runs), quiet_analyse(runs, looks=4)
+    assert (one.ci_level, four.ci_level) == (pytest.approx(0.9), pytest.approx(0.975))
+    assert four.alpha_per_look == pytest.approx(0.0125)
+    a = one.envs[ENV].verdicts[(0.9, EVAL_RETURN)].deciding
+    b = four.envs[ENV].verdicts[(0.9, EVAL_RETURN)].deciding
+    ratio = stats.t.ppf(1 - 0.0125, a.df) / stats.t.ppf(0.95, a.df)
+    assert (b.ci_high - b.ci_low) == pytest.approx((a.ci_high - a.ci_low) * ratio, rel=1e-9)
 
 
-def test_run_stopped_early_is_left_out_of_final_windows() -> None:
-    runs = synthetic_runs(9)
-    short = RunKey(ENV, 0.8, 0)
-    runs[short] = {m: History(h.steps[:20], h.values[:20]) for m, h in runs[short].items()}
-    with pytest.warns(ThresholdWarning, match=r"p=0\.8 seed=0: no 'kl', .*'eval_return' values in "
-                                              r"the final window \(run ends at 20000 of 60000"):
-        env = analyse(runs).envs[ENV]
-    assert env.verdicts[(0.8, EVAL_RETURN)].comparisons[0].n_p == 4
+def test_welch_interval_and_decide_by_hand() -> None:
+    x, y = np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0, 8.0])
+    ci = welch_interval(x, y, 0.9)
+    a, b = 1.0 / 3, (20.0 / 3) / 4  # var/n per side
+    df = (a + b) ** 2 / (a * a / 2 + b * b / 3)
+    half = stats.t.ppf(0.95, df) * math.sqrt(a + b)
+    assert (ci.estimate, ci.df) == (pytest.approx(-3.0), pytest.approx(df))
+    assert (ci.low, ci.high) == (pytest.approx(-3.0 - half), pytest.approx(-3.0 + half))
+    # scipy's Welch test agrees on the degrees of freedom and the standard error.
+    res = stats.ttest_ind(x, y, equal_var=False)
+    assert res.df == pytest.approx(df) and res.statistic == pytest.approx(-3.0 / math.sqrt(a + b))
+    # Zero noise: the interval is the point.
+    assert welch_interval(np.full(3, 5.0), np.full(3, 5.0), 0.9)[:3] == (0.0, 0.0, 0.0)
+    m = 1.0
+    assert decide(-0.5, 0.5, m, Harm.BOTH) is Verdict.EQUIVALENT
+    assert decide(-1.5, 0.5, m, Harm.BOTH) is Verdict.INCONCLUSIVE
+    assert decide(1.1, 2.0, m, Harm.BOTH) is Verdict.DIFFERENT
+    assert decide(-3.0, -1.2, m, Harm.BOTH) is Verdict.DIFFERENT
+    assert decide(-0.9, 5.0, m, Harm.DECREASE) is Verdict.EQUIVALENT  # a rise never hurts
+    assert decide(-3.0, -1.1, m, Harm.DECREASE) is Verdict.DIFFERENT
+    assert decide(-3.0, 0.9, m, Harm.INCREASE) is Verdict.EQUIVALENT  # a fall never hurts
+    assert decide(1.1, 3.0, m, Harm.INCREASE) is Verdict.DIFFERENT
+    assert decide(0.5, 1.5, m, Harm.INCREASE) is Verdict.INCONCLUSIVE
+
+
+def test_combine_order() -> None:
+    v = Verdict
+    assert combine([v.EQUIVALENT, v.INCONCLUSIVE, v.INSUFFICIENT, v.DIFFERENT]) is v.DIFFERENT
+    assert combine([v.EQUIVALENT, v.INCONCLUSIVE, v.INSUFFICIENT]) is v.INSUFFICIENT
+    assert combine([v.EQUIVALENT, v.INCONCLUSIVE]) is v.INCONCLUSIVE
+    assert combine([v.EQUIVALENT, v.EQUIVALENT]) is v.EQUIVALENT
+
+
+def test_variability_by_hand() -> None:
+    # diff of [0, 1, 3, 6] = [1, 2, 3]: std (ddof=1) 1, divided by sqrt(2).
+    assert variability(np.array([0.0, 1.0, 3.0, 6.0])) == pytest.approx(1 / np.sqrt(2))
+    noise = np.random.default_rng(0).normal(0.0, 0.1, 2000)
+    assert variability(np.linspace(0.0, 50.0, 2000) + noise) == pytest.approx(variability(noise), rel=0.01)
+    assert math.isnan(variability(np.array([1.0, 2.0])))
+
+
+def test_every_metric_gets_its_criteria() -> None:
+    env = quiet_analyse(synthetic_runs(1, ps=(1.0, 0.9))).envs[ENV]
+    assert {m for _, m in env.verdicts} == set(STABILITY_METRICS)
+    assert [c.name for c in env.verdicts[(0.9, EVAL_RETURN)].criteria] == ["final_return"]
+    assert [c.name for c in env.verdicts[(0.9, KL)].criteria] == [
+        "level_tail", "level_learning", "variability_tail", "variability_learning"]
 
 
 def test_analysis_is_reproducible() -> None:
     runs = synthetic_runs(10, entropy_drift=drift_below_07)
-    a, b = analyse(runs).envs[ENV], analyse(runs).envs[ENV]
-    assert [c for v in a.verdicts.values() for c in v.comparisons] == \
-        [c for v in b.verdicts.values() for c in v.comparisons]
+    assert quiet_analyse(runs).to_summary("x") == quiet_analyse(runs).to_summary("x")
 
 
-def test_iqm_and_variability_by_hand() -> None:
-    # Sorted: 0 1 2 3 4 5 6 100; trimming a quarter from each end keeps 2 3 4 5.
-    assert iqm(np.array([100.0, 0, 1, 2, 3, 4, 5, 6])) == pytest.approx(3.5)
-    # diff of [0, 1, 3, 6] = [1, 2, 3]: std (ddof=1) 1, divided by sqrt(2).
-    assert variability(np.array([0.0, 1.0, 3.0, 6.0])) == pytest.approx(1 / np.sqrt(2))
-    # A steep trend barely changes the noise estimate (first differences remove it).
-    noise = np.random.default_rng(0).normal(0.0, 0.1, 2000)
-    assert variability(np.linspace(0.0, 50.0, 2000) + noise) == pytest.approx(variability(noise), rel=0.01)
+def test_missing_baseline_is_a_clear_error() -> None:
+    runs = synthetic_runs(0, ps=(0.9, 0.5), n_seeds=3)
+    with pytest.raises(ThresholdError, match=r"env 'Synth-v0': no baseline runs with p = 1; "
+                                             r"found p = 0\.9, 0\.5"):
+        analyse(runs, FACTS)
 
 
-def test_criteria_are_validated() -> None:
-    with pytest.raises(ValueError, match=r"seed_tol must be >= 0"):
-        AgreementCriteria(seed_tol=-1.0)
-    with pytest.raises(ValueError, match=r"return_window must be in \(0, 1\]"):
-        AgreementCriteria(return_window=0.0)
+def test_bad_arguments_are_clear_errors() -> None:
+    runs = synthetic_runs(0, ps=(1.0, 0.9), n_seeds=3)
+    with pytest.raises(ThresholdError, match=r"alpha must be in \(0, 0\.5\), got 0\.5"):
+        analyse(runs, FACTS, alpha=0.5)
+    with pytest.raises(ThresholdError, match=r"looks must be an integer >= 1 \(planned seed waves\), got 0"):
+        analyse(runs, FACTS, looks=0)
+    with pytest.raises(ThresholdError, match=r"no EnvFacts for env 'Synth-v0' \(facts given for: Other-v0\)"):
+        analyse(runs, {"Other-v0": EnvFacts(0.0, 1)})
+    with pytest.raises(ThresholdError, match=r"SeedRun.status must be one of completed, diverged, got 'stopped'"):
+        SeedRun({}, "stopped")
+    with pytest.raises(ThresholdError, match=r"Windows.tail_fraction must be in \(0, 1\], got 0"):
+        Windows(tail_fraction=0)
+    with pytest.raises(ThresholdError, match=r"expected a SeedRun, got dict"):
+        analyse({RunKey(ENV, 1.0, 0): {KL: History(np.zeros(1), np.zeros(1))}}, FACTS)  # type: ignore[dict-item]
+
+
+def test_metric_missing_everywhere_is_insufficient_not_an_error() -> None:
+    runs = {k: SeedRun({m: h for m, h in r.histories.items() if m != KL}) for k, r in
+            synthetic_runs(0, ps=(1.0, 0.9), n_seeds=4).items()}
+    with pytest.warns(ThresholdWarning, match=r"metric 'kl' is missing from every run"):
+        env = analyse(runs, FACTS).envs[ENV]
+    assert env.verdicts[(0.9, KL)].verdict is Verdict.INSUFFICIENT
+    assert env.stop_metric == KL and env.p_star == 1.0
+
+
+def test_margins_are_used_as_declared() -> None:
+    runs = synthetic_runs(2, n_seeds=10, ps=(1.0, 0.9), level_shift=lambda p: 0.08 * (p < 1))
+    env = quiet_analyse(runs).envs[ENV]
+    ent = env.verdicts[(0.9, ENTROPY)]
+    assert ent.margin == pytest.approx(0.05) and ent.verdict is Verdict.DIFFERENT  # shift 0.08 > 0.05
+    env = quiet_analyse(runs, margins=Margins(entropy=0.2, explained_variance=0.2, value_bias=0.1)).envs[ENV]
+    ent = env.verdicts[(0.9, ENTROPY)]
+    assert ent.margin == pytest.approx(0.2) and ent.verdict is Verdict.EQUIVALENT
+    # Continuous control: the entropy margin is per action dimension.
+    env = analyse(runs, {ENV: EnvFacts(0.0, 6)}, margins=Margins(entropy=0.05)).envs[ENV]
+    assert env.verdicts[(0.9, ENTROPY)].margin == pytest.approx(0.3)
+    assert PS[0] == 1.0
