@@ -394,7 +394,7 @@ def plot_grid(env: EnvResult, path: Path) -> Path:
     ax.set_yticks(range(len(env.p_values)), labels)
     ax.set_xticks(range(len(metrics)), metrics, rotation=20)
     ax.legend(handles=[Patch(color=c, label=v.value) for v, c in VERDICT_COLORS.items()],
-              loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=4, fontsize=8, frameon=False)
+              loc="upper center", bbox_to_anchor=(0.5, -0.3), ncol=4, fontsize=8, frameon=False)
     ax.set_title(f"{env.env_id}: verdict against p = 1 (text: deciding criterion, estimate in margins M)",
                  fontsize=9)
     fig.tight_layout()
