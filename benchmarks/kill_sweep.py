@@ -76,7 +76,10 @@ def sweep_point(repo: Path, study: Path, seconds: float, timeout: float) -> dict
                                  timeout=timeout)
         row: dict[str, int | str] = {"kill at": f"{seconds:g} s" + (" (ended before)" if finished_before else ""),
                                      "resume exit": resumed.returncode}
-        row.update(count(cwd / "mlflow.db"))
+        try:
+            row.update(count(cwd / "mlflow.db"))
+        except Exception as exc:  # noqa: BLE001 - a broken store is a result of the sweep, not a crash of it
+            row["store"] = f"unreadable: {type(exc).__name__}: {str(exc).splitlines()[0][:80]}"
         return row
 
 
@@ -91,7 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     repo = args.repo.resolve()
     study = (args.study or repo / "search_spaces" / "demo" / "cartpole_quick.py").resolve()
     rows = [sweep_point(repo, study, s, args.timeout) for s in args.kill_at]
-    keys = list(rows[0])
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    for row in rows:
+        for key in keys:
+            row.setdefault(key, "")
     widths = [max(len(k), *(len(str(r[k])) for r in rows)) for k in keys]
     print(f"kill sweep of {study} ({repo})")
     print("  ".join(k.ljust(w) for k, w in zip(keys, widths)))

@@ -59,6 +59,10 @@ STAGE_METRICS: tuple[str, ...] = ("trials", "seed_runs", "env_steps", "wall_time
                                   "failed_trials", "diverged_seeds")
 """Summary metrics of a stage run, logged when the stage ends."""
 
+TAG_P_STAR = "p_star"
+"""Tag and metric of p* on the analysis run (``p_star_<env>`` when the study has several envs)."""
+ANALYSIS_RUN_NAME = "analysis"
+
 TAG_PARENT = "mlflow.parentRunId"  # MLflow's own tag for nested runs
 TAG_NOTE = "mlflow.note.content"  # MLflow's own tag for a run's description
 

@@ -34,8 +34,9 @@ def duration_text(seconds: float) -> str:
 class StageProgress(tune.Callback):
     """Status lines of one Tune run of a stage.
 
-    ``total_steps``: env steps of the whole run if no trial stops early; ``trials``: how many it runs;
-    ``describe(trial)``: the short text of what a trial varies, for its end line.
+    ``total_steps``: env steps of the whole run if no trial stops early, summed over every trial's
+    seeds; ``trials``: how many it runs; ``describe(trial)``: the short text of what a trial varies, for
+    its end line. Env steps count every seed (a trial of 5 seeds at 10k steps has done 50k).
     """
 
     def __init__(self, stage: str, trials: int, total_steps: int, describe: Callable[[Any], str],
@@ -62,7 +63,8 @@ class StageProgress(tune.Callback):
 
     @staticmethod
     def _steps(trial: Any) -> float:
-        return float((trial.last_result or {}).get("env_steps", 0.0))
+        seeds = len(trial.config.get("seeds") or [0])
+        return seeds * float((trial.last_result or {}).get("env_steps", 0.0))
 
     def status_line(self, trials: Sequence[Any]) -> str:
         """The status text for these trials, now."""
@@ -97,8 +99,9 @@ class StageProgress(tune.Callback):
         last = trial.last_result or {}
         eval_return = last.get("eval_return")
         shown = "n/a" if eval_return is None or not math.isfinite(eval_return) else f"{eval_return:.2f}"
+        at = float(last.get("env_steps", 0.0))
         self.printer(f"[{self.stage}] trial {trial.trial_id} {how}: {self.describe(trial)} -> seed-mean "
-                     f"eval_return {shown} at {steps_text(self._steps(trial))} steps")
+                     f"eval_return {shown} at {steps_text(at)} steps")
         self.printer(self.status_line(trials))
 
     def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:

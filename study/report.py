@@ -37,10 +37,10 @@ from mlflow.exceptions import MlflowException  # noqa: E402
 from mlflow.tracking import MlflowClient  # noqa: E402
 from scipy import stats  # noqa: E402
 
-from study import names  # noqa: E402
+from study import names, tracking  # noqa: E402
 from study.margins import EnvFacts, MarginError, Margins, env_facts  # noqa: E402
 from study.threshold import (  # noqa: E402
-    BASELINE_P, MIN_SEEDS, PAPER_P_STAR, STATUS_COMPLETED, STATUS_DIVERGED, EnvResult, History, RunKey,
+    BASELINE_P, MIN_SEEDS, PAPER_P_STAR, EnvResult, History, RunKey,
     SeedRun, ThresholdAnalysis, ThresholdError, ThresholdWarning, Verdict, analyse, final_return, open_p,
     window_values,
 )
@@ -58,23 +58,12 @@ MECHANISM_METRICS: tuple[str, ...] = (KL_AFTER, ENTROPY_SQUASHED, GRAD_NOISE_SCA
 READ_METRICS: tuple[str, ...] = (*STABILITY_METRICS, RETURN_MEAN, *MECHANISM_METRICS)
 """Every metric the report reads from a trial run."""
 
-# Names this module adds to the MLflow layout (study.names keeps the runner's).
-STATUS_FAILED = "failed"
-"""``trial_status`` of a run that errored (left out and listed)."""
-USED_STATUSES: tuple[str, ...] = (STATUS_COMPLETED, STATUS_DIVERGED)
+USED_STATUSES: tuple[str, ...] = (names.STATUS_COMPLETED, names.STATUS_DIVERGED)
 """``trial_status`` values that enter the analysis (``diverged``: an outcome, see study.threshold.SeedRun)."""
-LEFT_OUT_STATUSES: tuple[str, ...] = (names.STATUS_STOPPED, STATUS_FAILED)
+LEFT_OUT_STATUSES: tuple[str, ...] = (names.STATUS_STOPPED, names.STATUS_FAILED)
 """``trial_status`` values the loader leaves out and lists."""
-TAG_NOTE = "mlflow.note.content"
-"""MLflow's own tag for a run's description (shown on its page)."""
-TAG_P_STAR = "p_star"
-"""Tag and metric of p* on the analysis run (``p_star_<env>`` when the study has several envs)."""
 PARAM_ROLLOUT = "rollout_steps"
 """Config name of T, the rollout length (B_simple / T beside p*)."""
-ANALYSIS_RUN_NAME = "analysis"
-
-_FILTER = (f"tags.{names.TAG_ROLE} = '{names.ROLE_TRIAL}' "
-           f"and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")
 
 
 class ReportError(ValueError):
@@ -115,20 +104,6 @@ class ReportResult:
 
 # -- reading MLflow ------------------------------------------------------------------------------------
 
-def _search_all(client: MlflowClient, experiment_id: str, filter_string: str = _FILTER,
-                max_results: int | None = None, order_by: list[str] | None = None) -> list[Run]:
-    """Every run of the experiment matching the filter (search_runs is paged)."""
-    runs: list[Run] = []
-    token: str | None = None
-    while True:
-        page = client.search_runs([experiment_id], filter_string=filter_string,
-                                  max_results=max_results or 1000, page_token=token, order_by=order_by)
-        runs.extend(page)
-        token = page.token
-        if not token or (max_results is not None and len(runs) >= max_results):
-            return runs
-
-
 def find_experiment(client: MlflowClient, name: str | None) -> Experiment:
     """The named experiment, or the only one holding threshold runs when no name is given."""
     if name is not None:
@@ -137,8 +112,7 @@ def find_experiment(client: MlflowClient, name: str | None) -> Experiment:
             listed = ", ".join(sorted(e.name for e in client.search_experiments())) or "none"
             raise ReportError(f"unknown experiment {name!r} at {client.tracking_uri}; experiments: {listed}")
         return experiment
-    experiments = client.search_experiments()
-    with_runs = [e for e in experiments if _search_all(client, e.experiment_id, max_results=1)]
+    experiments, with_runs = tracking.experiments_with(client, tracking.trial_filter(names.STAGE_THRESHOLD))
     if len(with_runs) == 1:
         return with_runs[0]
     if not with_runs:
@@ -154,22 +128,28 @@ def _histories(client: MlflowClient, run: Run) -> dict[str, History]:
     for metric in READ_METRICS:
         if metric not in run.data.metrics:  # never logged: skip the round trip
             continue
-        points = client.get_metric_history(run.info.run_id, metric)
-        if points:
-            out[metric] = History(np.array([m.step for m in points], dtype=float),
-                                  np.array([m.value for m in points], dtype=float))
+        steps, values = tracking.metric_history(client, run.info.run_id, metric)
+        if steps.size:
+            out[metric] = History(steps, values)
     return out
 
 
-def load_threshold_runs(client: MlflowClient, experiment: Experiment) -> LoadedRuns:
+def load_threshold_runs(client: MlflowClient, experiment: Experiment, stage_run_id: str | None = None) -> LoadedRuns:
     """Every usable threshold-stage trial run of the experiment, by arm, with what was left out and why.
 
-    A missing ``trial_status`` tag counts as completed (stores written before the tag). If one (env, p,
-    seed) of an arm appears twice (a stage run again), the later run is kept.
+    ``stage_run_id``: only the runs nested under that threshold stage run; None: those of
+    :func:`analysed_stage_run` (so that a stage run afresh is not mixed with an earlier one), else every
+    threshold trial run (stores written before stage runs). A missing
+    ``trial_status`` tag counts as completed (stores written before the tag). If one (env, p, seed) of an
+    arm appears twice, the later run is kept.
     """
     notes: list[str] = []
     left_out: list[str] = []
-    found = _search_all(client, experiment.experiment_id)
+    if stage_run_id is None:
+        stage = analysed_stage_run(client, experiment)
+        stage_run_id = stage.info.run_id if stage is not None else None
+    found = tracking.search_all(client, experiment.experiment_id,
+                                tracking.trial_filter(names.STAGE_THRESHOLD, stage_run_id))
     if not found:
         raise ReportError(f"experiment {experiment.name!r} has no threshold-stage runs "
                           f"(tags {names.TAG_ROLE}={names.ROLE_TRIAL}, "
@@ -196,7 +176,7 @@ def load_threshold_runs(client: MlflowClient, experiment: Experiment) -> LoadedR
             notes.append(f"run {run_id}: skipped, tags {names.TAG_P}={tags[names.TAG_P]!r} / "
                          f"{names.TAG_SEED}={tags[names.TAG_SEED]!r} are not numbers")
             continue
-        status = tags.get(names.TAG_TRIAL_STATUS, STATUS_COMPLETED)
+        status = tags.get(names.TAG_TRIAL_STATUS, names.STATUS_COMPLETED)
         where = f"env {key.env_id!r} {method} p={key.p:g} seed={key.seed} (run {run_id})"
         if status not in USED_STATUSES:
             why = "" if status in LEFT_OUT_STATUSES else f" (not one of {', '.join(USED_STATUSES)})"
@@ -214,7 +194,7 @@ def load_threshold_runs(client: MlflowClient, experiment: Experiment) -> LoadedR
     arm_runs: dict[RunKey, SeedRun] = {}
     rollout: dict[str, float] = {}
     for (arm, key), run in chosen.items():
-        seed_run = SeedRun(_histories(client, run), run.data.tags.get(names.TAG_TRIAL_STATUS, STATUS_COMPLETED))
+        seed_run = SeedRun(_histories(client, run), run.data.tags.get(names.TAG_TRIAL_STATUS, names.STATUS_COMPLETED))
         (runs if arm == "subsample" else arm_runs)[key] = seed_run
         if arm == "subsample" and key.p == BASELINE_P and PARAM_ROLLOUT in run.data.params:
             try:
@@ -224,20 +204,21 @@ def load_threshold_runs(client: MlflowClient, experiment: Experiment) -> LoadedR
     return LoadedRuns(runs, arm_runs, left_out, notes, rollout)
 
 
-def latest_stage_run(client: MlflowClient, experiment: Experiment) -> Run | None:
-    """The most recently started threshold stage run (tags role=stage, stage=threshold), if any."""
-    found = _search_all(client, experiment.experiment_id,
-                        f"tags.{names.TAG_ROLE} = '{names.ROLE_STAGE}' and "
-                        f"tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'",
-                        order_by=["attributes.start_time DESC"])
-    return max(found, key=lambda r: r.info.start_time or 0) if found else None
+def analysed_stage_run(client: MlflowClient, experiment: Experiment) -> Run | None:
+    """The latest threshold stage run that holds threshold trial runs (None: no stage run has any)."""
+    stages = tracking.search_all(client, experiment.experiment_id, f"tags.{names.TAG_ROLE} = '{names.ROLE_STAGE}' "
+                                 f"and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")
+    for stage in sorted(stages, key=lambda r: r.info.start_time or 0, reverse=True):
+        if tracking.search_all(client, experiment.experiment_id,
+                               tracking.trial_filter(names.STAGE_THRESHOLD, stage.info.run_id), max_results=1):
+            return stage
+    return None
 
 
 def analysis_runs(client: MlflowClient, experiment: Experiment) -> list[Run]:
     """The live analysis runs of the threshold stage (what a new report replaces)."""
-    return _search_all(client, experiment.experiment_id,
-                       f"tags.{names.TAG_ROLE} = '{names.ROLE_ANALYSIS}' and "
-                       f"tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")
+    return tracking.search_all(client, experiment.experiment_id, f"tags.{names.TAG_ROLE} = '{names.ROLE_ANALYSIS}' "
+                               f"and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")
 
 
 # -- small statistics for the report -------------------------------------------------------------------
@@ -619,7 +600,8 @@ def write_report(
     """
     client = MlflowClient(tracking_uri=tracking_uri)
     experiment = find_experiment(client, experiment_name)
-    loaded = load_threshold_runs(client, experiment)
+    stage = analysed_stage_run(client, experiment)
+    loaded = load_threshold_runs(client, experiment, stage.info.run_id if stage is not None else None)
     for text in (*loaded.left_out, *loaded.notes):
         warnings.warn(text, ThresholdWarning, stacklevel=2)
     env_ids = sorted({k.env_id for k in loaded.runs})
@@ -644,32 +626,21 @@ def write_report(
 
     previous = [r.info.run_id for r in analysis_runs(client, experiment)]
     tags = {names.TAG_ROLE: names.ROLE_ANALYSIS, names.TAG_STAGE: names.STAGE_THRESHOLD,
-            TAG_NOTE: "\n".join([f"Threshold analysis of {experiment.name!r}", "", *summary_table(analysis)])}
-    stage = latest_stage_run(client, experiment)
+            names.TAG_NOTE: "\n".join([f"Threshold analysis of {experiment.name!r}", "", *summary_table(analysis)])}
     if stage is not None:
         tags[names.TAG_PARENT] = stage.info.run_id
     single = len(analysis.envs) == 1
-    for env_id, env in analysis.envs.items():
-        tags[TAG_P_STAR if single else f"{TAG_P_STAR}_{_file_stem(env_id)}"] = f"{env.p_star:g}"
-    run = client.create_run(experiment.experiment_id, run_name=ANALYSIS_RUN_NAME, tags=tags)
-    try:
-        for env_id, env in analysis.envs.items():
-            client.log_metric(run.info.run_id, TAG_P_STAR if single else f"{TAG_P_STAR}_{_file_stem(env_id)}",
-                              env.p_star)
-        client.log_param(run.info.run_id, "alpha", analysis.alpha)
-        client.log_param(run.info.run_id, "looks", analysis.looks)
-        for path in (report_path, summary_path, *figure_paths):
-            client.log_artifact(run.info.run_id, str(path))
-    except BaseException:
-        client.set_terminated(run.info.run_id, status="FAILED")
-        raise
-    client.set_terminated(run.info.run_id)
+    p_stars = {names.TAG_P_STAR if single else f"{names.TAG_P_STAR}_{_file_stem(env_id)}": env.p_star
+               for env_id, env in analysis.envs.items()}
+    tags.update({k: f"{v:g}" for k, v in p_stars.items()})
+    run_id = tracking.log_analysis_run(client, experiment.experiment_id, names.ANALYSIS_RUN_NAME, tags, p_stars,
+                                       {"alpha": analysis.alpha, "looks": analysis.looks},
+                                       (report_path, summary_path, *figure_paths))
     # Only now that the new run is complete: the earlier analysis runs of the stage go (soft delete:
     # MLflow keeps them in its trash until `mlflow gc`), so exactly one live analysis run remains.
-    for run_id in previous:
-        client.delete_run(run_id)
+    tracking.delete_runs(client, previous)
     return ReportResult(experiment.name, {e: a.p_star for e, a in analysis.envs.items()}, report_path,
-                        figure_paths, run.info.run_id, analysis, summary_path, tuple(previous))
+                        figure_paths, run_id, analysis, summary_path, tuple(previous))
 
 
 def _print_summary(result: ReportResult) -> None:
@@ -687,10 +658,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line; exit code 0 on success, 2 on bad input (message on stderr, no traceback)."""
     parser = argparse.ArgumentParser(prog="python -m study.report", description=__doc__.split("\n\n")[0])
     parser.add_argument("--experiment", help="MLflow experiment (default: the only one with threshold runs)")
-    parser.add_argument("--tracking-uri", default=names.DEFAULT_TRACKING_URI,
-                        help=f"MLflow tracking URI (default {names.DEFAULT_TRACKING_URI})")
+    parser.add_argument("--tracking-uri", default=None,
+                        help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {names.DEFAULT_TRACKING_URI})")
     parser.add_argument("--out", type=Path, help="output folder (default reports/<experiment>)")
     args = parser.parse_args(argv)
+    args.tracking_uri = tracking.resolve_tracking_uri(args.tracking_uri)
     try:
         experiment = args.experiment
         if experiment is None:

@@ -362,15 +362,28 @@ def _end_running(ctx: Any, stages: tuple[str, ...], status: str, reason: str) ->
 
 
 def _report(spec: StudySpec, tracking_uri: str) -> None:
-    """The threshold analysis (study.report) of the study's experiment."""
-    from study.report import default_out_dir, write_report
+    """The threshold analysis (study.report) of the study's experiment; its warnings as ``warning:`` lines."""
+    import warnings
 
+    from study.report import default_out_dir, write_report
+    from study.threshold import ThresholdWarning
+
+    th = spec.threshold
     try:
-        result = write_report(spec.name, tracking_uri, default_out_dir(spec.name))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ThresholdWarning)
+            result = write_report(spec.name, tracking_uri, default_out_dir(spec.name),
+                                  margins=th.margins if th else None, looks=th.seeds.looks if th else 1)
     except ValueError as exc:  # ReportError / ThresholdError: the runs are kept; say why there is no report
         print(f"warning: no threshold report: {exc}", file=sys.stderr)
         return
-    print(f"report: {result.report_path.resolve()} (p* per environment: {result.p_star})")
+    for w in caught:
+        if issubclass(w.category, ThresholdWarning):
+            print(f"warning: {w.message}", file=sys.stderr)
+    print(f"report: {result.report_path.resolve()}")
+    print(f"summary: {result.summary_path.resolve()}")
+    for env_id, env in result.analysis.envs.items():
+        print(f"  {env_id}: p* = {env.p_star:g}; stop: {env.stop_reason}")
 
 
 def _summary(spec: StudySpec, tracking_uri: str, storage: str, seconds: float, experiment_id: str) -> None:

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from study.margins import MarginError, Margins
 from trainables.ppo.config import ConfigError, PPOConfig, check_fraction, closest_hint, config_keys
 from trainables.trial_config import resolve_config
 
@@ -195,8 +196,8 @@ class ThresholdStageSpec:
     """Env steps of every run."""
     settings: str = "baseline"
     """baseline, paper_table or per_p (module docstring)."""
-    margins: Mapping[str, Any] = field(default_factory=dict)
-    """Overrides of the declared margins, as the file gives them (checked by ``study.margins``)."""
+    margins: Margins = field(default_factory=Margins)
+    """The declared margins (``study.margins`` defaults, with the file's overrides)."""
 
     @property
     def num_trials(self) -> int:
@@ -470,7 +471,10 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
                                   rule=f"at least one rollout ({rollout} env steps)")
         settings = th.get("settings", str, "baseline", check=lambda v: v in THRESHOLD_SETTINGS,
                           rule=f"one of {', '.join(THRESHOLD_SETTINGS)}")
-        margins = th.get("margins", dict, {})
+        try:
+            margins = Margins.from_dict(th.get("margins", dict, {}), f"{path}: threshold.margins")
+        except MarginError as exc:
+            raise SpecError(str(exc)) from None
         for p in grid:
             _check_params(path, f"threshold.p_grid={p:g}", {**common, "subsample_fraction": p})
         missing = [p for p in DEFAULT_P_GRID if p not in grid]
@@ -479,7 +483,7 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
         if seeds.max < 3:
             spec_warnings.append(f"threshold: {seeds.max} seed(s) per p; every verdict needs at least 3 seeds "
                                  "on each side and will say 'insufficient'")
-        threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, dict(margins))
+        threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, margins)
 
     tune_spec = None
     if "tune" in data:
@@ -546,7 +550,7 @@ def smoke_variant(spec: StudySpec) -> StudySpec:
                                   num_samples=4, budget_steps=3 * rollout)
     tune_spec = dataclasses.replace(tune_spec, num_samples=min(4, tune_spec.num_samples),
                                     budget_steps=3 * rollout, grace_steps=rollout, reduction_factor=2.0)
-    margins = spec.threshold.margins if spec.threshold is not None else {}
+    margins = spec.threshold.margins if spec.threshold is not None else Margins()
     threshold_spec = ThresholdStageSpec((1.0, 0.75), SeedPlan(initial=2, max=2, fixed=(0, 1)), 2 * rollout,
                                         margins=margins)
     return dataclasses.replace(spec, name=f"{spec.name}-smoke", base=base, tune=tune_spec,

@@ -179,8 +179,9 @@ def _trial_ended(result: Any) -> bool:
 
 
 def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dict[str, Any], tune_config: Any,
-         budget: int, trials: int, name_keys: Sequence[str], describe: Callable[[Any], str]) -> Any:
-    """Run (or continue) one Tune run of a stage; returns its ResultGrid.
+         budget: int, trials: int, seed_runs: int, name_keys: Sequence[str], describe: Callable[[Any], str]) -> Any:
+    """Run (or continue) one Tune run of a stage (``trials`` trials of ``seed_runs`` seeds in all);
+    returns its ResultGrid.
 
     Raises StudyInterrupted when it stopped before all its trials ended.
     """
@@ -189,7 +190,8 @@ def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dic
     from ray.tune.logger import JsonLoggerCallback
 
     from study.progress import StageProgress
-    from study.tracking import MlflowTrialLogger, reconcile
+    from study.callbacks import MlflowTrialLogger
+    from study.tracking import reconcile
     from trainables.tune_trainable import PPOTrainable
 
     spec = ctx.spec
@@ -206,7 +208,9 @@ def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dic
     else:
         logger = MlflowTrialLogger(ctx.tracking_uri, ctx.experiment_id, run.mlflow_run_id, stage, name_keys,
                                    record=ctx.record, command=ctx.command)
-        progress = StageProgress(stage, trials, trials * budget, describe)
+        rollout = spec.rollout_steps()
+        trained = math.ceil(budget / rollout) * rollout  # a trial trains whole rollouts
+        progress = StageProgress(stage, trials, seed_runs * trained, describe)
         folder, name = wave.path.rsplit("/", 1)
         run_config = tune.RunConfig(
             name=name, storage_path=folder, verbose=0,
@@ -382,7 +386,7 @@ def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
         return ", ".join(f"{k}={trial.config.get(k)}" for k in keys)
 
     results = _fit(ctx, N.STAGE_TUNE, run, wave, param_space, tune_config, t.budget_steps, trials,
-                   keys, describe)
+                   trials * spec.seeds_per_trial, keys, describe)
     wave.status = FINISHED
     if t.scheduler == "asha":
         stopped = sum(1 for r in results if r.metrics and r.metrics.get("env_steps", 0) < t.budget_steps)
@@ -477,12 +481,40 @@ def seed_groups(seeds: Sequence[int], size: int) -> list[list[int]]:
     return [list(seeds[i:i + size]) for i in range(0, len(seeds), size)]
 
 
+def open_p_after_waves(ctx: Context, stage_run_id: str) -> list[float]:
+    """The p values whose verdict can still change p*, from an analysis of the stage's runs so far.
+
+    The same analysis as the final report (``study.threshold``, the study's margins), with alpha split
+    over the planned looks (``SeedPlan.looks``), so each look is one of the looks the report's method
+    section counts.
+    """
+    from mlflow.tracking import MlflowClient
+
+    from study.margins import env_facts
+    from study.report import load_threshold_runs
+    from study.threshold import analyse, open_p
+
+    th = ctx.spec.threshold
+    assert th is not None
+    client = MlflowClient(ctx.tracking_uri)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the final report lists what the analysis warns about
+        loaded = load_threshold_runs(client, client.get_experiment(ctx.experiment_id), stage_run_id)
+        envs = sorted({k.env_id for k in loaded.runs})
+        analysis = analyse(loaded.runs, {e: env_facts(e) for e in envs}, th.margins, looks=th.seeds.looks)
+    opened: set[float] = set()
+    for env_id, env in analysis.envs.items():
+        opened.update(open_p(env))
+        print(f"[threshold] analysis so far ({env_id}): p* = {env.p_star:g}, stop: {env.stop_reason}")
+    return sorted(opened, reverse=True)
+
+
 def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
                   next_open: Callable[[int], Sequence[float]] | None = None) -> StageOutcome:
     """Run (or continue) the threshold stage, wave by wave.
 
-    ``next_open(k)``: the p values that wave ``k`` (1-based, after the first) should add seeds to, from an
-    analysis of everything run so far (empty: the answer is settled). Without it only the first wave runs.
+    ``next_open(k)``: the p values that wave ``k`` (0-based, after the first) should add seeds to (empty:
+    the answer is settled); default: :func:`open_p_after_waves`. A fixed seed list has one wave.
     """
     from ray import tune
 
@@ -501,6 +533,9 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
     started = time.monotonic()
     outcome = StageOutcome()
     all_results: list[Any] = []
+    if next_open is None:
+        def next_open(k: int) -> Sequence[float]:
+            return open_p_after_waves(ctx, run.mlflow_run_id)
     for k in range(th.seeds.looks):
         if k < len(run.waves) and run.waves[k].status == FINISHED:
             continue
@@ -531,13 +566,11 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
             return f"p={p_key(trial.config['subsample_fraction'])}, seeds {trial.config['seeds']}"
 
         results = _fit(ctx, N.STAGE_THRESHOLD, run, wave, param_space, tune_config, th.budget_steps, trials,
-                       ("subsample_fraction",), describe)
+                       len(ps) * len(seeds), ("subsample_fraction",), describe)
         wave.status = FINISHED
         ctx.save_state()
         all_results.extend(results)
         outcome.failed += failed_trials(results)
-        if not next_open:
-            break
     _finish(ctx, N.STAGE_THRESHOLD, run, outcome.failed, _seed_summary(all_results), started)
     _print_failures(N.STAGE_THRESHOLD, outcome.failed)
     print_final_returns(all_results)

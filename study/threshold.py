@@ -34,6 +34,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy import stats
 
+from study.names import STATUS_COMPLETED, STATUS_DIVERGED
 from study.margins import LOG_LEVEL_METRICS, EnvFacts, Margins
 from trainables.ppo.metrics import EVAL_RETURN, RETURN_MEAN, STABILITY_METRICS
 
@@ -53,8 +54,6 @@ POWER = 0.8
 SEEDS_CAP = 100
 """Largest seeds per side ``seeds_needed`` reports; beyond it the answer is null with a reason."""
 
-STATUS_COMPLETED = "completed"
-STATUS_DIVERGED = "diverged"
 RUN_STATUSES: tuple[str, ...] = (STATUS_COMPLETED, STATUS_DIVERGED)
 """Statuses of a run the analysis takes; a diverged seed is an outcome (see SeedRun)."""
 

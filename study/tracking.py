@@ -1,5 +1,8 @@
-"""MLflow wiring: the tracking-URI rule, experiment and stage runs, and the Tune callback that logs
-every seed of every trial from the driver. The layout is in ``study/names.py`` and docs/mlflow.md.
+"""Every MLflow read and write of a study: the tracking-URI rule, experiments, stage runs, the seed runs
+of every trial (logged from the driver), reconciliation from checkpoints, and the queries and analysis
+run of the threshold report. Ray-free: the Tune callback that drives :class:`SeedRunLogger` is the
+one-line adapter ``study.callbacks.MlflowTrialLogger``. The layout is in ``study/names.py`` and
+docs/mlflow.md.
 
 Logging happens only in the driver (one writer for sqlite) and is batched: rows are buffered and sent
 with ``MlflowClient.log_batch`` (at most 1000 metrics a call, whole rows only, so a row is written in
@@ -28,14 +31,13 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from mlflow.entities import Metric, Param, RunTag
+import numpy as np
+from mlflow.entities import Experiment, Metric, Param, Run, RunTag
 from mlflow.tracking import MlflowClient
-from ray import tune
 
 from study import names as N
 from trainables.ppo.metrics import ENV_STEPS
-from trainables.trial_config import p_key, split_params, trial_configs
-from trainables.tune_trainable import DIVERGENCE, HISTORY, HISTORY_FILE
+from trainables.trial_config import DIVERGENCE, HISTORY, HISTORY_FILE, p_key, split_params, trial_configs
 
 MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch call
 
@@ -51,14 +53,84 @@ def resolve_tracking_uri(uri: str | None) -> str:
     return uri
 
 
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+"""MLflow 3's experiment-type tag: a study is model development, so the UI opens its runs table rather
+than the GenAI (traces) view."""
+
+
 def get_or_create_experiment(client: MlflowClient, name: str) -> str:
     """The id of the experiment ``name``, created (or restored from deleted) if needed."""
     experiment = client.get_experiment_by_name(name)
     if experiment is None:
-        return client.create_experiment(name)
+        return client.create_experiment(name, tags=dict([EXPERIMENT_KIND]))
     if experiment.lifecycle_stage == "deleted":
         client.restore_experiment(experiment.experiment_id)
+    if experiment.tags.get(EXPERIMENT_KIND[0]) is None:
+        client.set_experiment_tag(experiment.experiment_id, *EXPERIMENT_KIND)
     return experiment.experiment_id
+
+
+def search_all(client: MlflowClient, experiment_id: str, filter_string: str = "",
+               max_results: int | None = None, order_by: list[str] | None = None) -> list[Run]:
+    """Every run of the experiment matching the filter (search_runs is paged)."""
+    runs: list[Run] = []
+    token: str | None = None
+    while True:
+        page = client.search_runs([experiment_id], filter_string=filter_string,
+                                  max_results=max_results or 1000, page_token=token, order_by=order_by)
+        runs.extend(page)
+        token = page.token
+        if not token or (max_results is not None and len(runs) >= max_results):
+            return runs
+
+
+def trial_filter(stage: str, parent_run_id: str | None = None) -> str:
+    """The filter of a stage's seed runs (under one stage run, if given)."""
+    text = f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}' and tags.{N.TAG_STAGE} = '{stage}'"
+    return text + (f" and tags.{N.TAG_PARENT} = '{parent_run_id}'" if parent_run_id else "")
+
+
+def latest_stage_run(client: MlflowClient, experiment_id: str, stage: str) -> Run | None:
+    """The most recently started stage run of ``stage`` (tags role=stage, stage=...), if any."""
+    found = search_all(client, experiment_id, f"tags.{N.TAG_ROLE} = '{N.ROLE_STAGE}' and "
+                       f"tags.{N.TAG_STAGE} = '{stage}'")
+    return max(found, key=lambda r: r.info.start_time or 0) if found else None
+
+
+def experiments_with(client: MlflowClient, filter_string: str) -> tuple[list[Experiment], list[Experiment]]:
+    """(every experiment, those holding at least one run matching the filter)."""
+    experiments = client.search_experiments()
+    return experiments, [e for e in experiments if search_all(client, e.experiment_id, filter_string, max_results=1)]
+
+
+def metric_history(client: MlflowClient, run_id: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of one metric of a run, as logged (float arrays; empty when never logged)."""
+    points = client.get_metric_history(run_id, metric)
+    return (np.array([m.step for m in points], dtype=float), np.array([m.value for m in points], dtype=float))
+
+
+def log_analysis_run(client: MlflowClient, experiment_id: str, name: str, tags: Mapping[str, str],
+                     metrics: Mapping[str, float], params: Mapping[str, Any], files: Sequence[Path]) -> str:
+    """A finished run holding an analysis (tags, metrics at step 0, params, files as artifacts);
+    marked FAILED and re-raised if logging fails halfway."""
+    run = client.create_run(experiment_id, run_name=name, tags=dict(tags))
+    try:
+        timestamp = int(time.time() * 1000)
+        client.log_batch(run.info.run_id, metrics=[Metric(k, float(v), timestamp, 0) for k, v in metrics.items()],
+                         params=[Param(k, str(v)) for k, v in params.items()])
+        for path in files:
+            client.log_artifact(run.info.run_id, str(path))
+    except BaseException:
+        client.set_terminated(run.info.run_id, status="FAILED")
+        raise
+    client.set_terminated(run.info.run_id)
+    return run.info.run_id
+
+
+def delete_runs(client: MlflowClient, run_ids: Sequence[str]) -> None:
+    """Soft-delete runs (MLflow keeps them in its trash until ``mlflow gc``)."""
+    for run_id in run_ids:
+        client.delete_run(run_id)
 
 
 def new_stage_run(client: MlflowClient, experiment_id: str, stage: str, params: Mapping[str, Any]) -> str:
@@ -127,11 +199,13 @@ def rows_to_metrics(rows: Sequence[Mapping[str, float]], timestamp: int) -> list
     return batches
 
 
-class MlflowTrialLogger(tune.Callback):
+class SeedRunLogger:
     """Creates one nested MLflow run per (trial, seed) and logs its params, tags and metric histories.
 
-    A run is found again by its tags (stage run, trial id, seed) when a resumed study meets it, so a
-    trial that resumes keeps its runs.
+    Its ``on_trial_*`` methods take Tune's hook arguments (a trial with ``trial_id``, ``config`` and
+    ``last_result``; a result dict); ``study.callbacks.MlflowTrialLogger`` makes it a Tune callback. A
+    run is found again by its tags (stage run, trial id, seed) when a resumed study meets it, so a trial
+    that resumes keeps its runs.
     """
 
     def __init__(self, tracking_uri: str, experiment_id: str, parent_run_id: str, stage: str,

@@ -19,7 +19,7 @@ from mlflow.tracking import MlflowClient
 from study import names
 from study.margins import ENV_FACTS, EnvFacts
 from study.report import (
-    TAG_NOTE, ReportResult, analysis_runs, find_experiment, grid_metrics, main, write_report,
+    ReportResult, analysis_runs, find_experiment, grid_metrics, main, write_report,
 )
 from trainables.ppo.metrics import (
     ENTROPY, ENTROPY_SQUASHED, ENV_STEPS, EVAL_RETURN, GRAD_NOISE_SCALE, KL_AFTER, RETURN_MEAN, STABILITY_METRICS,
@@ -113,15 +113,16 @@ def _copy_store(empty_db: Path, root: Path) -> str:
 @pytest.fixture(scope="module")
 def store(empty_db: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path, str]:
     """Experiments: 'study' (answer p* = 0.7, entropy; with every kind of extra run), 'no-baseline',
-    'tune-only'. Returns (uri, root, id of the latest threshold stage run of 'study')."""
+    'tune-only'. Returns (uri, root, id of the threshold stage run of 'study' that holds its trials)."""
     root = tmp_path_factory.mktemp("store")
     uri = _copy_store(empty_db, root)
     client = MlflowClient(tracking_uri=uri)
     exp_id, old_stage = log_threshold_study(client, root, "study", PS, n_seeds=N_SEEDS, mechanism=True)
-    # A later threshold stage run (a rerun of the stage): the analysis nests under this one.
-    stage = client.create_run(exp_id, run_name=names.STAGE_THRESHOLD,
+    # A later threshold stage run that holds no trials (started, then left): the analysis reads, and nests
+    # under, the latest stage run that has trial runs.
+    empty = client.create_run(exp_id, run_name=names.STAGE_THRESHOLD,
                               tags={names.TAG_ROLE: names.ROLE_STAGE, names.TAG_STAGE: names.STAGE_THRESHOLD})
-    client.set_terminated(stage.info.run_id)
+    client.set_terminated(empty.info.run_id)
     rng = np.random.default_rng(99)
     bogus = {m: (STEPS, np.full(T, 50.0)) for m in STABILITY_METRICS}
     # Runs the analysis must not read: a skip_k run (it carries p = 1 too), a tune-stage trial, and
@@ -144,7 +145,7 @@ def store(empty_db: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[str
     tune_parent = client.create_run(tune_id, tags={names.TAG_ROLE: names.ROLE_STAGE, names.TAG_STAGE: "tune"})
     log_trial(client, tune_id, tune_parent.info.run_id, 1.0, 0, bogus, method="vanilla", trial_id="t",
               stage=names.STAGE_TUNE)
-    return uri, root, stage.info.run_id
+    return uri, root, old_stage
 
 
 @pytest.fixture(scope="module")
@@ -244,9 +245,9 @@ def test_analysis_run_is_nested_holds_p_star_and_the_files(
     run = client.get_run(result.analysis_run_id)
     assert run.data.tags[names.TAG_ROLE] == names.ROLE_ANALYSIS
     assert run.data.tags[names.TAG_STAGE] == names.STAGE_THRESHOLD
-    assert run.data.tags[names.TAG_PARENT] == store[2]  # the latest threshold stage run
+    assert run.data.tags[names.TAG_PARENT] == store[2]  # the stage run whose trials it analysed
     assert run.data.tags["p_star"] == "0.7" and run.data.metrics["p_star"] == 0.7
-    assert "| CartPole-v1 | 0.7 | [0.65, 0.7] |" in run.data.tags[TAG_NOTE]
+    assert "| CartPole-v1 | 0.7 | [0.65, 0.7] |" in run.data.tags[names.TAG_NOTE]
     assert run.info.run_name == "analysis" and run.info.status == "FINISHED"
     artifacts = {a.path for a in client.list_artifacts(result.analysis_run_id)}
     assert artifacts == {"report.md", "summary.json", "CartPole-v1_curves.png", "CartPole-v1_verdicts.png"}

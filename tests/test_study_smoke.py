@@ -74,7 +74,7 @@ def test_summary_says_where_to_look(smoke) -> None:
     assert "best settings per p (tune stage; score = seed-mean eval_return):" in stdout
     assert f"mlflow ui --backend-store-uri sqlite:///{cwd / 'mlflow.db'}" in stdout
     assert "[tune] trials 4 done / 0 running / 0 pending" in stdout
-    assert "[threshold] trials 2 done / 0 running / 0 pending; env steps 5.6k of 5.6k (100%)" in stdout
+    assert "[threshold] trials 2 done / 0 running / 0 pending; env steps 11.2k of 11.2k (100%)" in stdout
     assert "Configuration for experiment" not in stdout and "A new study created" not in stdout
 
 

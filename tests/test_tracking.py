@@ -9,8 +9,9 @@ from mlflow.tracking import MlflowClient
 from ray.tune.experiment import Trial
 
 from study import names as N
-from study.tracking import MlflowTrialLogger, get_or_create_experiment, new_stage_run, resolve_tracking_uri
-from trainables.tune_trainable import DIVERGENCE, HISTORY
+from study.callbacks import MlflowTrialLogger
+from study.tracking import get_or_create_experiment, new_stage_run, resolve_tracking_uri
+from trainables.trial_config import DIVERGENCE, HISTORY
 
 
 def rows(start: int, count: int) -> list[dict[str, float]]:

@@ -34,6 +34,19 @@ TRIAL_KEYS: tuple[str, ...] = ("preset", "settings_p", "per_p", "seeds", "report
                                "stop_on_divergence")
 """Trial params that are not PPOConfig fields."""
 
+# The layout of a trial's Tune results and checkpoints (written by trainables.tune_trainable, read by the
+# study's MLflow logging), Ray-free so that readers need not import Ray.
+HISTORY = "history"
+"""Result key: per seed, the rows of every update since the previous report, oldest first."""
+DIVERGENCE = "divergence"
+"""Result key: per seed that diverged, where (``trainables.ppo.metrics.Divergence`` as a dict)."""
+SCORE = "score"
+"""Result key: the trial's score for ASHA and the searcher (seed-mean eval_return; -inf if a seed diverged)."""
+STATE_FILE = "ppo_state.pt"
+"""Checkpoint file: the learner's state."""
+HISTORY_FILE = "history.pkl"
+"""Checkpoint file: every row each seed trained up to the checkpoint (a list per seed, in seed order)."""
+
 
 def p_key(p: float) -> str:
     """The one text form of a fraction p (``per_p`` keys, MLflow tags and params): 0.75 -> "0.75", 1.0 -> "1"."""

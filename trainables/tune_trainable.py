@@ -39,16 +39,8 @@ from threadpoolctl import threadpool_limits
 
 from trainables.ppo.learner import Learner, make_learner
 from trainables.ppo.metrics import ENV_STEPS
-from trainables.trial_config import split_params, trial_configs, updates_per_report
-
-HISTORY = "history"
-"""Result key: per seed, the rows of every update since the previous report, oldest first."""
-DIVERGENCE = "divergence"
-"""Result key: per seed that diverged, where (``trainables.ppo.metrics.Divergence`` as a dict)."""
-SCORE = "score"
-"""Result key: the trial's score for ASHA and the searcher (seed-mean eval_return; -inf if a seed diverged)."""
-STATE_FILE = "ppo_state.pt"
-HISTORY_FILE = "history.pkl"
+from trainables.trial_config import (DIVERGENCE, HISTORY, HISTORY_FILE, SCORE, STATE_FILE, split_params,
+                                     trial_configs, updates_per_report)
 
 
 class PPOTrainable(tune.Trainable):
