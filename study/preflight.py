@@ -487,7 +487,8 @@ def study_lock(storage: str, name: str) -> Iterator[Path | None]:
     its holder dies, so a file left by a killed study does not block the next one; the pid in it is
     only for the message, never checked. The descriptor is not inherited by the processes the study
     starts (Python opens files non-inheritable, PEP 446), so Ray's processes cannot keep it locked.
-    On NFS, Linux maps flock to NFS byte-range locks, which all clients of the mount see.
+    On NFS, Linux emulates flock with byte-range locks of the whole file, which all clients of the
+    mount see (flock(2), since Linux 2.6.12).
 
     For a URI storage (``s3://``, ...), no lock is taken and the block gets None: there is no file to
     lock, and two studies there are not prevented from running at once.

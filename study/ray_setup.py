@@ -22,7 +22,8 @@ by ``RAY_AUTH_TOKEN_PATH``, else ``~/.ray/auth_token``, the file ``ray get-auth-
 writes). The driver then runs in the cluster's mode: ``RAY_AUTH_MODE`` is set to ``token`` or
 ``disabled`` in this process. The two must agree (a token-mode driver on a cluster without
 authentication loses its actors), and Ray itself enables the token for an explicit address only when
-``RAY_AUTH_MODE=token`` is set, which is why a documented cluster run failed after 20 retries. A
+``RAY_AUTH_MODE=token`` is set (``ray._private.worker.init`` looks for a token by itself only for no
+address or ``auto``), which is why a documented cluster run failed after 20 retries. A
 missing or wrong token, an unreachable address or a mode set by hand that contradicts the cluster
 fails in seconds with one line.
 """
@@ -66,15 +67,27 @@ TOKEN_HELP = ("`ray get-auth-token` on the head node prints the cluster's token;
 class _DropTokenNotice(logging.Filter):
     """Drops Ray's "Token authentication is enabled ..." notice, nothing else of its logger."""
 
+    def __init__(self) -> None:
+        super().__init__()
+        self.dropped = 0
+        """Notices dropped so far in this process."""
+
     def filter(self, record: logging.LogRecord) -> bool:
-        return not record.getMessage().startswith(TOKEN_NOTICE)
+        if record.getMessage().startswith(TOKEN_NOTICE):
+            self.dropped += 1
+            return False
+        return True
 
 
-def quiet_token_notice() -> None:
-    """Install the notice filter on Ray's authentication logger (once per process)."""
+def quiet_token_notice() -> int:
+    """Install the notice filter on Ray's authentication logger (once per process); returns how many
+    notices it has dropped so far."""
     logger = logging.getLogger(TOKEN_NOTICE_LOGGER)
-    if not any(isinstance(f, _DropTokenNotice) for f in logger.filters):
-        logger.addFilter(_DropTokenNotice())
+    for existing in logger.filters:
+        if isinstance(existing, _DropTokenNotice):
+            return existing.dropped
+    logger.addFilter(_DropTokenNotice())
+    return 0
 
 
 # ------------------------------------------------------------------------------------------- tokens
@@ -283,7 +296,8 @@ def init_ray(address: str | None, num_cpus: int | None, timeout_s: float = PROBE
     there is none), Ray's token notice silenced; ``RAY_AUTH_MODE=disabled`` turns authentication off.
     Cluster (``HOST:PORT``): the driver takes the cluster's authentication mode, found by a probe of a
     few seconds (see the module docstring); ``ray://`` (Ray Client) and ``auto`` addresses go to
-    ``ray.init`` unprobed. ``num_cpus`` with a cluster is an error: the cluster's nodes set their CPUs.
+    ``ray.init`` unprobed, and a ``RAY_AUTH_MODE`` other than ``token`` or ``disabled`` is left to Ray
+    (only the address is checked). ``num_cpus`` with a cluster is an error: its nodes set their CPUs.
 
     Raises PreflightError (one line) for a bad ``num_cpus``, an unreachable cluster, or a missing or
     wrong token.
@@ -302,6 +316,10 @@ def init_ray(address: str | None, num_cpus: int | None, timeout_s: float = PROBE
     if num_cpus is not None:
         raise PreflightError(f"--num-cpus {num_cpus} sets the size of a local Ray; the cluster at {address} "
                              f"has the CPUs its nodes' `ray start --num-cpus` gave it: drop --num-cpus")
+    explicit = os.environ.get(AUTH_MODE_ENV, "token").lower()
     if address != "auto" and not address.startswith("ray://"):
-        _use_auth_mode(cluster_auth_mode(address, timeout_s))
+        if explicit in ("token", "disabled"):
+            _use_auth_mode(cluster_auth_mode(address, timeout_s))
+        else:  # another mode of Ray's (e.g. Kubernetes tokens): Ray's own, only the address is checked
+            check_reachable(address, timeout_s)
     ray.init(address=address, **quiet)

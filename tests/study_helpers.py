@@ -26,10 +26,12 @@ def study_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "study.run", *args]
 
 
-def run_study(*args: str, cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
-    """``python -m study.run ARGS`` in ``cwd`` (its MLflow db and Tune storage land there)."""
+def run_study(*args: str, cwd: Path, timeout: int = 600,
+              env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``python -m study.run ARGS`` in ``cwd`` (its MLflow db and Tune storage land there), with
+    ``env`` (default: ``study_env()``)."""
     return subprocess.run(study_command(*args), capture_output=True, text=True, cwd=cwd, timeout=timeout,
-                          env=study_env())
+                          env=study_env() if env is None else env)
 
 
 def study_runs(cwd: Path, experiment: str) -> dict[str, list]:

@@ -56,6 +56,13 @@ def _drop_dac_caps() -> None:
             raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP) failed")
 
 
+def _drop_dac_caps_if_possible() -> None:
+    try:
+        _drop_dac_caps()
+    except OSError:
+        pass  # the tests that need it skip (mode_bits_apply)
+
+
 def run_unprivileged(code: str, timeout: float = 60) -> subprocess.CompletedProcess:
     """Run ``code`` in a Python subprocess that file mode bits apply to (root: DAC capabilities dropped)."""
     return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
@@ -259,6 +266,13 @@ def test_a_black_holed_address_fails_after_the_timeout() -> None:
     server = _listener(0)
     filler = socket.create_connection(server.getsockname())
     try:
+        try:
+            socket.create_connection(server.getsockname(), timeout=0.5).close()
+            pytest.skip("this kernel takes a connection beyond a full accept queue; no local black hole")
+        except ConnectionRefusedError:
+            pytest.skip("this kernel refuses connections beyond a full accept queue (tcp_abort_on_overflow)")
+        except socket.timeout:
+            pass  # SYNs are dropped: a black hole
         message, seconds = _timed_failure(f"http://127.0.0.1:{server.getsockname()[1]}", 1.0)
     finally:
         filler.close()
@@ -466,7 +480,7 @@ def mlflow_server(tmp_path_factory: pytest.TempPathFactory):
     server = subprocess.Popen([MLFLOW, "server", "--backend-store-uri", f"sqlite:///{folder / 'mlflow.db'}",
                                "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
                               stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                              preexec_fn=_drop_dac_caps if os.geteuid() == 0 else None)
+                              preexec_fn=_drop_dac_caps_if_possible if os.geteuid() == 0 else None)
     uri = f"http://127.0.0.1:{port}"
 
     def ready() -> tuple[str, Path]:
