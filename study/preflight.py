@@ -9,9 +9,8 @@ Ray's own retry loops (MLflow's HTTP client retries an unreachable server for ab
   do not collide in MLflow's schema migration.
 - ``check_storage_path``: Tune's local storage folder exists (or is created) and is writable.
 - ``check_env_id``: the environment id is registered in gymnasium, whatever the preset.
-- ``positive_int`` / ``existing_file``: argparse ``type=`` functions, so bad values are usage errors.
-- ``check_cli``, ``load_study_file``: the same rules for an already-parsed namespace, and loading a
-  study file whose code calls ``sys.exit``.
+- ``positive_int`` / ``existing_file``: argparse ``type=`` functions, so bad values are usage errors
+  (the study file's own errors, a ``sys.exit`` in its code included, are ``study.spec.load_study``'s).
 - ``study_lock``: one running study per storage folder and study name.
 """
 
@@ -31,11 +30,9 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 from urllib.parse import urlsplit
 
-if TYPE_CHECKING:
-    from study.spec import StudySpec
 
 
 class PreflightError(ValueError):
@@ -133,7 +130,32 @@ def _check_sqlite(uri: str, timeout_s: float) -> None:
     if path.exists():
         _check_sqlite_file(path, timeout_s)
     with sqlite_schema_lock(path):
-        _open_store(uri, path)
+        if path.exists() and path.stat().st_size > 0:
+            _open_store(uri, path)
+        else:
+            _create_store(path)
+
+
+CREATING = ".creating-"
+"""Infix of the temporary file a new database is built in (``.mlflow.db.creating-<pid>``)."""
+
+
+def _create_store(path: Path) -> None:
+    """Build a new MLflow database in a temporary file beside ``path``, then rename it into place.
+
+    Called under the schema lock. A process killed while MLflow creates the schema (a few seconds of
+    migrations) leaves only the temporary file, never a half-migrated ``path`` that every later run
+    would trip over; temporary files of earlier, killed creators are removed here (nobody else can be
+    creating one while this process holds the lock).
+    """
+    for stale in path.parent.glob(f".{path.name}{CREATING}*"):
+        stale.unlink(missing_ok=True)
+    tmp = path.with_name(f".{path.name}{CREATING}{os.getpid()}")
+    try:
+        _open_store(f"sqlite:///{tmp}", path)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _ensure_writable_folder(folder: Path, role: str) -> None:
@@ -438,38 +460,6 @@ def existing_file(text: str) -> Path:
     if problem:
         raise argparse.ArgumentTypeError(problem)
     return Path(text)
-
-
-def check_cli(args: argparse.Namespace) -> None:
-    """The ``type=`` rules for an already-parsed namespace: ``file`` a readable file, ``num_cpus`` None or
-    an integer >= 1 (Ray reads 0 as "all cores" and fails on negatives). Raises PreflightError."""
-    file = getattr(args, "file", None)
-    if file is not None:
-        problem = _file_problem(Path(file))
-        if problem:
-            raise PreflightError(problem)
-    num_cpus = getattr(args, "num_cpus", None)
-    if num_cpus is not None and (isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1):
-        raise PreflightError(f"--num-cpus must be an integer >= 1, got {num_cpus!r}")
-
-
-def load_study_file(path: str | Path) -> StudySpec:
-    """``study.spec.load_study`` with a readable-file check first and a ``sys.exit`` in the file's code
-    reported as an error (``SystemExit`` is not an ``Exception`` and would end the runner silently).
-
-    Raises PreflightError, or SpecError for the file's content (both ValueErrors).
-    """
-    from study.spec import load_study
-
-    path = Path(path)
-    problem = _file_problem(path)
-    if problem:
-        raise PreflightError(problem)
-    try:
-        return load_study(path)
-    except SystemExit as exc:
-        raise PreflightError(f"{path}: the file called sys.exit({exc.code!r}) while being loaded; a search-space "
-                             f"file only defines STUDY") from None
 
 
 # ---------------------------------------------------------------------------------------------- lock

@@ -30,6 +30,8 @@ os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_
 os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
 
 from study import names as N  # noqa: E402
+from study.preflight import (PreflightError, check_env_id, check_storage_path, check_tracking_uri,  # noqa: E402
+                             existing_file, positive_int, study_lock)
 from study.spec import SpecError, StudySpec, load_study, smoke_variant, steps_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,27 +39,16 @@ RECORDED_PACKAGES: tuple[str, ...] = ("torch", "numpy", "gymnasium", "mujoco", "
 """Packages whose versions every trial run records."""
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} is not allowed: an integer >= 1")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m study.run", description=__doc__.split("\n")[0])
-    parser.add_argument("file", type=Path, help="search-space file, e.g. search_spaces/hopper.py")
+    parser.add_argument("file", type=existing_file, help="search-space file, e.g. search_spaces/hopper.py")
     parser.add_argument("--stage", choices=N.STAGES, help="run one stage only (default: both)")
     parser.add_argument("--smoke", action="store_true",
                         help="local two-core test mode: tiny budgets, a few trials of both stages")
     parser.add_argument("--address", default=None,
                         help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
     parser.add_argument("--num-cpus", type=positive_int, default=None,
-                        help="CPUs of the local Ray (default: all; --smoke: 2)")
+                        help="CPUs of the local Ray (default: all; --smoke: 2); not with --address")
     parser.add_argument("--tracking-uri", default=None,
                         help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {N.DEFAULT_TRACKING_URI})")
     parser.add_argument("--storage-path", default=None,
@@ -209,17 +200,6 @@ def reproducibility_record() -> dict[str, str]:
 
 
 # --------------------------------------------------------------------------------------------- main
-def _init_ray(args: argparse.Namespace) -> None:
-    import ray
-
-    address = args.address or os.environ.get("RAY_ADDRESS")
-    if address:
-        ray.init(address=address, logging_level="WARNING", log_to_driver=False)
-    else:
-        num_cpus = args.num_cpus or (2 if args.smoke else None)
-        ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
-
-
 def error(message: str) -> int:
     print(f"error: {message}", file=sys.stderr)
     return 2
@@ -242,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     stages_asked = (args.stage,) if args.stage else None
     try:
         spec = load_study(args.file, overrides, stages_asked)
-    except SpecError as exc:
+        check_env_id(spec.env_id)  # with or without a preset, before anything builds an environment
+    except (SpecError, PreflightError) as exc:
         return error(str(exc))
     if args.smoke:
         spec = smoke_variant(spec)
@@ -267,7 +248,14 @@ def main(argv: list[str] | None = None) -> int:
     storage = args.storage_path or "ray_results"
     if "://" not in storage:
         storage = str(Path(storage).resolve())
-    return run_study(spec, stages, args, tracking_uri, storage)
+    try:
+        # Seconds, not minutes: an unreachable or read-only store or storage fails here, before Ray.
+        check_tracking_uri(tracking_uri)
+        check_storage_path(storage)
+        with study_lock(storage, spec.name):
+            return run_study(spec, stages, args, tracking_uri, storage)
+    except PreflightError as exc:
+        return error(str(exc))
 
 
 def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace, tracking_uri: str,
@@ -294,7 +282,10 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     ctx.experiment_id = get_or_create_experiment(MlflowClient(tracking_uri), spec.name)
     start = time.monotonic()
     failed: list[str] = []
-    _init_ray(args)
+    from study.ray_setup import init_ray
+
+    address = args.address or os.environ.get("RAY_ADDRESS")
+    init_ray(address, args.num_cpus or (2 if args.smoke and not address else None))
     try:
         if "tune" in stages:
             previous = state.stages.get(N.STAGE_TUNE)

@@ -24,16 +24,15 @@ from pathlib import Path
 
 import pytest
 
+from study.spec import load_study
 from study.preflight import (
     PROBE_EXPERIMENT,
     PROBE_TAG,
     PreflightError,
-    check_cli,
     check_env_id,
     check_storage_path,
     check_tracking_uri,
     existing_file,
-    load_study_file,
     positive_int,
     study_lock,
 )
@@ -344,7 +343,7 @@ def test_a_misspelled_id_without_a_preset_passes_the_spec_but_not_the_check(tmp_
     study = tmp_path / "study.py"
     study.write_text('STUDY = {"name": "typo", "env_id": "CartPoel-v1", "preset": None,\n'
                      '         "threshold": {"budget_steps": 4096, "p_grid": [1.0], "seeds": [0]}}\n')
-    spec = load_study_file(study)  # spec.py checks keys and values, not the id, when no preset names it
+    spec = load_study(study)  # spec.py checks keys and values, not the id, when no preset names it
     with pytest.raises(PreflightError, match=r"'CartPoel-v1' .*closest registered: CartPole-v1"):
         check_env_id(spec.env_id)
 
@@ -380,22 +379,6 @@ def test_cli_validators_are_usage_errors(tmp_path: Path, capsys: pytest.CaptureF
         assert exit_info.value.code == 2
         err = capsys.readouterr().err
         assert f"python -m study.run: error: {expected}" in err, err
-
-
-def test_check_cli_and_study_files_that_exit(tmp_path: Path) -> None:
-    check_cli(argparse.Namespace(file=ROOT / "search_spaces" / "cartpole.py", num_cpus=None))
-    with pytest.raises(PreflightError, match=r"is a directory"):
-        check_cli(argparse.Namespace(file=tmp_path, num_cpus=2))
-    for bad in (0, -1, True, 1.5):
-        with pytest.raises(PreflightError, match=rf"--num-cpus must be an integer >= 1, got {bad!r}"):
-            check_cli(argparse.Namespace(file=None, num_cpus=bad))
-    exits = tmp_path / "exits.py"
-    exits.write_text("import sys\nsys.exit(3)\n")
-    with pytest.raises(PreflightError, match=r"exits.py: the file called sys.exit\(3\) while being loaded"):
-        load_study_file(exits)
-    with pytest.raises(PreflightError, match=r"is a directory"):
-        load_study_file(tmp_path)
-    assert load_study_file(ROOT / "search_spaces" / "cartpole.py").env_id == "CartPole-v1"
 
 
 # -------------------------------------------------------------------------------------- study lock

@@ -130,7 +130,7 @@ def test_command_line_overrides_are_checked_like_the_file(tmp_path: Path) -> Non
     result = run_study(str(path), "--num-samples", "0", "--dry-run", cwd=tmp_path, timeout=120)
     assert result.returncode == 2 and "error: --num-samples: num_samples=0 is not allowed: an integer >= 1" in result.stderr
     result = run_study(str(path), "--num-cpus", "0", cwd=tmp_path, timeout=120)
-    assert result.returncode == 2 and "--num-cpus: 0 is not allowed: an integer >= 1" in result.stderr
+    assert result.returncode == 2 and "argument --num-cpus: expected an integer >= 1, got 0" in result.stderr
 
 
 @pytest.mark.parametrize(("body", "message"), [

@@ -128,3 +128,33 @@ def test_resume_refuses_an_edited_study(tmp_path: Path) -> None:
     assert "budget_steps: 2800 -> 4200" in again.stderr and "--name" in again.stderr
     assert "Traceback" not in again.stderr and time.monotonic() - started < 60  # before Ray starts
     assert len(study_runs(tmp_path, "edited")[N.ROLE_TRIAL]) == 4  # nothing ran
+
+
+def closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_fast_clear_failures_before_ray(tmp_path: Path) -> None:
+    path = write_study(tmp_path, "checks", budget=2800)
+    typo = tmp_path / "typo_space.py"
+    typo.write_text(path.read_text().replace('"CartPole-v1"', '"CartPoel-v1", "preset": None'))
+    cases = [
+        ((str(path), "--tracking-uri", f"http://127.0.0.1:{closed_port()}"), "error: "),
+        ((str(path), "--tracking-uri", f"sqlite:////proc/mlflow-{os.getpid()}.db"), "error: "),
+        ((str(path), "--storage-path", "/proc/ray_results"), "error: "),
+        ((str(typo),), "error: env_id 'CartPoel-v1' is not a registered gymnasium environment; closest registered: CartPole-v1"),
+        ((str(tmp_path),), "is a directory"),
+        ((str(path), "--num-cpus", "-1"), "argument --num-cpus: expected an integer >= 1, got -1"),
+    ]
+    for args, message in cases:
+        started = time.monotonic()
+        result = run_study(*args, cwd=tmp_path, timeout=120)
+        assert result.returncode == 2, (args, result.stdout[-1000:], result.stderr[-1000:])
+        assert message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr[-1000:])
+        assert time.monotonic() - started < 30, args  # seconds, not the 4 minutes of MLflow's retries
+        assert not (tmp_path / "ray_results" / "checks").exists() or args[0] == str(path)
+    assert "checks" not in {e.name for e in MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()}
