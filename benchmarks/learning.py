@@ -51,7 +51,7 @@ def eval_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(env_steps, eval_return) at the updates where eval_return changed or was refreshed."""
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     steps = np.array([r["env_steps"] for r in rows])
-    evals = np.array([math.nan if r["eval_return"] is None else r["eval_return"] for r in rows])
+    evals = np.array([r.get("eval_return", math.nan) for r in rows])  # absent: no evaluation in that update
     return steps, evals
 
 

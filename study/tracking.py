@@ -13,7 +13,6 @@ MLflow writes. A trial's metrics are all written before its run is marked finish
 from __future__ import annotations
 
 import collections
-import math
 import threading
 import time
 from typing import Any
@@ -56,9 +55,10 @@ def new_stage_run(client: MlflowClient, experiment_id: str, stage: str, tune_pat
     return run.info.run_id
 
 
-def _finite_metrics(row: dict[str, Any], step: int, timestamp: int) -> list[Metric]:
-    return [Metric(key, float(row[key]), timestamp, step) for key in METRIC_NAMES
-            if key in row and row[key] is not None and not (isinstance(row[key], float) and math.isnan(row[key]))]
+def _row_metrics(row: dict[str, Any], step: int, timestamp: int) -> list[Metric]:
+    # A row holds exactly what its update measured; a non-finite value is a divergence and is logged
+    # as it is (MLflow stores NaN; docs/metrics.md).
+    return [Metric(key, float(row[key]), timestamp, step) for key in METRIC_NAMES if key in row]
 
 
 class MlflowTrialLogger(tune.Callback):
@@ -161,7 +161,7 @@ class MlflowTrialLogger(tune.Callback):
             if step <= self._last_step.get(trial.trial_id, -1):
                 continue  # already logged before an interruption
             self._last_step[trial.trial_id] = step
-            buffer.extend(_finite_metrics(row, step, timestamp))
+            buffer.extend(_row_metrics(row, step, timestamp))
         if time.monotonic() - self._last_flush > self.flush_seconds:
             self.flush()
 

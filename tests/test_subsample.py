@@ -46,15 +46,16 @@ def test_dropped_transitions_never_enter_the_gradient_update() -> None:
     dropped = np.setdiff1d(np.arange(len(rollout.rewards)), idx)
     batch.advantages[dropped] = float("nan")  # poison the dropped ones
     batch.returns[dropped] = float("nan")
-    stats = trainer.update(batch, idx)
-    assert all(math.isfinite(v) for v in stats.values())
+    result = trainer.update(batch, idx)
+    assert all(math.isfinite(v) for v in result.metrics.values()) and np.isfinite(result.steps).all()
     for p in [*trainer.actor.parameters(), *trainer.critic.parameters()]:
         assert torch.isfinite(p).all()
     trainer.close()
 
 
 def test_kept_transitions_metric() -> None:
-    for method, p, kept in (("vanilla", 1.0, 1400), ("subsample", 0.75, 1050), ("subsample", 0.5, 700)):
+    for method, p, kept in (("vanilla", 1.0, 1400), ("subsample", 0.75, 1050), ("subsample", 0.5, 700),
+                            ("steps_matched", 0.5, 1400)):
         trainer = PPOTrainer(PPOConfig(method=method, subsample_fraction=p, total_steps=1400))
         assert trainer.train_iteration()["kept_transitions"] == kept
         trainer.close()

@@ -5,12 +5,13 @@ from pathlib import Path
 import pytest
 
 from trainables.ppo.config import ConfigError
-from trainables.ppo.metrics import METRIC_NAMES
-
-MEASURED = tuple(m for m in METRIC_NAMES if m not in ("kl_after", "entropy_squashed", "return_mean",
-                                                     "grad_noise_scale", "grad_cosine_successive",
-                                                     "grad_cosine_batch"))
+from trainables.ppo.metrics import ALWAYS_PRESENT, EVAL_RETURN, METRIC_NAMES
 from trainables.tune_trainable import HISTORY, PPOTrainable, resolve_config, updates_per_report
+
+
+def same_values(a: dict, b: dict) -> bool:
+    """Equal rows apart from the wall-time rate ``sps``."""
+    return {k: v for k, v in a.items() if k != "sps"} == {k: v for k, v in b.items() if k != "sps"}
 
 
 def test_resolve_applies_preset_then_companions_then_params() -> None:
@@ -34,18 +35,30 @@ def test_trainable_reports_metrics_and_round_trips_a_checkpoint(tmp_path: Path) 
               "seed": 1, "eval_interval": 1400}
     first = PPOTrainable(config=params, storage=None)
     result = first.train()
-    assert set(MEASURED) <= set(result) and result["env_steps"] == 1400
+    assert set(ALWAYS_PRESENT) <= set(result) and result["env_steps"] == 1400
     assert len(result[HISTORY]) == 1 and not result["done"]
+    row = result[HISTORY][0]
+    assert tuple(row) == tuple(m for m in METRIC_NAMES if m in row)  # the core's row, as it is
     checkpoint = first.save(str(tmp_path / "ckpt"))
     expected = first.train()
     second = PPOTrainable(config=params, storage=None)
     second.restore(checkpoint)
     restored = second.train()
-    for key in MEASURED:
-        if key != "sps":
-            assert restored[key] == expected[key], key
+    assert same_values(restored[HISTORY][0], expected[HISTORY][0])
     first.stop()
     second.stop()
+
+
+def test_top_level_eval_return_is_the_latest_evaluation() -> None:
+    # eval_interval 2800 with 1400-step updates: updates 1, 2 and 4 evaluate, update 3 does not.
+    params = {"env_id": "CartPole-v1", "total_steps": 5600, "seed": 2, "eval_interval": 2800}
+    trainable = PPOTrainable(config=params, storage=None)
+    results = [trainable.train() for _ in range(4)]
+    rows = [r[HISTORY][0] for r in results]
+    assert [EVAL_RETURN in row for row in rows] == [True, True, False, True]
+    assert results[2][EVAL_RETURN] == rows[1][EVAL_RETURN]  # held for ASHA between evaluations
+    assert [r[EVAL_RETURN] for r in results[:2] + results[3:]] == [rows[i][EVAL_RETURN] for i in (0, 1, 3)]
+    trainable.stop()
 
 
 def test_report_every_steps_runs_whole_updates_per_iteration() -> None:
@@ -61,9 +74,8 @@ def test_report_every_steps_runs_whole_updates_per_iteration() -> None:
     assert first["env_steps"] == 2800 and not second["done"] and last["done"]
     # The same run reported per update gives the same metrics: batching changes only when Tune hears.
     single = PPOTrainable(config={**params, "report_every_steps": 0}, storage=None)
-    rows = [single.train() for _ in range(5)]
-    for key in MEASURED:
-        if key != "sps":
-            assert [r[key] for r in rows] == [r[key] for r in first[HISTORY] + second[HISTORY] + last[HISTORY]], key
+    rows = [single.train()[HISTORY][0] for _ in range(5)]
+    batched = first[HISTORY] + second[HISTORY] + last[HISTORY]
+    assert all(same_values(a, b) for a, b in zip(rows, batched, strict=True))
     trainable.stop()
     single.stop()

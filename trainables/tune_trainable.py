@@ -1,6 +1,6 @@
 """The Ray Tune trainable around the PPO core: trial params in, metrics and checkpoints out.
 
-The only trainable code that imports Ray. A trial's params are flat config names (DESIGN.md) plus
+The only trainable code that imports Ray. A trial's params are flat config names (docs/metrics.md) plus
 three trainable-level keys:
 
 - ``preset``: ``paper`` (default) or ``tuned``: the base settings for ``env_id`` and p (``None`` for an
@@ -9,7 +9,9 @@ three trainable-level keys:
   settings" from the tune stage), applied over the preset for the trial's p;
 - ``report_every_steps``: env steps per Tune iteration, rounded up to whole PPO updates (default 0: one
   update per iteration). Every update's metrics are still reported, in the result's ``history`` list;
-  the top-level metrics of a result are those of its last update.
+  the top-level metrics of a result are those of its last update, except ``eval_return``: it is the
+  trainer's latest evaluation (``last_eval_return``), present in every result because ASHA and the
+  searcher read it at every report, while a row holds it only in the updates that evaluated.
 
 Why batch updates per report: a Tune iteration is a round trip through the driver (result processing,
 callbacks, the MLflow logger). On CartPole an update lasts about 60-80 ms; with a report per update a
@@ -102,6 +104,7 @@ class PPOTrainable(tune.Trainable):
         while not self.trainer.done and len(history) < self.updates_per_report:
             history.append(self.trainer.train_iteration())
         result: dict[str, Any] = dict(history[-1])
+        result["eval_return"] = self.trainer.last_eval_return
         result[HISTORY] = history
         result["done"] = self.trainer.done
         return result

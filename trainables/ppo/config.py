@@ -1,6 +1,6 @@
 """The PPO core's configuration: one frozen dataclass, validated on construction.
 
-Field names are the project's config names (DESIGN.md, "Config names"): the same key is used in
+Field names are the project's config names (docs/metrics.md, "Config names"): the same key is used in
 search-space files, Tune param spaces and MLflow params. Build it with ``PPOConfig(**params)`` or
 :func:`make_config` so that a stray key fails loudly instead of being ignored.
 """
@@ -146,11 +146,12 @@ class PPOConfig:
     def __post_init__(self) -> None:
         _validate(self)
 
-    # Derived values are properties, not fields (DESIGN.md).
+    # Derived values are properties, not fields: nothing to fill in later, nothing to get out of step.
     @property
     def kept_per_update(self) -> int:
-        """floor(p * T) for Method 3, T for vanilla and steps_matched; the stored count of Methods 1/2
-        varies per rollout."""
+        """Transitions that enter each update: floor(p * T) for ``subsample`` (Method 3), T for
+        ``vanilla`` and ``steps_matched``; for Methods 1/2 the stored count varies per rollout, and this
+        is its lower bound (T // K, or T // (K + 1) for random gaps)."""
         if self.method == "subsample":
             return kept_count(self.subsample_fraction, self.rollout_steps)
         if self.method == "skip_k":
@@ -158,6 +159,17 @@ class PPOConfig:
         if self.method == "random_skip_k":
             return self.rollout_steps // (self.skip_k + 1)
         return self.rollout_steps
+
+    @property
+    def minibatches_per_epoch(self) -> int | None:
+        """Optimizer steps per epoch: ceil(floor(p * T) / minibatch_size) for ``subsample`` and
+        ``steps_matched`` (the control takes Method 3's step count on all T transitions), ceil(T /
+        minibatch_size) for ``vanilla``; None for Methods 1/2, whose stored count varies per rollout."""
+        if self.method in P_METHODS:
+            return math.ceil(kept_count(self.subsample_fraction, self.rollout_steps) / self.minibatch_size)
+        if self.method == "vanilla":
+            return math.ceil(self.rollout_steps / self.minibatch_size)
+        return None
 
     @property
     def num_updates(self) -> int:
@@ -236,8 +248,8 @@ def _validate(c: PPOConfig) -> None:
              f"device={c.device!r} must be 'cpu' or 'cuda[:N]'")
     _require(not c.mixed_precision or c.device.startswith("cuda"),
              "mixed_precision=True needs device='cuda' (fp16 autocast is GPU only, as in the paper)")
-    kept = c.kept_per_update
     if c.method in P_METHODS:
+        # For steps_matched floor(p * T) sets the step count, so it must fill at least one minibatch too.
         kept = kept_count(c.subsample_fraction, c.rollout_steps)
         _require(
             kept >= c.minibatch_size,
@@ -248,8 +260,8 @@ def _validate(c: PPOConfig) -> None:
         )
     else:
         _require(
-            kept >= c.minibatch_size,
-            f"method={c.method!r} keeps about {kept} of rollout_steps={c.rollout_steps} transitions, "
-            f"fewer than minibatch_size={c.minibatch_size}; raise rollout_steps or lower minibatch_size",
+            c.kept_per_update >= c.minibatch_size,
+            f"method={c.method!r} keeps about {c.kept_per_update} of rollout_steps={c.rollout_steps} "
+            f"transitions, fewer than minibatch_size={c.minibatch_size}; raise rollout_steps or lower "
+            "minibatch_size",
         )
-

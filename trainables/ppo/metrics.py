@@ -6,7 +6,10 @@ update; a present non-finite value: training diverged, recorded as a :class:`Div
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+import numpy as np
 
 ENV_STEPS = "env_steps"
 EVAL_RETURN = "eval_return"
@@ -48,6 +51,17 @@ STABILITY_METRICS: tuple[str, ...] = (
 )
 """The paper's six stability metrics."""
 
+ACTOR_GRAD_NORM = "actor_grad_norm"
+CRITIC_GRAD_NORM = "critic_grad_norm"
+STEP_QUANTITIES: tuple[str, ...] = (POLICY_LOSS, ACTOR_GRAD_NORM, CRITIC_LOSS, CRITIC_GRAD_NORM)
+"""What a learner checks for divergence at every optimizer step, in the order a step computes them: the
+minibatch's policy loss, the actor's total gradient norm before clipping, the critic loss, the critic's
+total gradient norm before clipping. They are not row metrics; a :class:`Divergence` may name them.
+
+The divergence check's fixed order: the optimizer steps in the order they ran, each in this order, then
+the row's metrics in ``METRIC_NAMES`` order (``eval_return`` last of all: it is measured only when
+nothing before it was non-finite)."""
+
 EV_MIN_RELATIVE_STD = 0.01
 """``explained_variance`` is left out of a row when std(R) < this x mean(abs(R)) over the rollout's
 lambda-returns R: Var(R) is then round-off-sized and the ratio meaningless (docs/metrics.md)."""
@@ -65,3 +79,28 @@ class Divergence:
     """The quantity: a metric name, or ``actor_grad_norm`` / ``critic_grad_norm``."""
     value: float
     """The non-finite value itself (nan, inf or -inf)."""
+
+
+def rollout_metrics(returns: np.ndarray, values: np.ndarray) -> dict[str, float]:
+    """The pre-update metrics of a rollout from its lambda-returns R (N,) and critic values V (N,).
+
+    ``value_bias`` = mean(R - V), ``return_mean`` = mean(R), and ``explained_variance`` =
+    1 - Var(R - V) / Var(R) unless R is degenerate: std(R) < EV_MIN_RELATIVE_STD x mean(abs(R)), or
+    Var(R) = 0 (then the ratio is undefined even when mean(abs(R)) = 0 too).
+    """
+    returns = np.asarray(returns, dtype=np.float64)
+    residual = returns - np.asarray(values, dtype=np.float64)
+    out = {VALUE_BIAS: float(residual.mean()), RETURN_MEAN: float(returns.mean())}
+    var_returns = float(np.var(returns))
+    if var_returns > 0 and math.sqrt(var_returns) >= EV_MIN_RELATIVE_STD * float(np.mean(np.abs(returns))):
+        out[EXPLAINED_VARIANCE] = 1.0 - float(np.var(residual)) / var_returns
+    return out
+
+
+def ordered_row(measured: dict[str, float]) -> dict[str, float]:
+    """The row of an update: the metrics in ``measured`` in ``METRIC_NAMES`` order; a key that is no
+    metric name is a ValueError (a misspelt metric must not vanish from the row)."""
+    unknown = sorted(set(measured) - set(METRIC_NAMES))
+    if unknown:
+        raise ValueError(f"not metric names: {', '.join(unknown)}; the names are {', '.join(METRIC_NAMES)}")
+    return {name: measured[name] for name in METRIC_NAMES if name in measured}

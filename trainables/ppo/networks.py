@@ -1,4 +1,4 @@
-"""Actor and critic networks as in the author's notebooks (PAPER.md), plus a numpy mirror for acting.
+"""Actor and critic networks as in the author's notebooks (docs/method.md), plus a numpy mirror for acting.
 
 - Actor and critic are separate networks (separate optimizers in the trainer), default PyTorch init.
 - Discrete: Linear(obs, d/2)-ReLU-Linear(d/2, d)-ReLU-Linear(d, d/2)-ReLU-Linear(d/2, out) for both;
@@ -62,6 +62,10 @@ class DiscreteActor(nn.Module):
         entropy = -(log_probs.exp() * log_probs).sum(-1)
         return PolicyOutput(log_prob, entropy)
 
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> PolicyOutput:
+        """:meth:`evaluate` (``torch.func.functional_call`` calls ``forward``)."""
+        return self.evaluate(obs, actions)
+
 
 def log1m_tanh_sq(u: torch.Tensor) -> torch.Tensor:
     """log(1 - tanh(u)^2), computed stably as 2 * (log 2 - u - softplus(-2u))."""
@@ -91,8 +95,10 @@ class TanhGaussianActor(nn.Module):
     def evaluate(self, obs: torch.Tensor, pre_tanh: torch.Tensor) -> PolicyOutput:
         """obs (B, obs_dim), pre_tanh (B, act_dim) -> log-prob of the rescaled action and entropy, (B,).
 
-        The entropy is that of the Gaussian before the tanh (the squashed entropy has no closed form);
-        with a state-independent std it is the same for every state.
+        The entropy is that of the Gaussian before the tanh, summed over action dimensions; with a
+        state-independent std it is the same for every state and cannot see tanh saturation. The
+        entropy of the squashed policy has no closed form: -E[log_prob] is its Monte-Carlo estimate
+        (the trainer's ``entropy_squashed``).
         """
         mean = self.net(obs)
         log_std = self.clamped_log_std()
@@ -103,6 +109,10 @@ class TanhGaussianActor(nn.Module):
         log_prob = log_prob - self.log_half_range_sum
         entropy = dist.entropy().sum(-1)
         return PolicyOutput(log_prob, entropy)
+
+    def forward(self, obs: torch.Tensor, pre_tanh: torch.Tensor) -> PolicyOutput:
+        """:meth:`evaluate` (``torch.func.functional_call`` calls ``forward``)."""
+        return self.evaluate(obs, pre_tanh)
 
 
 class Critic(nn.Module):

@@ -1,26 +1,31 @@
 """The PPO trainer: one call per training iteration (rollout -> GAE -> subsample -> update -> evaluate).
 
-Knows torch and gymnasium, nothing of Ray or MLflow. ``PPOTrainer.train_iteration()`` returns the metrics
-of DESIGN.md for one update; ``state_dict()`` / ``load_state_dict()`` hold everything needed to continue
-exactly where training stopped (networks, optimizers, RNG states, counters, the running episode).
+Knows torch and gymnasium, nothing of Ray or MLflow. ``PPOTrainer.train_iteration()`` returns the row of
+docs/metrics.md for one update: exactly the metrics measured in it, in ``METRIC_NAMES`` order; a
+non-finite value stops training and is recorded as ``trainer.divergence``. ``state_dict()`` /
+``load_state_dict()`` hold everything needed to continue exactly where training stopped (networks,
+optimizers, RNG states, counters, the running episode, a divergence).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
-from contextlib import nullcontext
 from collections.abc import Callable
+from contextlib import nullcontext
 from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+from torch.func import functional_call, grad, vmap
 
 from trainables.ppo import metrics as M
 from trainables.ppo.config import EVERY_STEP_METHODS, PPOConfig, kept_count, make_config
+from trainables.ppo.diagnostics import gradient_noise_stats
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.networks import (Critic, DiscreteActor, NumpyActor, TanhGaussianActor,
                                      discrete_hidden)
@@ -57,6 +62,26 @@ class Batch(NamedTuple):
     old_log_prob: torch.Tensor
     advantages: torch.Tensor
     returns: torch.Tensor
+
+
+class UpdateResult(NamedTuple):
+    """What one update measured.
+
+    metrics: the update's row metrics (``kl``, ``entropy``, ``critic_loss``, ``policy_loss``,
+    ``clip_fraction``, ``kl_after``, and the gradient diagnostics when on).
+    steps: (S, 4) float64, one row per optimizer step in the order they ran, columns
+    ``metrics.STEP_QUANTITIES`` (policy loss, actor grad norm, critic loss, critic grad norm; the norms
+    are total 2-norms before clipping).
+    """
+
+    metrics: dict[str, float]
+    steps: np.ndarray
+
+
+def clipped_surrogate(ratio: torch.Tensor, adv: torch.Tensor, low: float, high: float) -> torch.Tensor:
+    """Per-transition clipped surrogate min(r A, clip(r, low, high) A), shape of ``ratio`` (B,); the
+    policy loss is minus its mean (Schulman et al. 2017, eq. 7)."""
+    return torch.min(ratio * adv, ratio.clamp(low, high) * adv)
 
 
 def make_env(env_id: str) -> gym.Env:
@@ -121,7 +146,7 @@ class PPOTrainer:
         self.obs_norm = ObservationNormalizer((self.obs_dim,)) if c.normalize_observations else None
         self.reward_scaler = RewardScaler(c.gamma) if c.normalize_rewards else None
 
-        # Preallocated rollout storage (DESIGN.md: the hot loop writes into fixed arrays).
+        # Preallocated rollout storage: the hot loop writes into fixed arrays, it allocates nothing per step.
         T = c.rollout_steps
         self._obs = np.zeros((T, self.obs_dim), dtype=np.float32)
         self._next_obs = np.zeros((T, self.obs_dim), dtype=np.float32)
@@ -135,10 +160,12 @@ class PPOTrainer:
 
         # Counters and the running episode.
         self.env_steps = 0
-        self.updates = 0
-        self.episodes = 0
         self.last_eval_return = math.nan
+        """The latest evaluation's mean return (NaN before the first), held between evaluations."""
+        self.divergence: M.Divergence | None = None
+        """Where training met its first non-finite value; set, it stops training (``done``)."""
         self.last_timings: dict[str, float] = {}
+        self._diagnostics_seconds = 0.0
         self._countdown = 0  # Methods 1/2: steps to skip before the next stored one
         self._pending_reward = 0.0  # Methods 1/2: rewards of skipped steps not yet stored
         self._start_episode()
@@ -149,12 +176,21 @@ class PPOTrainer:
         self._raw_obs, _ = self.env.reset(seed=self._episode_seed)
         self._episode_actions: list[Any] = []
         self._episode_return = 0.0
-        self._episode_length = 0
+
+    @property
+    def updates(self) -> int:
+        """Updates run so far: every method collects ``rollout_steps`` environment steps per update."""
+        return self.env_steps // self.config.rollout_steps
+
+    @property
+    def budget_spent(self) -> bool:
+        """True once ``total_steps`` environment steps have been collected."""
+        return self.env_steps >= self.config.total_steps
 
     @property
     def done(self) -> bool:
-        """True once ``total_steps`` environment steps have been collected."""
-        return self.env_steps >= self.config.total_steps
+        """True once the budget is spent or training diverged."""
+        return self.budget_spent or self.divergence is not None
 
     def _normalize_obs(self, raw: np.ndarray, update: bool) -> np.ndarray:
         if self.obs_norm is None:
@@ -174,9 +210,9 @@ class PPOTrainer:
         """Run the policy for ``rollout_steps`` environment steps; returns the stored transitions and
         the returns of the episodes that finished.
 
-        vanilla / subsample store every step. skip_k (Method 1) stores every K-th step and random_skip_k
-        (Method 2) steps K or K+1 apart; both sum the rewards of the skipped steps into the next stored
-        transition and always store an episode's last step. This is the paper's procedure with its
+        vanilla / subsample / steps_matched store every step. skip_k (Method 1) stores every K-th step
+        and random_skip_k (Method 2) steps K or K+1 apart; both sum the rewards of the skipped steps into
+        the next stored transition and always store an episode's last step. This is the paper's procedure with its
         flaws kept on purpose: the summed rewards were earned by earlier actions, so credit goes to the
         wrong action, and GAE then discounts across a K-step gap with a single gamma.
         """
@@ -190,8 +226,7 @@ class PPOTrainer:
         env_step, rng, scaler, obs_norm = self.env.step, self.rng_act, self.reward_scaler, self.obs_norm
         sample, to_env = actor.sample, (actor.to_env if actor.continuous else None)
         asarray, float32 = np.asarray, np.float32
-        raw, episode_actions = self._raw_obs, self._episode_actions
-        episode_return, episode_length = self._episode_return, self._episode_length
+        raw, episode_actions, episode_return = self._raw_obs, self._episode_actions, self._episode_return
         pending, countdown = self._pending_reward, self._countdown
         finished: list[float] = []
         n = 0
@@ -204,7 +239,6 @@ class PPOTrainer:
             episode_actions.append(env_action)
             reward = float(reward)
             episode_return += reward
-            episode_length += 1
             episode_end = terminated or truncated
             pending += scaler(reward, episode_end) if scaler else reward
             if store or episode_end:
@@ -225,15 +259,12 @@ class PPOTrainer:
                 # The final observation, not the reset one: truncation bootstraps from it (gae.py).
                 next_buf[n - 1] = self._normalize_obs(raw_next, update=False)
                 finished.append(episode_return)
-                self.episodes += 1
                 countdown = 0  # the first step of the next episode is always stored
                 self._start_episode()
-                raw, episode_actions = self._raw_obs, self._episode_actions
-                episode_return, episode_length = self._episode_return, self._episode_length
+                raw, episode_actions, episode_return = self._raw_obs, self._episode_actions, self._episode_return
             else:
                 raw = raw_next
-        self._raw_obs, self._episode_actions = raw, episode_actions
-        self._episode_return, self._episode_length = episode_return, episode_length
+        self._raw_obs, self._episode_actions, self._episode_return = raw, episode_actions, episode_return
         self._pending_reward, self._countdown = pending, countdown
         if n > 1:
             # The stored transition i < n - 1 that did not end its episode leads to stored state i + 1.
@@ -253,23 +284,29 @@ class PPOTrainer:
     def prepare_batch(self, rollout: Rollout) -> tuple[Batch, dict[str, float]]:
         """One batched pass for old log-probs and values, then GAE on the full rollout.
 
-        Returns the update batch and the pre-update rollout metrics (explained variance, value bias).
+        Returns the update batch and the rollout's pre-update metrics: ``value_bias``, ``return_mean``,
+        ``explained_variance`` unless the returns are degenerate (``metrics.rollout_metrics``), and for a
+        continuous policy ``entropy_squashed`` = -mean(old log-prob) over the N stored transitions.
         """
         c = self.config
         obs, next_obs = self._tensor(rollout.obs), self._tensor(rollout.next_obs)
         actions = self._tensor(rollout.actions)
+        n = len(rollout.rewards)
         with torch.no_grad():
             old_log_prob = self.actor.evaluate(obs, actions).log_prob
-            values = self.critic(obs).double().cpu().numpy()
-            next_values = self.critic(next_obs).double().cpu().numpy()
-        gae = compute_gae(rollout.rewards, values, next_values, rollout.terminated,
-                          rollout.episode_end, c.gamma, c.gae_lambda)
-        residual = gae.returns - values
-        var_returns = float(np.var(gae.returns))
-        stats = {
-            M.EXPLAINED_VARIANCE: math.nan if var_returns == 0 else 1.0 - float(np.var(residual)) / var_returns,
-            M.VALUE_BIAS: float(residual.mean()),  # positive: the critic underestimates
-        }
+            # One device-to-host copy for the values, the next values and the mean old log-prob.
+            host = torch.cat((self.critic(obs).double(), self.critic(next_obs).double(),
+                              old_log_prob.double().mean().reshape(1))).cpu().numpy()
+        values, next_values, mean_log_prob = host[:n], host[n:2 * n], float(host[2 * n])
+        # truncation_bootstrap=False is the notebooks' behaviour: a time-limit end counts as terminal.
+        terminal = rollout.terminated if c.truncation_bootstrap else rollout.episode_end
+        gae = compute_gae(rollout.rewards, values, next_values, terminal, rollout.episode_end,
+                          c.gamma, c.gae_lambda)
+        stats = M.rollout_metrics(gae.returns, values)
+        if self.continuous:
+            # -log pi_old(a|s) of the action the env received (tanh log-det and bounds included),
+            # averaged over the rollout: a Monte-Carlo estimate of the acting policy's entropy.
+            stats[M.ENTROPY_SQUASHED] = -mean_log_prob
         batch = Batch(obs, actions, old_log_prob,
                       self._tensor(normalize(gae.advantages).astype(np.float32)),
                       self._tensor(gae.returns.astype(np.float32)))
@@ -285,6 +322,23 @@ class PPOTrainer:
             return np.sort(self.rng_update.choice(n, size=keep, replace=False))
         return np.arange(n)
 
+    def minibatch_bounds(self, count: int) -> list[tuple[int, int]]:
+        """(start, stop) of each minibatch within an epoch's permutation of ``count`` indices.
+
+        ``steps_matched`` (the control for Method 3): every transition, but as many steps per epoch as
+        Method 3 takes at the same p, n = ceil(floor(p * count) / minibatch_size), in n contiguous
+        minibatches whose sizes differ by at most one (the first count % n are one larger, as
+        ``numpy.array_split``). Every other method: slices of ``minibatch_size``, the last may be smaller.
+        """
+        c = self.config
+        if c.method == "steps_matched":
+            steps = math.ceil(kept_count(c.subsample_fraction, count) / c.minibatch_size)
+            size, larger = divmod(count, steps)
+            stops = np.cumsum([size + 1] * larger + [size] * (steps - larger)).tolist()
+            return list(zip([0, *stops[:-1]], stops))
+        mb = c.minibatch_size
+        return [(start, min(start + mb, count)) for start in range(0, count, mb)]
+
     def _coefficients(self) -> tuple[float, float]:
         """(entropy coefficient, learning-rate factor) at the current training progress."""
         c = self.config
@@ -293,9 +347,13 @@ class PPOTrainer:
         lr_factor = max(0.0, 1.0 - progress) if c.anneal_lr else 1.0
         return ent, lr_factor
 
-    def update(self, batch: Batch, indices: np.ndarray) -> dict[str, float]:
+    def update(self, batch: Batch, indices: np.ndarray) -> UpdateResult:
         """PPO update on ``batch[indices]``: clipped surrogate plus entropy bonus for the actor, value MSE
-        for the critic; separate optimizers, gradient clips and (on CUDA) fp16 gradient scalers."""
+        for the critic; separate optimizers, gradient clips and (on CUDA) fp16 gradient scalers.
+
+        Then ``kl_after`` over all N transitions of ``batch``; with ``gradient_diagnostics``, the
+        diagnostics at the pre-update parameters on the first epoch's minibatches.
+        """
         c = self.config
         ent_coef, lr_factor = self._coefficients()
         for opt, lr in ((self.actor_opt, c.actor_lr), (self.critic_opt, c.critic_lr)):
@@ -303,68 +361,143 @@ class PPOTrainer:
                 group["lr"] = lr * lr_factor
         autocast = (torch.autocast(device_type="cuda", dtype=torch.float16)
                     if c.mixed_precision else nullcontext())
-        actor, critic, mb_size = self.actor, self.critic, c.minibatch_size
+        actor, critic = self.actor, self.critic
         clip_low, clip_high = 1 - c.clip_coef, 1 + c.clip_coef
+        bounds = self.minibatch_bounds(len(indices))
+        diagnostics: dict[str, float] = {}
+        self._diagnostics_seconds = 0.0
         # Per-minibatch statistics stay tensors until the end of the update: one host sync per update
-        # instead of five per minibatch (on CUDA each float(tensor) waits for the device).
+        # instead of seven per minibatch (on CUDA each float(tensor) waits for the device).
         stats: list[torch.Tensor] = []
-        for _ in range(c.update_epochs):
+        for epoch in range(c.update_epochs):
             order = self._tensor(self.rng_update.permutation(indices))
             # One gather per epoch; every minibatch is then a contiguous slice (a view, no copy) of it,
-            # holding exactly the rows batch[order[start:start + mb_size]] would give.
+            # holding exactly the rows batch[order[start:stop]] would give.
             obs_e = batch.obs[order]
             act_e, old_e = batch.actions[order], batch.old_log_prob[order]
             adv_e, ret_e = batch.advantages[order], batch.returns[order]
-            for start in range(0, len(order), mb_size):
-                mb = slice(start, start + mb_size)
+            if epoch == 0 and c.gradient_diagnostics:
+                start_time = time.perf_counter()
+                diagnostics = self.gradient_diagnostics(Batch(obs_e, act_e, old_e, adv_e, ret_e), bounds)
+                self._diagnostics_seconds = time.perf_counter() - start_time
+            for start, stop in bounds:
+                mb = slice(start, stop)
                 obs, adv = obs_e[mb], adv_e[mb]
                 with autocast:
                     out = actor.evaluate(obs, act_e[mb])
                     log_ratio = out.log_prob.float() - old_e[mb]
                     ratio = log_ratio.exp()
-                    surrogate = torch.min(ratio * adv, ratio.clamp(clip_low, clip_high) * adv)
-                    policy_loss = -surrogate.mean()
+                    policy_loss = -clipped_surrogate(ratio, adv, clip_low, clip_high).mean()
                     entropy = out.entropy.float().mean()
                     actor_loss = policy_loss - ent_coef * entropy
-                self._step(self._actor_params, self.actor_opt, self.actor_scaler, actor_loss,
-                           c.actor_max_grad_norm)
+                actor_norm = self._step(self._actor_params, self.actor_opt, self.actor_scaler, actor_loss,
+                                        c.actor_max_grad_norm)
                 with autocast:
                     critic_loss = ((critic(obs).float() - ret_e[mb]) ** 2).mean()
-                self._step(self._critic_params, self.critic_opt, self.critic_scaler, critic_loss,
-                           c.critic_max_grad_norm)
+                critic_norm = self._step(self._critic_params, self.critic_opt, self.critic_scaler,
+                                         critic_loss, c.critic_max_grad_norm)
                 with torch.no_grad():
-                    # KL(old || new) with the plain estimator mean(old_logp - new_logp) ("k1"), as the
-                    # author's notebooks log it; it is unbiased but can be negative on a minibatch.
+                    # kl: KL(old || new) with the plain estimator mean(old_logp - new_logp) ("k1") on the
+                    # minibatch before its step, as the author's notebooks log it; it can be negative.
                     stats.append(torch.stack([
                         -log_ratio.mean(), entropy, critic_loss, policy_loss,
-                        ((ratio - 1.0).abs() > c.clip_coef).float().mean()]).float())
+                        ((ratio - 1.0).abs() > c.clip_coef).float().mean(),
+                        actor_norm.float(), critic_norm.float()]).float())
+        kl_after = self.kl_after(batch)
+        # The one host sync of the update: float32 statistics widen to float64 exactly.
+        values = torch.cat((torch.stack(stats).double().flatten(), kl_after.reshape(1))).tolist()
+        table, width = values[:-1], 7
+        rows = [table[i:i + width] for i in range(0, len(table), width)]
         # Summed in Python, minibatch by minibatch, so the means are exactly those of float-by-float sums.
         sums = [0.0] * 5
-        for row in torch.stack(stats).tolist():
-            for i, value in enumerate(row):
-                sums[i] += value
+        for row in rows:
+            for i in range(5):
+                sums[i] += row[i]
         names = (M.KL, M.ENTROPY, M.CRITIC_LOSS, M.POLICY_LOSS, M.CLIP_FRACTION)
-        return {name: total / len(stats) for name, total in zip(names, sums)}
+        metrics = {name: total / len(rows) for name, total in zip(names, sums)}
+        metrics[M.KL_AFTER] = values[-1]
+        metrics.update(diagnostics)
+        # Columns in STEP_QUANTITIES order: policy loss, actor grad norm, critic loss, critic grad norm.
+        steps = np.array(rows, dtype=np.float64)[:, [3, 5, 2, 6]]
+        return UpdateResult(metrics, steps)
+
+    def kl_after(self, batch: Batch) -> torch.Tensor:
+        """KL(old || new) after the update over all N transitions of ``batch`` (kept or not), a 0-dim
+        float64 tensor: mean((r - 1) - log r), r = exp(new_logp - old_logp), the "k3" estimator
+        (Schulman, "Approximating KL Divergence", 2020): unbiased, never negative, exactly 0 when the
+        parameters did not move. One batched no-grad pass; (r - 1) - log r is computed as
+        expm1(log r) - log r, which keeps its x^2 / 2 size for small log r instead of rounding it away."""
+        with torch.no_grad():
+            log_ratio = self.actor.evaluate(batch.obs, batch.actions).log_prob.double() - batch.old_log_prob.double()
+            return (torch.expm1(log_ratio) - log_ratio).mean()
+
+    def policy_gradients(self, batch: Batch, bounds: list[tuple[int, int]]) -> torch.Tensor:
+        """(n, P) float32 gradients g_i of the policy loss on the n minibatches ``batch[start:stop]`` at the
+        current actor parameters, flattened over the actor's parameters in ``named_parameters`` order.
+
+        The loss is the update's clipped surrogate alone (no entropy bonus). All minibatches go through
+        one ``vmap`` of ``grad`` over a (n, b_max) padded batch: a padded slot repeats its minibatch's
+        first transition with weight 0, so it adds nothing and stays finite; a real one has weight 1/b_i.
+        """
+        c = self.config
+        clip_low, clip_high = 1 - c.clip_coef, 1 + c.clip_coef
+        sizes = [stop - start for start, stop in bounds]
+        width = max(sizes)
+        index = np.empty((len(bounds), width), dtype=np.int64)
+        weight = np.zeros((len(bounds), width), dtype=np.float32)
+        for i, (start, stop) in enumerate(bounds):
+            index[i, :stop - start] = np.arange(start, stop)
+            index[i, stop - start:] = start
+            weight[i, :stop - start] = 1.0 / (stop - start)
+        index_t = self._tensor(index)
+        params = {name: p.detach() for name, p in self.actor.named_parameters()}
+        actor = self.actor
+
+        def loss(p: dict[str, torch.Tensor], obs: torch.Tensor, act: torch.Tensor, old: torch.Tensor,
+                 adv: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+            ratio = (functional_call(actor, p, (obs, act)).log_prob.float() - old).exp()
+            return -(clipped_surrogate(ratio, adv, clip_low, clip_high) * w).sum()
+
+        grads = vmap(grad(loss), in_dims=(None, 0, 0, 0, 0, 0))(
+            params, batch.obs[index_t], batch.actions[index_t], batch.old_log_prob[index_t],
+            batch.advantages[index_t], self._tensor(weight))
+        return torch.cat([grads[name].reshape(len(bounds), -1) for name in params], dim=1)
+
+    def gradient_diagnostics(self, batch: Batch, bounds: list[tuple[int, int]]) -> dict[str, float]:
+        """docs/metrics.md's gradient diagnostics on the minibatches ``bounds`` of ``batch`` (the first
+        epoch's order), at the current (pre-update) actor parameters.
+
+        G, the gradient on all B kept transitions, is the size-weighted mean sum_i (b_i / B) g_i of the
+        minibatch gradients: the policy loss is a mean over transitions and the minibatches partition
+        the kept set, so this is exactly the full-batch gradient, without another backward pass.
+        """
+        with torch.no_grad():
+            g = self.policy_gradients(batch, bounds).double().cpu().numpy()
+        sizes = np.array([stop - start for start, stop in bounds], dtype=np.float64)
+        full = sizes @ g / sizes.sum()
+        return gradient_noise_stats(g, sizes, full)
 
     @staticmethod
     def _step(params: list[nn.Parameter], opt: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
-              loss: torch.Tensor, max_norm: float) -> None:
-        """One gradient step on ``loss`` for the network whose parameters are ``params``."""
+              loss: torch.Tensor, max_norm: float) -> torch.Tensor:
+        """One gradient step on ``loss`` for the network whose parameters are ``params``; returns the
+        gradients' total 2-norm before clipping (a 0-dim tensor, not synced)."""
         opt.zero_grad(set_to_none=True)
         if not scaler.is_enabled():
             # Without fp16 the scaler is the identity (scale, unscale_ and update do nothing); skipping
             # it saves its per-call bookkeeping on every minibatch.
             loss.backward()
-            if max_norm > 0:
-                nn.utils.clip_grad_norm_(params, max_norm)
+            norm = (nn.utils.clip_grad_norm_(params, max_norm) if max_norm > 0
+                    else nn.utils.get_total_norm([p.grad for p in params if p.grad is not None]))
             opt.step()
-            return
+            return norm
         scaler.scale(loss).backward()
-        if max_norm > 0:
-            scaler.unscale_(opt)
-            nn.utils.clip_grad_norm_(params, max_norm)
+        scaler.unscale_(opt)  # the norm of the true gradient; scaler.step does not unscale twice
+        norm = (nn.utils.clip_grad_norm_(params, max_norm) if max_norm > 0
+                else nn.utils.get_total_norm([p.grad for p in params if p.grad is not None]))
         scaler.step(opt)
         scaler.update()
+        return norm
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, episodes: int | None = None) -> float:
@@ -390,10 +523,14 @@ class PPOTrainer:
 
     # ------------------------------------------------------------------ one iteration
     def train_iteration(self) -> dict[str, float]:
-        """Collect one rollout, update once, evaluate when due; returns DESIGN.md's metrics."""
+        """Collect one rollout, update once, evaluate when due; returns the update's row (docs/metrics.md).
+
+        The row holds exactly what this update measured, in ``METRIC_NAMES`` order. When a checked
+        quantity is non-finite (:meth:`find_divergence`), ``divergence`` is set, ``done`` becomes true,
+        the evaluation of this update is skipped and the row is returned as it is.
+        """
         if self.done:
-            raise RuntimeError(f"training is complete: env_steps={self.env_steps} >= "
-                               f"total_steps={self.config.total_steps}")
+            raise RuntimeError(self._finished_message())
         c = self.config
         t0 = time.perf_counter()
         steps_before = self.env_steps
@@ -402,31 +539,65 @@ class PPOTrainer:
         batch, rollout_stats = self.prepare_batch(rollout)
         indices = self.update_indices(len(rollout.rewards))
         t2 = time.perf_counter()
-        update_stats = self.update(batch, indices)
-        self.updates += 1
+        result = self.update(batch, indices)
         t3 = time.perf_counter()
-        due = (self.updates == 1 or self.done
+        measured: dict[str, float] = {M.ENV_STEPS: float(self.env_steps)}
+        if finished:
+            measured[M.TRAIN_RETURN] = float(np.mean(finished))
+        measured.update(result.metrics)
+        measured.update(rollout_stats)
+        if not self.continuous:
+            measured[M.ENTROPY_SQUASHED] = result.metrics[M.ENTROPY]  # a categorical policy is not squashed
+        measured[M.KEPT_TRANSITIONS] = float(len(indices))
+        divergence = self.find_divergence(result.steps, measured)
+        due = (self.updates == 1 or self.budget_spent
                or self.env_steps // c.eval_interval > steps_before // c.eval_interval)
-        if due:
-            self.last_eval_return = self.evaluate()
+        if divergence is None and due:
+            measured[M.EVAL_RETURN] = self.last_eval_return = self.evaluate()
+            if not math.isfinite(self.last_eval_return):
+                divergence = self._divergence(M.EVAL_RETURN, self.last_eval_return)
         t4 = time.perf_counter()
-        self.last_timings = {"acting": t1 - t0, "gae": t2 - t1, "update": t3 - t2, "eval": t4 - t3}
-        result = {
-            M.ENV_STEPS: float(self.env_steps),
-            M.EVAL_RETURN: self.last_eval_return,
-            M.TRAIN_RETURN: float(np.mean(finished)) if finished else math.nan,
-            **update_stats,
-            **rollout_stats,
-            M.KEPT_TRANSITIONS: float(len(indices)),
-            M.SPS: (self.env_steps - steps_before) / (t4 - t0),
-        }
-        return {name: result[name] for name in M.METRIC_NAMES if name in result}
+        self.last_timings = {"acting": t1 - t0, "gae": t2 - t1, "update": t3 - t2, "eval": t4 - t3,
+                             "diagnostics": self._diagnostics_seconds}
+        measured[M.SPS] = (self.env_steps - steps_before) / (t4 - t0)
+        self.divergence = divergence
+        return M.ordered_row(measured)
+
+    def find_divergence(self, steps: np.ndarray, measured: dict[str, float]) -> M.Divergence | None:
+        """The first non-finite quantity of this update, or None, in the fixed order of
+        ``metrics.STEP_QUANTITIES``: every optimizer step in the order they ran (policy loss, actor grad
+        norm, critic loss, critic grad norm), then ``measured`` in ``METRIC_NAMES`` order.
+
+        ``steps`` is ``UpdateResult.steps`` (S, 4). With ``mixed_precision`` the gradient norms are not
+        checked: the fp16 gradient scaler meets non-finite gradients by design and skips those steps.
+        """
+        check = np.ones(len(M.STEP_QUANTITIES), dtype=bool)
+        if self.config.mixed_precision:
+            check[[M.STEP_QUANTITIES.index(M.ACTOR_GRAD_NORM), M.STEP_QUANTITIES.index(M.CRITIC_GRAD_NORM)]] = False
+        bad = ~np.isfinite(steps) & check
+        if bad.any():
+            step, column = np.argwhere(bad)[0]  # row-major: the earliest step, then its first quantity
+            return self._divergence(M.STEP_QUANTITIES[column], float(steps[step, column]))
+        for name in M.METRIC_NAMES:
+            if name in measured and not math.isfinite(measured[name]):
+                return self._divergence(name, measured[name])
+        return None
+
+    def _divergence(self, metric: str, value: float) -> M.Divergence:
+        return M.Divergence(update=self.updates, env_steps=self.env_steps, metric=metric, value=float(value))
+
+    def _finished_message(self) -> str:
+        if self.divergence is not None:
+            d = self.divergence
+            return (f"training diverged: {d.metric} = {d.value} at update {d.update} "
+                    f"(env_steps={d.env_steps}); it cannot continue")
+        return f"training is complete: env_steps={self.env_steps} >= total_steps={self.config.total_steps}"
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue training exactly: networks, optimizers, gradient scalers, RNG
-        states, counters, normaliser statistics and the running episode (its reset seed and actions,
-        replayed on restore because gymnasium environments cannot be saved in general)."""
+        states, counters, a divergence, normaliser statistics and the running episode (its reset seed
+        and actions, replayed on restore because gymnasium environments cannot be saved in general)."""
         return {
             "config": self.config.to_dict(),
             "actor": self.actor.state_dict(),
@@ -438,12 +609,11 @@ class PPOTrainer:
             "rng": {name: getattr(self, name).bit_generator.state
                     for name in ("rng_act", "rng_update", "rng_gap", "rng_env")},
             "torch_rng": torch.get_rng_state(),
-            "counters": {"env_steps": self.env_steps, "updates": self.updates,
-                         "episodes": self.episodes, "last_eval_return": self.last_eval_return,
+            "counters": {"env_steps": self.env_steps, "last_eval_return": self.last_eval_return,
                          "countdown": self._countdown, "pending_reward": self._pending_reward},
+            "divergence": None if self.divergence is None else dataclasses.asdict(self.divergence),
             "episode": {"seed": self._episode_seed, "actions": list(self._episode_actions),
-                        "return": self._episode_return, "length": self._episode_length,
-                        "raw_obs": np.array(self._raw_obs)},
+                        "return": self._episode_return, "raw_obs": np.array(self._raw_obs)},
             "obs_norm": self.obs_norm.stats.state_dict() if self.obs_norm else None,
             "reward_scaler": self.reward_scaler.state_dict() if self.reward_scaler else None,
         }
@@ -465,9 +635,9 @@ class PPOTrainer:
             getattr(self, name).bit_generator.state = rng_state
         torch.set_rng_state(state["torch_rng"])
         counters = state["counters"]
-        self.env_steps, self.updates = int(counters["env_steps"]), int(counters["updates"])
-        self.episodes, self.last_eval_return = int(counters["episodes"]), float(counters["last_eval_return"])
+        self.env_steps, self.last_eval_return = int(counters["env_steps"]), float(counters["last_eval_return"])
         self._countdown, self._pending_reward = int(counters["countdown"]), float(counters["pending_reward"])
+        self.divergence = None if state["divergence"] is None else M.Divergence(**state["divergence"])
         if self.obs_norm is not None:
             self.obs_norm.stats.load_state_dict(state["obs_norm"])
         if self.reward_scaler is not None:
@@ -483,7 +653,6 @@ class PPOTrainer:
         self._raw_obs = raw
         self._episode_actions = list(episode["actions"])
         self._episode_return = float(episode["return"])
-        self._episode_length = int(episode["length"])
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> PPOTrainer:
