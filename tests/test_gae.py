@@ -65,3 +65,30 @@ def test_gae_recursion_is_bitwise_the_numpy_element_loop() -> None:
     result = compute_gae(rewards, values, next_values, terminated, episode_end, gamma, lam)
     np.testing.assert_array_equal(result.advantages, expected)
     np.testing.assert_array_equal(result.returns, expected + values)
+
+
+@pytest.mark.parametrize("bootstrap", [True, False])
+def test_truncation_bootstrap_switch_by_value(bootstrap: bool) -> None:
+    # Real CartPole with a 12-step time limit: at an episode end the lambda-recursion stops, so the return
+    # there is one TD step: r + gamma V(final obs) for a truncation with truncation_bootstrap=True, and
+    # r alone with False (the notebooks' behaviour) and for every termination.
+    import gymnasium as gym
+    import torch
+
+    from trainables.ppo.config import PPOConfig
+    from trainables.ppo.trainer import PPOTrainer
+
+    trainer = PPOTrainer(PPOConfig(rollout_steps=200, minibatch_size=20, seed=5, truncation_bootstrap=bootstrap),
+                         env_factory=lambda env_id: gym.make(env_id, max_episode_steps=12))
+    rollout, _ = trainer.collect_rollout()
+    batch, _ = trainer.prepare_batch(rollout)
+    returns = batch.returns.double().numpy()
+    with torch.no_grad():
+        final_values = trainer.critic(torch.as_tensor(rollout.next_obs)).double().numpy()
+    truncated = np.flatnonzero(rollout.episode_end & ~rollout.terminated)
+    terminated = np.flatnonzero(rollout.terminated)
+    assert len(truncated) >= 5 and len(terminated) >= 1 and np.all(np.abs(final_values[truncated]) > 1e-3)
+    expected = rollout.rewards[truncated] + (0.99 * final_values[truncated] if bootstrap else 0.0)
+    np.testing.assert_allclose(returns[truncated], expected, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(returns[terminated], rollout.rewards[terminated], rtol=1e-6, atol=1e-6)
+    trainer.close()

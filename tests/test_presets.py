@@ -1,14 +1,60 @@
-"""The paper presets reproduce the paper's tables, including the networks' parameter counts."""
+"""The paper presets reproduce the paper's tables value by value, for every environment and every p
+column, including the networks' parameter counts; every tabulated setting names its source."""
 
 import pytest
 
-from trainables.ppo.config import make_config
-from trainables.ppo.presets import PAPER_ENVS, paper_preset, tuned_preset
+from trainables.ppo.config import PPOConfig, make_config
+from trainables.ppo.presets import (MUJOCO_ENVS, PAPER_ENVS, SOURCES, nearest_column, paper_preset,
+                                    tuned_preset)
 from trainables.ppo.trainer import PPOTrainer
 
+# Table 1, transcribed here independently of presets.py: the columns of one environment differ only in p
+# (and method), so every column of the table is checked against one row of values.
+TABLE_1 = {
+    # env: (max steps, rollout, clip, entropy coef, optimizer, actor lr, critic lr, epochs, gamma, lambda)
+    "CartPole-v1": (500_000, 1400, 0.20, 0.01, "adamw", 3e-4, 5e-4, 1, 0.99, 0.98),
+    "Acrobot-v1": (900_000, 1400, 0.20, 0.09, "adamw", 3e-4, 5e-4, 1, 0.99, 0.98),
+    "LunarLander-v3": (1_000_000, 1400, 0.18, 0.05, "adamw", 3e-4, 5e-4, 1, 0.99, 0.98),
+}
+TABLE_1_COLUMNS = {  # (method, p) of each column: Pure PPO, p = ..., Skip-K, Rand-Skip
+    "CartPole-v1": [("vanilla", 1.0), ("subsample", 0.75), ("skip_k", 1.0), ("random_skip_k", 1.0)],
+    "Acrobot-v1": [("vanilla", 1.0), ("subsample", 0.80), ("subsample", 0.65)],
+    "LunarLander-v3": [("vanilla", 1.0), ("subsample", 0.75), ("subsample", 0.65)],
+}
+TABLE_1_KEYS = ("total_steps", "rollout_steps", "clip_coef", "ent_coef", "optimizer", "actor_lr", "critic_lr",
+                "update_epochs", "gamma", "gae_lambda")
+# The author's notebooks, for what Table 1 leaves out.
+NOTEBOOKS_DISCRETE = {"minibatch_size": 96, "actor_max_grad_norm": 1.0, "critic_max_grad_norm": 1.0,
+                      "d_model": 128, "ent_coef_end": None}
 
-def n_params(module) -> int:
-    return sum(p.numel() for p in module.parameters())
+# Table 2 (HalfCheetah-v5 and Hopper-v5 share it), one column per p, and the text beside it.
+TABLE_2 = {  # p: (clip, epochs, d_model)
+    1.0: (0.18, 10, 128), 0.85: (0.18, 10, 128), 0.75: (0.18, 8, 96), 0.65: (0.15, 6, 96),
+}
+TABLE_2_SHARED = {"total_steps": 1_200_000, "rollout_steps": 2048, "optimizer": "adam", "actor_lr": 9e-5,
+                  "critic_lr": 3e-4, "minibatch_size": 256, "gamma": 0.995, "gae_lambda": 0.96,
+                  "actor_max_grad_norm": 0.5, "critic_max_grad_norm": 0.8, "ent_coef": 1e-4, "ent_coef_end": 0.0}
+
+
+@pytest.mark.parametrize("env_id", sorted(TABLE_1))
+def test_table_1_value_by_value(env_id: str) -> None:
+    for method, p in TABLE_1_COLUMNS[env_id]:
+        params = paper_preset(env_id, p, method)
+        assert (params["env_id"], params["method"], params["subsample_fraction"]) == (env_id, method, p)
+        assert tuple(params[key] for key in TABLE_1_KEYS) == TABLE_1[env_id], (method, p)
+        assert {key: params[key] for key in NOTEBOOKS_DISCRETE} == NOTEBOOKS_DISCRETE
+        make_config(params)
+
+
+@pytest.mark.parametrize("env_id", MUJOCO_ENVS)
+@pytest.mark.parametrize("p", sorted(TABLE_2))
+def test_table_2_value_by_value(env_id: str, p: float) -> None:
+    params = paper_preset(env_id, p)
+    assert params["method"] == ("vanilla" if p == 1.0 else "subsample")
+    assert (params["clip_coef"], params["update_epochs"], params["d_model"]) == TABLE_2[p]
+    assert {key: params[key] for key in TABLE_2_SHARED} == TABLE_2_SHARED
+    # The steps-matched control at p takes the same column as Method 3.
+    assert paper_preset(env_id, p, "steps_matched") == params | {"method": "steps_matched"}
 
 
 @pytest.mark.parametrize(("env_id", "actor", "critic"), [
@@ -20,37 +66,32 @@ def n_params(module) -> int:
 ])
 def test_discrete_networks_have_the_papers_parameter_counts(env_id: str, actor: int, critic: int) -> None:
     trainer = PPOTrainer(make_config(paper_preset(env_id)))
-    assert (n_params(trainer.actor), n_params(trainer.critic)) == (actor, critic)
+    count = lambda module: sum(p.numel() for p in module.parameters())  # noqa: E731
+    assert (count(trainer.actor), count(trainer.critic)) == (actor, critic)
     trainer.close()
 
 
-def test_discrete_columns() -> None:
-    cartpole = paper_preset("CartPole-v1", 0.75)
-    assert cartpole["method"] == "subsample" and cartpole["subsample_fraction"] == 0.75
-    assert (cartpole["total_steps"], cartpole["rollout_steps"], cartpole["clip_coef"]) == (500_000, 1400, 0.2)
-    lunar = paper_preset("LunarLander-v3")
-    assert (lunar["method"], lunar["clip_coef"], lunar["ent_coef"], lunar["optimizer"]) == ("vanilla", 0.18, 0.05, "adamw")
-    assert paper_preset("Acrobot-v1")["ent_coef"] == 0.09
+@pytest.mark.parametrize(("p", "column"), [(0.7, 0.75), (0.8, 0.85), (0.5, 0.65), (0.9, 0.85), (0.95, 1.0)])
+def test_between_columns_the_nearest_column_ties_to_the_larger_p(p: float, column: float) -> None:
+    assert nearest_column(p, tuple(TABLE_2)) == column
+    for env_id in MUJOCO_ENVS:
+        assert (paper_preset(env_id, p)["clip_coef"], paper_preset(env_id, p)["update_epochs"],
+                paper_preset(env_id, p)["d_model"]) == TABLE_2[column]
 
 
-@pytest.mark.parametrize(("p", "epochs", "d_model", "clip"), [
-    (1.0, 10, 128, 0.18), (0.85, 10, 128, 0.18), (0.75, 8, 96, 0.18), (0.65, 6, 96, 0.15),
-    (0.7, 8, 96, 0.18),  # between columns: nearest, ties to the larger p
-    (0.5, 6, 96, 0.15),
-])
-def test_mujoco_columns_change_with_p(p: float, epochs: int, d_model: int, clip: float) -> None:
-    for env_id in ("Hopper-v5", "HalfCheetah-v5"):
-        params = paper_preset(env_id, p)
-        assert (params["update_epochs"], params["d_model"], params["clip_coef"]) == (epochs, d_model, clip)
-        assert (params["actor_lr"], params["critic_lr"], params["gamma"], params["gae_lambda"]) == (9e-5, 3e-4, 0.995, 0.96)
-        assert (params["ent_coef"], params["ent_coef_end"], params["optimizer"]) == (1e-4, 0.0, "adam")
+def test_every_tabulated_setting_names_its_source_and_k_is_the_notebooks() -> None:
+    caller = {"env_id", "method", "subsample_fraction"}
+    assert set(paper_preset("CartPole-v1")) - caller == set(SOURCES["discrete"])
+    assert set(paper_preset("Hopper-v5")) - caller == set(SOURCES["mujoco"])
+    assert PPOConfig.skip_k == 3 and PPOConfig.log_std_init == -0.5  # the notebooks' K and initial log-std
 
 
 @pytest.mark.parametrize("env_id", PAPER_ENVS)
 def test_every_preset_is_a_valid_config(env_id: str) -> None:
     for p in (1.0, 0.75, 0.5):
-        make_config(paper_preset(env_id, p))
-        make_config(tuned_preset(env_id, p))
+        for method in (None, "steps_matched"):
+            make_config(paper_preset(env_id, p, method))
+            make_config(tuned_preset(env_id, p, method))
 
 
 def test_unknown_env_preset() -> None:

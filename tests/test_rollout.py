@@ -11,18 +11,59 @@ def short_cartpole(env_id: str) -> gym.Env:
     return gym.make(env_id, max_episode_steps=7)  # every episode ends by truncation after 7 steps or earlier
 
 
-def test_truncation_keeps_final_observation_and_episodes_run_across_rollouts() -> None:
+class Recorder(gym.Wrapper):
+    """Records what the environment returned: every step's observation and end flags, every reset's
+    observation (a plain pass-through; the environment itself is the real one)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.steps: list[tuple[np.ndarray, bool, bool]] = []
+        self.resets: list[np.ndarray] = []
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.steps.append((np.array(obs), bool(terminated), bool(truncated)))
+        return obs, reward, terminated, truncated, info
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.resets.append(np.array(obs))
+        return obs, info
+
+
+def test_truncated_steps_keep_the_final_observation_by_value() -> None:
+    recorders: list[Recorder] = []
+
+    def factory(env_id: str) -> gym.Env:
+        recorders.append(Recorder(short_cartpole(env_id)))
+        return recorders[-1]
+
+    trainer = PPOTrainer(PPOConfig(rollout_steps=100, minibatch_size=10, seed=3), env_factory=factory)
+    train_env = recorders[0]  # the first env built is the training env
+    rollout, _ = trainer.collect_rollout()
+    returned = np.stack([obs for obs, _, _ in train_env.steps])
+    truncated = np.array([t for _, _, t in train_env.steps])
+    terminated = np.array([t for _, t, _ in train_env.steps])
+    assert len(train_env.steps) == 100 and truncated.sum() >= 3
+    np.testing.assert_array_equal(rollout.terminated, terminated)
+    np.testing.assert_array_equal(rollout.episode_end, terminated | truncated)
+    # Every next_obs is the observation the env returned for that step: at an episode end the final
+    # observation, not the reset observation the next transition starts from.
+    np.testing.assert_array_equal(rollout.next_obs, returned.astype(np.float32))
+    resets = np.stack(train_env.resets[1:])  # the resets after each episode end, in order
+    ends = np.flatnonzero(rollout.episode_end)
+    np.testing.assert_array_equal(rollout.obs[ends[ends < 99] + 1], resets[:len(ends[ends < 99])])
+    assert not np.allclose(rollout.next_obs[ends], resets[:len(ends)])
+    trainer.close()
+
+
+def test_episodes_run_across_rollouts() -> None:
     trainer = PPOTrainer(PPOConfig(rollout_steps=100, minibatch_size=10, seed=3), env_factory=short_cartpole)
     first, finished = trainer.collect_rollout()
     ends = np.flatnonzero(first.episode_end)
     assert len(finished) == len(ends) and len(ends) >= 100 // 7
-    truncations = first.episode_end & ~first.terminated
-    assert truncations.any()
     for t in range(99):
-        if first.episode_end[t]:
-            # next_obs is the episode's final observation, not the reset observation that follows.
-            assert not np.allclose(first.next_obs[t], first.obs[t + 1])
-        else:
+        if not first.episode_end[t]:
             np.testing.assert_array_equal(first.next_obs[t], first.obs[t + 1])
     # The last transition bootstraps from the observation the next rollout starts from.
     second, _ = trainer.collect_rollout()

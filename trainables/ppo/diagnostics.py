@@ -15,8 +15,10 @@ the estimate uses the finite-population form instead:
 - E|G_B|^2 = |G|^2 + tr(Sigma) / B, so |G|^2 ~ |G_B|^2 - S^2 / B.
 
 Both treat the kept transitions as independent draws; transitions of one rollout are correlated (the
-paper's premise), which makes the true noise of G_B larger than S^2 / B, so |G|^2 is overestimated and
-B_simple underestimated when that correlation is strong.
+paper's premise), which makes the true noise of G_B larger than S^2 / B, so |G|^2 is overestimated, and
+the spread within one rollout smaller than across rollouts, so tr(Sigma) is underestimated: both make
+B_simple an underestimate when that correlation is strong. A single update's estimate is noisy (n is
+small); compare medians over updates.
 """
 
 from __future__ import annotations
@@ -33,6 +35,32 @@ def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.divide(dot, norms, out=np.zeros_like(dot), where=norms > 0)
 
 
+def _checked(minibatch_grads: np.ndarray, sizes: np.ndarray,
+             full_grad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    g = np.asarray(minibatch_grads, dtype=np.float64)
+    b = np.asarray(sizes, dtype=np.float64)
+    full = np.asarray(full_grad, dtype=np.float64)
+    if g.ndim != 2 or b.shape != (g.shape[0],) or full.shape != (g.shape[1],) or g.shape[0] < 1:
+        raise ValueError(f"expected minibatch_grads (n, P), sizes (n,), full_grad (P,); got "
+                         f"{g.shape}, {b.shape}, {full.shape}")
+    if not (b >= 1).all():
+        raise ValueError(f"every minibatch needs at least one transition; sizes={b.tolist()}")
+    return g, b, full
+
+
+def noise_components(minibatch_grads: np.ndarray, sizes: np.ndarray, full_grad: np.ndarray) -> tuple[float, float]:
+    """(tr(Sigma) estimate S^2, |G|^2 estimate) from n >= 2 minibatch gradients (n, P) that partition the
+    kept batch, their sizes (n,) and the kept batch's gradient G_B (P,); both unbiased for independent
+    transitions (module docstring). The |G|^2 estimate can be <= 0 when the signal is small."""
+    g, b, full = _checked(minibatch_grads, sizes, full_grad)
+    if g.shape[0] < 2:
+        raise ValueError(f"the noise estimate needs at least 2 minibatches, got {g.shape[0]}")
+    total = float(b.sum())
+    deviation = np.sum((g - full) ** 2, axis=1)
+    trace_sigma = float(np.mean(deviation * b / (1.0 - b / total)))
+    return trace_sigma, float(full @ full) - trace_sigma / total
+
+
 def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray, full_grad: np.ndarray) -> dict[str, float]:
     """The gradient diagnostics of one update (docs/metrics.md).
 
@@ -45,21 +73,12 @@ def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray, full_gr
     ``grad_noise_scale`` when n >= 2 and the |G|^2 estimate is positive (with few minibatches and a
     small signal it can come out <= 0, and a ratio with it means nothing).
     """
-    g = np.asarray(minibatch_grads, dtype=np.float64)
-    b = np.asarray(sizes, dtype=np.float64)
-    full = np.asarray(full_grad, dtype=np.float64)
-    if g.ndim != 2 or b.shape != (g.shape[0],) or full.shape != (g.shape[1],) or g.shape[0] < 1:
-        raise ValueError(f"expected minibatch_grads (n, P), sizes (n,), full_grad (P,); got "
-                         f"{g.shape}, {b.shape}, {full.shape}")
+    g, b, full = _checked(minibatch_grads, sizes, full_grad)
     out = {GRAD_COSINE_BATCH: float(np.mean(_cosine(g, full)))}
-    n = g.shape[0]
-    if n < 2:
+    if g.shape[0] < 2:
         return out
     out[GRAD_COSINE_SUCCESSIVE] = float(np.mean(_cosine(g[:-1], g[1:])))
-    total = float(b.sum())
-    deviation = np.sum((g - full) ** 2, axis=1)
-    trace_sigma = float(np.mean(deviation * b / (1.0 - b / total)))
-    signal = float(full @ full) - trace_sigma / total
+    trace_sigma, signal = noise_components(g, b, full)
     if signal > 0:
         out[GRAD_NOISE_SCALE] = trace_sigma / signal
     return out
