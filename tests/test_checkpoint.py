@@ -32,7 +32,8 @@ def continue_both(config: PPOConfig, before: int, after: int) -> tuple[list, lis
 
 
 def assert_same(a: list, b: list) -> None:
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
+        assert list(x) == list(y)  # the same metrics measured
         for key in x:
             if key != "sps":
                 assert x[key] == y[key] or (math.isnan(x[key]) and math.isnan(y[key])), key
@@ -43,6 +44,14 @@ def test_restored_trainer_continues_identically_mid_episode() -> None:
     config = PPOConfig(method="subsample", subsample_fraction=0.75, total_steps=20_000, eval_interval=2800, seed=2)
     a, b = continue_both(config, before=3, after=3)
     assert_same(a, b)
+
+
+def test_restored_trainer_continues_identically_steps_matched_with_diagnostics() -> None:
+    config = PPOConfig(method="steps_matched", subsample_fraction=0.6, total_steps=14_000, eval_interval=2800,
+                       gradient_diagnostics=True, seed=4)
+    a, b = continue_both(config, before=2, after=3)
+    assert_same(a, b)
+    assert all("grad_noise_scale" in row for row in a)
 
 
 def test_restored_trainer_continues_identically_continuous_with_normalisation() -> None:

@@ -1,26 +1,69 @@
-"""The standalone command: JSON lines with DESIGN.md's metric names; bad input is a clear error."""
+"""The standalone command: JSON lines that hold exactly the trainer's rows; bad input is a clear error."""
 
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from trainables.ppo import metrics as M
 from trainables.ppo.__main__ import main
-from trainables.ppo.metrics import METRIC_NAMES
+from trainables.ppo.config import make_config
+from trainables.ppo.presets import paper_preset
+from trainables.ppo.trainer import PPOTrainer
 
 
-def test_metrics_out_has_one_object_per_update_with_the_metric_names(tmp_path: Path, capsys) -> None:
+def cli_rows(tmp_path: Path, *args: str) -> list[dict]:
     out = tmp_path / "m.jsonl"
-    code = main(["CartPole-v1", "--subsample-fraction", "0.75", "--total-steps", "2800", "--seed", "1",
-                 "--metrics-out", str(out)])
-    assert code == 0
-    rows = [json.loads(line) for line in out.read_text().splitlines()]
-    assert len(rows) == 2
-    # Rows hold metrics in METRIC_NAMES order (docs/metrics.md).
-    assert all(tuple(row) == tuple(m for m in METRIC_NAMES if m in row) for row in rows)
-    assert rows[-1]["env_steps"] == 2800 and rows[-1]["kept_transitions"] == 1050
+    assert main([*args, "--metrics-out", str(out), "--quiet"]) == 0
+    return [json.loads(line) for line in out.read_text().splitlines()]
+
+
+def trainer_rows(params: dict) -> list[dict]:
+    trainer = PPOTrainer(make_config(params))
+    rows = []
+    while not trainer.done:
+        rows.append(trainer.train_iteration())
+    trainer.close()
+    return rows
+
+
+def without_sps(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in row.items() if k != M.SPS} for row in rows]
+
+
+@pytest.mark.parametrize(("args", "overrides"), [
+    (("--subsample-fraction", "0.75"), {}),
+    (("--method", "steps_matched", "--subsample-fraction", "0.75", "--gradient-diagnostics"),
+     {"gradient_diagnostics": True}),
+    (("--no-truncation-bootstrap",), {"truncation_bootstrap": False}),
+], ids=["subsample", "steps_matched with diagnostics", "no truncation bootstrap"])
+def test_json_lines_hold_exactly_the_trainers_rows(tmp_path: Path, args: tuple, overrides: dict) -> None:
+    rows = cli_rows(tmp_path, "CartPole-v1", *args, "--total-steps", "4200", "--seed", "1")
+    method = "steps_matched" if "steps_matched" in args else None
+    p = 0.75 if "0.75" in args else 1.0
+    expected = trainer_rows(paper_preset("CartPole-v1", p, method) | {"total_steps": 4200, "seed": 1} | overrides)
+    assert without_sps(rows) == without_sps(expected)
+    assert all(list(row) == [m for m in M.METRIC_NAMES if m in row] for row in rows)
+    # eval_interval 10,000 > the budget: the first and the last update evaluate, the second does not.
+    assert [M.EVAL_RETURN in row for row in rows] == [True, False, True]
+    assert all(set(M.GRADIENT_DIAGNOSTICS) <= set(row) for row in rows) == bool(overrides.get("gradient_diagnostics"))
+
+
+def test_skip_k_keeps_working(tmp_path: Path) -> None:
+    k2 = cli_rows(tmp_path, "CartPole-v1", "--method", "skip_k", "--skip-k", "2", "--total-steps", "1400")
+    k3 = cli_rows(tmp_path, "CartPole-v1", "--method", "skip_k", "--total-steps", "1400")  # K = 3 by default
+    # Every K-th step plus each episode's first and last (about 64 short episodes in 1400 random steps).
+    assert 700 <= k2[0]["kept_transitions"] <= 700 + 2 * 70
+    assert 1400 // 3 <= k3[0]["kept_transitions"] < k2[0]["kept_transitions"]
+
+
+def test_progress_lines(capsys) -> None:
+    assert main(["CartPole-v1", "--total-steps", "2800", "--seed", "1"]) == 0
     printed = capsys.readouterr().out
-    assert "[100.0%] steps     2800" in printed and "final eval_return" in printed
+    assert "[ 50.0%] steps     1400" in printed and "[100.0%] steps     2800" in printed
+    assert "kl_after" in printed and "final eval_return" in printed
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:

@@ -33,3 +33,9 @@ def test_same_seed_same_metrics_continuous() -> None:
                                                "eval_episodes": 1}
     a, b = run(PPOConfig(**params), 2), run(PPOConfig(**params), 2)
     assert all(same(x[k], y[k]) for x, y in zip(a, b) for k in x)
+
+
+def test_same_seed_same_metrics_steps_matched() -> None:
+    config = PPOConfig(method="steps_matched", subsample_fraction=0.5, total_steps=5600, seed=9)
+    a, b = run(config, 3), run(config, 3)
+    assert all(same(x[k], y[k]) for x, y in zip(a, b) for k in x) and all(list(x) == list(y) for x, y in zip(a, b))
