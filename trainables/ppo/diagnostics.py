@@ -61,7 +61,8 @@ def noise_components(minibatch_grads: np.ndarray, sizes: np.ndarray, full_grad: 
     return trace_sigma, float(full @ full) - trace_sigma / total
 
 
-def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray, full_grad: np.ndarray) -> dict[str, float]:
+def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray,
+                         full_grad: np.ndarray) -> dict[str, float]:
     """The gradient diagnostics of one update (docs/metrics.md).
 
     Args:

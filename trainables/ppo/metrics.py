@@ -55,8 +55,10 @@ ACTOR_GRAD_NORM = "actor_grad_norm"
 CRITIC_GRAD_NORM = "critic_grad_norm"
 STEP_QUANTITIES: tuple[str, ...] = (POLICY_LOSS, ACTOR_GRAD_NORM, CRITIC_LOSS, CRITIC_GRAD_NORM)
 """What a learner checks for divergence at every optimizer step, in the order a step computes them: the
-minibatch's policy loss, the actor's total gradient norm before clipping, the critic loss, the critic's
-total gradient norm before clipping. They are not row metrics; a :class:`Divergence` may name them.
+minibatch's policy loss, the actor's total gradient norm before clipping, the minibatch's critic loss,
+the critic's total gradient norm before clipping. These are one step's values: a :class:`Divergence`
+that names ``policy_loss`` or ``critic_loss`` with a step's value holds that minibatch's loss (the row's
+metric of that name, the mean over steps, is then non-finite too); the gradient norms are no row metrics.
 
 The divergence check's fixed order: the optimizer steps in the order they ran, each in this order, then
 the row's metrics in ``METRIC_NAMES`` order (``eval_return`` last of all: it is measured only when
@@ -84,9 +86,10 @@ class Divergence:
 def rollout_metrics(returns: np.ndarray, values: np.ndarray) -> dict[str, float]:
     """The pre-update metrics of a rollout from its lambda-returns R (N,) and critic values V (N,).
 
-    ``value_bias`` = mean(R - V), ``return_mean`` = mean(R), and ``explained_variance`` =
-    1 - Var(R - V) / Var(R) unless R is degenerate: std(R) < EV_MIN_RELATIVE_STD x mean(abs(R)), or
-    Var(R) = 0 (then the ratio is undefined even when mean(abs(R)) = 0 too).
+    ``value_bias`` = mean(R - V) (positive: the critic underestimates), ``return_mean`` = mean(R), and
+    ``explained_variance`` = 1 - Var(R - V) / Var(R) unless R is degenerate: std(R) <
+    EV_MIN_RELATIVE_STD x mean(abs(R)), or Var(R) = 0 (then the ratio is undefined even when
+    mean(abs(R)) = 0 too).
     """
     returns = np.asarray(returns, dtype=np.float64)
     residual = returns - np.asarray(values, dtype=np.float64)

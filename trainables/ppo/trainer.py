@@ -212,9 +212,9 @@ class PPOTrainer:
 
         vanilla / subsample / steps_matched store every step. skip_k (Method 1) stores every K-th step
         and random_skip_k (Method 2) steps K or K+1 apart; both sum the rewards of the skipped steps into
-        the next stored transition and always store an episode's last step. This is the paper's procedure with its
-        flaws kept on purpose: the summed rewards were earned by earlier actions, so credit goes to the
-        wrong action, and GAE then discounts across a K-step gap with a single gamma.
+        the next stored transition and always store an episode's last step. This is the paper's
+        procedure with its flaws kept on purpose: the summed rewards were earned by earlier actions, so
+        credit goes to the wrong action, and GAE then discounts across a K-step gap with a single gamma.
         """
         c = self.config
         actor = actor or NumpyActor(self.actor, self.low, self.high)
@@ -428,7 +428,8 @@ class PPOTrainer:
         parameters did not move. One batched no-grad pass; (r - 1) - log r is computed as
         expm1(log r) - log r, which keeps its x^2 / 2 size for small log r instead of rounding it away."""
         with torch.no_grad():
-            log_ratio = self.actor.evaluate(batch.obs, batch.actions).log_prob.double() - batch.old_log_prob.double()
+            new_log_prob = self.actor.evaluate(batch.obs, batch.actions).log_prob
+            log_ratio = new_log_prob.double() - batch.old_log_prob.double()
             return (torch.expm1(log_ratio) - log_ratio).mean()
 
     def policy_gradients(self, batch: Batch, bounds: list[tuple[int, int]]) -> torch.Tensor:
@@ -573,7 +574,8 @@ class PPOTrainer:
         """
         check = np.ones(len(M.STEP_QUANTITIES), dtype=bool)
         if self.config.mixed_precision:
-            check[[M.STEP_QUANTITIES.index(M.ACTOR_GRAD_NORM), M.STEP_QUANTITIES.index(M.CRITIC_GRAD_NORM)]] = False
+            for name in (M.ACTOR_GRAD_NORM, M.CRITIC_GRAD_NORM):
+                check[M.STEP_QUANTITIES.index(name)] = False
         bad = ~np.isfinite(steps) & check
         if bad.any():
             step, column = np.argwhere(bad)[0]  # row-major: the earliest step, then its first quantity
