@@ -17,6 +17,12 @@ seed values where it matters):
   medians of the two gradient cosines;
 - final ``eval_return``: the last update's evaluation (5 seeded deterministic episodes).
 
+``--fixed-state`` adds a controlled comparison: one vanilla run trained for ``--warmup-updates`` updates,
+one rollout collected from it, then the same update from that same state and rollout repeated
+``--repeats`` times (fresh minibatch and subsample draws) for vanilla and for ``subsample`` and
+``steps_matched`` at each p < 1, all with the p = 1 column of the preset (so the networks and epochs are
+the same and only what enters the update differs); it prints the mean and sd of ``kl`` and ``kl_after``.
+
 Runs go to separate processes, ``--jobs`` at a time, one torch and one BLAS thread each; the JSON lines of
 every run are kept in ``--out`` and a finished run is not run again (``--fresh`` reruns). On the shared
 machine run it under ``flock -s /tmp/cpu.lock``.
@@ -93,6 +99,43 @@ def summary_row(env_id: str, p: float, method: str, runs: list[list[dict[str, fl
             f"({', '.join(f'{x:.0f}' for x in finals)}) |")
 
 
+def fixed_state(env_id: str, ps: list[float], warmup: int, repeats: int, seed: int) -> list[str]:
+    """kl and kl_after of one update from one fixed state and rollout, per method and p (table lines)."""
+    import torch
+
+    from trainables.ppo.config import make_config
+    from trainables.ppo.presets import paper_preset
+    from trainables.ppo.trainer import PPOTrainer
+
+    torch.set_num_threads(1)
+    base = paper_preset(env_id) | {"seed": seed}
+    trainer = PPOTrainer(make_config(base))
+    for _ in range(warmup):
+        trainer.train_iteration()
+    rollout, _ = trainer.collect_rollout()
+    batch, _ = trainer.prepare_batch(rollout)
+    saved = {name: getattr(trainer, name).state_dict() for name in ("actor", "critic", "actor_opt", "critic_opt")}
+    env_steps = trainer.env_steps
+    trainer.close()
+    lines = []
+    for p in ps:
+        for method in (["vanilla"] if p == 1.0 else ["subsample", "steps_matched"]):
+            probe = PPOTrainer(make_config(base | {"method": method, "subsample_fraction": p}))
+            probe.env_steps = env_steps  # the same entropy coefficient
+            kl, kl_after, steps = [], [], 0
+            for _ in range(repeats):
+                for name, state in saved.items():
+                    getattr(probe, name).load_state_dict(state)
+                result = probe.update(batch, probe.update_indices(len(rollout.rewards)))
+                kl.append(result.metrics[M.KL])
+                kl_after.append(result.metrics[M.KL_AFTER])
+                steps = len(result.steps)
+            probe.close()
+            lines.append(f"| {env_id} | {p:g} | {method} | {steps} | {np.mean(kl):.5f} ± {np.std(kl):.5f} | "
+                         f"{np.mean(kl_after):.5f} ± {np.std(kl_after):.5f} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--envs", nargs="+", default=list(BUDGETS))
@@ -103,7 +146,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "mechanism")
     parser.add_argument("--fresh", action="store_true", help="rerun runs whose output exists")
+    parser.add_argument("--fixed-state", action="store_true",
+                        help="only the fixed-state comparison of kl and kl_after (no training runs)")
+    parser.add_argument("--warmup-updates", type=int, default=10, help="fixed state: vanilla updates first")
+    parser.add_argument("--repeats", type=int, default=20, help="fixed state: updates per method and p")
     args = parser.parse_args(argv)
+    if args.fixed_state:
+        print("| env | p | method | optimizer steps | kl (k1, in update), mean ± sd | kl_after (k3), mean ± sd |")
+        print("|---|---|---|---|---|---|")
+        for env_id in args.envs:
+            for line in fixed_state(env_id, args.ps, args.warmup_updates, args.repeats, args.seeds[0]):
+                print(line, flush=True)
+        return 0
     args.out.mkdir(parents=True, exist_ok=True)
 
     from trainables.ppo.presets import paper_preset
