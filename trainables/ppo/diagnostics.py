@@ -25,6 +25,10 @@ from __future__ import annotations
 
 import numpy as np
 
+# No BLAS call here (no ``@``, ``np.dot``): OpenBLAS threads a dot or gemv of this size and its idle
+# threads then spin, taking a second core from a learner meant to hold one (measured: +55 ms of CPU per
+# CartPole update on another thread). Elementwise products and reductions stay on the calling thread.
+
 from trainables.ppo.metrics import GRAD_COSINE_BATCH, GRAD_COSINE_SUCCESSIVE, GRAD_NOISE_SCALE
 
 
@@ -58,7 +62,7 @@ def noise_components(minibatch_grads: np.ndarray, sizes: np.ndarray, full_grad: 
     total = float(b.sum())
     deviation = np.sum((g - full) ** 2, axis=1)
     trace_sigma = float(np.mean(deviation * b / (1.0 - b / total)))
-    return trace_sigma, float(full @ full) - trace_sigma / total
+    return trace_sigma, float(np.sum(full * full)) - trace_sigma / total
 
 
 def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray,

@@ -475,7 +475,8 @@ class PPOTrainer:
         with torch.no_grad():
             g = self.policy_gradients(batch, bounds).double().cpu().numpy()
         sizes = np.array([stop - start for start, stop in bounds], dtype=np.float64)
-        full = sizes @ g / sizes.sum()
+        # Elementwise and a reduction, not ``sizes @ g``: see diagnostics.py on BLAS threads.
+        full = np.sum(sizes[:, None] * g, axis=0) / sizes.sum()
         return gradient_noise_stats(g, sizes, full)
 
     @staticmethod
