@@ -91,6 +91,18 @@ def test_trainable_reports_per_seed_rows_and_replays_them_after_a_restore(tmp_pa
     second.stop()
 
 
+def test_top_level_eval_return_is_the_latest_evaluation_held_between_evaluations() -> None:
+    params = {"env_id": "CartPole-v1", "total_steps": 14_000, "seeds": [0, 1], "eval_interval": 4200}
+    trainable = PPOTrainable(config=params, storage=None)
+    results = [trainable.train() for _ in range(4)]
+    evaluated = [EVAL_RETURN in r[HISTORY]["0"][0] for r in results]
+    assert evaluated == [True, False, True, False]  # updates 1 and 3 (4200 steps) evaluate
+    assert results[1][EVAL_RETURN] == results[0][EVAL_RETURN]  # held between evaluations
+    assert results[2][EVAL_RETURN] == pytest.approx(
+        (results[2][HISTORY]["0"][0][EVAL_RETURN] + results[2][HISTORY]["1"][0][EVAL_RETURN]) / 2)
+    trainable.stop()
+
+
 def test_report_every_steps_runs_whole_updates_per_iteration() -> None:
     assert [updates_per_report(n, 1400) for n in (0, 1, 1400, 1401, 5000)] == [1, 1, 1, 2, 4]
     params = {"env_id": "CartPole-v1", "total_steps": 7000, "seed": 0, "eval_interval": 1400,
@@ -111,7 +123,6 @@ def test_report_every_steps_runs_whole_updates_per_iteration() -> None:
     single.stop()
 
 
-@pytest.mark.xfail(strict=True, reason="needs the core's divergence record (PPOTrainer.divergence), merged next")
 def test_a_diverging_seed_gives_the_worst_score_and_stops_a_tune_trial() -> None:
     params = {"env_id": "CartPole-v1", "total_steps": 14_000, "seeds": [0, 1], "eval_interval": 1400,
               "actor_lr": 1e6, "critic_lr": 1e6, "stop_on_divergence": True}

@@ -52,7 +52,7 @@ class SerialSeeds:
 
     @property
     def divergence(self) -> list[Divergence | None]:
-        return [getattr(t, "divergence", None) for t in self.trainers]
+        return [t.divergence for t in self.trainers]
 
     @property
     def last_eval_return(self) -> list[float]:
