@@ -1,0 +1,376 @@
+"""Screenshots of a finished study in the MLflow UI, and the check that ``study.ui``'s links open what they say.
+
+    .venv/bin/python benchmarks/ui_screenshots.py --store mlflow.db                     # -> docs/images/
+    .venv/bin/python benchmarks/ui_screenshots.py --store /path/mlflow.db --experiment cartpole-quick --out /tmp/shots
+
+Needs, besides the project: playwright for Python and a Chromium. Neither is a project dependency:
+``.venv/bin/python -m pip install playwright`` (or ``pip install --target DIR playwright`` and
+``PYTHONPATH=DIR``), and the system Chromium (Debian: ``apt-get install chromium``); the script points
+playwright at it (``--chromium``), so ``playwright install`` (a browser download) is not needed.
+
+What it does, on a copy of the store in a temporary folder (the given store is never written):
+
+1. writes the saved view of ``study.ui.saved_view_tag`` to the copy's experiment (to check
+   ``saved_view_link``);
+2. starts ``mlflow ui`` on the copy, bound to 127.0.0.1, one worker, and waits for ``/health``;
+3. drives headless Chromium and checks, failing loudly when the UI does not show what is expected:
+   - ``runs_link``: the runs table, the search box holding the filter, exactly the threshold stage's seed
+     runs listed flat (no stage run), a p = 1 run first -> ``runs_link.png``;
+   - grouping by hand ("Group by" -> Tags -> ``subsample_fraction``): one group per p of the store
+     -> ``runs_grouped.png``;
+   - the chart view with the charts' search set to ``study.ui.CHARTS_FILTER``: exactly the six compared
+     metrics' charts, each with a legend entry per p -> ``charts_grouped.png``, ``chart_kl.png``,
+     ``chart_eval_return.png``;
+   - ``saved_view_link`` in a fresh browser profile: grouped by p, the six charts, with the UI's
+     shared-view banner -> ``saved_view.png``;
+   - ``run_link`` of the analysis run's ``report.md``: the rendered report -> ``analysis_report.png``;
+   - a p = 1 seed run's page: clicking its ``repro.command`` tag shows the command the store holds
+     -> ``repro_command.png``;
+4. stops the server and removes the copy.
+
+Artifacts (the report) are read where the store's runs say they are. Exit code 0 when every check
+passed, 1 when one failed (the message names it; a screenshot of the page is left as ``failed.png``),
+2 for bad arguments. ``mlflow ui`` with one worker answers in about 15 s here and holds about 0.6 GB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's study.ui, whatever the environment has installed
+
+from study.names import ROLE_ANALYSIS, STAGE_THRESHOLD, TAG_P, TAG_REPRO_COMMAND, TAG_ROLE
+from study.ui import (CHARTS_FILTER, COMPARED_METRICS, THRESHOLD_TRIALS_FILTER, run_link, runs_link,
+                      saved_view_link, saved_view_tag)
+
+VIEWPORT = {"width": 1400, "height": 900}
+# The MLflow Assistant panel opens itself on a first visit and covers a third of the page.
+CLOSE_ASSISTANT = ("try { localStorage.setItem('mlflow.assistant.panelOpen_v1', 'false');"
+                   " localStorage.setItem('mlflow.assistant.fab.autoOpenedOnFirstLoad_v1', 'true'); } catch (e) {}")
+
+
+class CheckFailed(Exception):
+    """The UI did not show what a link or a documented step promises."""
+
+
+@dataclass(frozen=True)
+class StudyFacts:
+    """What the store holds for the comparison, read with MLflow's client."""
+
+    experiment_id: str
+    """The study's experiment."""
+    trial_names: tuple[str, ...]
+    """Run names of the threshold stage's seed runs."""
+    p_values: tuple[str, ...]
+    """The ``subsample_fraction`` tag values of those runs, largest p first."""
+    analysis_run_id: str | None
+    """The threshold report's analysis run, if there is one."""
+    baseline_run_id: str
+    """One p = 1 seed run."""
+    baseline_command: str
+    """Its ``repro.command`` tag."""
+
+
+def read_facts(tracking_uri: str, experiment: str | None) -> StudyFacts:
+    """The experiment (by name, or the one with threshold seed runs) and what it holds."""
+    client = MlflowClient(tracking_uri)
+    if experiment is not None:
+        found = client.get_experiment_by_name(experiment)
+        if found is None:
+            names = [e.name for e in client.search_experiments()]
+            raise SystemExit(f"error: no experiment {experiment!r} in the store; it has {names}")
+        candidates = [found]
+    else:
+        candidates = [e for e in client.search_experiments()
+                      if client.search_runs([e.experiment_id], THRESHOLD_TRIALS_FILTER, max_results=1)]
+        if len(candidates) != 1:
+            raise SystemExit(f"error: {len(candidates)} experiments have threshold seed runs "
+                             f"({[e.name for e in candidates]}); name one with --experiment")
+    exp_id = candidates[0].experiment_id
+    trials = client.search_runs([exp_id], THRESHOLD_TRIALS_FILTER, max_results=50_000)
+    if not trials:
+        raise SystemExit(f"error: experiment {candidates[0].name!r} has no threshold seed runs "
+                         f"({THRESHOLD_TRIALS_FILTER})")
+    p_values = tuple(sorted({r.data.tags[TAG_P] for r in trials}, key=float, reverse=True))
+    if float(p_values[0]) != 1.0:
+        raise SystemExit(f"error: the threshold stage has no p = 1 runs (p values {p_values})")
+    baseline = next(r for r in trials if r.data.tags[TAG_P] == p_values[0])
+    analysis = client.search_runs([exp_id], f"tags.{TAG_ROLE} = '{ROLE_ANALYSIS}' and "
+                                  f"tags.stage = '{STAGE_THRESHOLD}'", max_results=1)
+    return StudyFacts(experiment_id=exp_id, trial_names=tuple(r.info.run_name for r in trials),
+                      p_values=p_values, analysis_run_id=analysis[0].info.run_id if analysis else None,
+                      baseline_run_id=baseline.info.run_id,
+                      baseline_command=baseline.data.tags.get(TAG_REPRO_COMMAND, ""))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_server(db: Path, port: int, log: Path, timeout_s: float) -> subprocess.Popen[bytes]:
+    """``mlflow ui`` on the sqlite file ``db``, in its own process group, once ``/health`` answers."""
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", f"sqlite:///{db}",
+           "--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"error: mlflow ui exited with code {proc.returncode}:\n{log.read_text()[-3000:]}")
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=5) as r:
+                if r.status == 200:
+                    return proc
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            pass
+        time.sleep(1.0)
+    stop_server(proc)
+    raise SystemExit(f"error: mlflow ui did not answer within {timeout_s:.0f} s:\n{log.read_text()[-3000:]}")
+
+
+def stop_server(proc: subprocess.Popen[bytes]) -> None:
+    """SIGTERM to the server's process group (uvicorn's worker with it), SIGKILL after 20 s."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=20)
+    except ProcessLookupError:
+        proc.wait(timeout=20)
+
+
+def check(condition: bool, message: str) -> None:
+    if not condition:
+        raise CheckFailed(message)
+
+
+def body_lines(page) -> list[str]:  # noqa: ANN001 - playwright's Page, an optional import
+    return [line.strip() for line in page.inner_text("body").splitlines() if line.strip()]
+
+
+def wait_for_runs(page, timeout_ms: int) -> int:  # noqa: ANN001
+    """Wait until the runs list has loaded; the count its footer states ("20 matching runs").
+
+    The footer says "0 matching runs" while the first page of runs is on its way, so this waits for a
+    non-zero count (every check here expects runs) and then for the rows to render.
+    """
+    footer = page.get_by_text(re.compile(r"^[1-9]\d*\s+matching runs$"))
+    footer.first.wait_for(timeout=timeout_ms)
+    page.wait_for_timeout(1500)
+    return int(re.search(r"(\d+)", footer.first.inner_text()).group(1))
+
+
+def listed_runs(page) -> list[str]:  # noqa: ANN001
+    """Run names in the runs list, top to bottom (the grid renders every row of a short list)."""
+    return [t.strip() for t in page.locator("a[href*='/runs/']").all_inner_texts() if t.strip()]
+
+
+def groups_shown(page) -> list[str]:  # noqa: ANN001
+    return [m.group(1) for line in body_lines(page) if (m := re.fullmatch(r"Group: (\S+)", line))]
+
+
+def chart_card(page, metric: str):  # noqa: ANN001, ANN201
+    return page.locator("[data-testid='experiment-view-compare-runs-card']").filter(
+        has=page.locator(f"h4[title='{metric}']"))
+
+
+CARD = "[data-testid='experiment-view-compare-runs-card']"
+
+
+def wait_for_charts(page, count: int, timeout_ms: int) -> None:  # noqa: ANN001
+    """Wait until exactly ``count`` chart cards are shown, and for plotly to draw them."""
+    page.wait_for_function(f"document.querySelectorAll(\"{CARD} h4\").length === {count}", timeout=timeout_ms)
+    page.wait_for_timeout(2500)
+
+
+def show_charts(page, timeout_ms: int) -> None:  # noqa: ANN001
+    """Switch to the chart view and put CHARTS_FILTER in the charts' search box."""
+    page.locator("label:has(input[value='CHART'])").click()
+    box = page.get_by_placeholder("Search metric charts")
+    box.wait_for(timeout=timeout_ms)
+    box.fill(CHARTS_FILTER)
+    wait_for_charts(page, len(COMPARED_METRICS), timeout_ms)
+
+
+def check_charts(page, facts: StudyFacts) -> None:  # noqa: ANN001
+    """The six compared metrics' charts, and a legend entry per p in the kl chart."""
+    titles = sorted(page.locator(f"{CARD} h4").all_inner_texts())
+    check(titles == sorted(COMPARED_METRICS), f"charts shown {titles}, expected {sorted(COMPARED_METRICS)}")
+    legend = chart_card(page, "kl").inner_text().splitlines()
+    missing = [p for p in facts.p_values if f"{p} (kl)" not in legend]
+    check(not missing, f"the kl chart's legend lacks the groups p = {missing}: {legend}")
+
+
+def shoot_chart(page, metric: str, path: Path, timeout_ms: int) -> None:  # noqa: ANN001
+    """The chart of ``metric`` in the UI's full-screen view (the card's expand button)."""
+    chart_card(page, metric).locator("button[data-component-id='fullscreen_button_chartcard']").click()
+    dialog = page.get_by_role("dialog")
+    dialog.wait_for(timeout=timeout_ms)
+    page.mouse.move(0, 0)  # plotly's toolbar shows while the pointer is over the plot
+    page.wait_for_timeout(2000)
+    dialog.screenshot(path=str(path))
+    print(f"  wrote {path}")
+    page.keyboard.press("Escape")
+    dialog.wait_for(state="hidden", timeout=timeout_ms)
+
+
+def shoot(page, out: Path, name: str) -> None:  # noqa: ANN001
+    page.screenshot(path=str(out / name))
+    print(f"  wrote {out / name}")
+
+
+def run_checks(base: str, facts: StudyFacts, out: Path, chromium: str, timeout_ms: int) -> None:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
+        page = None
+        try:
+            context = browser.new_context(viewport=VIEWPORT)
+            context.add_init_script(CLOSE_ASSISTANT)
+            page = context.new_page()
+
+            link = runs_link(base, facts.experiment_id)
+            print(f"runs_link: {link}")
+            page.goto(link)
+            count = wait_for_runs(page, timeout_ms)
+            check(count == len(facts.trial_names),
+                  f"runs_link lists {count} runs, the store has {len(facts.trial_names)} threshold seed runs")
+            box = page.get_by_test_id("search-box").input_value()
+            check(box == THRESHOLD_TRIALS_FILTER, f"the search box holds {box!r}, not the link's filter")
+            names = listed_runs(page)
+            check(sorted(names) == sorted(facts.trial_names),
+                  f"runs_link shows {names}, expected the {len(facts.trial_names)} seed runs flat")
+            check(f"p={facts.p_values[0]} " in names[0] + " ", f"the first row is {names[0]!r}, not a p = 1 run")
+            lines = body_lines(page)  # the sidebar differs: "Model registry" vs "Evaluation runs"
+            check("Model registry" in lines and "Evaluation runs" not in lines,
+                  "the page is not the model-training view of the runs")
+            shoot(page, out, "runs_link.png")
+
+            page.get_by_role("button", name="Group by").click()
+            page.get_by_role("menu").get_by_text(TAG_P, exact=True).first.click()  # Tags come before Params
+            page.keyboard.press("Escape")
+            page.wait_for_timeout(1500)
+            groups = groups_shown(page)
+            check(groups == list(facts.p_values), f"grouped by hand: groups {groups}, expected {list(facts.p_values)}")
+            shoot(page, out, "runs_grouped.png")
+
+            show_charts(page, timeout_ms)
+            check_charts(page, facts)
+            shoot(page, out, "charts_grouped.png")
+            for metric in ("kl", "eval_return"):
+                shoot_chart(page, metric, out / f"chart_{metric}.png", timeout_ms)
+
+            # A fresh profile: nothing remembered, so the grouping must come from the saved view.
+            context.close()
+            context = browser.new_context(viewport=VIEWPORT)
+            context.add_init_script(CLOSE_ASSISTANT)
+            page = context.new_page()
+            link = saved_view_link(base, facts.experiment_id)
+            print(f"saved_view_link: {link}")
+            page.goto(link)
+            wait_for_runs(page, timeout_ms)
+            wait_for_charts(page, len(COMPARED_METRICS), timeout_ms)
+            groups = groups_shown(page)
+            check(groups == list(facts.p_values), f"saved view: groups {groups}, expected {list(facts.p_values)}")
+            check(any("viewing a shared view" in line for line in body_lines(page)),
+                  "saved view: the UI shows no shared-view banner")
+            check_charts(page, facts)
+            shoot(page, out, "saved_view.png")
+
+            if facts.analysis_run_id is None:
+                print("  no analysis run in the store: analysis_report.png skipped")
+            else:
+                link = run_link(base, facts.experiment_id, facts.analysis_run_id, "report.md")
+                print(f"run_link (report): {link}")
+                page.goto(link)
+                page.get_by_role("heading", name=re.compile("Threshold report")).wait_for(timeout=timeout_ms)
+                page.wait_for_timeout(1000)
+                shoot(page, out, "analysis_report.png")
+
+            link = run_link(base, facts.experiment_id, facts.baseline_run_id)
+            print(f"run_link (seed run): {link}")
+            page.goto(link)
+            page.get_by_text(TAG_REPRO_COMMAND, exact=True).first.click(timeout=timeout_ms)
+            dialog = page.get_by_role("dialog")
+            dialog.wait_for(timeout=timeout_ms)
+            check(facts.baseline_command and facts.baseline_command in dialog.inner_text(),
+                  f"the repro.command dialog shows {dialog.inner_text()!r}, not {facts.baseline_command!r}")
+            shoot(page, out, "repro_command.png")
+        except Exception:
+            if page is not None and not page.is_closed():
+                page.screenshot(path=str(out / "failed.png"))
+                print(f"  page at the failure: {out / 'failed.png'} ({page.url})", file=sys.stderr)
+            raise
+        finally:
+            browser.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, default=Path("mlflow.db"), help="the study's sqlite file (read only)")
+    parser.add_argument("--experiment", help="experiment name (default: the one with threshold seed runs)")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "images", help="folder for the PNGs")
+    parser.add_argument("--port", type=int, default=0, help="port for mlflow ui on 127.0.0.1 (0: a free one)")
+    parser.add_argument("--chromium", default=shutil.which("chromium") or shutil.which("chromium-browser"),
+                        help="the Chromium executable (default: chromium on PATH)")
+    parser.add_argument("--server-timeout", type=float, default=300.0, help="seconds to wait for mlflow ui")
+    parser.add_argument("--page-timeout", type=float, default=90.0, help="seconds to wait for each page")
+    args = parser.parse_args(argv)
+    if not args.store.is_file():
+        parser.error(f"--store {args.store} is not a file (the study's sqlite file, e.g. mlflow.db)")
+    if not args.chromium or not Path(args.chromium).exists():
+        parser.error(f"--chromium {args.chromium!r}: no Chromium found (apt-get install chromium)")
+    if not 0 <= args.port <= 65535:
+        parser.error(f"--port {args.port} is not a port number (0-65535)")
+    try:
+        import playwright  # noqa: F401
+    except ImportError:
+        parser.error("playwright is not importable: .venv/bin/python -m pip install playwright")
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    with tempfile.TemporaryDirectory(prefix="ui_screenshots_") as tmp:
+        db = Path(tmp) / "mlflow.db"
+        shutil.copyfile(args.store, db)
+        uri = f"sqlite:///{db}"
+        facts = read_facts(uri, args.experiment)
+        print(f"experiment {facts.experiment_id}: {len(facts.trial_names)} threshold seed runs, p {facts.p_values}")
+        MlflowClient(uri).set_experiment_tag(facts.experiment_id, *saved_view_tag())
+        port = args.port or free_port()
+        started = time.monotonic()
+        proc = start_server(db, port, Path(tmp) / "server.log", args.server_timeout)
+        print(f"mlflow ui answered after {time.monotonic() - started:.0f} s on 127.0.0.1:{port}")
+        try:
+            run_checks(f"http://127.0.0.1:{port}", facts, args.out, args.chromium, int(args.page_timeout * 1000))
+        except CheckFailed as e:
+            print(f"check failed: {e}", file=sys.stderr)
+            return 1
+        finally:
+            stop_server(proc)
+    print("every check passed")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
