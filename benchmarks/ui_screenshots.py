@@ -21,8 +21,9 @@ What it does, on a copy of the store in a temporary folder (the given store is n
    - the chart view with the charts' search set to ``study.ui.CHARTS_FILTER``: exactly the six compared
      metrics' charts, each with a legend entry per p -> ``charts_grouped.png``, ``chart_kl.png``,
      ``chart_eval_return.png``;
-   - ``saved_view_link`` in a fresh browser profile: grouped by p, the six charts, with the UI's
-     shared-view banner -> ``saved_view.png``;
+   - ``saved_view_link`` in a fresh browser profile, table and chart view: grouped by p, the compared
+     metrics as columns, the six charts, with the UI's shared-view banner -> ``saved_view_table.png``,
+     ``saved_view_charts.png``;
    - ``run_link`` of the analysis run's ``report.md``: the rendered report -> ``analysis_report.png``;
    - a p = 1 seed run's page: clicking its ``repro.command`` tag shows the command the store holds
      -> ``repro_command.png``;
@@ -30,7 +31,9 @@ What it does, on a copy of the store in a temporary folder (the given store is n
 
 Artifacts (the report) are read where the store's runs say they are. Exit code 0 when every check
 passed, 1 when one failed (the message names it; a screenshot of the page is left as ``failed.png``),
-2 for bad arguments. ``mlflow ui`` with one worker answers in about 15 s here and holds about 0.6 GB.
+2 for bad arguments. The server runs with one worker and without MLflow's job runner
+(``MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false``): it then answers in under 10 s and holds about 0.5 GiB,
+where a default ``mlflow ui`` holds about 3 GiB (4 workers, the job runner, 8 job consumers).
 """
 
 from __future__ import annotations
@@ -60,6 +63,8 @@ from study.ui import (CHARTS_FILTER, COMPARED_METRICS, THRESHOLD_TRIALS_FILTER, 
                       saved_view_link, saved_view_tag)
 
 VIEWPORT = {"width": 1400, "height": 900}
+COLORS = 256
+"""Default palette size of the written PNGs (``--colors``; 0 keeps full colour)."""
 # The MLflow Assistant panel opens itself on a first visit and covers a third of the page.
 CLOSE_ASSISTANT = ("try { localStorage.setItem('mlflow.assistant.panelOpen_v1', 'false');"
                    " localStorage.setItem('mlflow.assistant.fab.autoOpenedOnFirstLoad_v1', 'true'); } catch (e) {}")
@@ -129,8 +134,11 @@ def start_server(db: Path, port: int, log: Path, timeout_s: float) -> subprocess
     """``mlflow ui`` on the sqlite file ``db``, in its own process group, once ``/health`` answers."""
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", f"sqlite:///{db}",
            "--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
+    # The job runner and its huey consumers (about 1.5 GB here) serve GenAI jobs (scorers, issue
+    # detection); the runs pages need none of them.
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     with log.open("wb") as out:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=env)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -144,6 +152,26 @@ def start_server(db: Path, port: int, log: Path, timeout_s: float) -> subprocess
         time.sleep(1.0)
     stop_server(proc)
     raise SystemExit(f"error: mlflow ui did not answer within {timeout_s:.0f} s:\n{log.read_text()[-3000:]}")
+
+
+def group_rss_gib(pgid: int) -> float | None:
+    """Resident memory of a process group, from /proc (None where there is no /proc)."""
+    total_kib = 0
+    proc_dir = Path("/proc")
+    if not proc_dir.is_dir():
+        return None
+    for entry in proc_dir.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if os.getpgid(int(entry.name)) != pgid:
+                continue
+            for line in (entry / "status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total_kib += int(line.split()[1])
+        except (OSError, ValueError):
+            continue  # the process ended meanwhile
+    return total_kib / 2**20
 
 
 def stop_server(proc: subprocess.Popen[bytes]) -> None:
@@ -222,25 +250,51 @@ def check_charts(page, facts: StudyFacts) -> None:  # noqa: ANN001
     check(not missing, f"the kl chart's legend lacks the groups p = {missing}: {legend}")
 
 
-def shoot_chart(page, metric: str, path: Path, timeout_ms: int) -> None:  # noqa: ANN001
+def shoot_chart(page, metric: str, shots: Shots, timeout_ms: int) -> None:  # noqa: ANN001
     """The chart of ``metric`` in the UI's full-screen view (the card's expand button)."""
     chart_card(page, metric).locator("button[data-component-id='fullscreen_button_chartcard']").click()
     dialog = page.get_by_role("dialog")
     dialog.wait_for(timeout=timeout_ms)
     page.mouse.move(0, 0)  # plotly's toolbar shows while the pointer is over the plot
     page.wait_for_timeout(2000)
-    dialog.screenshot(path=str(path))
-    print(f"  wrote {path}")
+    box = dialog.locator(".du-bois-light-modal-content")  # the modal's box, not the dimmed page around it
+    shots.element(box.first if box.count() else dialog, f"chart_{metric}.png")
     page.keyboard.press("Escape")
     dialog.wait_for(state="hidden", timeout=timeout_ms)
 
 
-def shoot(page, out: Path, name: str) -> None:  # noqa: ANN001
-    page.screenshot(path=str(out / name))
-    print(f"  wrote {out / name}")
+def shrink(path: Path, colors: int) -> None:
+    """Re-save a PNG with a palette of ``colors`` (0: leave it): UI screenshots have few colours, and a
+    palette PNG is about 2.5 times smaller here with no visible change."""
+    if colors:
+        from PIL import Image  # Pillow comes with matplotlib, a project dependency
+
+        with Image.open(path) as image:
+            palette = image.convert("RGB").quantize(colors=colors, method=Image.Quantize.MEDIANCUT,
+                                                    dither=Image.Dither.NONE)
+        palette.save(path, optimize=True)
+    print(f"  wrote {path} ({path.stat().st_size / 1024:.0f} KiB)")
 
 
-def run_checks(base: str, facts: StudyFacts, out: Path, chromium: str, timeout_ms: int) -> None:
+@dataclass(frozen=True)
+class Shots:
+    """Where the screenshots go and how they are stored."""
+
+    out: Path
+    """The folder for the PNGs."""
+    colors: int
+    """Palette size (0: full colour)."""
+
+    def page(self, page, name: str) -> None:  # noqa: ANN001 - playwright's Page
+        page.screenshot(path=str(self.out / name))
+        shrink(self.out / name, self.colors)
+
+    def element(self, locator, name: str) -> None:  # noqa: ANN001 - playwright's Locator
+        locator.screenshot(path=str(self.out / name))
+        shrink(self.out / name, self.colors)
+
+
+def run_checks(base: str, facts: StudyFacts, shots: Shots, chromium: str, timeout_ms: int) -> None:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
@@ -266,7 +320,7 @@ def run_checks(base: str, facts: StudyFacts, out: Path, chromium: str, timeout_m
             lines = body_lines(page)  # the sidebar differs: "Model registry" vs "Evaluation runs"
             check("Model registry" in lines and "Evaluation runs" not in lines,
                   "the page is not the model-training view of the runs")
-            shoot(page, out, "runs_link.png")
+            shots.page(page, "runs_link.png")
 
             page.get_by_role("button", name="Group by").click()
             page.get_by_role("menu").get_by_text(TAG_P, exact=True).first.click()  # Tags come before Params
@@ -274,30 +328,37 @@ def run_checks(base: str, facts: StudyFacts, out: Path, chromium: str, timeout_m
             page.wait_for_timeout(1500)
             groups = groups_shown(page)
             check(groups == list(facts.p_values), f"grouped by hand: groups {groups}, expected {list(facts.p_values)}")
-            shoot(page, out, "runs_grouped.png")
+            shots.page(page, "runs_grouped.png")
 
             show_charts(page, timeout_ms)
             check_charts(page, facts)
-            shoot(page, out, "charts_grouped.png")
+            shots.page(page, "charts_grouped.png")
             for metric in ("kl", "eval_return"):
-                shoot_chart(page, metric, out / f"chart_{metric}.png", timeout_ms)
+                shoot_chart(page, metric, shots, timeout_ms)
 
             # A fresh profile: nothing remembered, so the grouping must come from the saved view.
             context.close()
             context = browser.new_context(viewport=VIEWPORT)
             context.add_init_script(CLOSE_ASSISTANT)
             page = context.new_page()
-            link = saved_view_link(base, facts.experiment_id)
-            print(f"saved_view_link: {link}")
-            page.goto(link)
-            wait_for_runs(page, timeout_ms)
-            wait_for_charts(page, len(COMPARED_METRICS), timeout_ms)
-            groups = groups_shown(page)
-            check(groups == list(facts.p_values), f"saved view: groups {groups}, expected {list(facts.p_values)}")
-            check(any("viewing a shared view" in line for line in body_lines(page)),
-                  "saved view: the UI shows no shared-view banner")
-            check_charts(page, facts)
-            shoot(page, out, "saved_view.png")
+            for charts in (False, True):
+                link = saved_view_link(base, facts.experiment_id, charts=charts)
+                print(f"saved_view_link: {link}")
+                page.goto(link)
+                wait_for_runs(page, timeout_ms)
+                groups = groups_shown(page)
+                check(groups == list(facts.p_values), f"saved view: groups {groups}, expected {list(facts.p_values)}")
+                check(any("viewing a shared view" in line for line in body_lines(page)),
+                      "saved view: the UI shows no shared-view banner")
+                if charts:
+                    wait_for_charts(page, len(COMPARED_METRICS), timeout_ms)
+                    check_charts(page, facts)
+                    shots.page(page, "saved_view_charts.png")
+                else:
+                    headers = set(page.locator("[role=columnheader]").all_inner_texts())
+                    check(set(COMPARED_METRICS) <= headers,
+                          f"saved view: the table's columns {sorted(headers)} lack {sorted(COMPARED_METRICS)}")
+                    shots.page(page, "saved_view_table.png")
 
             if facts.analysis_run_id is None:
                 print("  no analysis run in the store: analysis_report.png skipped")
@@ -307,7 +368,7 @@ def run_checks(base: str, facts: StudyFacts, out: Path, chromium: str, timeout_m
                 page.goto(link)
                 page.get_by_role("heading", name=re.compile("Threshold report")).wait_for(timeout=timeout_ms)
                 page.wait_for_timeout(1000)
-                shoot(page, out, "analysis_report.png")
+                shots.page(page, "analysis_report.png")
 
             link = run_link(base, facts.experiment_id, facts.baseline_run_id)
             print(f"run_link (seed run): {link}")
@@ -317,11 +378,11 @@ def run_checks(base: str, facts: StudyFacts, out: Path, chromium: str, timeout_m
             dialog.wait_for(timeout=timeout_ms)
             check(facts.baseline_command and facts.baseline_command in dialog.inner_text(),
                   f"the repro.command dialog shows {dialog.inner_text()!r}, not {facts.baseline_command!r}")
-            shoot(page, out, "repro_command.png")
+            shots.page(page, "repro_command.png")
         except Exception:
             if page is not None and not page.is_closed():
-                page.screenshot(path=str(out / "failed.png"))
-                print(f"  page at the failure: {out / 'failed.png'} ({page.url})", file=sys.stderr)
+                page.screenshot(path=str(shots.out / "failed.png"))
+                print(f"  page at the failure: {shots.out / 'failed.png'} ({page.url})", file=sys.stderr)
             raise
         finally:
             browser.close()
@@ -337,11 +398,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="the Chromium executable (default: chromium on PATH)")
     parser.add_argument("--server-timeout", type=float, default=300.0, help="seconds to wait for mlflow ui")
     parser.add_argument("--page-timeout", type=float, default=90.0, help="seconds to wait for each page")
+    parser.add_argument("--colors", type=int, default=COLORS, help="PNG palette size, 0 for full colour")
     args = parser.parse_args(argv)
     if not args.store.is_file():
         parser.error(f"--store {args.store} is not a file (the study's sqlite file, e.g. mlflow.db)")
     if not args.chromium or not Path(args.chromium).exists():
         parser.error(f"--chromium {args.chromium!r}: no Chromium found (apt-get install chromium)")
+    if not 0 <= args.colors <= 256:
+        parser.error(f"--colors {args.colors} is not a palette size (1-256, or 0 for full colour)")
     if not 0 <= args.port <= 65535:
         parser.error(f"--port {args.port} is not a port number (0-65535)")
     try:
@@ -362,7 +426,11 @@ def main(argv: list[str] | None = None) -> int:
         proc = start_server(db, port, Path(tmp) / "server.log", args.server_timeout)
         print(f"mlflow ui answered after {time.monotonic() - started:.0f} s on 127.0.0.1:{port}")
         try:
-            run_checks(f"http://127.0.0.1:{port}", facts, args.out, args.chromium, int(args.page_timeout * 1000))
+            run_checks(f"http://127.0.0.1:{port}", facts, Shots(args.out, args.colors), args.chromium,
+                       int(args.page_timeout * 1000))
+            rss = group_rss_gib(proc.pid)
+            if rss is not None:
+                print(f"mlflow ui held {rss:.2f} GiB after the checks")
         except CheckFailed as e:
             print(f"check failed: {e}", file=sys.stderr)
             return 1

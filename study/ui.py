@@ -126,7 +126,8 @@ def runs_link(ui_url: str, experiment_id: str, *, charts: bool = False) -> str:
 
 def saved_view_state() -> dict[str, object]:
     """The saved view's state: the search facets of :func:`runs_link`, grouping by p, every run shown
-    in the charts and the charts' search set to :data:`CHARTS_FILTER`.
+    in the charts, the charts' search set to :data:`CHARTS_FILTER`, and the compared metrics' last
+    values as the table's columns (a group row shows their mean over the group's seeds).
 
     Keys the state leaves out take the UI's defaults when the view is opened.
     """
@@ -137,6 +138,7 @@ def saved_view_state() -> dict[str, object]:
         "groupBy": {"aggregateFunction": "average", "groupByKeys": [{"mode": "tag", "groupByData": TAG_P}]},
         "runsHiddenMode": "SHOW_ALL",
         "chartsSearchFilter": CHARTS_FILTER,
+        "selectedColumns": [f"metrics.`{m}`" for m in COMPARED_METRICS],
     }
 
 

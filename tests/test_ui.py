@@ -143,6 +143,8 @@ def test_saved_view_tag_envelope() -> None:
                                 "groupByKeys": [{"mode": "tag", "groupByData": TAG_P}]}
     assert state["runsHiddenMode"] == "SHOW_ALL"
     assert state["chartsSearchFilter"] == CHARTS_FILTER
+    # The table's column ids are "<type>.`<key>`" (the UI's canonical sort and column key).
+    assert state["selectedColumns"] == [f"metrics.`{m}`" for m in COMPARED_METRICS]
 
 
 def test_saved_view_tag_default_time_and_bad_time() -> None:
