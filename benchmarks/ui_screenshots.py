@@ -21,6 +21,8 @@ What it does, on a copy of the store in a temporary folder (the given store is n
    - the chart view with the charts' search set to ``study.ui.CHARTS_FILTER``: exactly the six compared
      metrics' charts, each with a legend entry per p -> ``charts_grouped.png``, ``chart_kl.png``,
      ``chart_eval_return.png``;
+   - back in the table, the grouping removed (its ``x``), the search ``tags.role = 'analysis'`` lists the
+     analysis run alone;
    - ``saved_view_link`` in a fresh browser profile, table and chart view: grouped by p, the compared
      metrics as columns, the six charts, with the UI's shared-view banner -> ``saved_view_table.png``,
      ``saved_view_charts.png``;
@@ -203,7 +205,7 @@ def wait_for_runs(page, timeout_ms: int) -> int:  # noqa: ANN001
     The footer says "0 matching runs" while the first page of runs is on its way, so this waits for a
     non-zero count (every check here expects runs) and then for the rows to render.
     """
-    footer = page.get_by_text(re.compile(r"^[1-9]\d*\s+matching runs$"))
+    footer = page.get_by_text(re.compile(r"^[1-9]\d*\s+matching runs?$"))
     footer.first.wait_for(timeout=timeout_ms)
     page.wait_for_timeout(1500)
     return int(re.search(r"(\d+)", footer.first.inner_text()).group(1))
@@ -335,6 +337,19 @@ def run_checks(base: str, facts: StudyFacts, shots: Shots, chromium: str, timeou
             shots.page(page, "charts_grouped.png")
             for metric in ("kl", "eval_return"):
                 shoot_chart(page, metric, shots, timeout_ms)
+
+            if facts.analysis_run_id is not None:
+                # The documented way to the analysis run: table, grouping removed, search its role.
+                page.locator("label:has(input[value='TABLE'])").click()
+                page.locator(f"button:has-text('Group by: {TAG_P}') span[role=button]").click()
+                page.wait_for_timeout(1000)
+                check(groups_shown(page) == [], "the x on 'Group by' left the grouping on")
+                box = page.get_by_test_id("search-box")
+                box.fill(f"tags.{TAG_ROLE} = '{ROLE_ANALYSIS}'")
+                box.press("Enter")
+                check(wait_for_runs(page, timeout_ms) == 1, "searching the analysis run found more than it")
+                names = listed_runs(page)
+                check(names == ["analysis"], f"searching tags.role = 'analysis' lists {names}")
 
             # A fresh profile: nothing remembered, so the grouping must come from the saved view.
             context.close()

@@ -25,8 +25,8 @@ Chromium against ``mlflow ui`` on a finished study (``benchmarks/ui_screenshots.
   ``mlflow.sharedViewState.<key>``: a JSON envelope ``{"name", "createdAt", "updatedAt", "state"}``
   whose ``state`` is a JSON text of search facets and UI state (or the same, deflated, after
   ``deflate;``). It is ignored when the URL also names a search facet. Such a view can carry the
-  grouping, "Show all runs" and the charts' filter, so a link to it opens the whole comparison; it needs
-  the tag written to the experiment (:func:`saved_view_tag`).
+  grouping, "Show all runs", the charts' filter and the table's columns, so a link to it opens the whole
+  comparison; it needs the tag written to the experiment (:func:`saved_view_tag`).
 
 So :func:`runs_link` carries: the runs page of the model-training view, the filter to the threshold
 stage's seed runs, the sort by p (flat rows, baseline first) and, optionally, the chart view. The user
