@@ -210,3 +210,11 @@ def test_ui_bundle_rules_the_links_rely_on() -> None:
     assert 'DATE:"attributes.start_time"' in bundle
     # The charts' default run limit, which the saved view lifts with SHOW_ALL.
     assert re.search(r"runsHiddenMode:\w+\.FIRST_10_RUNS,", bundle), "the charts' default run limit changed"
+
+
+def test_the_doc_shows_what_the_code_makes() -> None:
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "mlflow_ui.md").read_text()
+    assert runs_link(UI, "1") in doc  # the demo study's link, as the study prints it
+    assert CHARTS_FILTER in doc
+    for image in re.findall(r"\]\((images/[^)]+)\)", doc):
+        assert (Path(__file__).resolve().parents[1] / "docs" / image).is_file(), image
