@@ -19,7 +19,7 @@ What it does, on a copy of the store in a temporary folder (the given store is n
    - grouping by hand ("Group by" -> Tags -> ``subsample_fraction``): one group per p of the store
      -> ``runs_grouped.png``;
    - the chart view with the charts' search set to ``study.ui.CHARTS_FILTER``: exactly the six compared
-     metrics' charts, each with a legend entry per p -> ``charts_grouped.png``, ``chart_kl.png``,
+     metrics' charts, the kl chart's legend naming every p -> ``charts_grouped.png``, ``chart_kl.png``,
      ``chart_eval_return.png``;
    - back in the table, the grouping removed (its ``x``), the search ``tags.role = 'analysis'`` lists the
      analysis run alone;
@@ -60,7 +60,7 @@ from mlflow.tracking import MlflowClient
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this checkout's study.ui, whatever the environment has installed
 
-from study.names import ROLE_ANALYSIS, STAGE_THRESHOLD, TAG_P, TAG_REPRO_COMMAND, TAG_ROLE
+from study.names import ROLE_ANALYSIS, STAGE_THRESHOLD, TAG_P, TAG_REPRO_COMMAND, TAG_ROLE, TAG_STAGE
 from study.ui import (CHARTS_FILTER, COMPARED_METRICS, THRESHOLD_TRIALS_FILTER, run_link, runs_link,
                       saved_view_link, saved_view_tag)
 
@@ -119,7 +119,7 @@ def read_facts(tracking_uri: str, experiment: str | None) -> StudyFacts:
         raise SystemExit(f"error: the threshold stage has no p = 1 runs (p values {p_values})")
     baseline = next(r for r in trials if r.data.tags[TAG_P] == p_values[0])
     analysis = client.search_runs([exp_id], f"tags.{TAG_ROLE} = '{ROLE_ANALYSIS}' and "
-                                  f"tags.stage = '{STAGE_THRESHOLD}'", max_results=1)
+                                  f"tags.{TAG_STAGE} = '{STAGE_THRESHOLD}'", max_results=1)
     return StudyFacts(experiment_id=exp_id, trial_names=tuple(r.info.run_name for r in trials),
                       p_values=p_values, analysis_run_id=analysis[0].info.run_id if analysis else None,
                       baseline_run_id=baseline.info.run_id,

@@ -54,8 +54,11 @@ P_ORDER_KEY = f"tags.`{TAG_P}`"
 WORKFLOW_TYPE = "machine_learning"
 """``workflowType`` of the UI's model-training view (the other value is ``genai``)."""
 
-VIEW_MODES = {False: "TABLE", True: "CHART"}
-"""``compareRunsMode`` for the runs table and for the chart view."""
+TABLE_VIEW = "TABLE"
+"""``compareRunsMode`` of the runs table."""
+
+CHART_VIEW = "CHART"
+"""``compareRunsMode`` of the chart view."""
 
 COMPARED_METRICS: tuple[str, ...] = (EVAL_RETURN, KL, ENTROPY, EXPLAINED_VARIANCE, VALUE_BIAS, CRITIC_LOSS)
 """The metrics whose charts the comparison looks at (the six stability metrics)."""
@@ -73,7 +76,7 @@ SAVED_VIEW_NAME = "threshold: compare p"
 """The name the UI's "Views" menu shows for the saved view."""
 
 SAVED_VIEW_MAX_CHARS = 20_000
-"""The UI refuses to save a view envelope longer than this; kept to for one written here too."""
+"""The UI refuses to save a view envelope longer than this; the one built here stays under it too."""
 
 _ID = re.compile(r"[A-Za-z0-9_-]+")
 
@@ -90,6 +93,7 @@ def _base(ui_url: str) -> str:
 
 
 def _check_id(value: str, what: str) -> str:
+    """``value`` if it can stand in a URL path as an MLflow id, else a ValueError naming ``what``."""
     if not isinstance(value, str) or not _ID.fullmatch(value):
         raise ValueError(f"{what} {value!r} is not an MLflow id (letters, digits, '_' or '-', e.g. '1')")
     return value
@@ -120,7 +124,7 @@ def runs_link(ui_url: str, experiment_id: str, *, charts: bool = False) -> str:
         "orderByAsc": "false",
     }
     if charts:
-        params["compareRunsMode"] = VIEW_MODES[True]
+        params["compareRunsMode"] = CHART_VIEW
     return f"{base}/#/experiments/{experiment_id}/runs?{_query(params)}"
 
 
@@ -169,7 +173,7 @@ def saved_view_link(ui_url: str, experiment_id: str, *, charts: bool = True) -> 
     base = _base(ui_url)
     _check_id(experiment_id, "experiment_id")
     params = {"workflowType": WORKFLOW_TYPE, "viewStateShareKey": SAVED_VIEW_KEY,
-              "compareRunsMode": VIEW_MODES[charts]}
+              "compareRunsMode": CHART_VIEW if charts else TABLE_VIEW}
     return f"{base}/#/experiments/{experiment_id}/runs?{_query(params)}"
 
 
