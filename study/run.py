@@ -377,14 +377,27 @@ def _report(spec: StudySpec, tracking_uri: str) -> None:
         print(f"  {env_id}: p* = {env.p_star:g}; stop: {env.stop_reason}")
 
 
+LOCAL_UI = "http://127.0.0.1:5000"
+
+
 def _summary(spec: StudySpec, tracking_uri: str, storage: str, seconds: float, experiment_id: str) -> None:
+    from study.ui import runs_link, saved_view_link
+
     print(f"\nstudy '{spec.name}' finished in {seconds / 60:.1f} min")
     print(f"  MLflow: {tracking_uri} (experiment '{spec.name}')")
     print(f"  Tune results, checkpoints and the study state: {storage}/{spec.name}")
     if tracking_uri.startswith("sqlite:///"):
-        print(f"  look at it: mlflow ui --backend-store-uri {tracking_uri}   (then open http://127.0.0.1:5000)")
+        # One worker and no GenAI job runner: about 0.5 GiB instead of 3 and twice as fast to start (docs/mlflow_ui.md).
+        print(f"  look at it: MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false mlflow ui --backend-store-uri {tracking_uri} "
+              "--workers 1")
+        ui = LOCAL_UI
     else:
-        print(f"  look at it: open the MLflow UI of {tracking_uri}")
+        ui = tracking_uri
+    if spec.threshold is not None:
+        print(f"    the threshold seed runs, p = 1 first: {runs_link(ui, experiment_id)}")
+        print(f"    grouped by p with the six stability charts (saved view): {saved_view_link(ui, experiment_id)}")
+    else:
+        print(f"    the experiment: {ui}/#/experiments/{experiment_id}/runs")
 
 
 if __name__ == "__main__":

@@ -59,14 +59,23 @@ than the GenAI (traces) view."""
 
 
 def get_or_create_experiment(client: MlflowClient, name: str) -> str:
-    """The id of the experiment ``name``, created (or restored from deleted) if needed."""
+    """The id of the experiment ``name``, created (or restored from deleted) if needed.
+
+    The experiment carries MLflow 3's experiment-type tag and the saved UI view "threshold: compare p"
+    (``study.ui.saved_view_tag``: the seed runs grouped by p, every run shown, the six stability charts),
+    which :func:`study.ui.saved_view_link` opens."""
+    from study.ui import saved_view_tag
+
     experiment = client.get_experiment_by_name(name)
     if experiment is None:
-        return client.create_experiment(name, tags=dict([EXPERIMENT_KIND]))
+        experiment_id = client.create_experiment(name, tags=dict([EXPERIMENT_KIND]))
+        experiment = client.get_experiment(experiment_id)
     if experiment.lifecycle_stage == "deleted":
         client.restore_experiment(experiment.experiment_id)
-    if experiment.tags.get(EXPERIMENT_KIND[0]) is None:
-        client.set_experiment_tag(experiment.experiment_id, *EXPERIMENT_KIND)
+    view_key, view = saved_view_tag(experiment.creation_time)
+    for key, value in (EXPERIMENT_KIND, (view_key, view)):
+        if experiment.tags.get(key) is None:
+            client.set_experiment_tag(experiment.experiment_id, key, value)
     return experiment.experiment_id
 
 

@@ -3,6 +3,7 @@ study file. Real Ray (two CPUs), a real sqlite MLflow store in tmp_path."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -158,3 +159,32 @@ def test_fast_clear_failures_before_ray(tmp_path: Path) -> None:
         assert time.monotonic() - started < 30, args  # seconds, not the 4 minutes of MLflow's retries
         assert not (tmp_path / "ray_results" / "checks").exists() or args[0] == str(path)
     assert "checks" not in {e.name for e in MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()}
+
+
+def test_a_diverging_trial_is_recorded_and_the_others_are_not_touched(tmp_path: Path) -> None:
+    path = tmp_path / "diverge_space.py"
+    path.write_text(textwrap.dedent("""
+        STUDY = {
+            "name": "diverge", "env_id": "CartPole-v1", "seeds_per_trial": 1,
+            "base": {"eval_interval": 1400, "eval_episodes": 1},
+            "tune": {"space": {"subsample_fraction": {"choice": [1.0]}, "critic_lr": {"choice": [5e-4, 1e6]}},
+                     "num_samples": 2, "budget_steps": 8400, "scheduler": {"type": "none"}},
+        }
+    """))
+    result = run_study(str(path), cwd=tmp_path)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]  # divergence is a result
+    assert "diverged" in result.stdout
+    runs = study_runs(tmp_path, "diverge")
+    by_lr = {r.data.params["critic_lr"]: r for r in runs[N.ROLE_TRIAL]}
+    bad, good = by_lr["1000000.0"], by_lr["0.0005"]
+    assert bad.info.status == "FAILED" and bad.data.tags[N.TAG_TRIAL_STATUS] == N.STATUS_DIVERGED
+    assert bad.data.tags[N.TAG_DIVERGED_METRIC] and int(bad.data.tags[N.TAG_DIVERGED_UPDATE]) >= 1
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    bad_steps = [m.step for m in client.get_metric_history(bad.info.run_id, "env_steps")]
+    assert bad_steps == list(range(1400, 1400 * int(bad.data.tags[N.TAG_DIVERGED_UPDATE]) + 1, 1400))
+    assert good.data.tags[N.TAG_TRIAL_STATUS] == N.STATUS_COMPLETED
+    assert [m.step for m in client.get_metric_history(good.info.run_id, "env_steps")] == list(range(1400, 8401, 1400))
+    stage = runs[N.ROLE_STAGE][0]
+    assert stage.info.status == "FINISHED" and stage.data.metrics["diverged_seeds"] == 1
+    best = json.loads((tmp_path / "reports" / "diverge" / "best_config.json").read_text())
+    assert best["per_p"]["1"]["settings"] == {"critic_lr": 0.0005}  # the diverged config scores worst

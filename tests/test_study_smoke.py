@@ -1,6 +1,10 @@
 """A smoke study through the command line: real Ray (two CPUs), real sqlite MLflow in tmp_path."""
 
 import json
+import os
+import shlex
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -72,7 +76,8 @@ def test_optuna_proposes_distinct_configs(smoke) -> None:
 def test_summary_says_where_to_look(smoke) -> None:
     cwd, stdout = smoke
     assert "best settings per p (tune stage; score = seed-mean eval_return):" in stdout
-    assert f"mlflow ui --backend-store-uri sqlite:///{cwd / 'mlflow.db'}" in stdout
+    assert f"mlflow ui --backend-store-uri sqlite:///{cwd / 'mlflow.db'} --workers 1" in stdout
+    assert "/#/experiments/1/runs?workflowType=machine_learning&searchFilter=" in stdout
     assert "[tune] trials 4 done / 0 running / 0 pending" in stdout
     assert "[threshold] trials 2 done / 0 running / 0 pending; env steps 11.2k of 11.2k (100%)" in stdout
     assert "Configuration for experiment" not in stdout and "A new study created" not in stdout
@@ -87,3 +92,22 @@ def test_best_config_and_optuna_study_are_written(smoke) -> None:
     storage = f"sqlite:///{cwd / 'ray_results' / 'cartpole-smoke' / 'optuna.db'}"
     studies = optuna.get_all_study_summaries(storage)
     assert len(studies) == 1 and studies[0].n_trials >= 4
+
+
+def test_a_seed_runs_repro_command_gives_the_same_metrics(smoke, tmp_path: Path) -> None:
+    cwd, _ = smoke
+    client = MlflowClient(f"sqlite:///{cwd / 'mlflow.db'}")
+    runs = [r for r in study_runs(cwd, "cartpole-smoke")[N.ROLE_TRIAL]
+            if r.data.tags[N.TAG_STAGE] == "threshold" and r.data.tags[N.TAG_P] == "0.75"]
+    run = max(runs, key=lambda r: int(r.data.tags[N.TAG_SEED]))  # the second seed of its trial
+    command = shlex.split(run.data.tags[N.TAG_REPRO_COMMAND])
+    assert command[:3] == ["python", "-m", "trainables.ppo"]
+    out = tmp_path / "rows.jsonl"
+    result = subprocess.run([sys.executable, *command[1:], "--quiet", "--metrics-out", str(out)], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    for metric in {k for row in rows for k in row} - {"sps"}:
+        logged = [(int(m.step), m.value) for m in client.get_metric_history(run.info.run_id, metric)]
+        rerun = [(int(row["env_steps"]), row[metric]) for row in rows if metric in row]
+        assert sorted(logged) == rerun, metric  # the same updates, the same values, bit for bit

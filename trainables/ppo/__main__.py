@@ -1,6 +1,10 @@
 """Standalone PPO: ``python -m trainables.ppo ENV_ID [--method M] [--subsample-fraction P] ...``.
 
-Uses the paper preset for the environment and p, prints progress, and with ``--metrics-out FILE`` writes
+Uses the paper preset for the environment and p (``--preset none``: the PPOConfig defaults), then every
+``--set KEY=VALUE`` (a config name and a JSON value, e.g. ``--set d_model=96 --set anneal_lr=true``), and
+trains with the learner a study's trial uses (``trainables.ppo.learner.make_learner``), so the
+``repro.command`` tag of a study's seed run reruns that seed exactly. It prints progress, and with
+``--metrics-out FILE`` writes
 one JSON object per update holding exactly that update's row (docs/metrics.md): a metric not measured in
 the update is absent, and a non-finite value (training diverged) is written as Python's ``json`` writes
 it (``NaN``, ``Infinity``, ``-Infinity``), which ``json.loads`` reads back. Exit status: 0 when the budget
@@ -19,7 +23,7 @@ from pathlib import Path
 import torch
 
 from trainables.ppo import metrics as M
-from trainables.ppo.config import METHODS, ConfigError, make_config
+from trainables.ppo.config import METHODS, ConfigError, default_method, make_config
 from trainables.ppo.presets import PAPER_ENVS, PRESETS
 
 EXIT_DIVERGED = 3
@@ -35,8 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--skip-k", type=int, metavar="K", help="K for skip_k / random_skip_k (default 3)")
     parser.add_argument("--total-steps", type=int, metavar="N", help="default: the preset's budget")
     parser.add_argument("--seed", type=int, default=0, metavar="S")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="paper",
-                        help="paper (faithful, default) or tuned (opt-in MuJoCo normalisation)")
+    parser.add_argument("--preset", choices=[*sorted(PRESETS), "none"], default="paper",
+                        help="paper (faithful, default), tuned (opt-in MuJoCo normalisation) or none")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
+                        help="a config name and its JSON value, after the preset; repeatable")
     parser.add_argument("--gradient-diagnostics", action="store_true",
                         help="log the gradient noise scale and minibatch-gradient cosines every update")
     parser.add_argument("--no-truncation-bootstrap", dest="truncation_bootstrap", action="store_false",
@@ -63,15 +69,35 @@ def progress_line(row: dict[str, float], total_steps: int, last_eval_return: flo
             f"ent {row[M.ENTROPY]:.3f}  ev {field(M.EXPLAINED_VARIANCE, '+.3f'):>6}  sps {row[M.SPS]:7.0f}")
 
 
+def parse_set(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` -> (key, value): the value read as JSON (``96``, ``true``, ``null``, ``1e-4``), or as
+    the plain string when it is not JSON (``--set optimizer=adam``)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. --set d_model=96")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        params = PRESETS[args.preset](args.env_id, args.subsample_fraction, args.method)
+        if args.preset == "none":
+            params = {"env_id": args.env_id, "subsample_fraction": args.subsample_fraction,
+                      "method": args.method or default_method(args.subsample_fraction)}
+        else:
+            params = PRESETS[args.preset](args.env_id, args.subsample_fraction, args.method)
+        params.update(dict(parse_set(text) for text in args.sets))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    params.update(seed=args.seed, gradient_diagnostics=args.gradient_diagnostics,
-                  truncation_bootstrap=args.truncation_bootstrap)
+    params.update(seed=args.seed)
+    if args.gradient_diagnostics:
+        params["gradient_diagnostics"] = True
+    if not args.truncation_bootstrap:
+        params["truncation_bootstrap"] = False
     if args.skip_k is not None:
         params["skip_k"] = args.skip_k
     if args.total_steps is not None:
@@ -82,36 +108,43 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
-    from trainables.ppo.trainer import PPOTrainer
+    from threadpoolctl import threadpool_limits
 
-    trainer = PPOTrainer(config)
+    from trainables.ppo.learner import make_learner
+
+    threadpool_limits(limits=args.threads, user_api="blas")  # as a trial on that many CPUs does
+    learner = make_learner([config])
     out = args.metrics_out.open("w") if args.metrics_out else None
     start = time.perf_counter()
     try:
-        while not trainer.done:
-            row = trainer.train_iteration()
+        while not learner.done:
+            row = learner.train_iteration()[0]
+            if row is None:
+                break
             if out:
                 out.write(row_json(row) + "\n")
                 out.flush()
             if not args.quiet:
-                print(progress_line(row, config.total_steps, trainer.last_eval_return), flush=True)
+                print(progress_line(row, config.total_steps, learner.last_eval_return[0]), flush=True)
     except KeyboardInterrupt:
-        print(f"interrupted at {trainer.env_steps} env steps", file=sys.stderr)
+        print(f"interrupted at {learner.env_steps} env steps", file=sys.stderr)
         return 130
     finally:
         if out:
             out.close()
-        trainer.close()
+        learner.close()
     elapsed = time.perf_counter() - start
-    if trainer.divergence is not None:
-        d = trainer.divergence
+    divergence = learner.divergence[0]
+    if divergence is not None:
+        d = divergence
         print(f"diverged: {config.env_id} method={config.method} p={config.subsample_fraction} "
               f"seed={config.seed}: {d.metric} = {d.value} at update {d.update} ({d.env_steps} env steps)",
               file=sys.stderr)
         return EXIT_DIVERGED
+    steps = learner.env_steps
     print(f"done: {config.env_id} method={config.method} p={config.subsample_fraction} seed={config.seed} "
-          f"final eval_return {trainer.last_eval_return:.2f} after {trainer.env_steps} steps "
-          f"in {elapsed:.0f}s ({trainer.env_steps / elapsed:.0f} steps/s)")
+          f"final eval_return {learner.last_eval_return[0]:.2f} after {steps} steps "
+          f"in {elapsed:.0f}s ({steps / elapsed:.0f} steps/s)")
     return 0
 
 
