@@ -109,8 +109,9 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
     if "threshold" in stages and spec.threshold is not None:
         th = spec.threshold
         first = th.num_trials
-        trials = len(th.p_grid) * -(-len(th.seeds.wave(0)) // spec.seeds_per_trial)
-        notes = [f"p grid {list(th.p_grid)} x {th.seeds.describe()}, no early stopping",
+        trials = len(th.cells(th.p_grid)) * -(-len(th.seeds.wave(0)) // spec.seeds_per_trial)
+        notes = [f"p grid {list(th.p_grid)} x {th.seeds.describe()}, no early stopping"
+                 + (", with the steps_matched control at every p < 1" if "steps_matched" in th.arms else ""),
                  f"settings: {th.settings}; {spec.seeds_per_trial} seed(s) per trial",
                  report_note(th.budget_steps)]
         if th.seeds.looks > 1:

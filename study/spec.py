@@ -27,6 +27,7 @@ preset and the defaults below. Every key::
             "p_grid": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5],     # the default
             "seeds": {"initial": 5, "step": 5, "max": 20},              # the default; or a list [0, 1, 2]
             "settings": "baseline",            # baseline (default) | paper_table | per_p
+            "arms": ["subsample", "steps_matched"],  # default ["subsample"]; the control at every p < 1
             "margins": {"eval_return": 0.1},   # overrides of the declared margins (study.margins)
         },
     }
@@ -61,6 +62,9 @@ DOMAINS: tuple[str, ...] = ("choice", "uniform", "loguniform", "int")
 SCHEDULERS: tuple[str, ...] = ("asha", "none")
 SEARCHERS: tuple[str, ...] = ("optuna", "random")
 THRESHOLD_SETTINGS: tuple[str, ...] = ("baseline", "paper_table", "per_p")
+THRESHOLD_ARMS: tuple[str, ...] = ("subsample", "steps_matched")
+"""The threshold stage's arms: ``subsample`` (Method 3, the compared arm; p = 1 is vanilla) and the
+``steps_matched`` control (every transition, Method 3's number of optimizer steps at the same p)."""
 DEFAULT_P_GRID: tuple[float, ...] = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
 """The p values every threshold stage should cover (a warning names any that are missing), the default
 grid, and the default p choice of a tune space that names none."""
@@ -198,16 +202,25 @@ class ThresholdStageSpec:
     """baseline, paper_table or per_p (module docstring)."""
     margins: Margins = field(default_factory=Margins)
     """The declared margins (``study.margins`` defaults, with the file's overrides)."""
+    arms: tuple[str, ...] = ("subsample",)
+    """``subsample`` and optionally ``steps_matched`` (run at every p < 1 beside it)."""
+
+    def cells(self, ps: tuple[float, ...] | list[float]) -> list[dict[str, Any]]:
+        """The grid cells (config names) of these p values: every p, and the control at every p < 1."""
+        out: list[dict[str, Any]] = [{"subsample_fraction": p} for p in ps]
+        if "steps_matched" in self.arms:
+            out += [{"subsample_fraction": p, "method": "steps_matched"} for p in ps if p < 1.0]
+        return out
 
     @property
     def num_trials(self) -> int:
         """Seed runs of the first wave (all of them for a fixed list)."""
-        return len(self.p_grid) * len(self.seeds.wave(0))
+        return len(self.cells(self.p_grid)) * len(self.seeds.wave(0))
 
     @property
     def max_seed_runs(self) -> int:
         """Seed runs if every wave runs for every p."""
-        return len(self.p_grid) * (len(self.seeds.fixed) or max(self.seeds.max, self.seeds.initial))
+        return len(self.cells(self.p_grid)) * (len(self.seeds.fixed) or max(self.seeds.max, self.seeds.initial))
 
 
 @dataclass(frozen=True)
@@ -453,7 +466,7 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
     threshold_spec = None
     if "threshold" in data:
         th = _Reader(path, "threshold", data["threshold"], ("p_grid", "seeds", "budget_steps", "settings",
-                                                             "margins"), sources)
+                                                             "margins", "arms"), sources)
         grid = th.get("p_grid", (list, tuple), list(DEFAULT_P_GRID), check=lambda v: len(v) > 0,
                       rule="a non-empty list of p")
         for p in grid:
@@ -475,15 +488,18 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
             margins = Margins.from_dict(th.get("margins", dict, {}), f"{path}: threshold.margins")
         except MarginError as exc:
             raise SpecError(str(exc)) from None
-        for p in grid:
-            _check_params(path, f"threshold.p_grid={p:g}", {**common, "subsample_fraction": p})
+        arms = th.get("arms", (list, tuple), ["subsample"], check=lambda v: "subsample" in v and all(
+            a in THRESHOLD_ARMS for a in v) and len(set(v)) == len(v),
+            rule=f"a list of {', '.join(THRESHOLD_ARMS)} that includes subsample")
+        for cell in ThresholdStageSpec(grid, seeds, threshold_budget, arms=tuple(arms)).cells(grid):
+            _check_params(path, "threshold: " + ", ".join(f"{k}={v}" for k, v in cell.items()), {**common, **cell})
         missing = [p for p in DEFAULT_P_GRID if p not in grid]
         if missing:
             spec_warnings.append(f"threshold.p_grid lacks {missing} of the recommended grid {list(DEFAULT_P_GRID)}")
         if seeds.max < 3:
             spec_warnings.append(f"threshold: {seeds.max} seed(s) per p; every verdict needs at least 3 seeds "
                                  "on each side and will say 'insufficient'")
-        threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, margins)
+        threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, margins, tuple(arms))
 
     tune_spec = None
     if "tune" in data:

@@ -132,13 +132,25 @@ def threshold_plan(spec: StudySpec, choice: Mapping[str, Mapping[str, Any]] | No
     assert th is not None
     params = threshold_params(spec, choice)
     configs = {}
-    for p in th.p_grid:
-        config = resolve_config({**params, "subsample_fraction": p}).to_dict()
+    for cell in th.cells(th.p_grid):
+        config = resolve_config({**params, "cell": cell}).to_dict()
         config.pop("seed")
-        configs[p_key(p)] = config
+        configs[cell_name(cell)] = config
     return {"stage": N.STAGE_THRESHOLD, "p_grid": list(th.p_grid), "budget_steps": th.budget_steps,
             "seeds": [th.seeds.initial, th.seeds.step, th.seeds.max, list(th.seeds.fixed)],
-            "settings": th.settings, "seeds_per_trial": spec.seeds_per_trial, "configs": configs}
+            "settings": th.settings, "arms": list(th.arms), "seeds_per_trial": spec.seeds_per_trial,
+            "configs": configs}
+
+
+def cell_name(cell: Mapping[str, Any]) -> str:
+    """``p=0.75`` or ``p=0.75 steps_matched``: a grid cell of the threshold stage as text."""
+    text = f"p={p_key(cell['subsample_fraction'])}"
+    return text + (f" {cell['method']}" if cell.get("method") else "")
+
+
+def trial_cell(config: Mapping[str, Any]) -> str:
+    """The cell a threshold trial runs (its params' ``cell``), as text; for other trials their p."""
+    return cell_name(config.get("cell") or {"subsample_fraction": config.get("subsample_fraction", 1.0)})
 
 
 def check_resumable(ctx: Context, stage: str, plan: dict[str, Any]) -> None:
@@ -240,8 +252,7 @@ def failed_trials(results: Any) -> list[str]:
         config = r.config or {}
         reason = str(r.error).strip().splitlines()[-1] if str(r.error).strip() else type(r.error).__name__
         trial_id = (r.metrics or {}).get("trial_id") or Path(r.path).name
-        out.append(f"{trial_id} (p={p_key(config.get('subsample_fraction', 1.0))}, seeds "
-                   f"{config.get('seeds') or config.get('seed')}): {reason}")
+        out.append(f"{trial_id} ({trial_cell(config)}, seeds {config.get('seeds') or config.get('seed')}): {reason}")
     return out
 
 
@@ -529,7 +540,7 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
              "per_p": f"(each p with the tune stage's best: {used or 'none: the preset'})"}[th.settings])
     run = _stage_run(ctx, N.STAGE_THRESHOLD, plan, {"p_grid": list(th.p_grid), "seeds": th.seeds.describe(),
                                                     "budget_steps": th.budget_steps, "settings": th.settings,
-                                                    "seeds_per_trial": spec.seeds_per_trial})
+                                                    "arms": list(th.arms), "seeds_per_trial": spec.seeds_per_trial})
     started = time.monotonic()
     outcome = StageOutcome()
     all_results: list[Any] = []
@@ -556,17 +567,19 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
                 print(f"[threshold] wave {k + 1}: seeds {seeds[0]}-{seeds[-1]} for p = "
                       + ", ".join(f"{p:g}" for p in ps) + " (their verdicts can still change p*)")
         groups = seed_groups(seeds, spec.seeds_per_trial)
-        param_space = {**params, "subsample_fraction": tune.grid_search(ps), "seeds": tune.grid_search(groups)}
+        cells = th.cells(ps)
+        # A grid over cells (p, and the control arm at p < 1) crossed with the seed groups.
+        param_space = {**params, "cell": tune.grid_search(cells), "seeds": tune.grid_search(groups)}
         tune_config = tune.TuneConfig(num_samples=1, reuse_actors=True,
                                       max_concurrent_trials=spec.max_concurrent or None,
                                       trial_dirname_creator=lambda trial: trial.trial_id)
-        trials = len(ps) * len(groups)
+        trials = len(cells) * len(groups)
 
         def describe(trial: Any) -> str:
-            return f"p={p_key(trial.config['subsample_fraction'])}, seeds {trial.config['seeds']}"
+            return f"{trial_cell(trial.config)}, seeds {trial.config['seeds']}"
 
         results = _fit(ctx, N.STAGE_THRESHOLD, run, wave, param_space, tune_config, th.budget_steps, trials,
-                       len(ps) * len(seeds), ("subsample_fraction",), describe)
+                       len(cells) * len(seeds), ("subsample_fraction", "method"), describe)
         wave.status = FINISHED
         ctx.save_state()
         all_results.extend(results)
@@ -578,19 +591,19 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
 
 
 def print_final_returns(results: Sequence[Any]) -> None:
-    """Seed-mean final eval_return per p of the trials this session ran."""
-    by_p: dict[float, list[float]] = {}
+    """Seed-mean final eval_return per cell (p, arm) of the trials this session ran."""
+    by_cell: dict[str, list[float]] = {}
     for result in results:
         if result.metrics and result.config:
             value = result.metrics.get("eval_return")
             if value is not None and math.isfinite(value):
-                by_p.setdefault(float(result.config["subsample_fraction"]), []).append(float(value))
-    if not by_p:
+                by_cell.setdefault(trial_cell(result.config), []).append(float(value))
+    if not by_cell:
         return
-    print("\nthreshold stage, final eval_return per p (mean over trials of their seed means):")
-    for p in sorted(by_p, reverse=True):
-        values = by_p[p]
-        print(f"  p={p:<5g} {sum(values) / len(values):9.2f}  ({len(values)} trial(s))")
+    print("\nthreshold stage, final eval_return (mean over trials of their seed means):")
+    for cell in sorted(by_cell, key=lambda c: (-float(c.split()[0][2:]), c)):
+        values = by_cell[cell]
+        print(f"  {cell:<22} {sum(values) / len(values):9.2f}  ({len(values)} trial(s))")
 
 
 def _print_failures(stage: str, failed: Sequence[str]) -> None:

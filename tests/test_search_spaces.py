@@ -147,3 +147,14 @@ def test_without_a_preset_the_method_follows_p(tmp_path: Path) -> None:
     body = variant().replace('"env_id": "CartPole-v1",', '"env_id": "CartPole-v1", "preset": None,')
     spec = load_study(write(tmp_path, body))
     assert spec.threshold.p_grid == (1.0, 0.75)  # p = 0.75 resolves to method subsample with no preset
+
+
+def test_the_steps_matched_arm_runs_beside_every_p_below_one(tmp_path: Path) -> None:
+    spec = load_study(write(tmp_path, variant(grid="[1.0, 0.75, 0.5]").replace(
+        '"threshold": {', '"threshold": {"arms": ["subsample", "steps_matched"], ')))
+    assert spec.threshold.cells(spec.threshold.p_grid) == [
+        {"subsample_fraction": 1.0}, {"subsample_fraction": 0.75}, {"subsample_fraction": 0.5},
+        {"subsample_fraction": 0.75, "method": "steps_matched"}, {"subsample_fraction": 0.5, "method": "steps_matched"}]
+    assert spec.threshold.num_trials == 5 * 2  # five cells x two seeds
+    with pytest.raises(SpecError, match="arms=.*is not allowed: a list of subsample, steps_matched that includes subsample"):
+        load_study(write(tmp_path, variant().replace('"threshold": {', '"threshold": {"arms": ["steps_matched"], ')))

@@ -13,7 +13,10 @@ trial-level keys (``TRIAL_KEYS``):
 - ``seeds``: the seeds a seed-batched trial trains (default: the single ``seed``);
 - ``report_every_steps``: env steps per Tune report, rounded up to whole PPO updates (0: every update);
 - ``stop_on_divergence``: end the whole trial when one of its seeds diverges (the tune stage: a config
-  that diverges is the worst score, and the rest of its seeds are not worth the compute).
+  that diverges is the worst score, and the rest of its seeds are not worth the compute);
+- ``cell``: config names set together by a grid cell (``{"subsample_fraction": 0.75, "method":
+  "steps_matched"}``), merged into the trial's config names; a Tune grid over cells runs exactly the
+  listed combinations instead of a cross product.
 
 Resolution order, later wins: preset(env_id, settings_p, method), then per_p[settings_p], then the
 trial's own config names; ``subsample_fraction`` and ``method`` are the trial's (the method follows p when
@@ -31,7 +34,7 @@ from trainables.ppo.config import ConfigError, PPOConfig, check_fraction, defaul
 from trainables.ppo.presets import PAPER_ENVS, PRESETS
 
 TRIAL_KEYS: tuple[str, ...] = ("preset", "settings_p", "per_p", "seeds", "report_every_steps",
-                               "stop_on_divergence")
+                               "stop_on_divergence", "cell")
 """Trial params that are not PPOConfig fields."""
 
 # The layout of a trial's Tune results and checkpoints (written by trainables.tune_trainable, read by the
@@ -79,6 +82,10 @@ class TrialSettings:
 def split_params(params: Mapping[str, Any]) -> tuple[dict[str, Any], TrialSettings]:
     """(the config names of ``params``, its trial-level settings); checks the trial-level values."""
     config = {k: v for k, v in params.items() if k not in TRIAL_KEYS}
+    cell = params.get("cell") or {}
+    if not isinstance(cell, Mapping):
+        raise ConfigError(f"cell={cell!r} must be a dict of config names")
+    config.update(cell)
     preset = params.get("preset", "paper")
     if preset is not None and preset not in PRESETS:
         raise ConfigError(f"preset={preset!r} is not one of {', '.join(sorted(PRESETS))} or None")
