@@ -152,27 +152,30 @@ class MemorySampler:
         self._thread.join()
 
 
-def run_core(config: dict[str, Any]) -> dict[str, float]:
-    """Train the standalone core on a full PPOConfig dict, one torch thread; rate and peak RSS."""
+def run_core(configs: list[dict[str, Any]]) -> dict[str, float]:
+    """Train the learner a trial uses (``make_learner``) on full PPOConfig dicts (one per seed), one
+    thread; summed env steps, seconds and peak RSS."""
     import torch
+    from threadpoolctl import threadpool_limits
 
     from trainables.ppo.config import PPOConfig
-    from trainables.ppo.trainer import PPOTrainer
+    from trainables.ppo.learner import make_learner
 
     torch.set_num_threads(1)
-    trainer = PPOTrainer(PPOConfig(**config))
+    threadpool_limits(limits=1, user_api="blas")
+    learner = make_learner([PPOConfig(**c) for c in configs])
     start = time.perf_counter()
-    while not trainer.done:
-        trainer.train_iteration()
+    while not learner.done:
+        learner.train_iteration()
     elapsed = time.perf_counter() - start
-    steps = trainer.env_steps
-    trainer.close()
+    steps = learner.env_steps * len(configs)
+    learner.close()
     return {"steps": float(steps), "seconds": elapsed, "peak_rss_mib": peak_rss_mib()}
 
 
-def core_in_subprocess(config: dict[str, Any]) -> dict[str, float]:
+def core_in_subprocess(configs: list[dict[str, Any]]) -> dict[str, float]:
     """:func:`run_core` in a fresh Python process (only the core imported: no Ray, no MLflow)."""
-    proc = subprocess.run([sys.executable, __file__, "core", json.dumps(config)], capture_output=True,
+    proc = subprocess.run([sys.executable, __file__, "core", json.dumps(configs)], capture_output=True,
                           text=True, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"the standalone core failed:\n{proc.stderr[-2000:]}")
@@ -180,8 +183,8 @@ def core_in_subprocess(config: dict[str, Any]) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    # ``python benchmarks/common.py core CONFIG_JSON``: what core_in_subprocess runs.
+    # ``python benchmarks/common.py core CONFIGS_JSON``: what core_in_subprocess runs.
     if len(sys.argv) != 3 or sys.argv[1] != "core":
-        sys.exit("usage: python benchmarks/common.py core CONFIG_JSON")
+        sys.exit("usage: python benchmarks/common.py core CONFIGS_JSON")
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     print(json.dumps(run_core(json.loads(sys.argv[2]))))

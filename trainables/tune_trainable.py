@@ -16,7 +16,10 @@ PPO updates. A result holds:
   a logger writes each (seed, env_steps) once;
 - ``divergence``: ``{"<seed>": {update, env_steps, metric, value}}`` of the seeds that diverged so far;
 - ``done``: the learner finished (every seed reached the budget or diverged), or a seed diverged in a
-  trial with ``stop_on_divergence``.
+  trial with ``stop_on_divergence``;
+- ``step_started`` / ``step_ended``: wall-clock times (``time.time()``) of the report's ``step()``, and
+  ``peak_rss_mib``: the trial process's peak memory. Their gaps are Tune's own time per report; the
+  scaling benchmark reads them from Tune's result files.
 
 Why batch updates per report: a Tune iteration is a round trip through the driver (result processing,
 callbacks, the MLflow logger). On CartPole an update lasts about 60-80 ms; with a report per update a
@@ -29,6 +32,8 @@ from __future__ import annotations
 
 import math
 import pickle
+import resource
+import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -41,6 +46,18 @@ from trainables.ppo.learner import Learner, make_learner
 from trainables.ppo.metrics import ENV_STEPS
 from trainables.trial_config import (DIVERGENCE, HISTORY, HISTORY_FILE, SCORE, STATE_FILE, split_params,
                                      trial_configs, updates_per_report)
+
+
+def peak_rss_mib() -> float:
+    """This process's peak RSS in MiB (VmHWM on Linux; ``getrusage``'s ru_maxrss elsewhere)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 class PPOTrainable(tune.Trainable):
@@ -75,6 +92,7 @@ class PPOTrainable(tune.Trainable):
         self._replay = False
 
     def step(self) -> dict[str, Any]:
+        started = time.time()  # wall clock: comparable across the trials' processes
         learner = self.learner
         start = [len(r) for r in self.rows]
         if self._replay:  # first report after a restore: repeat every row the checkpoint held
@@ -96,6 +114,7 @@ class PPOTrainable(tune.Trainable):
             HISTORY: {str(seed): rows[s:] for seed, rows, s in zip(self.seeds, self.rows, start)},
             DIVERGENCE: divergence,
             "done": learner.done or self._stopped_by_divergence(),
+            "step_started": started, "step_ended": time.time(), "peak_rss_mib": peak_rss_mib(),
         }
 
     def _stopped_by_divergence(self) -> bool:
