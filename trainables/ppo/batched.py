@@ -1,0 +1,1075 @@
+"""Seed-batched PPO: S independent learners of one configuration trained together in one process.
+
+A trustworthy threshold p* needs many seeds per p. ``SeedBatchTrainer`` trains S learners that differ only
+in their seed (and, if wanted, in a few scalar hyperparameters, :data:`PER_MEMBER_FIELDS`) so that every
+forward pass, backward pass and optimizer step serves all S at once: the per-operation overhead that
+dominates a small network's update is paid once per batch instead of once per seed (the idea behind
+PureJaxRL's vmap over seeds; here with numpy on one CPU core).
+
+Each member is exactly the learner ``PPOTrainer`` (``trainables/ppo/trainer.py``) runs for its config:
+the same ``SeedSequence(seed).spawn(4)`` streams (action sampling, subsample draw and minibatch order,
+Method 2 gaps, episode reset seeds), the same initial weights (``torch.manual_seed(seed)``, then the
+actor, then the critic, with ``networks.py``'s modules), the same rollout (next observations, the
+time-limit truncation bootstrap, Methods 1/2 storage), GAE, subsample and minibatch draws, update, metrics
+and evaluation schedule and episodes (``EVAL_SEED_OFFSET``). The arithmetic differs from the torch
+trainer's only in float rounding (numpy/OpenBLAS instead of torch/MKL; tests/test_batched_vs_torch.py
+measures how close). Within this learner a member's numbers do not depend on the other members: a seed
+trained in a batch of 5 gives bit for bit the rows it gives in a batch of 1 (every stacked operation
+works per member, one BLAS call per member's matrix, reductions along a member's own rows only).
+
+The network arithmetic (stacked forward and backward passes, Adam/AdamW, gradient clipping) is in
+:mod:`trainables.ppo.stacked`, which says why it is numpy and not torch; the lockstep environments are in
+:mod:`trainables.ppo.lockstep`.
+
+Divergence (docs/metrics.md): a member whose row holds a non-finite metric, or whose actor or critic
+gradient norm became non-finite during the update, gets its ``Divergence`` (the first non-finite
+quantity in this order: the row's metrics in ``METRIC_NAMES`` order, then ``actor_grad_norm``, then
+``critic_grad_norm``), that update's row is returned as it is, and the member stops: it is taken out of
+the stacked arrays (its parameters and optimizer state are kept as they were after that update), its
+environment is no longer stepped and its later rows are ``None``. The other members' numbers do not change.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import warnings
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from trainables.ppo import metrics as M
+from trainables.ppo.config import EVERY_STEP_METHODS, ConfigError, PPOConfig, kept_count, make_config
+from trainables.ppo.diagnostics import gradient_noise_stats
+from trainables.ppo.gae import compute_gae, normalize
+from trainables.ppo.lockstep import GymEnvs, member_envs
+from trainables.ppo.metrics import Divergence
+from trainables.ppo.networks import (LOG_STD_MAX, LOG_STD_MIN, Critic, DiscreteActor, TanhGaussianActor,
+                                     discrete_hidden)
+from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
+from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, clip_grad_norm,
+                                    mlp_backward, mlp_forward, value_loss_grad)
+from trainables.ppo.trainer import EVAL_SEED_OFFSET, make_env
+
+PER_MEMBER_FIELDS: tuple[str, ...] = (
+    "seed", "actor_lr", "critic_lr", "clip_coef", "ent_coef", "ent_coef_end", "gamma", "gae_lambda",
+    "actor_max_grad_norm", "critic_max_grad_norm",
+)
+"""The config fields in which the members of one batch may differ; all other fields must agree."""
+
+GRAD_NORM_NAMES: tuple[str, str] = ("actor_grad_norm", "critic_grad_norm")
+"""``Divergence.metric`` of a non-finite pre-clip gradient norm of the actor / the critic."""
+
+_STAT_NAMES: tuple[str, ...] = (M.KL, M.ENTROPY, M.CRITIC_LOSS, M.POLICY_LOSS, M.CLIP_FRACTION)
+
+_BLAS = None
+
+
+def _blas_controller() -> Any:
+    """threadpoolctl's controller of the loaded BLAS libraries, built once (building it scans them)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController()
+    return _BLAS
+
+
+def check_member_configs(configs: Sequence[PPOConfig | dict[str, Any]]) -> tuple[PPOConfig, ...]:
+    """The members' configs as PPOConfigs; ConfigError unless they agree on every field outside
+    :data:`PER_MEMBER_FIELDS` and run on the CPU without mixed precision."""
+    if len(configs) == 0:
+        raise ConfigError("SeedBatchTrainer needs at least one member config")
+    members = tuple(c if isinstance(c, PPOConfig) else make_config(dict(c)) for c in configs)
+    first = members[0]
+    for i, c in enumerate(members[1:], start=1):
+        for field in dataclasses.fields(PPOConfig):
+            if field.name in PER_MEMBER_FIELDS:
+                continue
+            mine, theirs = getattr(c, field.name), getattr(first, field.name)
+            if mine != theirs:
+                raise ConfigError(
+                    f"member {i} has {field.name}={mine!r} but member 0 has {field.name}={theirs!r}: the "
+                    f"members of a SeedBatchTrainer may differ only in {', '.join(PER_MEMBER_FIELDS)}")
+    if first.device != "cpu":
+        raise ConfigError(f"device={first.device!r}: SeedBatchTrainer runs on the CPU only; "
+                          "PPOTrainer (trainables.ppo.trainer) is the learner for a CUDA device")
+    if first.mixed_precision:
+        raise ConfigError("mixed_precision=True needs a CUDA device; SeedBatchTrainer runs on the CPU "
+                          "only, PPOTrainer (trainables.ppo.trainer) is the learner for fp16 autocast")
+    return members
+
+
+class SeedRollouts(NamedTuple):
+    """One rollout of every live member, member-major, padded to the longest member (Methods 1/2 store
+    different counts; every other method stores N = T for all).
+
+    obs (S, N, obs_dim) float32; actions (S, N) int64 or (S, N, act_dim) float32 pre-tanh samples;
+    rewards (S, N) float64; next_obs (S, N, obs_dim) float32; terminated, episode_end (S, N) bool;
+    lengths (S,) int64, the stored transitions of each member.
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    episode_end: np.ndarray
+    lengths: np.ndarray
+
+
+class SeedBatch(NamedTuple):
+    """Update arrays of every live member (padded as :class:`SeedRollouts`): obs (S, N, obs_dim), actions,
+    old_log_prob (S, N), advantages (S, N) normalised over each member's full rollout, returns (S, N)
+    lambda-returns, all float32 (actions as stored); squash (S, N) the tanh log-det term (continuous) or
+    None."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    old_log_prob: np.ndarray
+    advantages: np.ndarray
+    returns: np.ndarray
+    squash: np.ndarray | None
+
+
+class _Member:
+    """One learner's state that is not in the stacked arrays: its config, RNG streams, normalisers, the
+    running episode, counters and, once stopped, its divergence and final parameters."""
+
+    def __init__(self, config: PPOConfig, obs_dim: int) -> None:
+        self.config = config
+        seeds = np.random.SeedSequence(config.seed).spawn(4)
+        self.rng_act = np.random.default_rng(seeds[0])  # action sampling
+        self.rng_update = np.random.default_rng(seeds[1])  # subsample draw and minibatch order
+        self.rng_gap = np.random.default_rng(seeds[2])  # Method 2 gap draws
+        self.rng_env = np.random.default_rng(seeds[3])  # reset seeds of training episodes
+        self.obs_norm = ObservationNormalizer((obs_dim,)) if config.normalize_observations else None
+        self.reward_scaler = RewardScaler(config.gamma) if config.normalize_rewards else None
+        self.episode_seed = 0
+        self.episode_actions: list[Any] = []
+        self.episode_return = 0.0
+        self.episode_length = 0
+        self.countdown = 0  # Methods 1/2: steps to skip before the next stored one
+        self.pending_reward = 0.0  # Methods 1/2: rewards of skipped steps not yet stored
+        self.env_steps = 0
+        self.updates = 0
+        self.last_eval_return = math.nan
+        self.divergence: Divergence | None = None
+        self.frozen: dict[str, Any] | None = None
+
+    def next_gap(self) -> int:
+        """Steps from one stored transition to the next: K (Method 1) or K / K+1 (Method 2)."""
+        k = self.config.skip_k
+        if self.config.method == "random_skip_k":
+            # Paper, Method 2: epsilon ~ N(0, 1); k' = k if epsilon > 0 else k + 1, drawn for every gap.
+            return k if self.rng_gap.standard_normal() > 0 else k + 1
+        return k
+
+    def coefficients(self) -> tuple[float, float]:
+        """(entropy coefficient, learning-rate factor) at the current training progress (as PPOTrainer)."""
+        c = self.config
+        progress = min(1.0, self.env_steps / c.total_steps)
+        ent = c.ent_coef if c.ent_coef_end is None else c.ent_coef + (c.ent_coef_end - c.ent_coef) * progress
+        lr_factor = max(0.0, 1.0 - progress) if c.anneal_lr else 1.0
+        return ent, lr_factor
+
+    def normalize_obs(self, raw: np.ndarray, update: bool) -> np.ndarray:
+        if self.obs_norm is None:
+            return np.asarray(raw, dtype=np.float32)
+        return self.obs_norm(raw, update)
+
+
+class _Policy:
+    """The live members' actor for acting: one batched forward for one observation per member.
+
+    Built after each update (the parameters do not change during a rollout or an evaluation).
+    """
+
+    def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray], log_std: np.ndarray | None,
+                 low: np.ndarray | None, high: np.ndarray | None) -> None:
+        self.weights, self.biases = weights, biases
+        self.continuous = log_std is not None
+        if log_std is not None:
+            assert low is not None and high is not None
+            self.std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)).astype(np.float32)  # (S, A)
+            self.low = np.asarray(low, dtype=np.float64)
+            self.half_range = (np.asarray(high, dtype=np.float64) - self.low) / 2.0
+
+    def forward(self, obs: np.ndarray) -> np.ndarray:
+        """obs (S, obs_dim) float32 -> logits or means (S, out)."""
+        x = obs[:, None, :]
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = np.matmul(x, w)
+            x += b
+            if i < last:
+                np.maximum(x, 0.0, out=x)
+        return x[:, 0, :]
+
+    @staticmethod
+    def sample_discrete(logits: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
+        """Inverse-CDF draw of softmax(logits) (S, A) with one uniform per member (S,), float64: the
+        arithmetic of ``NumpyActor.sample`` row by row (its threshold u * cdf[-1] is float32)."""
+        z = logits - logits.max(axis=1, keepdims=True)
+        np.exp(z, out=z)
+        cdf = np.cumsum(z, axis=1)
+        threshold = uniforms.astype(np.float32) * cdf[:, -1]
+        index = (cdf <= threshold[:, None]).sum(axis=1)
+        return np.minimum(index, logits.shape[1] - 1, out=index)
+
+    def sample_continuous(self, means: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """Pre-tanh samples u = mean + std * float32(N(0, 1) draw), (S, A) float32 (``NumpyActor``)."""
+        means += np.multiply(self.std, noise, dtype=np.float32)
+        return means
+
+    def to_env(self, pre_tanh: np.ndarray) -> np.ndarray:
+        """low + (tanh(u) + 1) * half_range in float64, (S, A): the environment's actions."""
+        env_action = np.tanh(pre_tanh, dtype=np.float64)
+        env_action += 1.0
+        env_action *= self.half_range
+        env_action += self.low
+        return env_action
+
+
+class _Accumulator:
+    """Per-member sums of the minibatch statistics (float64, in step order, as PPOTrainer sums them) and
+    the first non-finite gradient norm of each member."""
+
+    def __init__(self, stack: int) -> None:
+        self.sums = np.zeros((stack, len(_STAT_NAMES)))
+        self.counts = np.zeros(stack, dtype=np.int64)
+        self.bad_norm: list[tuple[str, float] | None] = [None] * stack
+
+    def add(self, rows: np.ndarray | None, stats: Sequence[np.ndarray], norms: tuple[np.ndarray, np.ndarray]) -> None:
+        sel = slice(None) if rows is None else rows
+        self.sums[sel] += np.stack([s.astype(np.float64) for s in stats], axis=1)
+        self.counts[sel] += 1
+        for name, norm in zip(GRAD_NORM_NAMES, norms):
+            if not np.isfinite(norm).all():
+                members = range(len(self.counts)) if rows is None else rows
+                for j, slot in enumerate(members):
+                    if not math.isfinite(float(norm[j])) and self.bad_norm[slot] is None:
+                        self.bad_norm[slot] = (name, float(norm[j]))
+
+
+class SeedBatchTrainer:
+    """S PPO learners of one configuration, trained together; one metrics row per member and update.
+
+    ``configs``: the members' configs (PPOConfig or dicts of config names), in member order; they may
+    differ only in :data:`PER_MEMBER_FIELDS`. ``env_factory(env_id)`` builds each member's training and
+    evaluation environment (default: ``gym.make`` with the registered time limit). With
+    ``lockstep_envs`` (default) CartPole-v1 members are stepped as one vectorised environment where that
+    is bit-identical to their own envs (:mod:`trainables.ppo.lockstep`).
+    """
+
+    def __init__(self, configs: Sequence[PPOConfig | dict[str, Any]],
+                 env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True) -> None:
+        self.configs = check_member_configs(configs)
+        self.config = self.configs[0]
+        c = self.config
+        envs = [env_factory(c.env_id) for _ in self.configs]
+        eval_envs = [env_factory(c.env_id) for _ in self.configs]
+        obs_space, act_space = envs[0].observation_space, envs[0].action_space
+        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+            raise ValueError(f"{c.env_id}: only flat Box observations are supported, got {obs_space}")
+        self.obs_dim = int(obs_space.shape[0])
+        self.continuous = isinstance(act_space, gym.spaces.Box)
+        self.low: np.ndarray | None = None
+        self.high: np.ndarray | None = None
+        if self.continuous:
+            self.act_dim = int(act_space.shape[0])
+            self.low, self.high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
+            self._actor_layout = Layout([self.obs_dim, c.d_model, c.d_model, c.d_model, self.act_dim],
+                                        extra=self.act_dim)
+            self._critic_layout = Layout([self.obs_dim, c.d_model, c.d_model, 1])
+        elif isinstance(act_space, gym.spaces.Discrete):
+            self.act_dim = int(act_space.n)
+            self._actor_layout = Layout([self.obs_dim, *discrete_hidden(c.d_model), self.act_dim])
+            self._critic_layout = Layout([self.obs_dim, *discrete_hidden(c.d_model), 1])
+        else:
+            raise ValueError(f"{c.env_id}: action space {act_space} is neither Discrete nor Box")
+
+        self.members = [_Member(mc, self.obs_dim) for mc in self.configs]
+        actor_rows, critic_rows = [], []
+        for member in self.members:
+            actor, critic = self._initial_networks(member.config.seed)
+            extra = actor.log_std.detach().numpy() if self.continuous else None
+            actor_rows.append(self._actor_layout.from_torch(actor.net, extra))
+            critic_rows.append(self._critic_layout.from_torch(critic.net))
+            if self.continuous:
+                # The same constant the torch actor uses, in its float32 buffer.
+                self._log_half_range_sum = float(actor.log_half_range_sum)
+        self._actor_params = np.stack(actor_rows)
+        self._critic_params = np.stack(critic_rows)
+        wd = 0.01 if c.optimizer == "adamw" else 0.0  # torch's AdamW default weight decay; Adam: none
+        S = len(self.members)
+        self._actor_opt = StackedAdam(S, self._actor_layout.size, wd)
+        self._critic_opt = StackedAdam(S, self._critic_layout.size, wd)
+        self._live = list(range(S))
+        self._envs = member_envs(envs, lockstep_envs)
+        self._eval_envs = member_envs(eval_envs, lockstep_envs)
+        self._raw = np.zeros((S, self.obs_dim))  # the running episodes' current raw observations
+        for slot, member in enumerate(self.members):
+            self._raw[slot] = self._start_episode(slot, member)
+        self._general_rollout = False  # tests set it to check the fast rollout loop against the general one
+        self.last_timings: dict[str, float] = {}
+
+    def _initial_networks(self, seed: int) -> tuple[torch.nn.Module, torch.nn.Module]:
+        """The torch actor and critic PPOTrainer starts from with this seed (manual_seed, then the actor,
+        then the critic), built without touching the caller's torch RNG state."""
+        c = self.config
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            if self.continuous:
+                actor: torch.nn.Module = TanhGaussianActor(self.obs_dim, self.act_dim, c.d_model, self.low,
+                                                           self.high, c.log_std_init)
+                critic = Critic(self.obs_dim, [c.d_model, c.d_model])
+            else:
+                actor = DiscreteActor(self.obs_dim, self.act_dim, c.d_model)
+                critic = Critic(self.obs_dim, discrete_hidden(c.d_model))
+        return actor, critic
+
+    @classmethod
+    def from_seeds(cls, config: PPOConfig | dict[str, Any], seeds: Sequence[int],
+                   env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True
+                   ) -> SeedBatchTrainer:
+        """One member per seed, each with ``config`` otherwise."""
+        base = config if isinstance(config, PPOConfig) else make_config(dict(config))
+        return cls([dataclasses.replace(base, seed=int(s)) for s in seeds], env_factory,
+                   lockstep_envs=lockstep_envs)
+
+    # ------------------------------------------------------------------ public state
+    def __len__(self) -> int:
+        return len(self.members)
+
+    @property
+    def seeds(self) -> list[int]:
+        """The members' seeds, in member order."""
+        return [m.config.seed for m in self.members]
+
+    @property
+    def done(self) -> bool:
+        """True once every member has collected ``total_steps`` or diverged."""
+        return all(m.divergence is not None or m.env_steps >= m.config.total_steps for m in self.members)
+
+    @property
+    def divergence(self) -> list[Divergence | None]:
+        """Each member's Divergence, or None while it trains normally."""
+        return [m.divergence for m in self.members]
+
+    @property
+    def last_eval_return(self) -> list[float]:
+        """Each member's latest evaluation (NaN before the first)."""
+        return [m.last_eval_return for m in self.members]
+
+    @property
+    def member_env_steps(self) -> list[int]:
+        """Env steps collected by each member (a stopped member's stay where it stopped)."""
+        return [m.env_steps for m in self.members]
+
+    @property
+    def env_steps(self) -> int:
+        """Env steps collected by each running member: all of them step in lockstep."""
+        return max(m.env_steps for m in self.members)
+
+    # ------------------------------------------------------------------ episodes
+    def _start_episode(self, slot: int, member: _Member) -> np.ndarray:
+        member.episode_seed = int(member.rng_env.integers(2**31 - 1))
+        member.episode_actions = []
+        member.episode_return = 0.0
+        member.episode_length = 0
+        return self._envs.reset(slot, member.episode_seed)
+
+    def _live_members(self) -> list[_Member]:
+        return [self.members[i] for i in self._live]
+
+    def _policy(self) -> _Policy:
+        weights, biases, log_std = self._actor_layout.views(self._actor_params)
+        return _Policy(weights, biases, log_std, self.low, self.high)
+
+    # ------------------------------------------------------------------ rollout
+    def collect_rollout(self) -> tuple[SeedRollouts, list[list[float]]]:
+        """``rollout_steps`` environment steps of every live member; returns the stored transitions and
+        each member's returns of the episodes that finished."""
+        c = self.config
+        fast = (c.method in EVERY_STEP_METHODS and not c.normalize_observations and not c.normalize_rewards
+                and not self._general_rollout)
+        return self._collect_fast() if fast else self._collect_general()
+
+    def _draws(self, members: list[_Member]) -> np.ndarray:
+        """The rollout's action-sampling draws, (T, S) uniforms or (T, S, A) normals. Each step of
+        PPOTrainer's rollout draws one uniform (rng.random()) or one act_dim normal vector; drawing the T
+        of them at once gives the same numbers and leaves the generator in the same state."""
+        T = self.config.rollout_steps
+        if self.continuous:
+            return np.stack([m.rng_act.standard_normal((T, self.act_dim)) for m in members], axis=1)
+        return np.stack([m.rng_act.random(T) for m in members], axis=1)
+
+    def _buffers(self, S: int) -> tuple[np.ndarray, ...]:
+        T = self.config.rollout_steps
+        obs = np.zeros((T, S, self.obs_dim), dtype=np.float32)
+        next_obs = np.zeros((T, S, self.obs_dim), dtype=np.float32)
+        if self.continuous:
+            actions = np.zeros((T, S, self.act_dim), dtype=np.float32)
+        else:
+            actions = np.zeros((T, S), dtype=np.int64)
+        rewards = np.zeros((T, S))
+        terminated = np.zeros((T, S), dtype=bool)
+        episode_end = np.zeros((T, S), dtype=bool)
+        return obs, next_obs, actions, rewards, terminated, episode_end
+
+    def _collect_fast(self) -> tuple[SeedRollouts, list[list[float]]]:
+        """The rollout of the every-step methods without normalisation: every array operation serves all
+        members; Python runs per member only at episode ends and for the per-episode action log."""
+        T = self.config.rollout_steps
+        members = self._live_members()
+        S = len(members)
+        obs_buf, next_buf, act_buf, rew_buf, term_buf, end_buf = self._buffers(S)
+        policy, draws = self._policy(), self._draws(members)
+        envs, continuous = self._envs, self.continuous
+        lockstep = not isinstance(envs, GymEnvs)
+        raw, raw_next = self._raw, np.empty_like(self._raw)
+        episode_return = np.array([m.episode_return for m in members])
+        episode_length = np.array([m.episode_length for m in members], dtype=np.int64)
+        logs = [m.episode_actions for m in members]
+        finished: list[list[float]] = [[] for _ in range(S)]
+        forward, sample = policy.forward, policy.sample_discrete
+        for t in range(T):
+            obs = obs_buf[t]
+            obs[...] = raw  # float32, as np.asarray(raw, dtype=float32) per member
+            out = forward(obs)
+            if continuous:
+                action = policy.sample_continuous(out, draws[t])
+                act_buf[t] = action
+                env_actions: Any = policy.to_env(action)
+            else:
+                action = sample(out, draws[t])
+                act_buf[t] = action
+                env_actions = action if lockstep else action.tolist()
+            rewards, terminated, truncated = envs.step(env_actions, raw_next)
+            rew_buf[t] = rewards
+            term_buf[t] = terminated
+            ended = terminated | truncated
+            end_buf[t] = ended
+            episode_return += rewards
+            episode_length += 1
+            for log, a in zip(logs, env_actions):
+                log.append(a)
+            if ended.any():
+                for i in np.flatnonzero(ended).tolist():
+                    # The final observation, not the reset one: truncation bootstraps from it (gae.py).
+                    next_buf[t, i] = raw_next[i]
+                    finished[i].append(float(episode_return[i]))
+                    raw_next[i] = self._start_episode(i, members[i])
+                    logs[i] = members[i].episode_actions
+                    episode_return[i] = 0.0
+                    episode_length[i] = 0
+            raw, raw_next = raw_next, raw
+        self._raw = raw
+        for i, m in enumerate(members):
+            m.episode_return, m.episode_length = float(episode_return[i]), int(episode_length[i])
+            m.env_steps += T
+        # A transition that did not end its episode leads to the next stored one's observation.
+        follows = ~end_buf[:-1]
+        next_buf[:-1][follows] = obs_buf[1:][follows]
+        open_end = ~end_buf[-1]
+        next_buf[-1][open_end] = raw[open_end]
+        rollouts = SeedRollouts(
+            np.ascontiguousarray(obs_buf.transpose(1, 0, 2)),
+            np.ascontiguousarray(np.moveaxis(act_buf, 0, 1)),
+            np.ascontiguousarray(rew_buf.T), np.ascontiguousarray(next_buf.transpose(1, 0, 2)),
+            np.ascontiguousarray(term_buf.T), np.ascontiguousarray(end_buf.T), np.full(S, T, dtype=np.int64))
+        return rollouts, finished
+
+    def _collect_general(self) -> tuple[SeedRollouts, list[list[float]]]:
+        """Every method and option, member by member as PPOTrainer.collect_rollout, with one batched policy
+        forward and one lockstep env step per time step."""
+        c = self.config
+        T = c.rollout_steps
+        members = self._live_members()
+        S = len(members)
+        every_step = c.method in EVERY_STEP_METHODS
+        obs_buf, next_buf, act_buf, rew_buf, term_buf, end_buf = self._buffers(S)
+        policy, draws = self._policy(), self._draws(members)
+        lockstep = not isinstance(self._envs, GymEnvs)
+        raw, raw_next = self._raw, np.empty_like(self._raw)
+        stored = [0] * S
+        finished: list[list[float]] = [[] for _ in range(S)]
+        obs = np.zeros((S, self.obs_dim), dtype=np.float32)
+        for t in range(T):
+            for i, m in enumerate(members):
+                obs[i] = m.normalize_obs(raw[i], update=True)
+            out = policy.forward(obs)
+            if self.continuous:
+                action = policy.sample_continuous(out, draws[t])
+                env_actions: Any = policy.to_env(action)
+            else:
+                action = policy.sample_discrete(out, draws[t])
+                env_actions = action if lockstep else action.tolist()
+            rewards, terminated, truncated = self._envs.step(env_actions, raw_next)
+            for i, m in enumerate(members):
+                store = every_step or m.countdown == 0
+                m.episode_actions.append(env_actions[i])
+                reward = float(rewards[i])
+                m.episode_return += reward
+                m.episode_length += 1
+                episode_end = bool(terminated[i] or truncated[i])
+                m.pending_reward += m.reward_scaler(reward, episode_end) if m.reward_scaler else reward
+                if store or episode_end:
+                    n = stored[i]
+                    obs_buf[n, i] = obs[i]
+                    act_buf[n, i] = action[i]
+                    rew_buf[n, i] = m.pending_reward
+                    term_buf[n, i] = terminated[i]
+                    end_buf[n, i] = episode_end
+                    m.pending_reward = 0.0
+                    stored[i] = n + 1
+                    if not every_step:
+                        m.countdown = m.next_gap() - 1
+                elif not every_step:
+                    m.countdown -= 1
+                if episode_end:
+                    next_buf[stored[i] - 1, i] = m.normalize_obs(raw_next[i], update=False)
+                    finished[i].append(m.episode_return)
+                    m.countdown = 0  # the first step of the next episode is always stored
+                    raw_next[i] = self._start_episode(i, m)
+            raw, raw_next = raw_next, raw
+        self._raw = raw
+        lengths = np.array(stored, dtype=np.int64)
+        for i, m in enumerate(members):
+            n = stored[i]
+            if n > 1:
+                follows = ~end_buf[:n - 1, i]
+                next_buf[:n - 1, i][follows] = obs_buf[1:n, i][follows]
+            if n > 0 and not end_buf[n - 1, i]:
+                next_buf[n - 1, i] = m.normalize_obs(raw[i], update=False)
+            m.env_steps += T
+        N = int(lengths.max())
+        rollouts = SeedRollouts(
+            np.ascontiguousarray(obs_buf[:N].transpose(1, 0, 2)),
+            np.ascontiguousarray(np.moveaxis(act_buf[:N], 0, 1)),
+            np.ascontiguousarray(rew_buf[:N].T), np.ascontiguousarray(next_buf[:N].transpose(1, 0, 2)),
+            np.ascontiguousarray(term_buf[:N].T), np.ascontiguousarray(end_buf[:N].T), lengths)
+        return rollouts, finished
+
+    # ------------------------------------------------------------------ GAE
+    @staticmethod
+    def _rollout_forward(layout: Layout, params: np.ndarray, obs: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+        """The network ``params`` (S, P) on each member's stored observations obs (S, N, obs_dim) ->
+        (S, N, out); rows past a member's length are 0.
+
+        With equal lengths one stacked pass; otherwise one pass per member over its own rows: a GEMM's
+        result for a row can depend on the number of rows (OpenBLAS blocks the remainder rows
+        differently), and a member's padded length depends on the other members.
+        """
+        n_max = obs.shape[1]
+        if (lengths == n_max).all():
+            weights, biases, _ = layout.views(params)
+            return mlp_forward(weights, biases, obs)[0]
+        out = np.zeros((*obs.shape[:2], layout.sizes[-1]), dtype=np.float32)
+        for i, n in enumerate(lengths.tolist()):
+            weights, biases, _ = layout.views(params[i:i + 1])
+            out[i, :n] = mlp_forward(weights, biases, obs[i:i + 1, :n])[0][0]
+        return out
+
+    def _actor_log_prob(self, params: np.ndarray, obs: np.ndarray, actions: np.ndarray,
+                        squash: np.ndarray | None, lengths: np.ndarray) -> np.ndarray:
+        """log pi(a | s) of the stored actions, (S, N) float32, for the members whose actor is ``params``."""
+        out = self._rollout_forward(self._actor_layout, params, obs, lengths)
+        log_std = self._actor_layout.views(params)[2]
+        if self.continuous:
+            assert squash is not None
+            return TanhGaussianHead.log_prob(out, log_std, actions, squash, self._log_half_range_sum)
+        return CategoricalHead.log_prob(out, actions)
+
+    def prepare_batch(self, rollouts: SeedRollouts) -> tuple[SeedBatch, list[dict[str, float]]]:
+        """One batched pass for old log-probs and values, then GAE on each member's full rollout.
+
+        Returns the update arrays and each member's pre-update rollout metrics (explained variance when
+        not degenerate, value bias, return mean; the squashed entropy of a continuous policy).
+        """
+        members = self._live_members()
+        squash = TanhGaussianHead.squash_term(rollouts.actions) if self.continuous else None
+        old_log_prob = self._actor_log_prob(self._actor_params, rollouts.obs, rollouts.actions, squash,
+                                            rollouts.lengths)
+        values = self._rollout_forward(self._critic_layout, self._critic_params, rollouts.obs,
+                                       rollouts.lengths)[..., 0].astype(np.float64)
+        cw, cb, _ = self._critic_layout.views(self._critic_params)
+        # V of the next observation is V of the next stored observation, except at an episode end (the
+        # final observation) and after the rollout's last transition: only those rows need a forward.
+        next_values = np.zeros_like(values)
+        next_values[:, :-1] = values[:, 1:]
+        advantages = np.zeros(values.shape, dtype=np.float32)
+        returns = np.zeros(values.shape, dtype=np.float32)
+        stats: list[dict[str, float]] = []
+        for i, m in enumerate(members):
+            n = int(rollouts.lengths[i])
+            ends = rollouts.episode_end[i, :n]
+            rows = np.flatnonzero(ends)
+            if n > 0 and not ends[n - 1]:
+                rows = np.append(rows, n - 1)
+            if len(rows):
+                slot_w = [w[i:i + 1] for w in cw]
+                slot_b = [b[i:i + 1] for b in cb]
+                next_values[i, rows] = mlp_forward(slot_w, slot_b, rollouts.next_obs[i:i + 1, rows])[0][0, :, 0]
+            # truncation_bootstrap False: a time-limit end counts as a termination (the notebooks' way).
+            terminated = rollouts.terminated[i, :n] if m.config.truncation_bootstrap else ends
+            gae = compute_gae(rollouts.rewards[i, :n], values[i, :n], next_values[i, :n], terminated, ends,
+                              m.config.gamma, m.config.gae_lambda)
+            advantages[i, :n] = normalize(gae.advantages).astype(np.float32)
+            returns[i, :n] = gae.returns.astype(np.float32)
+            stats.append(self._rollout_stats(gae.returns, values[i, :n],
+                                             old_log_prob[i, :n] if self.continuous else None))
+        batch = SeedBatch(rollouts.obs, rollouts.actions, old_log_prob, advantages, returns, squash)
+        return batch, stats
+
+    @staticmethod
+    def _rollout_stats(returns: np.ndarray, values: np.ndarray, old_log_prob: np.ndarray | None) -> dict[str, float]:
+        """explained_variance (when not degenerate), value_bias, return_mean (docs/metrics.md); and the
+        squashed entropy -mean(old log-prob) of a continuous policy."""
+        residual = returns - values
+        out: dict[str, float] = {}
+        std = float(np.std(returns))
+        # Degenerate returns (docs/metrics.md): std(R) below EV_MIN_RELATIVE_STD of mean |R|, or exactly 0
+        # (all returns equal, e.g. all 0, where the relative rule alone would divide by zero).
+        if std > 0 and std >= M.EV_MIN_RELATIVE_STD * float(np.mean(np.abs(returns))):
+            out[M.EXPLAINED_VARIANCE] = 1.0 - float(np.var(residual)) / float(np.var(returns))
+        out[M.VALUE_BIAS] = float(residual.mean())  # positive: the critic underestimates
+        out[M.RETURN_MEAN] = float(returns.mean())
+        if old_log_prob is not None:
+            out[M.ENTROPY_SQUASHED] = -float(old_log_prob.astype(np.float64).mean())
+        return out
+
+    def update_indices(self, lengths: np.ndarray) -> list[np.ndarray]:
+        """Each member's indices of the transitions that enter this update's gradient steps."""
+        c = self.config
+        out = []
+        for m, n in zip(self._live_members(), lengths.tolist()):
+            if c.method == "subsample":
+                # Paper, Algorithm 1, line 6: after GAE on the full rollout, draw floor(p * T) indices
+                # uniformly without replacement, once per update; every epoch reuses this subset.
+                keep = kept_count(c.subsample_fraction, n)
+                out.append(np.sort(m.rng_update.choice(n, size=keep, replace=False)))
+            else:
+                out.append(np.arange(n))
+        return out
+
+    def _schedule(self, n: int) -> list[tuple[int, int]]:
+        """(start, size) of each minibatch of an epoch over n permuted indices."""
+        c = self.config
+        if c.method == "steps_matched":
+            # As many optimizer steps as Method 3 at the same p, over all n transitions: the permutation is
+            # split into ceil(floor(p n) / minibatch_size) contiguous parts whose sizes differ by at most
+            # one, the first n mod parts one larger (numpy.array_split; docs/metrics.md).
+            parts = math.ceil(kept_count(c.subsample_fraction, n) / c.minibatch_size)
+            q, r = divmod(n, parts)
+            sizes = [q + 1] * r + [q] * (parts - r)
+            starts = np.cumsum([0, *sizes[:-1]]).tolist()
+            return list(zip(starts, sizes))
+        mb = c.minibatch_size
+        return [(start, min(mb, n - start)) for start in range(0, n, mb)]
+
+    # ------------------------------------------------------------------ update
+    def update(self, batch: SeedBatch, indices: list[np.ndarray], lengths: np.ndarray
+               ) -> tuple[list[dict[str, float]], list[tuple[str, float] | None]]:
+        """The PPO update of every live member on its ``batch[indices]``: clipped surrogate plus entropy
+        bonus for the actor, value MSE for the critic, separate optimizers and gradient clips. ``lengths``
+        (S,): each member's stored transitions (kl_after averages over them).
+
+        Returns each member's update metrics (the minibatch means, kl_after, gradient diagnostics) and
+        its first non-finite gradient norm (name, value) or None.
+        """
+        c = self.config
+        members = self._live_members()
+        S = len(members)
+        coefs = [m.coefficients() for m in members]
+        ent = np.array([[e] for e, _ in coefs])
+        lr_factor = np.array([f for _, f in coefs])
+        hyper = _Hyper(
+            clip=np.array([[m.config.clip_coef] for m in members]),
+            ent=ent,
+            actor_lr=np.array([m.config.actor_lr for m in members]) * lr_factor,
+            critic_lr=np.array([m.config.critic_lr for m in members]) * lr_factor,
+            actor_max_norm=np.array([float(m.config.actor_max_grad_norm) for m in members]),
+            critic_max_norm=np.array([float(m.config.critic_max_grad_norm) for m in members]))
+        acc = _Accumulator(S)
+        diagnostics: list[dict[str, float]] = [{} for _ in range(S)]
+        row_index = np.arange(S)[:, None]
+        for epoch in range(c.update_epochs):
+            orders = [m.rng_update.permutation(idx) for m, idx in zip(members, indices)]
+            width = max(len(o) for o in orders)
+            order = np.zeros((S, width), dtype=np.int64)
+            for i, o in enumerate(orders):
+                order[i, :len(o)] = o
+            # One gather per epoch; every minibatch is then a contiguous slice of it.
+            data = SeedBatch(*(None if a is None else a[row_index, order] for a in batch))
+            schedules = [self._schedule(len(o)) for o in orders]
+            steps = _group_steps(schedules)
+            if epoch == 0 and c.gradient_diagnostics:
+                diagnostics = self._gradient_diagnostics(data, steps, schedules, hyper)
+            for rows, start, size in steps:
+                self._train_step(rows, data, start, size, hyper, acc)
+        rows_out = []
+        kl_after = self._kl_after(batch, lengths)
+        for i in range(S):
+            means = acc.sums[i] / acc.counts[i]
+            row = {name: float(v) for name, v in zip(_STAT_NAMES, means)}
+            row[M.KL_AFTER] = float(kl_after[i])
+            row.update(diagnostics[i])
+            rows_out.append(row)
+        return rows_out, acc.bad_norm
+
+    def _train_step(self, rows: np.ndarray | None, data: SeedBatch, start: int, size: int, hyper: _Hyper,
+                    acc: _Accumulator) -> None:
+        """One actor and one critic gradient step of the members ``rows`` (all live ones when None) on the
+        minibatch data[:, start:start + size]."""
+        sel: Any = slice(None) if rows is None else rows
+        mb = slice(start, start + size)
+        obs = data.obs[sel, mb]
+        if rows is None:
+            actor_params, critic_params = self._actor_params, self._critic_params
+        else:
+            actor_params, critic_params = self._actor_params[rows], self._critic_params[rows]
+        actor_grad = np.empty_like(actor_params)
+        stats = self._policy_gradient(actor_params, actor_grad, obs, data, sel, mb, hyper.clip[sel],
+                                         hyper.ent[sel])
+        actor_norm = clip_grad_norm(actor_grad, hyper.actor_max_norm[sel])
+        self._actor_opt.step(actor_params, actor_grad, hyper.actor_lr[sel], rows)
+
+        cw, cb, _ = self._critic_layout.views(critic_params)
+        critic_grad = np.empty_like(critic_params)
+        gw, gb, _ = self._critic_layout.views(critic_grad)
+        values, cache = mlp_forward(cw, cb, obs, keep=True)
+        critic_loss, d_values = value_loss_grad(values[..., 0], data.returns[sel, mb])
+        assert cache is not None
+        mlp_backward(cw, cache, d_values[..., None], gw, gb)
+        critic_norm = clip_grad_norm(critic_grad, hyper.critic_max_norm[sel])
+        self._critic_opt.step(critic_params, critic_grad, hyper.critic_lr[sel], rows)
+        if rows is not None:
+            self._actor_params[rows] = actor_params
+            self._critic_params[rows] = critic_params
+        acc.add(rows, (stats.kl, stats.entropy, critic_loss, stats.policy_loss, stats.clip_fraction),
+                (actor_norm, critic_norm))
+
+    def _policy_gradient(self, params: np.ndarray, grad: np.ndarray, obs: np.ndarray, data: SeedBatch, sel: Any,
+                         mb: slice, clip: np.ndarray, ent: np.ndarray) -> Any:
+        """Writes d (policy_loss - ent * entropy) / d actor parameters into ``grad`` (rows of ``params``);
+        returns the minibatch statistics."""
+        weights, biases, log_std = self._actor_layout.views(params)
+        gw, gb, g_log_std = self._actor_layout.views(grad)
+        out, cache = mlp_forward(weights, biases, obs, keep=True)
+        assert cache is not None
+        if self.continuous:
+            assert data.squash is not None and g_log_std is not None
+            stats, d_out, d_log_std = TanhGaussianHead.loss_grad(
+                out, log_std, data.actions[sel, mb], data.squash[sel, mb], self._log_half_range_sum,
+                data.old_log_prob[sel, mb], data.advantages[sel, mb], clip, ent)
+            g_log_std[...] = d_log_std
+        else:
+            stats, d_out = CategoricalHead.loss_grad(out, data.actions[sel, mb], data.old_log_prob[sel, mb],
+                                                     data.advantages[sel, mb], clip, ent)
+        mlp_backward(weights, cache, d_out, gw, gb)
+        return stats
+
+    def _gradient_diagnostics(self, data: SeedBatch, steps: list[tuple[np.ndarray | None, int, int]],
+                              schedules: list[list[tuple[int, int]]], hyper: _Hyper) -> list[dict[str, float]]:
+        """docs/metrics.md's gradient diagnostics of each member: the policy-loss gradient (no entropy
+        bonus) of every minibatch of the first epoch at the pre-update parameters, and of all kept
+        transitions, G = sum_i (b_i / B) g_i (the mean over the kept batch is the size-weighted mean of
+        the minibatch means, since the first epoch's minibatches partition it)."""
+        S = self._actor_params.shape[0]
+        grads: list[list[np.ndarray]] = [[] for _ in range(S)]
+        for rows, start, size in steps:
+            sel: Any = slice(None) if rows is None else rows
+            params = self._actor_params if rows is None else self._actor_params[rows]
+            grad = np.empty_like(params)
+            obs = data.obs[sel, slice(start, start + size)]
+            self._policy_gradient(params, grad, obs, data, sel, slice(start, start + size), hyper.clip[sel],
+                                  np.zeros_like(hyper.ent[sel]))
+            for j, slot in enumerate(range(S) if rows is None else rows.tolist()):
+                grads[slot].append(grad[j].astype(np.float64))
+        out = []
+        for slot in range(S):
+            g = np.stack(grads[slot])
+            sizes = np.array([size for _, size in schedules[slot]], dtype=np.float64)
+            full = (sizes / sizes.sum()) @ g
+            out.append(gradient_noise_stats(g, sizes, full))
+        return out
+
+    def _kl_after(self, batch: SeedBatch, lengths: np.ndarray) -> np.ndarray:
+        """k3 estimate mean((r - 1) - log r) of KL(old || new) over each member's N stored transitions
+        after the update, (S,) float64 (computed as expm1(log r) - log r, exact where r ~ 1)."""
+        new = self._actor_log_prob(self._actor_params, batch.obs, batch.actions, batch.squash, lengths)
+        log_ratio = (new - batch.old_log_prob).astype(np.float64)
+        k3 = np.expm1(log_ratio) - log_ratio
+        return np.array([k3[i, :n].mean() for i, n in enumerate(lengths.tolist())])
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, slots: Sequence[int] | None = None) -> dict[int, float]:
+        """Mean return of ``eval_episodes`` deterministic episodes (argmax, or tanh of the mean) of the
+        live members ``slots`` (all when None), each on its own evaluation env; returns {slot: mean}.
+
+        Member s's episode k is reset with seed EVAL_SEED_OFFSET + 1000 * seed + k, as PPOTrainer's;
+        observation statistics are frozen. Members run their episodes one after another, all members at
+        once, each step one batched forward.
+        """
+        c = self.config
+        members = self._live_members()
+        S = len(members)
+        slots = list(range(S)) if slots is None else list(slots)
+        policy = self._policy()
+        raw, raw_next = np.zeros((S, self.obs_dim)), np.zeros((S, self.obs_dim))
+        episode = dict.fromkeys(slots, 0)
+        returns: dict[int, list[float]] = {i: [] for i in slots}
+        totals = np.zeros(S)
+        for i in slots:
+            raw[i] = self._eval_envs.reset(i, EVAL_SEED_OFFSET + 1000 * members[i].config.seed)
+        active = list(slots)
+        obs = np.zeros((S, self.obs_dim), dtype=np.float32)
+        lockstep = not isinstance(self._eval_envs, GymEnvs)
+        while active:
+            for i in active:
+                obs[i] = members[i].normalize_obs(raw[i], update=False)
+            out = policy.forward(obs)
+            if self.continuous:
+                env_actions: Any = policy.to_env(out)
+            else:
+                action = out.argmax(axis=1)
+                env_actions = action if lockstep else action.tolist()
+            rewards, terminated, truncated = self._eval_envs.step(env_actions, raw_next, active)
+            still = []
+            for i in active:
+                totals[i] += rewards[i]
+                raw[i] = raw_next[i]
+                if terminated[i] or truncated[i]:
+                    returns[i].append(float(totals[i]))
+                    totals[i] = 0.0
+                    episode[i] += 1
+                    if episode[i] < c.eval_episodes:
+                        raw[i] = self._eval_envs.reset(
+                            i, EVAL_SEED_OFFSET + 1000 * members[i].config.seed + episode[i])
+                        still.append(i)
+                else:
+                    still.append(i)
+            active = still
+        return {i: float(np.mean(returns[i])) for i in slots}
+
+    # ------------------------------------------------------------------ one iteration
+    def train_iteration(self) -> list[dict[str, float] | None]:
+        """One rollout, update and (when due) evaluation of every running member.
+
+        Returns one row per member, in member order (docs/metrics.md's contract), or None for a member
+        that had stopped (diverged) before this iteration.
+        """
+        if self.done:
+            raise RuntimeError(f"training is complete: every member reached total_steps="
+                               f"{self.config.total_steps} or diverged")
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            return self._train_iteration()
+
+    def _train_iteration(self) -> list[dict[str, float] | None]:
+        c = self.config
+        members = self._live_members()
+        t0 = time.perf_counter()
+        steps_before = members[0].env_steps
+        rollouts, finished = self.collect_rollout()
+        t1 = time.perf_counter()
+        batch, rollout_stats = self.prepare_batch(rollouts)
+        indices = self.update_indices(rollouts.lengths)
+        t2 = time.perf_counter()
+        update_stats, bad_norms = self.update(batch, indices, rollouts.lengths)
+        t3 = time.perf_counter()
+        rows: list[dict[str, float]] = []
+        stopped: list[int] = []
+        for i, m in enumerate(members):
+            m.updates += 1
+            row: dict[str, float] = {M.ENV_STEPS: float(m.env_steps)}
+            if finished[i]:
+                row[M.TRAIN_RETURN] = float(np.mean(finished[i]))
+            row.update(update_stats[i])
+            row.update(rollout_stats[i])
+            if not self.continuous:
+                row[M.ENTROPY_SQUASHED] = row[M.ENTROPY]  # the categorical policy is the one that acts
+            row[M.KEPT_TRANSITIONS] = float(len(indices[i]))
+            divergence = _first_non_finite(row, bad_norms[i])
+            if divergence is not None:
+                m.divergence = Divergence(m.updates, m.env_steps, *divergence)
+                stopped.append(i)
+            rows.append(row)
+        due = (members[0].updates == 1 or members[0].env_steps >= c.total_steps
+               or members[0].env_steps // c.eval_interval > steps_before // c.eval_interval)
+        evaluated = [i for i in range(len(members)) if i not in stopped] if due else []
+        if evaluated:
+            for i, value in self.evaluate(evaluated).items():
+                members[i].last_eval_return = value
+                rows[i][M.EVAL_RETURN] = value
+                if not math.isfinite(value) and members[i].divergence is None:
+                    members[i].divergence = Divergence(members[i].updates, members[i].env_steps, M.EVAL_RETURN,
+                                                       value)
+                    stopped.append(i)
+        t4 = time.perf_counter()
+        self.last_timings = {"acting": t1 - t0, "gae": t2 - t1, "update": t3 - t2, "eval": t4 - t3}
+        sps = c.rollout_steps / (t4 - t0)
+        out: list[dict[str, float] | None] = [None] * len(self.members)
+        for i, row in enumerate(rows):
+            row[M.SPS] = sps
+            out[self._live[i]] = {name: row[name] for name in M.METRIC_NAMES if name in row}
+        if stopped:
+            self._stop(sorted(set(stopped)))
+        return out
+
+    # ------------------------------------------------------------------ stopping members
+    def _member_arrays(self, slot: int) -> dict[str, Any]:
+        """Copies of one live member's parameters and optimizer state."""
+        return {
+            "actor": self._actor_params[slot].copy(), "critic": self._critic_params[slot].copy(),
+            "actor_opt": _opt_state(self._actor_opt, slot), "critic_opt": _opt_state(self._critic_opt, slot),
+        }
+
+    def _stop(self, slots: list[int]) -> None:
+        """Take the live members ``slots`` out of the stacks, keeping their final arrays."""
+        for slot in slots:
+            self.members[self._live[slot]].frozen = self._member_arrays(slot)
+        keep = [s for s in range(len(self._live)) if s not in set(slots)]
+        self._keep(keep)
+
+    def _keep(self, keep: list[int]) -> None:
+        self._actor_params = self._actor_params[keep]
+        self._critic_params = self._critic_params[keep]
+        self._actor_opt.keep(np.array(keep, dtype=np.int64))
+        self._critic_opt.keep(np.array(keep, dtype=np.int64))
+        self._envs.keep(keep)
+        self._eval_envs.keep(keep)
+        self._raw = self._raw[keep]
+        self._live = [self._live[s] for s in keep]
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue all S learners exactly: per member its parameters, optimizer
+        state, RNG states, counters, normaliser statistics, the running episode (reset seed and actions,
+        replayed on restore as PPOTrainer does) and its divergence. Plain numpy and Python values."""
+        slot_of = {member: slot for slot, member in enumerate(self._live)}
+        members = []
+        for index, m in enumerate(self.members):
+            arrays = self._member_arrays(slot_of[index]) if index in slot_of else m.frozen
+            raw = self._raw[slot_of[index]].copy() if index in slot_of else None
+            members.append({
+                **arrays,
+                "rng": {name: getattr(m, name).bit_generator.state
+                        for name in ("rng_act", "rng_update", "rng_gap", "rng_env")},
+                "counters": {"env_steps": m.env_steps, "updates": m.updates,
+                             "last_eval_return": m.last_eval_return, "countdown": m.countdown,
+                             "pending_reward": m.pending_reward},
+                "episode": {"seed": m.episode_seed, "actions": list(m.episode_actions),
+                            "return": m.episode_return, "length": m.episode_length, "raw_obs": raw},
+                "obs_norm": m.obs_norm.stats.state_dict() if m.obs_norm else None,
+                "reward_scaler": m.reward_scaler.state_dict() if m.reward_scaler else None,
+                "divergence": dataclasses.asdict(m.divergence) if m.divergence else None,
+            })
+        return {"configs": [c.to_dict() for c in self.configs], "members": members}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a ``state_dict()``; the trainer must have been built with the same member configs."""
+        saved = [make_config(c) for c in state["configs"]]
+        if saved != list(self.configs):
+            diffs = {i: {k: (v, getattr(mine, k)) for k, v in s.to_dict().items() if getattr(mine, k) != v}
+                     for i, (s, mine) in enumerate(zip(saved, self.configs))}
+            raise ValueError(f"state was saved with different member configs (member: {{field: (saved, "
+                             f"current)}}): {diffs if len(saved) == len(self.configs) else len(saved)}")
+        if len(self._live) != len(self.members):
+            raise RuntimeError("load_state_dict needs a freshly built trainer (no member stopped yet)")
+        for m, s in zip(self.members, state["members"]):
+            for name, rng_state in s["rng"].items():
+                getattr(m, name).bit_generator.state = rng_state
+            counters = s["counters"]
+            m.env_steps, m.updates = int(counters["env_steps"]), int(counters["updates"])
+            m.last_eval_return = float(counters["last_eval_return"])
+            m.countdown, m.pending_reward = int(counters["countdown"]), float(counters["pending_reward"])
+            if m.obs_norm is not None:
+                m.obs_norm.stats.load_state_dict(s["obs_norm"])
+            if m.reward_scaler is not None:
+                m.reward_scaler.load_state_dict(s["reward_scaler"])
+            m.divergence = Divergence(**s["divergence"]) if s["divergence"] else None
+            m.frozen = None
+        self._actor_params = np.stack([s["actor"] for s in state["members"]]).astype(np.float32)
+        self._critic_params = np.stack([s["critic"] for s in state["members"]]).astype(np.float32)
+        for opt, key in ((self._actor_opt, "actor_opt"), (self._critic_opt, "critic_opt")):
+            opt.exp_avg = np.stack([s[key]["exp_avg"] for s in state["members"]])
+            opt.exp_avg_sq = np.stack([s[key]["exp_avg_sq"] for s in state["members"]])
+            opt.steps = np.array([s[key]["steps"] for s in state["members"]], dtype=np.int64)
+        stopped = [i for i, m in enumerate(self.members) if m.divergence is not None]
+        if stopped:
+            self._stop(stopped)
+        for slot, index in enumerate(self._live):
+            m, episode = self.members[index], state["members"][index]["episode"]
+            m.episode_seed = int(episode["seed"])
+            raw = self._envs.replay(slot, m.episode_seed, episode["actions"])
+            if episode["raw_obs"] is not None and not np.allclose(raw, episode["raw_obs"], atol=1e-6):
+                warnings.warn(f"{self.config.env_id}: replaying member {index}'s running episode did not "
+                              "reproduce its observation; training continues from the replayed state",
+                              stacklevel=2)
+            self._raw[slot] = raw
+            m.episode_actions = list(episode["actions"])
+            m.episode_return = float(episode["return"])
+            m.episode_length = int(episode["length"])
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any], env_factory: Callable[[str], gym.Env] = make_env, *,
+                   lockstep_envs: bool = True) -> SeedBatchTrainer:
+        """A trainer rebuilt from a ``state_dict()``."""
+        trainer = cls([make_config(c) for c in state["configs"]], env_factory, lockstep_envs=lockstep_envs)
+        trainer.load_state_dict(state)
+        return trainer
+
+    def close(self) -> None:
+        self._envs.close()
+        self._eval_envs.close()
+
+
+class _Hyper(NamedTuple):
+    """The live members' per-member settings of one update: clip (S, 1), ent (S, 1) (entropy
+    coefficient now), actor_lr and critic_lr (S,) (with the annealing factor), gradient-norm clips (S,)."""
+
+    clip: np.ndarray
+    ent: np.ndarray
+    actor_lr: np.ndarray
+    critic_lr: np.ndarray
+    actor_max_norm: np.ndarray
+    critic_max_norm: np.ndarray
+
+
+def _group_steps(schedules: list[list[tuple[int, int]]]) -> list[tuple[np.ndarray | None, int, int]]:
+    """The epoch's gradient steps as (members, start, size): (None, start, size) for all members when
+    their schedules agree (every method but Methods 1/2), else per step index the groups of members
+    whose minibatch there has the same start and size."""
+    if all(s == schedules[0] for s in schedules):
+        return [(None, start, size) for start, size in schedules[0]]
+    steps: list[tuple[np.ndarray | None, int, int]] = []
+    for j in range(max(len(s) for s in schedules)):
+        groups: dict[tuple[int, int], list[int]] = defaultdict(list)
+        for slot, schedule in enumerate(schedules):
+            if j < len(schedule):
+                groups[schedule[j]].append(slot)
+        for (start, size), slots in sorted(groups.items()):
+            steps.append((np.array(slots, dtype=np.int64), start, size))
+    return steps
+
+
+def _opt_state(opt: StackedAdam, slot: int) -> dict[str, Any]:
+    return {"exp_avg": opt.exp_avg[slot].copy(), "exp_avg_sq": opt.exp_avg_sq[slot].copy(),
+            "steps": int(opt.steps[slot])}
+
+
+def _first_non_finite(row: dict[str, float], bad_norm: tuple[str, float] | None) -> tuple[str, float] | None:
+    """The first non-finite quantity of an update: the row's metrics in METRIC_NAMES order, then the
+    first non-finite gradient norm."""
+    for name in M.METRIC_NAMES:
+        value = row.get(name)
+        if value is not None and not math.isfinite(value):
+            return name, value
+    return bad_norm

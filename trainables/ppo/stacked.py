@@ -1,0 +1,389 @@
+"""S copies of the actor and critic as stacked numpy arrays, with hand-written gradients and optimizers.
+
+The seed-batched learner (:mod:`trainables.ppo.batched`) trains S independent learners of one network
+shape at once. Every parameter has a leading member axis: a linear layer of member s is
+``W[s] (in, out)``, ``b[s] (1, out)``, all views into one flat ``(S, P)`` float32 array per network, so
+gradient clipping and Adam are a handful of whole-array operations for all members together. A matmul of
+stacked ``(S, m, k) @ (S, k, n)`` arrays makes one BLAS GEMM call per member with that member's shapes
+only, so a member's numbers do not depend on how many members share the stack (the learner's tests check
+this bit for bit).
+
+Why numpy and not torch (measured on the 2-core development machine, one thread, Hopper-shaped nets
+11-128-128-128-3 / 11-128-128-1 and minibatch 256, CartPole-shaped 4-64-128-64-2 and minibatch 96): a
+stacked float32 GEMM runs at the same 90-120 GFLOP/s in numpy (OpenBLAS) as in torch (MKL), but a numpy
+operation costs about 1 us of overhead against 5-10 us for a torch operation with autograd. The torch
+version of this update (``baddbmm``, autograd, foreach Adam, per-member clipping) costs 82 us (Hopper) and
+11 us (CartPole) per member and env step at S = 5; this module's costs are printed by
+``benchmarks/throughput.py`` (phase split). CartPole's small matrices are overhead-bound, where numpy's
+cheaper operations matter most.
+
+Conventions: ``S`` members, ``B`` rows (a minibatch or a whole rollout), ``P`` parameters of a network.
+Arithmetic follows the array dtype, so the same code runs in float64 for the gradient tests. Gradients
+are those torch autograd gives for the same losses (``tests/test_batched_gradients.py``), including its
+tie rules: ``torch.min(a, b)`` sends half of the gradient to each side where a == b, ``clamp`` passes the
+gradient inside its closed bounds, ``relu`` passes it where the output is > 0.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from torch import nn
+
+from trainables.ppo.networks import LOG_STD_MAX, LOG_STD_MIN
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+_LOG2 = math.log(2.0)
+
+
+class Layout:
+    """Where each layer's weight ``(in, out)`` and bias ``(1, out)`` sit in a flat ``(S, P)`` array.
+
+    ``sizes`` are the MLP's widths (input first); ``extra`` adds a trailing vector parameter (the
+    continuous actor's log-std, ``(extra,)`` per member) after the layers.
+    """
+
+    def __init__(self, sizes: Sequence[int], extra: int = 0) -> None:
+        self.sizes = tuple(int(s) for s in sizes)
+        self.extra = int(extra)
+        self._slices: list[tuple[int, int, int, int]] = []  # (weight start, bias start, in, out)
+        offset = 0
+        for n_in, n_out in zip(self.sizes[:-1], self.sizes[1:]):
+            self._slices.append((offset, offset + n_in * n_out, n_in, n_out))
+            offset += n_in * n_out + n_out
+        self.extra_offset = offset
+        self.size = offset + self.extra
+        """P: parameters of one member."""
+
+    def views(self, flat: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray | None]:
+        """(weights (S, in, out) each, biases (S, 1, out) each, extra (S, extra) or None): views of
+        ``flat`` (S, P), no copies."""
+        stack = flat.shape[0]
+        weights = [flat[:, w:b].reshape(stack, n_in, n_out) for w, b, n_in, n_out in self._slices]
+        biases = [flat[:, b:b + n_out].reshape(stack, 1, n_out) for _, b, _, n_out in self._slices]
+        extra = flat[:, self.extra_offset:self.size] if self.extra else None
+        return weights, biases, extra
+
+    def from_torch(self, net: nn.Sequential, extra: np.ndarray | None = None) -> np.ndarray:
+        """One member's flat (P,) float32 parameters from a torch ``mlp`` (and the extra vector)."""
+        linears = [m for m in net if isinstance(m, nn.Linear)]
+        if [(m.in_features, m.out_features) for m in linears] != list(zip(self.sizes[:-1], self.sizes[1:])):
+            raise ValueError(f"network layers {[(m.in_features, m.out_features) for m in linears]} do not "
+                             f"match the layout's widths {self.sizes}")
+        flat = np.zeros((1, self.size), dtype=np.float32)
+        weights, biases, extra_view = self.views(flat)
+        for m, w, b in zip(linears, weights, biases):
+            w[0] = m.weight.detach().cpu().numpy().T
+            b[0, 0] = m.bias.detach().cpu().numpy()
+        if self.extra:
+            assert extra is not None and extra_view is not None
+            extra_view[0] = extra
+        return flat[0]
+
+
+class MLPCache(NamedTuple):
+    """What the backward pass needs: the layers' inputs (``inputs[0]`` the observations (S, B, in)) and
+    the ReLU masks of the hidden layers (S, B, width) bool."""
+
+    inputs: list[np.ndarray]
+    masks: list[np.ndarray]
+
+
+def mlp_forward(weights: list[np.ndarray], biases: list[np.ndarray], x: np.ndarray,
+                keep: bool = False) -> tuple[np.ndarray, MLPCache | None]:
+    """x (S, B, in) -> output (S, B, out): Linear layers with ReLU between them, as ``networks.mlp``.
+
+    With ``keep`` the cache for :func:`mlp_backward` is returned too.
+    """
+    inputs: list[np.ndarray] = []
+    masks: list[np.ndarray] = []
+    last = len(weights) - 1
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        if keep:
+            inputs.append(x)
+        z = np.matmul(x, w)
+        z += b
+        if i < last:
+            # ReLU as a multiply by the mask (cheaper than np.maximum, which is NaN-aware); the mask is
+            # what the backward pass needs anyway. NaN stays NaN (NaN > 0 is False, 0 * NaN is NaN).
+            mask = z > 0
+            np.multiply(z, mask, out=z)
+            if keep:
+                masks.append(mask)
+        x = z
+    return x, (MLPCache(inputs, masks) if keep else None)
+
+
+_ONES: dict[tuple[int, int, type], np.ndarray] = {}
+
+
+def _ones_row(stack: int, rows: int, dtype: np.dtype) -> np.ndarray:
+    """A cached (stack, 1, rows) array of ones: the bias gradient is ones @ d, one GEMM per member."""
+    key = (stack, rows, np.dtype(dtype).type)
+    ones = _ONES.get(key)
+    if ones is None:
+        ones = _ONES[key] = np.ones((stack, 1, rows), dtype=dtype)
+    return ones
+
+
+def mlp_backward(weights: list[np.ndarray], cache: MLPCache, d_out: np.ndarray,
+                 grad_weights: list[np.ndarray], grad_biases: list[np.ndarray]) -> None:
+    """Writes d loss / d W (S, in, out) and d loss / d b (S, 1, out) of every layer into the given views,
+    from d_out = d loss / d output (S, B, out). The input gradient of the first layer is not needed."""
+    d = d_out
+    ones = _ones_row(d.shape[0], d.shape[1], d.dtype)
+    for i in range(len(weights) - 1, -1, -1):
+        x = cache.inputs[i]
+        np.matmul(x.transpose(0, 2, 1), d, out=grad_weights[i])
+        np.matmul(ones, d, out=grad_biases[i])
+        if i > 0:
+            d = np.matmul(d, weights[i].transpose(0, 2, 1))
+            np.multiply(d, cache.masks[i - 1], out=d)
+
+
+# ---------------------------------------------------------------------------------------- policy heads
+class SurrogateStats(NamedTuple):
+    """Per-member minibatch statistics, each (S,): the clipped surrogate loss (entropy bonus not
+    included), the mean entropy, k1 KL = mean(old_logp - new_logp) and the clip fraction."""
+
+    policy_loss: np.ndarray
+    entropy: np.ndarray
+    kl: np.ndarray
+    clip_fraction: np.ndarray
+
+
+def surrogate_grad(log_prob: np.ndarray, old_log_prob: np.ndarray, advantages: np.ndarray,
+                   clip_coef: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """PPO's clipped surrogate on a minibatch, as the torch trainer computes it.
+
+    log_prob, old_log_prob, advantages (S, B); clip_coef (S, 1). Returns (policy_loss (S,),
+    d policy_loss / d log_prob (S, B), k1 KL (S,), clip fraction (S,)).
+    """
+    n = log_prob.shape[1]
+    dtype = log_prob.dtype
+    log_ratio = log_prob - old_log_prob
+    ratio = np.exp(log_ratio)
+    low = (1.0 - clip_coef).astype(dtype)
+    high = (1.0 + clip_coef).astype(dtype)
+    clipped = np.minimum(np.maximum(ratio, low), high)
+    s1 = ratio * advantages
+    s2 = clipped * advantages
+    policy_loss = -np.minimum(s1, s2).mean(axis=1)
+    # d min(s1, s2) / d ratio: s1's branch is adv; s2's is adv where the clamp passes the gradient
+    # (ratio inside [low, high]) and 0 outside; torch splits a tie (s1 == s2) half and half. Inside the
+    # bounds s1 == s2 always, so the weight is 1 there; outside it is 1, 0.5 or 0 by the comparison.
+    inside = (ratio >= low) & (ratio <= high)
+    weight = np.where(inside, 1.0, (s1 < s2) + 0.5 * (s1 == s2)).astype(dtype)
+    d_log_prob = weight * advantages
+    d_log_prob *= ratio
+    d_log_prob *= dtype.type(-1.0 / n)
+    kl = -log_ratio.mean(axis=1)
+    clip_fraction = (np.abs(ratio - 1.0) > clip_coef.astype(dtype)).mean(axis=1, dtype=dtype)
+    return policy_loss, d_log_prob, kl, clip_fraction
+
+
+class CategoricalHead:
+    """Categorical policy over the actor's logits (S, B, A); actions (S, B) int64."""
+
+    @staticmethod
+    def log_prob(logits: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """log pi(a | s), (S, B)."""
+        log_probs = _log_softmax(logits)
+        return np.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+
+    @staticmethod
+    def loss_grad(logits: np.ndarray, actions: np.ndarray, old_log_prob: np.ndarray, advantages: np.ndarray,
+                  clip_coef: np.ndarray, ent_coef: np.ndarray) -> tuple[SurrogateStats, np.ndarray]:
+        """Actor loss = policy_loss - ent_coef * mean entropy, per member; returns the statistics and
+        d loss / d logits (S, B, A). clip_coef, ent_coef (S, 1)."""
+        n = logits.shape[1]
+        dtype = logits.dtype
+        log_probs = _log_softmax(logits)
+        probs = np.exp(log_probs)
+        entropy = -(probs * log_probs).sum(axis=-1)  # (S, B)
+        onehot = actions[..., None] == np.arange(logits.shape[-1])
+        log_prob = np.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+        policy_loss, d_log_prob, kl, clip_fraction = surrogate_grad(log_prob, old_log_prob, advantages,
+                                                                    clip_coef)
+        # d log p_a / d z_j = [j = a] - p_j;  d H / d z_j = -p_j (log p_j + H).
+        d_entropy = (-ent_coef / n).astype(dtype)  # (S, 1): d loss / d H_i
+        inner = log_probs + entropy[..., None]
+        inner *= d_entropy[..., None]
+        inner += d_log_prob[..., None]
+        d_logits = -probs * inner
+        d_logits += onehot * d_log_prob[..., None]
+        stats = SurrogateStats(policy_loss, entropy.mean(axis=1), kl, clip_fraction)
+        return stats, d_logits
+
+
+def _log_softmax(logits: np.ndarray) -> np.ndarray:
+    shifted = logits - logits.max(axis=-1, keepdims=True)
+    shifted -= np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+    return shifted
+
+
+def log1m_tanh_sq(u: np.ndarray) -> np.ndarray:
+    """log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u| (as networks.py).
+
+    softplus is torch's: x itself above its threshold 20, else log1p(exp(x)), so that the value agrees
+    with the torch actor's to rounding (the threshold's own error is exp(-20) ~ 2e-9).
+    """
+    x = -2.0 * u
+    softplus = np.where(x > 20.0, x, np.log1p(np.exp(np.minimum(x, 20.0))))
+    return 2.0 * (_LOG2 - u - softplus)
+
+
+class TanhGaussianHead:
+    """tanh-squashed Gaussian with a state-independent log-std, as ``networks.TanhGaussianActor``.
+
+    means (S, B, A) from the actor's MLP; log_std (S, A), clamped to [-2, 2]; pre_tanh (S, B, A), the
+    stored pre-squash samples u. ``squash`` (S, B) is sum_a log(1 - tanh(u_a)^2): it does not depend on
+    the parameters, so it is computed once per rollout (:meth:`squash_term`).
+    """
+
+    @staticmethod
+    def squash_term(pre_tanh: np.ndarray) -> np.ndarray:
+        """sum over action dimensions of log(1 - tanh(u)^2), (S, B)."""
+        return log1m_tanh_sq(pre_tanh).sum(axis=-1)
+
+    @staticmethod
+    def _gaussian(means: np.ndarray, log_std: np.ndarray, pre_tanh: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(sum_a log N(u_a; mean_a, std_a) (S, B), u - mean (S, B, A), var (S, 1, A), (u - mean)^2 / var
+        (S, B, A)): torch's Normal.log_prob, -(u - mean)^2 / (2 var) - log std - log(2 pi) / 2, with log
+        std the clamped parameter itself (torch takes log(exp(.)) of it)."""
+        clamped = np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)[:, None, :]
+        scale = np.exp(clamped)
+        var = scale * scale
+        diff = pre_tanh - means
+        q = diff * diff
+        q /= var
+        # -0.5 * q equals torch's -(diff^2) / (2 var) exactly: scaling by 2 is exact in floating point.
+        gaussian = (-0.5 * q - clamped - _HALF_LOG_2PI).sum(axis=-1)
+        return gaussian, diff, var, q
+
+    @classmethod
+    def log_prob(cls, means: np.ndarray, log_std: np.ndarray, pre_tanh: np.ndarray, squash: np.ndarray,
+                 log_half_range_sum: float) -> np.ndarray:
+        """Log-density of the rescaled action the environment received, (S, B): the Gaussian's, minus the
+        tanh log-det ``squash``, minus the bounds' log half-range."""
+        gaussian = cls._gaussian(means, log_std, pre_tanh)[0]
+        return gaussian - squash - log_half_range_sum
+
+    @staticmethod
+    def entropy(log_std: np.ndarray) -> np.ndarray:
+        """Entropy of the pre-tanh Gaussian summed over action dimensions, (S,) (state-independent)."""
+        log_std = np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+        return (0.5 + _HALF_LOG_2PI + log_std).sum(axis=-1)
+
+    @classmethod
+    def loss_grad(cls, means: np.ndarray, log_std: np.ndarray, pre_tanh: np.ndarray, squash: np.ndarray,
+                  log_half_range_sum: float, old_log_prob: np.ndarray, advantages: np.ndarray,
+                  clip_coef: np.ndarray, ent_coef: np.ndarray) -> tuple[SurrogateStats, np.ndarray, np.ndarray]:
+        """Actor loss = policy_loss - ent_coef * entropy; returns the statistics, d loss / d means
+        (S, B, A) and d loss / d log_std (S, A). clip_coef, ent_coef (S, 1) float64."""
+        dtype = means.dtype
+        gaussian, diff, var, q = cls._gaussian(means, log_std, pre_tanh)
+        log_prob = gaussian - squash - log_half_range_sum
+        policy_loss, d_log_prob, kl, clip_fraction = surrogate_grad(log_prob, old_log_prob, advantages,
+                                                                    clip_coef)
+        # d log N / d mean = (u - mean) / var;  d log N / d log_std = (u - mean)^2 / var - 1;
+        # the entropy sum_a (0.5 + log(2 pi) / 2 + log_std_a) has d / d log_std_a = 1 in every row,
+        # so the bonus -ent_coef * mean_rows(H) contributes -ent_coef.
+        d_means = diff / var
+        d_means *= d_log_prob[..., None]
+        q -= 1.0
+        d_log_std = np.matmul(d_log_prob[:, None, :], q)[:, 0, :]  # (S, A): the sum over the rows
+        d_log_std -= ent_coef.astype(dtype)
+        # clamp passes the gradient inside its closed bounds only.
+        d_log_std *= (log_std >= LOG_STD_MIN) & (log_std <= LOG_STD_MAX)
+        entropy = np.broadcast_to(cls.entropy(log_std).astype(dtype), policy_loss.shape)
+        return SurrogateStats(policy_loss, entropy, kl, clip_fraction), d_means, d_log_std
+
+
+def value_loss_grad(values: np.ndarray, returns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Critic loss mean((V - R)^2) per member, (S,), and its gradient d loss / d V (S, B)."""
+    diff = values - returns
+    loss = (diff * diff).mean(axis=1)
+    diff *= values.dtype.type(2.0 / values.shape[1])
+    return loss, diff
+
+
+# ---------------------------------------------------------------------------------------- optimizer
+def clip_grad_norm(grads: np.ndarray, max_norm: np.ndarray) -> np.ndarray:
+    """torch's ``clip_grad_norm_`` per member: grads (S, P) scaled in place by min(1, max_norm /
+    (norm + 1e-6)) where max_norm (S,) > 0 (0 disables clipping for that member). Returns the pre-clip
+    global norms (S,), in the grads' dtype."""
+    # One dot product per member (a BLAS call per member's row), so a member's norm does not depend on
+    # how many members share the array (einsum picks its inner loop by the array's shape).
+    norms = np.sqrt(np.matmul(grads[:, None, :], grads[:, :, None])[:, 0, 0])
+    coef = np.minimum(max_norm / (norms + 1e-6), 1.0)
+    coef = np.where(max_norm > 0, coef, 1.0).astype(grads.dtype)
+    grads *= coef[:, None]
+    return norms
+
+
+class StackedAdam:
+    """Adam / AdamW of torch (``torch.optim.Adam`` / ``AdamW``, amsgrad off) for S members at once.
+
+    State per member: first and second moments (S, P) and the step count (S,). The update is torch's,
+    operation for operation (decoupled weight decay param *= 1 - lr * wd first for AdamW, then
+    m <- m + (1 - beta1)(g - m), v <- beta2 v + (1 - beta2) g g, param -= lr / (1 - beta1^t) *
+    m / (sqrt(v) / sqrt(1 - beta2^t) + eps)); torch fuses some of it (its lerp is one FMA), so the
+    results agree to float rounding, not bit for bit.
+    """
+
+    def __init__(self, stack: int, size: int, weight_decay: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8, dtype: type = np.float32) -> None:
+        self.beta1, self.beta2 = betas
+        self.eps = eps
+        self.weight_decay = weight_decay
+        self.exp_avg = np.zeros((stack, size), dtype=dtype)
+        self.exp_avg_sq = np.zeros((stack, size), dtype=dtype)
+        self.steps = np.zeros(stack, dtype=np.int64)
+
+    def step(self, params: np.ndarray, grads: np.ndarray, lr: np.ndarray, rows: np.ndarray | None = None) -> None:
+        """One step of the members ``rows`` (all when None): params and grads (len(rows), P) hold those
+        members' values (the full arrays when rows is None); lr (len(rows),) their learning rates.
+        ``grads`` is used as scratch space."""
+        dtype = params.dtype.type
+        if rows is None:
+            exp_avg, exp_avg_sq = self.exp_avg, self.exp_avg_sq
+            self.steps += 1
+            steps = self.steps
+        else:
+            exp_avg, exp_avg_sq = self.exp_avg[rows], self.exp_avg_sq[rows]
+            self.steps[rows] += 1
+            steps = self.steps[rows]
+        lr = np.asarray(lr, dtype=np.float64)
+        if self.weight_decay:
+            params *= (1.0 - lr * self.weight_decay).astype(dtype)[:, None]
+        # m <- m + (1 - beta1) (g - m): torch's lerp_ for a weight below 0.5.
+        delta = grads - exp_avg
+        delta *= dtype(1.0 - self.beta1)
+        exp_avg += delta
+        exp_avg_sq *= dtype(self.beta2)
+        np.multiply(grads, dtype(1.0 - self.beta2), out=delta)
+        delta *= grads
+        exp_avg_sq += delta
+        # Bias corrections in double precision from the integer step count, as torch's Python floats.
+        t = steps.astype(np.float64)
+        step_size = (-(lr / (1.0 - self.beta1 ** t))).astype(dtype)[:, None]
+        bias_correction2_sqrt = np.sqrt(1.0 - self.beta2 ** t).astype(dtype)[:, None]
+        denom = np.sqrt(exp_avg_sq, out=grads)
+        denom /= bias_correction2_sqrt
+        denom += dtype(self.eps)
+        np.divide(exp_avg, denom, out=delta)
+        delta *= step_size
+        params += delta
+        if rows is not None:
+            self.exp_avg[rows], self.exp_avg_sq[rows] = exp_avg, exp_avg_sq
+
+    def keep(self, rows: np.ndarray) -> None:
+        """Drop every member not in ``rows`` (the stack shrinks when a member stops)."""
+        self.exp_avg = self.exp_avg[rows]
+        self.exp_avg_sq = self.exp_avg_sq[rows]
+        self.steps = self.steps[rows]
