@@ -96,12 +96,12 @@ def check_member_configs(configs: Sequence[PPOConfig | dict[str, Any]]) -> tuple
                 raise ConfigError(
                     f"member {i} has {field.name}={mine!r} but member 0 has {field.name}={theirs!r}: the "
                     f"members of a SeedBatchTrainer may differ only in {', '.join(PER_MEMBER_FIELDS)}")
-    if first.device != "cpu":
-        raise ConfigError(f"device={first.device!r}: SeedBatchTrainer runs on the CPU only; "
-                          "PPOTrainer (trainables.ppo.trainer) is the learner for a CUDA device")
     if first.mixed_precision:
         raise ConfigError("mixed_precision=True needs a CUDA device; SeedBatchTrainer runs on the CPU "
                           "only, PPOTrainer (trainables.ppo.trainer) is the learner for fp16 autocast")
+    if first.device != "cpu":
+        raise ConfigError(f"device={first.device!r}: SeedBatchTrainer runs on the CPU only; "
+                          "PPOTrainer (trainables.ppo.trainer) is the learner for a CUDA device")
     return members
 
 
@@ -869,7 +869,9 @@ class SeedBatchTrainer:
         if self.done:
             raise RuntimeError(f"training is complete: every member reached total_steps="
                                f"{self.config.total_steps} or diverged")
-        with _blas_controller().limit(limits=1, user_api="blas"):
+        # One BLAS thread: a learner is one CPU's work (as a Tune trial), and results must not depend on
+        # the caller's thread settings. Overflow to inf or NaN is handled as divergence, not warned about.
+        with _blas_controller().limit(limits=1, user_api="blas"), np.errstate(all="ignore"):
             return self._train_iteration()
 
     def _train_iteration(self) -> list[dict[str, float] | None]:
