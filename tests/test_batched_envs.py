@@ -1,0 +1,174 @@
+"""The seed-batched learner's acting and environments: the lockstep CartPole is bit-identical to
+``gym.make("CartPole-v1")``, the batched policy samples exactly what ``NumpyActor`` samples, and a member's
+rollout is what a plain gymnasium env gives for its episode seeds and actions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import gymnasium as gym
+from gymnasium.wrappers import TransformReward
+
+from trainables.ppo.batched import SeedBatchTrainer, _Policy
+from trainables.ppo.config import PPOConfig
+from trainables.ppo.lockstep import CartPoleLockstep, GymEnvs, cartpole_lockstep_applies, member_envs
+from trainables.ppo.networks import DiscreteActor, NumpyActor, TanhGaussianActor
+from trainables.ppo.stacked import Layout
+
+
+def test_lockstep_cartpole_is_bit_identical_to_the_gym_env() -> None:
+    S = 4
+    reference = [gym.make("CartPole-v1") for _ in range(S)]
+    lockstep = CartPoleLockstep([gym.make("CartPole-v1") for _ in range(S)])
+    rng = np.random.default_rng(0)
+    state = []
+    for i, env in enumerate(reference):
+        seed = int(rng.integers(2**31 - 1))
+        obs, _ = env.reset(seed=seed)
+        np.testing.assert_array_equal(lockstep.reset(i, seed), obs)
+        state.append(obs)
+    out = np.zeros((S, 4))
+    episodes = truncations = 0
+    for t in range(6000):
+        obs = np.array(state)
+        # a balancing controller (long episodes, time-limit truncations) mixed with random pushes
+        actions = (obs[:, 2] + 0.5 * obs[:, 3] + rng.normal(0, 0.02, S) > 0).astype(np.int64)
+        if t % 4 == 0:
+            actions = rng.integers(2, size=S)
+        rewards, terminated, truncated = lockstep.step(actions, out)
+        for i, env in enumerate(reference):
+            obs_i, reward, term, trunc, _ = env.step(int(actions[i]))
+            assert np.array_equal(out[i], obs_i.astype(np.float64)), (t, i)
+            assert (rewards[i], terminated[i], truncated[i]) == (reward, term, trunc), (t, i)
+            state[i] = obs_i
+            if term or trunc:
+                episodes += 1
+                truncations += trunc
+                seed = int(rng.integers(2**31 - 1))
+                state[i], _ = env.reset(seed=seed)
+                np.testing.assert_array_equal(lockstep.reset(i, seed), state[i])
+    assert episodes > 40 and truncations >= 10
+
+
+def test_lockstep_replay_and_keep() -> None:
+    envs = CartPoleLockstep([gym.make("CartPole-v1") for _ in range(3)])
+    for i in range(3):
+        envs.reset(i, 10 + i)
+    out = np.zeros((3, 4))
+    actions = [[1, 0, 1, 1, 0, 0, 1], [0, 0, 1, 0, 1, 1, 1], [1, 1, 0, 0, 1, 0, 1]]
+    for t in range(7):
+        envs.step(np.array([a[t] for a in actions]), out)
+    other = CartPoleLockstep([gym.make("CartPole-v1") for _ in range(3)])
+    np.testing.assert_array_equal(other.replay(1, 11, actions[1]), out[1].astype(np.float32))
+    np.testing.assert_array_equal(other.state[:, 1], envs.state[:, 1])
+    envs.keep([0, 2])
+    assert len(envs) == 2 and envs.state.shape == (4, 2)
+    np.testing.assert_array_equal(envs.state[:, 1].astype(np.float32), out[2])
+
+
+def test_lockstep_applies_only_to_plain_cartpole() -> None:
+    assert cartpole_lockstep_applies(gym.make("CartPole-v1"))
+    assert not cartpole_lockstep_applies(gym.make("CartPole-v1", sutton_barto_reward=True))
+    assert not cartpole_lockstep_applies(TransformReward(gym.make("CartPole-v1"), lambda r: 2 * r))
+    assert not cartpole_lockstep_applies(gym.make("CartPole-v1", max_episode_steps=None).unwrapped)
+    assert not cartpole_lockstep_applies(gym.make("Acrobot-v1"))
+    assert isinstance(member_envs([gym.make("CartPole-v1") for _ in range(3)], lockstep=True), CartPoleLockstep)
+    assert isinstance(member_envs([gym.make("CartPole-v1") for _ in range(3)], lockstep=False), GymEnvs)
+    assert isinstance(member_envs([gym.make("CartPole-v1")], lockstep=True), GymEnvs)  # too few to gain
+
+
+def test_action_draws_in_one_call_equal_one_draw_per_step() -> None:
+    # the learner draws a rollout's uniforms / normals at once; PPOTrainer draws one per step
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    assert np.array_equal([a.random() for _ in range(500)], b.random(500))
+    assert np.array_equal(np.stack([a.standard_normal(3) for _ in range(500)]), b.standard_normal((500, 3)))
+    assert a.bit_generator.state == b.bit_generator.state
+
+
+def stacked_policy(actors: list[torch.nn.Module], layout: Layout, low: np.ndarray | None = None,
+                   high: np.ndarray | None = None) -> _Policy:
+    extras = [a.log_std.detach().numpy() if low is not None else None for a in actors]
+    flat = np.stack([layout.from_torch(a.net, e) for a, e in zip(actors, extras)])
+    weights, biases, log_std = layout.views(flat)
+    return _Policy(weights, biases, log_std, low, high)
+
+
+def test_batched_discrete_sampling_is_numpy_actors_sampling() -> None:
+    torch.manual_seed(0)
+    actors = [DiscreteActor(4, 3, 128) for _ in range(5)]
+    policy = stacked_policy(actors, Layout([4, 64, 128, 64, 3]))
+    singles = [NumpyActor(a) for a in actors]
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        obs = rng.normal(scale=3.0, size=(5, 4)).astype(np.float32)
+        uniforms = rng.random(5)
+        logits = policy.forward(obs)
+        ours = policy.sample_discrete(logits.copy(), uniforms)
+        for i, single in enumerate(singles):
+            np.testing.assert_array_equal(logits[i], single.mlp(obs[i]))
+            assert ours[i] == single.sample(obs[i], _Fixed(uniforms[i]))
+            assert int(logits[i].argmax()) == single.deterministic(obs[i])
+
+
+def test_batched_continuous_sampling_is_numpy_actors_sampling() -> None:
+    torch.manual_seed(0)
+    low, high = np.array([-1.0, -2.0, 0.0]), np.array([1.0, 2.0, 3.0])
+    actors = [TanhGaussianActor(11, 3, 32, low, high) for _ in range(4)]
+    policy = stacked_policy(actors, Layout([11, 32, 32, 32, 3], extra=3), low, high)
+    singles = [NumpyActor(a, low, high) for a in actors]
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        obs = rng.normal(size=(4, 11)).astype(np.float32)
+        noise = rng.standard_normal((4, 3))
+        ours = policy.sample_continuous(policy.forward(obs), noise)
+        env_actions = policy.to_env(ours)
+        for i, single in enumerate(singles):
+            theirs = single.sample(obs[i], _Fixed(noise[i]))
+            np.testing.assert_array_equal(ours[i], theirs)
+            np.testing.assert_array_equal(env_actions[i], single.to_env(theirs))
+
+
+class _Fixed:
+    """A stand-in for the action-sampling generator that returns a given draw (NumpyActor calls random()
+    or standard_normal(n) once per action)."""
+
+    def __init__(self, value: float | np.ndarray) -> None:
+        self.value = value
+
+    def random(self) -> float:
+        return float(self.value)
+
+    def standard_normal(self, n: int) -> np.ndarray:
+        return np.asarray(self.value)
+
+
+@pytest.mark.parametrize("env_id, lockstep", [("CartPole-v1", True), ("Pendulum-v1", False)])
+def test_a_members_rollout_is_its_own_gym_episodes(env_id: str, lockstep: bool) -> None:
+    config = PPOConfig(env_id=env_id, rollout_steps=450, minibatch_size=64, d_model=32)
+    trainer = SeedBatchTrainer.from_seeds(config, [4, 9, 2], lockstep_envs=lockstep)
+    assert isinstance(trainer._envs, CartPoleLockstep) == lockstep
+    rollouts, finished = trainer.collect_rollout()
+    for slot, seed in enumerate((4, 9, 2)):
+        env = gym.make(env_id)
+        rng_env = np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[3])
+        obs, _ = env.reset(seed=int(rng_env.integers(2**31 - 1)))
+        returns, total = [], 0.0
+        for t in range(config.rollout_steps):
+            np.testing.assert_array_equal(rollouts.obs[slot, t], obs)
+            action = rollouts.actions[slot, t]
+            if trainer.continuous:
+                action = trainer.low + (np.tanh(action, dtype=np.float64) + 1.0) * (trainer.high - trainer.low) / 2
+            else:
+                action = int(action)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            assert rollouts.rewards[slot, t] == reward and rollouts.terminated[slot, t] == terminated
+            assert rollouts.episode_end[slot, t] == (terminated or truncated)
+            # the final observation of an episode, not the next episode's first
+            np.testing.assert_array_equal(rollouts.next_obs[slot, t], obs)
+            if terminated or truncated:
+                returns.append(total)
+                total = 0.0
+                obs, _ = env.reset(seed=int(rng_env.integers(2**31 - 1)))
+        assert finished[slot] == returns and len(returns) >= 2
