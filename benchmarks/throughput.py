@@ -1,82 +1,70 @@
-"""Throughput of the standalone PPO core against the raw environment, run by hand (not CI).
+"""Throughput of the PPO learners against the raw environment, run by hand (not CI).
 
-    python benchmarks/throughput.py                      # Hopper-v5 p=1, p=0.75, CartPole-v1 (~25 s)
-    python benchmarks/throughput.py --steps 4096 --raw-seconds 0.5 --cases cartpole
+    python benchmarks/throughput.py                                  # five envs, S = 1 2 5 10 (~5 min)
+    python benchmarks/throughput.py --cases cartpole hopper --sizes 5 --steps 8400 --raw-seconds 1
+    python benchmarks/throughput.py --cases hopper --p 0.75          # Method 3 at p = 0.75
 
-For every case, measured in this run on this machine:
+For every environment (paper preset at the given p), measured in this run on this machine, on one core
+(one torch thread, one numpy/BLAS thread, as one Tune trial):
 
 - raw: environment steps per second of the registered environment (``gym.make``) with random actions,
   one environment, resets included, no policy;
-- train: environment steps per second of ``PPOTrainer.train_iteration()`` on the paper preset, wall
-  time of whole iterations (acting, log-probs/values and GAE, update, evaluation when due);
-- train/raw: the ratio of the two (DESIGN.md: benchmarks print ratios measured in one run);
-- vs vanilla: train steps/s of the case divided by that of vanilla PPO (p=1) on the same environment;
-- the split of the iterations' time into acting / gae / update / eval (``PPOTrainer.last_timings``), and
-  the time per step of acting (environment plus policy) beside the raw environment's.
+- torch S=1: today's single-seed ``PPOTrainer.train_iteration()``;
+- batched S=n: ``SeedBatchTrainer`` training n seeds together: the summed env steps per second of all
+  members (n x T per iteration over the iteration's wall time);
+- x raw: that rate over the raw rate; x torch: over the torch trainer's rate;
+- acting / gae / update / eval: the split of the iterations' time (``last_timings``);
+- update GFLOP/s: the update's floating-point work (forward and backward GEMMs of both networks over the
+  update's minibatches, plus kl_after's forward over the rollout; counted from the layer sizes) over the
+  update phase's time;
+- MiB/seed: (peak resident memory of the process - its resident memory after the imports) / n.
 
-Torch runs single-threaded, as each Tune trial does on one CPU. The first iterations of training are
-measured (from a fresh seed), so episodes are short; later in training evaluation episodes get longer.
+Every learner runs in a fresh process (``--worker``), seeds 0..n-1, from a fresh start: the first
+iterations of training are measured, so episodes are short (later in training evaluation episodes get
+longer). The preset's ``total_steps`` is kept, so the entropy-coefficient schedule is the preset's.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
-import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from benchmarks.common import load_line, load_warning  # noqa: E402
-
-from trainables.ppo.config import PPOConfig  # noqa: E402
-from trainables.ppo.presets import paper_preset  # noqa: E402
-from trainables.ppo.trainer import PPOTrainer  # noqa: E402
 
 PHASES: tuple[str, ...] = ("acting", "gae", "update", "eval")
 
 
 @dataclass(frozen=True)
 class Case:
-    """One benchmark case: an environment and a subsampling fraction on the paper preset."""
+    """One environment of the benchmark, on its paper preset."""
 
     name: str
     """Short name for ``--cases``."""
     env_id: str
     """Gymnasium id."""
-    p: float
-    """Subsampling fraction (1.0 is vanilla PPO)."""
     steps: int
-    """Default training budget of the case (about 5 s on one core; ``--steps`` overrides it)."""
+    """Default env steps per member (whole rollouts; ``--steps`` overrides it)."""
 
 
 CASES: tuple[Case, ...] = (
-    Case("hopper", "Hopper-v5", 1.0, 20_480),
-    Case("hopper-p0.75", "Hopper-v5", 0.75, 20_480),
-    Case("cartpole", "CartPole-v1", 1.0, 56_000),
+    Case("cartpole", "CartPole-v1", 28_000),
+    Case("acrobot", "Acrobot-v1", 14_000),
+    Case("lunarlander", "LunarLander-v3", 14_000),
+    Case("halfcheetah", "HalfCheetah-v5", 10_240),
+    Case("hopper", "Hopper-v5", 10_240),
 )
-
-
-@dataclass(frozen=True)
-class TrainResult:
-    """Training throughput of one case."""
-
-    steps: int
-    """Environment steps collected."""
-    seconds: float
-    """Wall time of the iterations."""
-    phases: dict[str, float]
-    """Seconds spent per phase of ``PPOTrainer.last_timings``, summed over the iterations."""
-
-    @property
-    def sps(self) -> float:
-        """Training environment steps per second."""
-        return self.steps / self.seconds
 
 
 def raw_sps(env_id: str, seconds: float, seed: int = 0) -> float:
@@ -98,68 +86,139 @@ def raw_sps(env_id: str, seconds: float, seed: int = 0) -> float:
     return steps / elapsed
 
 
-def train_sps(env_id: str, p: float, steps: int, seed: int = 0) -> TrainResult:
-    """Run paper-preset training iterations until at least ``steps`` environment steps are collected."""
-    params = paper_preset(env_id, p) | {"seed": seed}
-    params["total_steps"] = max(params["total_steps"], steps)
-    trainer = PPOTrainer(PPOConfig(**params))
+def mlp_flops(sizes: list[int]) -> tuple[int, int]:
+    """(forward, forward + backward) floating-point operations per row of an MLP with these widths: 2
+    per multiply-add; the backward pass computes every weight gradient and every input gradient but the
+    first layer's."""
+    products = [a * b for a, b in zip(sizes[:-1], sizes[1:])]
+    forward = 2 * sum(products)
+    return forward, forward + 2 * sum(products) + 2 * sum(products[1:])
+
+
+def update_flops(config: Any, obs_dim: int, n_out: int, continuous: bool) -> float:
+    """Floating-point work of one member's update phase: every minibatch's actor and critic forward and
+    backward passes, plus kl_after's actor forward over the rollout (Methods 1/2 not counted exactly)."""
+    from trainables.ppo.config import kept_count
+    from trainables.ppo.networks import discrete_hidden
+
+    d = config.d_model
+    hidden = [d, d, d] if continuous else discrete_hidden(d)
+    critic_hidden = [d, d] if continuous else discrete_hidden(d)
+    actor_f, actor_fb = mlp_flops([obs_dim, *hidden, n_out])
+    _, critic_fb = mlp_flops([obs_dim, *critic_hidden, 1])
+    n = config.rollout_steps
+    kept = kept_count(config.subsample_fraction, n) if config.method == "subsample" else n
+    return config.update_epochs * kept * (actor_fb + critic_fb) + n * actor_f
+
+
+def _rss_mib(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def worker(job: dict[str, Any]) -> dict[str, Any]:
+    """One learner in this process: train until ``steps`` env steps per member; rates and memory."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    from trainables.ppo.batched import SeedBatchTrainer
+    from trainables.ppo.config import PPOConfig
+    from trainables.ppo.presets import paper_preset
+    from trainables.ppo.trainer import PPOTrainer
+
+    torch.set_num_threads(1)
+    threadpool_limits(1, user_api="blas")
+    params = paper_preset(job["env_id"], job["p"])
+    params["total_steps"] = max(params["total_steps"], job["steps"])
+    config = PPOConfig(**params)
+    base_rss = _rss_mib("VmRSS")
+    size = job["size"]
+    if job["learner"] == "torch":
+        trainer: Any = PPOTrainer(config)
+        obs_dim, continuous = trainer.obs_dim, trainer.continuous
+    else:
+        trainer = SeedBatchTrainer.from_seeds(config, list(range(size)))
+        obs_dim, continuous = trainer.obs_dim, trainer.continuous
+    n_out = trainer.act_dim
     phases = dict.fromkeys(PHASES, 0.0)
     start = time.perf_counter()
-    while trainer.env_steps < steps:
+    while trainer.env_steps < job["steps"]:
         trainer.train_iteration()
         for name in PHASES:
             phases[name] += trainer.last_timings[name]
-    elapsed = time.perf_counter() - start
-    collected = trainer.env_steps
+    seconds = time.perf_counter() - start
+    steps = trainer.env_steps * size
     trainer.close()
-    return TrainResult(collected, elapsed, phases)
+    return {"steps": steps, "seconds": seconds, "phases": phases,
+            "flops": update_flops(config, obs_dim, n_out, continuous) * steps / config.rollout_steps,
+            "peak_rss": _rss_mib("VmHWM"), "base_rss": base_rss}
+
+
+def run_worker(job: dict[str, Any]) -> dict[str, Any]:
+    proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(job)], capture_output=True,
+                          text=True, check=False, cwd=ROOT)
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {job} failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--cases", nargs="+", choices=[c.name for c in CASES], default=[c.name for c in CASES],
+                        help="which environments (default: all five)")
+    parser.add_argument("--sizes", nargs="+", type=int, default=[1, 2, 5, 10],
+                        help="batch sizes S of the seed-batched learner (default 1 2 5 10)")
     parser.add_argument("--steps", type=int, default=None,
-                        help="training env steps per case, rounded up to whole rollouts (default: " +
+                        help="env steps per member, rounded up to whole rollouts (default: " +
                              ", ".join(f"{c.name} {c.steps}" for c in CASES) + ")")
+    parser.add_argument("--p", type=float, default=1.0, help="subsample fraction p (default 1: vanilla)")
     parser.add_argument("--raw-seconds", type=float, default=2.0,
                         help="seconds of random-action stepping for each raw rate (default 2)")
-    parser.add_argument("--cases", nargs="+", choices=[c.name for c in CASES],
-                        default=[c.name for c in CASES], help="which cases to run (default: all)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as a Tune trial)")
+    parser.add_argument("--no-torch", action="store_true", help="skip the torch PPOTrainer baseline")
+    parser.add_argument("--json", type=Path, help="also write every measurement here")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
     warning = load_warning()
     if warning:
         print(warning)
-    print(f"at start: {load_line()}; torch {torch.__version__}, {args.threads} thread(s), "
-          f"{os.cpu_count()} CPUs")
+    print(f"at start: {load_line()}; one torch thread, one BLAS thread, {os.cpu_count()} CPUs; p={args.p:g}")
 
-    chosen = [c for c in CASES if c.name in args.cases]
-    raw: dict[str, float] = {}
-    results: dict[str, TrainResult] = {}
-    for case in chosen:
-        if case.env_id not in raw:
-            raw[case.env_id] = raw_sps(case.env_id, args.raw_seconds, args.seed)
-        results[case.name] = train_sps(case.env_id, case.p, args.steps or case.steps, args.seed)
-        r = results[case.name]
-        print(f"  {case.name}: {r.steps} steps in {r.seconds:.1f}s", flush=True)
+    results: list[dict[str, Any]] = []
+    for case in (c for c in CASES if c.name in args.cases):
+        raw = raw_sps(case.env_id, args.raw_seconds)
+        jobs = [] if args.no_torch else [("torch", 1)]
+        jobs += [("batched", s) for s in args.sizes]
+        for learner, size in jobs:
+            job = {"env_id": case.env_id, "p": args.p, "steps": args.steps or case.steps, "learner": learner,
+                   "size": size}
+            r = run_worker(job) | job | {"raw": raw}
+            results.append(r)
+            print(f"  {case.env_id} {learner} S={size}: {r['steps']} steps in {r['seconds']:.1f}s", flush=True)
 
     print()
-    print(f"| case | raw steps/s | train steps/s | train/raw | vs vanilla | acting | gae | update | eval "
-          f"| raw us/step | acting us/step |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for case in chosen:
-        r = results[case.name]
-        vanilla = next((results[c.name] for c in chosen if c.env_id == case.env_id and c.p == 1.0), None)
-        vs_vanilla = f"{r.sps / vanilla.sps:.2f}" if vanilla else "n/a"
-        total = sum(r.phases.values())
-        split = " | ".join(f"{r.phases[name] / total:.2f}" for name in PHASES)
-        print(f"| {case.env_id} p={case.p:g} | {raw[case.env_id]:.0f} | {r.sps:.0f} | "
-              f"{r.sps / raw[case.env_id]:.3f} | {vs_vanilla} | {split} | {1e6 / raw[case.env_id]:.1f} | "
-              f"{1e6 * r.phases['acting'] / r.steps:.1f} |")
-    print("\nacting..eval: fractions of the iterations' time. raw us/step: random actions, resets included; "
-          "acting us/step: environment step plus policy, per training step")
+    print("| env | raw steps/s | learner | S | steps/s (sum) | x raw | x torch | acting | gae | update | eval "
+          "| update GFLOP/s | MiB/seed |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in results:
+        rate = r["steps"] / r["seconds"]
+        torch_r = next((t for t in results if t["env_id"] == r["env_id"] and t["learner"] == "torch"), None)
+        vs_torch = f"{rate / (torch_r['steps'] / torch_r['seconds']):.2f}" if torch_r else "n/a"
+        total = sum(r["phases"].values())
+        split = " | ".join(f"{r['phases'][name] / total:.2f}" for name in PHASES)
+        gflops = r["flops"] / r["phases"]["update"] / 1e9
+        per_seed = (r["peak_rss"] - r["base_rss"]) / r["size"]
+        print(f"| {r['env_id']} | {r['raw']:.0f} | {r['learner']} | {r['size']} | {rate:.0f} | {rate / r['raw']:.2f} "
+              f"| {vs_torch} | {split} | {gflops:.0f} | {per_seed:.1f} |")
+    print("\nx raw: summed training env steps/s over one raw env's random-action steps/s; acting..eval: "
+          "fractions of the iterations' time; MiB/seed: (peak RSS - RSS after imports) / S")
     print(f"at end: {load_line()}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
     return 0
 
 

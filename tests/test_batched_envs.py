@@ -104,7 +104,7 @@ def test_batched_discrete_sampling_is_numpy_actors_sampling() -> None:
         obs = rng.normal(scale=3.0, size=(5, 4)).astype(np.float32)
         uniforms = rng.random(5)
         logits = policy.forward(obs)
-        ours = policy.sample_discrete(logits.copy(), uniforms)
+        ours = policy.sample_discrete(logits.copy(), uniforms.astype(np.float32))
         for i, single in enumerate(singles):
             np.testing.assert_array_equal(logits[i], single.mlp(obs[i]))
             assert ours[i] == single.sample(obs[i], _Fixed(uniforms[i]))

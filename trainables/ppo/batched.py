@@ -187,12 +187,18 @@ class _Member:
 class _Policy:
     """The live members' actor for acting: one batched forward for one observation per member.
 
-    Built after each update (the parameters do not change during a rollout or an evaluation).
+    Built after each update (the parameters do not change during a rollout or an evaluation). The layers
+    write into buffers allocated once; ``forward`` returns a new array, which the caller may modify.
     """
 
     def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray], log_std: np.ndarray | None,
                  low: np.ndarray | None, high: np.ndarray | None) -> None:
         self.weights, self.biases = weights, biases
+        stack = weights[0].shape[0]
+        self._hidden = [(w, b, np.empty((stack, 1, w.shape[2]), dtype=np.float32))
+                        for w, b in zip(weights[:-1], biases[:-1])]
+        self._out_w, self._out_b = weights[-1], biases[-1]
+        self._last_action = np.int64(weights[-1].shape[2] - 1)
         self.continuous = log_std is not None
         if log_std is not None:
             assert low is not None and high is not None
@@ -201,29 +207,34 @@ class _Policy:
             self.half_range = (np.asarray(high, dtype=np.float64) - self.low) / 2.0
 
     def forward(self, obs: np.ndarray) -> np.ndarray:
-        """obs (S, obs_dim) float32 -> logits or means (S, out)."""
+        """obs (S, obs_dim) float32 -> logits or means (S, out): NumpyMLP's arithmetic, member by member
+        (x @ w, + b, ReLU), one GEMV per member and layer."""
         x = obs[:, None, :]
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = np.matmul(x, w)
-            x += b
-            if i < last:
-                np.maximum(x, 0.0, out=x)
-        return x[:, 0, :]
+        matmul, add, maximum = np.matmul, np.add, np.maximum
+        for w, b, h in self._hidden:
+            matmul(x, w, out=h)
+            add(h, b, out=h)
+            maximum(h, 0.0, out=h)
+            x = h
+        out = matmul(x, self._out_w)
+        out += self._out_b
+        return out[:, 0, :]
 
-    @staticmethod
-    def sample_discrete(logits: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
-        """Inverse-CDF draw of softmax(logits) (S, A) with one uniform per member (S,), float64: the
-        arithmetic of ``NumpyActor.sample`` row by row (its threshold u * cdf[-1] is float32)."""
-        z = logits - logits.max(axis=1, keepdims=True)
-        np.exp(z, out=z)
-        cdf = np.cumsum(z, axis=1)
-        threshold = uniforms.astype(np.float32) * cdf[:, -1]
-        index = (cdf <= threshold[:, None]).sum(axis=1)
-        return np.minimum(index, logits.shape[1] - 1, out=index)
+    def sample_discrete(self, logits: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
+        """Inverse-CDF draw of softmax(logits) (S, A) with one uniform per member (S,) float32: the
+        arithmetic of ``NumpyActor.sample`` row by row (its threshold u * cdf[-1] is float32, the uniform
+        cast to float32 first). Modifies ``logits``."""
+        logits -= np.maximum.reduce(logits, axis=1, keepdims=True)
+        np.exp(logits, out=logits)
+        cdf = np.add.accumulate(logits, axis=1)
+        threshold = uniforms * cdf[:, -1]
+        # searchsorted(cdf, threshold, side="right") is the count of cdf entries <= threshold.
+        index = np.add.reduce(cdf <= threshold[:, None], axis=1)
+        return np.minimum(index, self._last_action, out=index)
 
     def sample_continuous(self, means: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        """Pre-tanh samples u = mean + std * float32(N(0, 1) draw), (S, A) float32 (``NumpyActor``)."""
+        """Pre-tanh samples u = mean + std * float32(N(0, 1) draw), (S, A) float32 (``NumpyActor``).
+        Modifies ``means``."""
         means += np.multiply(self.std, noise, dtype=np.float32)
         return means
 
@@ -408,7 +419,8 @@ class SeedBatchTrainer:
         T = self.config.rollout_steps
         if self.continuous:
             return np.stack([m.rng_act.standard_normal((T, self.act_dim)) for m in members], axis=1)
-        return np.stack([m.rng_act.random(T) for m in members], axis=1)
+        # NumpyActor multiplies the float64 uniform with a float32 value: the uniform is cast first.
+        return np.stack([m.rng_act.random(T) for m in members], axis=1).astype(np.float32)
 
     def _buffers(self, S: int) -> tuple[np.ndarray, ...]:
         T = self.config.rollout_steps
@@ -435,10 +447,10 @@ class SeedBatchTrainer:
         lockstep = not isinstance(envs, GymEnvs)
         raw, raw_next = self._raw, np.empty_like(self._raw)
         episode_return = np.array([m.episode_return for m in members])
-        episode_length = np.array([m.episode_length for m in members], dtype=np.int64)
-        logs = [m.episode_actions for m in members]
+        carried = [m.episode_actions for m in members]  # the running episodes' actions so far
         finished: list[list[float]] = [[] for _ in range(S)]
         forward, sample = policy.forward, policy.sample_discrete
+        logical_or = np.logical_or
         for t in range(T):
             obs = obs_buf[t]
             obs[...] = raw  # float32, as np.asarray(raw, dtype=float32) per member
@@ -454,25 +466,27 @@ class SeedBatchTrainer:
             rewards, terminated, truncated = envs.step(env_actions, raw_next)
             rew_buf[t] = rewards
             term_buf[t] = terminated
-            ended = terminated | truncated
-            end_buf[t] = ended
+            ended = logical_or(terminated, truncated, out=end_buf[t])
             episode_return += rewards
-            episode_length += 1
-            for log, a in zip(logs, env_actions):
-                log.append(a)
             if ended.any():
                 for i in np.flatnonzero(ended).tolist():
                     # The final observation, not the reset one: truncation bootstraps from it (gae.py).
                     next_buf[t, i] = raw_next[i]
                     finished[i].append(float(episode_return[i]))
                     raw_next[i] = self._start_episode(i, members[i])
-                    logs[i] = members[i].episode_actions
                     episode_return[i] = 0.0
-                    episode_length[i] = 0
             raw, raw_next = raw_next, raw
         self._raw = raw
         for i, m in enumerate(members):
-            m.episode_return, m.episode_length = float(episode_return[i]), int(episode_length[i])
+            # The running episode's action log (replayed on restore) is rebuilt once per rollout from the
+            # stored actions instead of being appended to at every step: env actions are a function of
+            # the stored ones (to_env is elementwise, so the same numbers).
+            ends = np.flatnonzero(end_buf[:, i])
+            first = int(ends[-1]) + 1 if len(ends) else 0
+            tail = act_buf[first:, i]
+            actions = list(policy.to_env(tail)) if continuous else tail.tolist()
+            m.episode_actions = actions if len(ends) else carried[i] + actions
+            m.episode_return, m.episode_length = float(episode_return[i]), len(m.episode_actions)
             m.env_steps += T
         # A transition that did not end its episode leads to the next stored one's observation.
         follows = ~end_buf[:-1]
@@ -823,40 +837,46 @@ class SeedBatchTrainer:
         S = len(members)
         slots = list(range(S)) if slots is None else list(slots)
         policy = self._policy()
+        envs = self._eval_envs
+        lockstep = not isinstance(envs, GymEnvs)
+        normalized = c.normalize_observations
         raw, raw_next = np.zeros((S, self.obs_dim)), np.zeros((S, self.obs_dim))
         episode = dict.fromkeys(slots, 0)
         returns: dict[int, list[float]] = {i: [] for i in slots}
-        totals = np.zeros(S)
+        totals = np.zeros(S)  # only the running members' entries are read
         for i in slots:
-            raw[i] = self._eval_envs.reset(i, EVAL_SEED_OFFSET + 1000 * members[i].config.seed)
+            raw[i] = envs.reset(i, EVAL_SEED_OFFSET + 1000 * members[i].config.seed)
+        running = np.zeros(S, dtype=bool)
+        running[slots] = True
         active = list(slots)
         obs = np.zeros((S, self.obs_dim), dtype=np.float32)
-        lockstep = not isinstance(self._eval_envs, GymEnvs)
         while active:
-            for i in active:
-                obs[i] = members[i].normalize_obs(raw[i], update=False)
+            if normalized:
+                for i in active:
+                    obs[i] = members[i].normalize_obs(raw[i], update=False)
+            else:
+                obs[...] = raw
             out = policy.forward(obs)
             if self.continuous:
                 env_actions: Any = policy.to_env(out)
             else:
                 action = out.argmax(axis=1)
                 env_actions = action if lockstep else action.tolist()
-            rewards, terminated, truncated = self._eval_envs.step(env_actions, raw_next, active)
-            still = []
-            for i in active:
-                totals[i] += rewards[i]
-                raw[i] = raw_next[i]
-                if terminated[i] or truncated[i]:
+            rewards, terminated, truncated = envs.step(env_actions, raw_next, active)
+            totals += rewards
+            raw, raw_next = raw_next, raw
+            ended = np.logical_or(terminated, truncated)
+            ended &= running
+            if ended.any():
+                for i in np.flatnonzero(ended).tolist():
                     returns[i].append(float(totals[i]))
                     totals[i] = 0.0
                     episode[i] += 1
                     if episode[i] < c.eval_episodes:
-                        raw[i] = self._eval_envs.reset(
-                            i, EVAL_SEED_OFFSET + 1000 * members[i].config.seed + episode[i])
-                        still.append(i)
-                else:
-                    still.append(i)
-            active = still
+                        raw[i] = envs.reset(i, EVAL_SEED_OFFSET + 1000 * members[i].config.seed + episode[i])
+                    else:
+                        running[i] = False
+                active = np.flatnonzero(running).tolist()
         return {i: float(np.mean(returns[i])) for i in slots}
 
     # ------------------------------------------------------------------ one iteration

@@ -47,6 +47,11 @@ class GymEnvs:
     def __init__(self, envs: Sequence[gym.Env]) -> None:
         self.envs = list(envs)
         self._steps = [env.step for env in self.envs]
+        self._results = self._result_arrays()
+
+    def _result_arrays(self) -> StepResult:
+        n = len(self.envs)
+        return np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -58,12 +63,10 @@ class GymEnvs:
 
     def step(self, actions: Sequence[Any], out: np.ndarray, slots: Sequence[int] | None = None) -> StepResult:
         """Step the members ``slots`` (all when None) with ``actions[slot]``; their next raw observations
-        go into ``out[slot]`` (out (S, obs_dim) float64). Entries of members not stepped are left alone."""
-        n = len(self.envs)
-        rewards = np.zeros(n)
-        terminated = np.zeros(n, dtype=bool)
-        truncated = np.zeros(n, dtype=bool)
-        for i in range(n) if slots is None else slots:
+        go into ``out[slot]`` (out (S, obs_dim) float64). The returned arrays are reused by the next call;
+        entries of members not stepped hold stale values."""
+        rewards, terminated, truncated = self._results
+        for i in range(len(self.envs)) if slots is None else slots:
             obs, reward, term, trunc, _ = self._steps[i](actions[i])
             out[i] = obs
             rewards[i] = reward
@@ -86,6 +89,7 @@ class GymEnvs:
                 env.close()
         self.envs = [self.envs[i] for i in slots]
         self._steps = [env.step for env in self.envs]
+        self._results = self._result_arrays()
 
     def close(self) -> None:
         for env in self.envs:
@@ -135,11 +139,13 @@ class CartPoleLockstep:
         # The physical constants are read from gymnasium's env, not restated here.
         self._gravity, self._masspole, self._total_mass = p.gravity, p.masspole, p.total_mass
         self._length, self._polemass_length = p.length, p.polemass_length
-        self._force_mag, self._tau = p.force_mag, p.tau
-        self._theta_threshold, self._x_threshold = p.theta_threshold_radians, p.x_threshold
+        self._tau = p.tau
+        self._forces = np.array([-p.force_mag, p.force_mag])
+        self._thresholds = np.array([[p.x_threshold], [p.theta_threshold_radians]])
         self.max_episode_steps = _max_episode_steps(self.envs[0])
         self.state = np.zeros((4, len(self.envs)))
         self.elapsed = np.zeros(len(self.envs), dtype=np.int64)
+        self._rewards = np.ones(len(self.envs))
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -154,32 +160,36 @@ class CartPoleLockstep:
     def _dynamics(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One Euler step of state (4, k) under actions (k,) in {0, 1}: (new state (4, k), terminated (k,)).
 
-        The operations and their order are CartPoleEnv.step's, so every element is computed exactly as the
-        single env computes it.
+        Every element is computed with CartPoleEnv.step's float64 operations in its order; only the
+        bookkeeping around them is vectorised: the force is looked up (exactly +-force_mag), the four
+        Euler updates x + tau * x' are one array operation, and |x| > threshold is the env's
+        x < -threshold or x > threshold.
         """
         x, x_dot, theta, theta_dot = state
-        force = np.where(actions == 1, self._force_mag, -self._force_mag)
+        force = self._forces[actions]
         costheta = np.cos(theta)
         sintheta = np.sin(theta)
         temp = (force + self._polemass_length * np.square(theta_dot) * sintheta) / self._total_mass
         thetaacc = (self._gravity * sintheta - costheta * temp) / (
             self._length * (4.0 / 3.0 - self._masspole * np.square(costheta) / self._total_mass))
         xacc = temp - self._polemass_length * thetaacc * costheta / self._total_mass
-        x = x + self._tau * x_dot
-        x_dot = x_dot + self._tau * xacc
-        theta = theta + self._tau * theta_dot
-        theta_dot = theta_dot + self._tau * thetaacc
-        new_state = np.stack((x, x_dot, theta, theta_dot))
-        terminated = ((x < -self._x_threshold) | (x > self._x_threshold)
-                      | (theta < -self._theta_threshold) | (theta > self._theta_threshold))
-        return new_state, terminated
+        rates = np.empty_like(state)
+        rates[0] = x_dot
+        rates[1] = xacc
+        rates[2] = theta_dot
+        rates[3] = thetaacc
+        rates *= self._tau
+        rates += state
+        outside = np.abs(rates[0::2]) > self._thresholds
+        return rates, np.logical_or(outside[0], outside[1])
 
     def step(self, actions: Sequence[Any] | np.ndarray, out: np.ndarray,
              slots: Sequence[int] | None = None) -> StepResult:
         """Step every member with ``actions`` (S,) in {0, 1}; next raw observations into ``out`` (S, 4).
 
         ``slots`` is accepted for the GymEnvs interface: all members are stepped anyway (it costs the
-        same), and a caller that names slots ignores the others' results.
+        same), and a caller that names slots ignores the others' results. The rewards array returned is
+        shared between calls: read it, do not modify it.
         """
         self.state, terminated = self._dynamics(self.state, np.asarray(actions))
         self.elapsed += 1
@@ -187,7 +197,7 @@ class CartPoleLockstep:
         # The single env returns np.array(state, dtype=float32); the learner receives it as float64.
         out[:] = self.state.T.astype(np.float32)
         # Reward 1 for every step, the terminating one included (CartPole-v1's default reward).
-        return np.ones(len(self.envs)), terminated, truncated
+        return self._rewards, terminated, truncated
 
     def replay(self, slot: int, seed: int, actions: Sequence[Any]) -> np.ndarray:
         """Reset member ``slot`` with ``seed`` and take ``actions`` with the same dynamics."""
@@ -208,6 +218,7 @@ class CartPoleLockstep:
         self.envs = [self.envs[i] for i in slots]
         self.state = self.state[:, list(slots)]
         self.elapsed = self.elapsed[list(slots)]
+        self._rewards = np.ones(len(self.envs))
 
     def close(self) -> None:
         for env in self.envs:

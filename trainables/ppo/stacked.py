@@ -86,7 +86,7 @@ class Layout:
 
 class MLPCache(NamedTuple):
     """What the backward pass needs: the layers' inputs (``inputs[0]`` the observations (S, B, in)) and
-    the ReLU masks of the hidden layers (S, B, width) bool."""
+    the ReLU masks of the hidden layers (S, B, width), 1 where the unit fired, else 0."""
 
     inputs: list[np.ndarray]
     masks: list[np.ndarray]
@@ -107,10 +107,11 @@ def mlp_forward(weights: list[np.ndarray], biases: list[np.ndarray], x: np.ndarr
         z = np.matmul(x, w)
         z += b
         if i < last:
-            # ReLU as a multiply by the mask (cheaper than np.maximum, which is NaN-aware); the mask is
-            # what the backward pass needs anyway. NaN stays NaN (NaN > 0 is False, 0 * NaN is NaN).
-            mask = z > 0
-            np.multiply(z, mask, out=z)
+            # ReLU as a multiply by a float 0/1 mask: cheaper than np.maximum (NaN-aware) and than a
+            # multiply by a bool mask (cast chunk by chunk), and the backward pass needs the mask anyway.
+            # NaN stays NaN (NaN > 0 is False, 0 * NaN is NaN).
+            mask = (z > 0).astype(z.dtype)
+            z *= mask
             if keep:
                 masks.append(mask)
         x = z
@@ -159,29 +160,31 @@ def surrogate_grad(log_prob: np.ndarray, old_log_prob: np.ndarray, advantages: n
                    clip_coef: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """PPO's clipped surrogate on a minibatch, as the torch trainer computes it.
 
-    log_prob, old_log_prob, advantages (S, B); clip_coef (S, 1). Returns (policy_loss (S,),
+    log_prob, old_log_prob, advantages (S, B); clip_coef (S, 1) float64. Returns (policy_loss (S,),
     d policy_loss / d log_prob (S, B), k1 KL (S,), clip fraction (S,)).
+
+    The gradient of min(s1, s2), s1 = r A, s2 = clamp(r) A, with respect to r is A where s1 < s2 (s1's
+    branch) or where the clamp passes the gradient (r inside its closed bounds, exactly where
+    clamp(r) == r; there s1 == s2), else 0. torch gives a tie s1 == s2 with r outside the bounds half the
+    gradient (0.5 A); such a tie needs A = 0 (up to rounding), where both are 0.
     """
     n = log_prob.shape[1]
     dtype = log_prob.dtype
     log_ratio = log_prob - old_log_prob
     ratio = np.exp(log_ratio)
-    low = (1.0 - clip_coef).astype(dtype)
-    high = (1.0 + clip_coef).astype(dtype)
-    clipped = np.minimum(np.maximum(ratio, low), high)
+    # The bounds are Python floats 1 -+ clip cast to the tensor dtype, as torch's clamp takes them.
+    clipped = np.minimum(np.maximum(ratio, (1.0 - clip_coef).astype(dtype)), (1.0 + clip_coef).astype(dtype))
     s1 = ratio * advantages
     s2 = clipped * advantages
-    policy_loss = -np.minimum(s1, s2).mean(axis=1)
-    # d min(s1, s2) / d ratio: s1's branch is adv; s2's is adv where the clamp passes the gradient
-    # (ratio inside [low, high]) and 0 outside; torch splits a tie (s1 == s2) half and half. Inside the
-    # bounds s1 == s2 always, so the weight is 1 there; outside it is 1, 0.5 or 0 by the comparison.
-    inside = (ratio >= low) & (ratio <= high)
-    weight = np.where(inside, 1.0, (s1 < s2) + 0.5 * (s1 == s2)).astype(dtype)
-    d_log_prob = weight * advantages
-    d_log_prob *= ratio
+    # Means as sums divided by n, as torch's mean.
+    policy_loss = -(np.add.reduce(np.minimum(s1, s2), axis=1) / n)
+    passes = np.logical_or(s1 < s2, clipped == ratio)
+    # d/d log r = d/d r * r, and d policy_loss / d s = -1 / n: (r A) * passes * (-1 / n).
+    d_log_prob = s1 * passes
     d_log_prob *= dtype.type(-1.0 / n)
-    kl = -log_ratio.mean(axis=1)
-    clip_fraction = (np.abs(ratio - 1.0) > clip_coef.astype(dtype)).mean(axis=1, dtype=dtype)
+    kl = -(np.add.reduce(log_ratio, axis=1) / n)
+    ratio -= 1.0
+    clip_fraction = (np.add.reduce(np.abs(ratio) > clip_coef.astype(dtype), axis=1) / n).astype(dtype)
     return policy_loss, d_log_prob, kl, clip_fraction
 
 
@@ -198,24 +201,27 @@ class CategoricalHead:
     def loss_grad(logits: np.ndarray, actions: np.ndarray, old_log_prob: np.ndarray, advantages: np.ndarray,
                   clip_coef: np.ndarray, ent_coef: np.ndarray) -> tuple[SurrogateStats, np.ndarray]:
         """Actor loss = policy_loss - ent_coef * mean entropy, per member; returns the statistics and
-        d loss / d logits (S, B, A). clip_coef, ent_coef (S, 1)."""
+        d loss / d logits (S, B, A). clip_coef, ent_coef (S, 1) float64."""
         n = logits.shape[1]
         dtype = logits.dtype
         log_probs = _log_softmax(logits)
         probs = np.exp(log_probs)
-        entropy = -(probs * log_probs).sum(axis=-1)  # (S, B)
+        plogp = probs * log_probs
+        entropy = -np.add.reduce(plogp, axis=-1)  # (S, B)
         onehot = actions[..., None] == np.arange(logits.shape[-1])
-        log_prob = np.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+        log_prob = np.add.reduce(log_probs * onehot, axis=-1)  # the taken action's (the others add 0)
         policy_loss, d_log_prob, kl, clip_fraction = surrogate_grad(log_prob, old_log_prob, advantages,
                                                                     clip_coef)
         # d log p_a / d z_j = [j = a] - p_j;  d H / d z_j = -p_j (log p_j + H).
-        d_entropy = (-ent_coef / n).astype(dtype)  # (S, 1): d loss / d H_i
-        inner = log_probs + entropy[..., None]
-        inner *= d_entropy[..., None]
-        inner += d_log_prob[..., None]
-        d_logits = -probs * inner
+        d_entropy = (-ent_coef / n).astype(dtype)[..., None]  # (S, 1, 1): d loss / d H_i
+        log_probs += entropy[..., None]
+        log_probs *= d_entropy
+        log_probs += d_log_prob[..., None]
+        d_logits = np.multiply(probs, log_probs, out=probs)
+        np.negative(d_logits, out=d_logits)
         d_logits += onehot * d_log_prob[..., None]
-        stats = SurrogateStats(policy_loss, entropy.mean(axis=1), kl, clip_fraction)
+        mean_entropy = np.add.reduce(entropy, axis=1) / n
+        stats = SurrogateStats(policy_loss, mean_entropy, kl, clip_fraction)
         return stats, d_logits
 
 
