@@ -1,14 +1,17 @@
 """Throughput of the PPO learners against the raw environment, run by hand (not CI).
 
-    python benchmarks/throughput.py                                  # five envs, S = 1 2 5 10 (~5 min)
-    python benchmarks/throughput.py --cases cartpole hopper --sizes 5 --steps 8400 --raw-seconds 1
+    python benchmarks/throughput.py                                  # five envs, S = 1 2 5 10 (~6 min)
+    python benchmarks/throughput.py --cases cartpole hopper --sizes 5 --steps 8400 --raw-seconds 0.5
+    python benchmarks/throughput.py --repeats 3                      # the median of 3 runs per case
     python benchmarks/throughput.py --cases hopper --p 0.75          # Method 3 at p = 0.75
 
 For every environment (paper preset at the given p), measured in this run on this machine, on one core
 (one torch thread, one numpy/BLAS thread, as one Tune trial):
 
 - raw: environment steps per second of the registered environment (``gym.make``) with random actions,
-  one environment, resets included, no policy;
+  one environment, resets included, no policy; measured in the learner's process right before and right
+  after its training run (the mean of the two), so that every ratio compares rates taken minutes apart
+  at most (the drift between the two is printed);
 - torch S=1: today's single-seed ``PPOTrainer.train_iteration()``;
 - batched S=n: ``SeedBatchTrainer`` training n seeds together: the summed env steps per second of all
   members (n x T per iteration over the iteration's wall time);
@@ -119,7 +122,9 @@ def _rss_mib(field: str) -> float:
 
 
 def worker(job: dict[str, Any]) -> dict[str, Any]:
-    """One learner in this process: train until ``steps`` env steps per member; rates and memory."""
+    """One learner in this process: the raw rate, training until ``budget`` env steps per member, the raw
+    rate again; rates and memory. The raw rate is the mean of the two, taken next to the training run:
+    this machine's speed drifts by 10-20% within minutes when other work shares its cores."""
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -131,7 +136,7 @@ def worker(job: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(1)
     threadpool_limits(1, user_api="blas")
     params = paper_preset(job["env_id"], job["p"])
-    params["total_steps"] = max(params["total_steps"], job["steps"])
+    params["total_steps"] = max(params["total_steps"], job["budget"])
     config = PPOConfig(**params)
     base_rss = _rss_mib("VmRSS")
     size = job["size"]
@@ -142,16 +147,19 @@ def worker(job: dict[str, Any]) -> dict[str, Any]:
         trainer = SeedBatchTrainer.from_seeds(config, list(range(size)))
         obs_dim, continuous = trainer.obs_dim, trainer.continuous
     n_out = trainer.act_dim
+    raw_before = raw_sps(job["env_id"], job["raw_seconds"])
     phases = dict.fromkeys(PHASES, 0.0)
     start = time.perf_counter()
-    while trainer.env_steps < job["steps"]:
+    while trainer.env_steps < job["budget"]:
         trainer.train_iteration()
         for name in PHASES:
             phases[name] += trainer.last_timings[name]
     seconds = time.perf_counter() - start
     steps = trainer.env_steps * size
     trainer.close()
-    return {"steps": steps, "seconds": seconds, "phases": phases,
+    raw_after = raw_sps(job["env_id"], job["raw_seconds"])
+    return {"steps": steps, "seconds": seconds, "phases": phases, "raw": (raw_before + raw_after) / 2,
+            "raw_drift": raw_after / raw_before - 1.0,
             "flops": update_flops(config, obs_dim, n_out, continuous) * steps / config.rollout_steps,
             "peak_rss": _rss_mib("VmHWM"), "base_rss": base_rss}
 
@@ -174,8 +182,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="env steps per member, rounded up to whole rollouts (default: " +
                              ", ".join(f"{c.name} {c.steps}" for c in CASES) + ")")
     parser.add_argument("--p", type=float, default=1.0, help="subsample fraction p (default 1: vanilla)")
-    parser.add_argument("--raw-seconds", type=float, default=2.0,
-                        help="seconds of random-action stepping for each raw rate (default 2)")
+    parser.add_argument("--raw-seconds", type=float, default=1.0,
+                        help="seconds of random-action stepping before and after each run (default 1)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs per learner and S; the one with the median ratio is shown (default 1)")
     parser.add_argument("--no-torch", action="store_true", help="skip the torch PPOTrainer baseline")
     parser.add_argument("--json", type=Path, help="also write every measurement here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -190,15 +200,18 @@ def main(argv: list[str] | None = None) -> int:
 
     results: list[dict[str, Any]] = []
     for case in (c for c in CASES if c.name in args.cases):
-        raw = raw_sps(case.env_id, args.raw_seconds)
         jobs = [] if args.no_torch else [("torch", 1)]
         jobs += [("batched", s) for s in args.sizes]
         for learner, size in jobs:
-            job = {"env_id": case.env_id, "p": args.p, "steps": args.steps or case.steps, "learner": learner,
-                   "size": size}
-            r = run_worker(job) | job | {"raw": raw}
+            job = {"env_id": case.env_id, "p": args.p, "budget": args.steps or case.steps, "learner": learner,
+                   "size": size, "raw_seconds": args.raw_seconds}
+            runs = [run_worker(job) for _ in range(args.repeats)]
+            # the repeat with the median ratio to the raw rate
+            runs.sort(key=lambda r: r["steps"] / r["seconds"] / r["raw"])
+            r = runs[len(runs) // 2] | job
             results.append(r)
-            print(f"  {case.env_id} {learner} S={size}: {r['steps']} steps in {r['seconds']:.1f}s", flush=True)
+            print(f"  {case.env_id} {learner} S={size}: {r['steps']} steps in {r['seconds']:.1f}s, raw "
+                  f"{r['raw']:.0f}/s (drift {100 * r['raw_drift']:+.0f}%)", flush=True)
 
     print()
     print("| env | raw steps/s | learner | S | steps/s (sum) | x raw | x torch | acting | gae | update | eval "

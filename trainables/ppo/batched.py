@@ -52,8 +52,8 @@ from trainables.ppo.metrics import Divergence
 from trainables.ppo.networks import (LOG_STD_MAX, LOG_STD_MIN, Critic, DiscreteActor, TanhGaussianActor,
                                      discrete_hidden)
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
-from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, clip_grad_norm,
-                                    mlp_backward, mlp_forward, value_loss_grad)
+from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, Workspace,
+                                    clip_grad_norm, mlp_backward, mlp_forward, value_loss_grad)
 from trainables.ppo.trainer import EVAL_SEED_OFFSET, make_env
 
 PER_MEMBER_FIELDS: tuple[str, ...] = (
@@ -61,6 +61,9 @@ PER_MEMBER_FIELDS: tuple[str, ...] = (
     "actor_max_grad_norm", "critic_max_grad_norm",
 )
 """The config fields in which the members of one batch may differ; all other fields must agree."""
+
+ROLLOUT_BLOCK = 256
+"""Rows per block of the forward passes over a whole rollout (old log-probs, values, kl_after)."""
 
 GRAD_NORM_NAMES: tuple[str, str] = ("actor_grad_norm", "critic_grad_norm")
 """``Divergence.metric`` of a non-finite pre-clip gradient norm of the actor / the critic."""
@@ -328,6 +331,9 @@ class SeedBatchTrainer:
         for slot, member in enumerate(self.members):
             self._raw[slot] = self._start_episode(slot, member)
         self._general_rollout = False  # tests set it to check the fast rollout loop against the general one
+        # Reused arrays (see stacked.Workspace): one per network for the update's forward and backward
+        # passes and gradients, one for the forward passes over whole rollouts.
+        self._actor_ws, self._critic_ws, self._rollout_ws = Workspace(), Workspace(), Workspace()
         self.last_timings: dict[str, float] = {}
 
     def _initial_networks(self, seed: int) -> tuple[torch.nn.Module, torch.nn.Module]:
@@ -573,7 +579,8 @@ class SeedBatchTrainer:
 
     # ------------------------------------------------------------------ GAE
     @staticmethod
-    def _rollout_forward(layout: Layout, params: np.ndarray, obs: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    def _rollout_forward(layout: Layout, params: np.ndarray, obs: np.ndarray, lengths: np.ndarray,
+                         workspace: Workspace | None = None) -> np.ndarray:
         """The network ``params`` (S, P) on each member's stored observations obs (S, N, obs_dim) ->
         (S, N, out); rows past a member's length are 0.
 
@@ -582,19 +589,26 @@ class SeedBatchTrainer:
         differently), and a member's padded length depends on the other members.
         """
         n_max = obs.shape[1]
+        out = np.zeros((*obs.shape[:2], layout.sizes[-1]), dtype=np.float32)
+        # In blocks of ROLLOUT_BLOCK rows: the layers' (S, block, width) arrays stay in the CPU's cache
+        # (a whole rollout's are several MB, and every elementwise pass over them would go to memory).
         if (lengths == n_max).all():
             weights, biases, _ = layout.views(params)
-            return mlp_forward(weights, biases, obs)[0]
-        out = np.zeros((*obs.shape[:2], layout.sizes[-1]), dtype=np.float32)
+            for start in range(0, n_max, ROLLOUT_BLOCK):
+                rows = slice(start, start + ROLLOUT_BLOCK)
+                out[:, rows] = mlp_forward(weights, biases, obs[:, rows], workspace=workspace)[0]
+            return out
         for i, n in enumerate(lengths.tolist()):
             weights, biases, _ = layout.views(params[i:i + 1])
-            out[i, :n] = mlp_forward(weights, biases, obs[i:i + 1, :n])[0][0]
+            for start in range(0, n, ROLLOUT_BLOCK):
+                rows = slice(start, min(start + ROLLOUT_BLOCK, n))
+                out[i, rows] = mlp_forward(weights, biases, obs[i:i + 1, rows])[0][0]
         return out
 
     def _actor_log_prob(self, params: np.ndarray, obs: np.ndarray, actions: np.ndarray,
                         squash: np.ndarray | None, lengths: np.ndarray) -> np.ndarray:
         """log pi(a | s) of the stored actions, (S, N) float32, for the members whose actor is ``params``."""
-        out = self._rollout_forward(self._actor_layout, params, obs, lengths)
+        out = self._rollout_forward(self._actor_layout, params, obs, lengths, self._rollout_ws)
         log_std = self._actor_layout.views(params)[2]
         if self.continuous:
             assert squash is not None
@@ -612,7 +626,7 @@ class SeedBatchTrainer:
         old_log_prob = self._actor_log_prob(self._actor_params, rollouts.obs, rollouts.actions, squash,
                                             rollouts.lengths)
         values = self._rollout_forward(self._critic_layout, self._critic_params, rollouts.obs,
-                                       rollouts.lengths)[..., 0].astype(np.float64)
+                                       rollouts.lengths, self._rollout_ws)[..., 0].astype(np.float64)
         cw, cb, _ = self._critic_layout.views(self._critic_params)
         # V of the next observation is V of the next stored observation, except at an episode end (the
         # final observation) and after the rollout's last transition: only those rows need a forward.
@@ -749,19 +763,19 @@ class SeedBatchTrainer:
             actor_params, critic_params = self._actor_params, self._critic_params
         else:
             actor_params, critic_params = self._actor_params[rows], self._critic_params[rows]
-        actor_grad = np.empty_like(actor_params)
+        actor_grad = self._actor_ws.get("grad", actor_params.shape, actor_params.dtype)
         stats = self._policy_gradient(actor_params, actor_grad, obs, data, sel, mb, hyper.clip[sel],
-                                         hyper.ent[sel])
+                                      hyper.ent[sel])
         actor_norm = clip_grad_norm(actor_grad, hyper.actor_max_norm[sel])
         self._actor_opt.step(actor_params, actor_grad, hyper.actor_lr[sel], rows)
 
         cw, cb, _ = self._critic_layout.views(critic_params)
-        critic_grad = np.empty_like(critic_params)
+        critic_grad = self._critic_ws.get("grad", critic_params.shape, critic_params.dtype)
         gw, gb, _ = self._critic_layout.views(critic_grad)
-        values, cache = mlp_forward(cw, cb, obs, keep=True)
+        values, cache = mlp_forward(cw, cb, obs, keep=True, workspace=self._critic_ws)
         critic_loss, d_values = value_loss_grad(values[..., 0], data.returns[sel, mb])
         assert cache is not None
-        mlp_backward(cw, cache, d_values[..., None], gw, gb)
+        mlp_backward(cw, cache, d_values[..., None], gw, gb, self._critic_ws)
         critic_norm = clip_grad_norm(critic_grad, hyper.critic_max_norm[sel])
         self._critic_opt.step(critic_params, critic_grad, hyper.critic_lr[sel], rows)
         if rows is not None:
@@ -776,7 +790,7 @@ class SeedBatchTrainer:
         returns the minibatch statistics."""
         weights, biases, log_std = self._actor_layout.views(params)
         gw, gb, g_log_std = self._actor_layout.views(grad)
-        out, cache = mlp_forward(weights, biases, obs, keep=True)
+        out, cache = mlp_forward(weights, biases, obs, keep=True, workspace=self._actor_ws)
         assert cache is not None
         if self.continuous:
             assert data.squash is not None and g_log_std is not None
@@ -787,7 +801,7 @@ class SeedBatchTrainer:
         else:
             stats, d_out = CategoricalHead.loss_grad(out, data.actions[sel, mb], data.old_log_prob[sel, mb],
                                                      data.advantages[sel, mb], clip, ent)
-        mlp_backward(weights, cache, d_out, gw, gb)
+        mlp_backward(weights, cache, d_out, gw, gb, self._actor_ws)
         return stats
 
     def _gradient_diagnostics(self, data: SeedBatch, steps: list[tuple[np.ndarray | None, int, int]],

@@ -92,11 +92,34 @@ class MLPCache(NamedTuple):
     masks: list[np.ndarray]
 
 
+class Workspace:
+    """Arrays kept from one call to the next, by name and shape.
+
+    An update allocates and frees the same large (S, B, width) arrays at every minibatch step; glibc then
+    returns their memory to the OS and page-faults it back in at the next step, which cost about 10% of
+    a Hopper update here. Reusing them avoids that. A workspace's arrays are overwritten by the next
+    call that uses the same workspace, so a forward pass's cache must be consumed (by the backward pass)
+    before the next forward pass with the same workspace.
+    """
+
+    def __init__(self) -> None:
+        self._arrays: dict[object, np.ndarray] = {}
+
+    def get(self, key: object, shape: tuple[int, ...], dtype: np.dtype | type) -> np.ndarray:
+        """An uninitialised array of this shape and dtype, the same one as the last call with ``key``
+        when the shape and dtype match."""
+        array = self._arrays.get(key)
+        if array is None or array.shape != shape or array.dtype != dtype:
+            array = self._arrays[key] = np.empty(shape, dtype=dtype)
+        return array
+
+
 def mlp_forward(weights: list[np.ndarray], biases: list[np.ndarray], x: np.ndarray,
-                keep: bool = False) -> tuple[np.ndarray, MLPCache | None]:
+                keep: bool = False, workspace: Workspace | None = None) -> tuple[np.ndarray, MLPCache | None]:
     """x (S, B, in) -> output (S, B, out): Linear layers with ReLU between them, as ``networks.mlp``.
 
-    With ``keep`` the cache for :func:`mlp_backward` is returned too.
+    With ``keep`` the cache for :func:`mlp_backward` is returned too. With a ``workspace`` the hidden
+    layers' arrays are the workspace's (the output is always a new array).
     """
     inputs: list[np.ndarray] = []
     masks: list[np.ndarray] = []
@@ -104,16 +127,22 @@ def mlp_forward(weights: list[np.ndarray], biases: list[np.ndarray], x: np.ndarr
     for i, (w, b) in enumerate(zip(weights, biases)):
         if keep:
             inputs.append(x)
-        z = np.matmul(x, w)
+        shape = (*x.shape[:-1], w.shape[-1])
+        z = np.matmul(x, w) if workspace is None or i == last else np.matmul(
+            x, w, out=workspace.get(("z", i), shape, x.dtype))
         z += b
         if i < last:
-            # ReLU as a multiply by a float 0/1 mask: cheaper than np.maximum (NaN-aware) and than a
-            # multiply by a bool mask (cast chunk by chunk), and the backward pass needs the mask anyway.
-            # NaN stays NaN (NaN > 0 is False, 0 * NaN is NaN).
-            mask = (z > 0).astype(z.dtype)
-            z *= mask
             if keep:
+                # ReLU as a multiply by a float 0/1 mask, which the backward pass needs anyway: cheaper
+                # than np.maximum plus a mask, and than a multiply by a bool mask (cast chunk by chunk).
+                # NaN stays NaN (NaN > 0 is False, 0 * NaN is NaN).
+                mask = (np.empty(shape, dtype=z.dtype) if workspace is None
+                        else workspace.get(("mask", i), shape, z.dtype))
+                np.greater(z, 0.0, out=mask, casting="unsafe")
+                z *= mask
                 masks.append(mask)
+            else:
+                np.maximum(z, 0.0, out=z)
         x = z
     return x, (MLPCache(inputs, masks) if keep else None)
 
@@ -131,7 +160,8 @@ def _ones_row(stack: int, rows: int, dtype: np.dtype) -> np.ndarray:
 
 
 def mlp_backward(weights: list[np.ndarray], cache: MLPCache, d_out: np.ndarray,
-                 grad_weights: list[np.ndarray], grad_biases: list[np.ndarray]) -> None:
+                 grad_weights: list[np.ndarray], grad_biases: list[np.ndarray],
+                 workspace: Workspace | None = None) -> None:
     """Writes d loss / d W (S, in, out) and d loss / d b (S, 1, out) of every layer into the given views,
     from d_out = d loss / d output (S, B, out). The input gradient of the first layer is not needed."""
     d = d_out
@@ -141,7 +171,9 @@ def mlp_backward(weights: list[np.ndarray], cache: MLPCache, d_out: np.ndarray,
         np.matmul(x.transpose(0, 2, 1), d, out=grad_weights[i])
         np.matmul(ones, d, out=grad_biases[i])
         if i > 0:
-            d = np.matmul(d, weights[i].transpose(0, 2, 1))
+            w_t = weights[i].transpose(0, 2, 1)
+            d = np.matmul(d, w_t) if workspace is None else np.matmul(
+                d, w_t, out=workspace.get(("d", i), x.shape, d.dtype))
             np.multiply(d, cache.masks[i - 1], out=d)
 
 
@@ -350,6 +382,7 @@ class StackedAdam:
         self.exp_avg = np.zeros((stack, size), dtype=dtype)
         self.exp_avg_sq = np.zeros((stack, size), dtype=dtype)
         self.steps = np.zeros(stack, dtype=np.int64)
+        self._scratch = Workspace()
 
     def step(self, params: np.ndarray, grads: np.ndarray, lr: np.ndarray, rows: np.ndarray | None = None) -> None:
         """One step of the members ``rows`` (all when None): params and grads (len(rows), P) hold those
@@ -368,7 +401,7 @@ class StackedAdam:
         if self.weight_decay:
             params *= (1.0 - lr * self.weight_decay).astype(dtype)[:, None]
         # m <- m + (1 - beta1) (g - m): torch's lerp_ for a weight below 0.5.
-        delta = grads - exp_avg
+        delta = np.subtract(grads, exp_avg, out=self._scratch.get("delta", grads.shape, grads.dtype))
         delta *= dtype(1.0 - self.beta1)
         exp_avg += delta
         exp_avg_sq *= dtype(self.beta2)
