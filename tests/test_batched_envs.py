@@ -94,10 +94,11 @@ def stacked_policy(actors: list[torch.nn.Module], layout: Layout, low: np.ndarra
     return _Policy(weights, biases, log_std, low, high)
 
 
-def test_batched_discrete_sampling_is_numpy_actors_sampling() -> None:
+@pytest.mark.parametrize("n_actions", [1, 2, 3, 12])  # up to 8 column by column, beyond with reductions
+def test_batched_discrete_sampling_is_numpy_actors_sampling(n_actions: int) -> None:
     torch.manual_seed(0)
-    actors = [DiscreteActor(4, 3, 128) for _ in range(5)]
-    policy = stacked_policy(actors, Layout([4, 64, 128, 64, 3]))
+    actors = [DiscreteActor(4, n_actions, 128) for _ in range(5)]
+    policy = stacked_policy(actors, Layout([4, 64, 128, 64, n_actions]))
     singles = [NumpyActor(a) for a in actors]
     rng = np.random.default_rng(1)
     for _ in range(300):

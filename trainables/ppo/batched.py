@@ -53,7 +53,7 @@ from trainables.ppo.networks import (LOG_STD_MAX, LOG_STD_MIN, Critic, DiscreteA
                                      discrete_hidden)
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
 from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, Workspace,
-                                    clip_grad_norm, mlp_backward, mlp_forward, value_loss_grad)
+                                    clip_grad_norm, max_last, mlp_backward, mlp_forward, value_loss_grad)
 from trainables.ppo.trainer import EVAL_SEED_OFFSET, make_env
 
 PER_MEMBER_FIELDS: tuple[str, ...] = (
@@ -227,12 +227,24 @@ class _Policy:
         """Inverse-CDF draw of softmax(logits) (S, A) with one uniform per member (S,) float32: the
         arithmetic of ``NumpyActor.sample`` row by row (its threshold u * cdf[-1] is float32, the uniform
         cast to float32 first). Modifies ``logits``."""
-        logits -= np.maximum.reduce(logits, axis=1, keepdims=True)
+        # searchsorted(cdf, threshold, side="right") is the count of cdf entries <= threshold. For a few
+        # actions column by column (a reduction over a short axis costs an inner loop per row): the
+        # same max, the same left-to-right running sum as cumsum, the same count.
+        n = logits.shape[1]
+        logits -= max_last(logits)[:, None]
         np.exp(logits, out=logits)
-        cdf = np.add.accumulate(logits, axis=1)
-        threshold = uniforms * cdf[:, -1]
-        # searchsorted(cdf, threshold, side="right") is the count of cdf entries <= threshold.
-        index = np.add.reduce(cdf <= threshold[:, None], axis=1)
+        if n > 8:
+            cdf = np.add.accumulate(logits, axis=1)
+            threshold = uniforms * cdf[:, -1]
+            index = np.add.reduce(cdf <= threshold[:, None], axis=1)
+        else:
+            cdf = logits
+            for j in range(1, n):
+                cdf[:, j] += cdf[:, j - 1]
+            threshold = uniforms * cdf[:, -1]
+            index = (cdf[:, 0] <= threshold).astype(np.int64)
+            for j in range(1, n):
+                index += cdf[:, j] <= threshold
         return np.minimum(index, self._last_action, out=index)
 
     def sample_continuous(self, means: np.ndarray, noise: np.ndarray) -> np.ndarray:

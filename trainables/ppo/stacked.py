@@ -39,6 +39,36 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG2 = math.log(2.0)
 
 
+_SMALL_AXIS = 8
+
+
+def sum_last(x: np.ndarray) -> np.ndarray:
+    """x (..., n) summed over its last axis, left to right.
+
+    numpy's reduction over a short last axis runs one inner loop per output element, ~10x slower than
+    n - 1 whole-array additions of the slices; for n < 8 its pairwise summation adds left to right too,
+    so the values are the same (up to the sign of a zero sum).
+    """
+    n = x.shape[-1]
+    if n > _SMALL_AXIS:
+        return np.add.reduce(x, axis=-1)
+    total = x[..., 0].copy()
+    for j in range(1, n):
+        total += x[..., j]
+    return total
+
+
+def max_last(x: np.ndarray) -> np.ndarray:
+    """The maximum over x's last axis, (...,): as :func:`sum_last`, slice by slice for a short axis."""
+    n = x.shape[-1]
+    if n > _SMALL_AXIS:
+        return np.maximum.reduce(x, axis=-1)
+    top = x[..., 0].copy()
+    for j in range(1, n):
+        np.maximum(top, x[..., j], out=top)
+    return top
+
+
 class Layout:
     """Where each layer's weight ``(in, out)`` and bias ``(1, out)`` sit in a flat ``(S, P)`` array.
 
@@ -227,7 +257,7 @@ class CategoricalHead:
     def log_prob(logits: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """log pi(a | s), (S, B)."""
         log_probs = _log_softmax(logits)
-        return np.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+        return sum_last(log_probs * (actions[..., None] == np.arange(logits.shape[-1])))
 
     @staticmethod
     def loss_grad(logits: np.ndarray, actions: np.ndarray, old_log_prob: np.ndarray, advantages: np.ndarray,
@@ -239,9 +269,9 @@ class CategoricalHead:
         log_probs = _log_softmax(logits)
         probs = np.exp(log_probs)
         plogp = probs * log_probs
-        entropy = -np.add.reduce(plogp, axis=-1)  # (S, B)
+        entropy = -sum_last(plogp)  # (S, B)
         onehot = actions[..., None] == np.arange(logits.shape[-1])
-        log_prob = np.add.reduce(log_probs * onehot, axis=-1)  # the taken action's (the others add 0)
+        log_prob = sum_last(log_probs * onehot)  # the taken action's (the others add 0)
         policy_loss, d_log_prob, kl, clip_fraction = surrogate_grad(log_prob, old_log_prob, advantages,
                                                                     clip_coef)
         # d log p_a / d z_j = [j = a] - p_j;  d H / d z_j = -p_j (log p_j + H).
@@ -258,8 +288,8 @@ class CategoricalHead:
 
 
 def _log_softmax(logits: np.ndarray) -> np.ndarray:
-    shifted = logits - logits.max(axis=-1, keepdims=True)
-    shifted -= np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+    shifted = logits - max_last(logits)[..., None]
+    shifted -= np.log(sum_last(np.exp(shifted)))[..., None]
     return shifted
 
 
@@ -285,7 +315,7 @@ class TanhGaussianHead:
     @staticmethod
     def squash_term(pre_tanh: np.ndarray) -> np.ndarray:
         """sum over action dimensions of log(1 - tanh(u)^2), (S, B)."""
-        return log1m_tanh_sq(pre_tanh).sum(axis=-1)
+        return sum_last(log1m_tanh_sq(pre_tanh))
 
     @staticmethod
     def _gaussian(means: np.ndarray, log_std: np.ndarray, pre_tanh: np.ndarray
@@ -300,7 +330,7 @@ class TanhGaussianHead:
         q = diff * diff
         q /= var
         # -0.5 * q equals torch's -(diff^2) / (2 var) exactly: scaling by 2 is exact in floating point.
-        gaussian = (-0.5 * q - clamped - _HALF_LOG_2PI).sum(axis=-1)
+        gaussian = sum_last(-0.5 * q - clamped - _HALF_LOG_2PI)
         return gaussian, diff, var, q
 
     @classmethod
