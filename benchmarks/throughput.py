@@ -1,7 +1,7 @@
 """Throughput of the PPO learners against the raw environment, run by hand (not CI).
 
     python benchmarks/throughput.py                                  # five envs, S = 1 2 5 10 (~6 min)
-    python benchmarks/throughput.py --cases cartpole hopper --sizes 5 --steps 8400 --raw-seconds 0.5
+    python benchmarks/throughput.py --cases cartpole hopper --sizes 5 --steps 8400 --raw-seconds 0.2
     python benchmarks/throughput.py --repeats 3                      # the median of 3 runs per case
     python benchmarks/throughput.py --cases hopper --p 0.75          # Method 3 at p = 0.75
 
@@ -9,9 +9,9 @@ For every environment (paper preset at the given p), measured in this run on thi
 (one torch thread, one numpy/BLAS thread, as one Tune trial):
 
 - raw: environment steps per second of the registered environment (``gym.make``) with random actions,
-  one environment, resets included, no policy; measured in the learner's process right before and right
-  after its training run (the mean of the two), so that every ratio compares rates taken minutes apart
-  at most (the drift between the two is printed);
+  one environment, resets included, no policy; sampled in the learner's process before the first and
+  after every training iteration (``--raw-seconds`` each, not counted as training time), so that every
+  ratio compares rates taken at the same time (the spread of the samples is printed);
 - torch S=1: today's single-seed ``PPOTrainer.train_iteration()``;
 - batched S=n: ``SeedBatchTrainer`` training n seeds together: the summed env steps per second of all
   members (n x T per iteration over the iteration's wall time);
@@ -122,9 +122,10 @@ def _rss_mib(field: str) -> float:
 
 
 def worker(job: dict[str, Any]) -> dict[str, Any]:
-    """One learner in this process: the raw rate, training until ``budget`` env steps per member, the raw
-    rate again; rates and memory. The raw rate is the mean of the two, taken next to the training run:
-    this machine's speed drifts by 10-20% within minutes when other work shares its cores."""
+    """One learner in this process: training until ``budget`` env steps per member, with a short raw-rate
+    sample before the first and after every training iteration (not timed as training); rates and memory.
+    The raw rate is the mean of the samples, taken interleaved with the training run, because this
+    machine's speed drifts by 10-20% within minutes when other work shares its cores."""
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -147,19 +148,20 @@ def worker(job: dict[str, Any]) -> dict[str, Any]:
         trainer = SeedBatchTrainer.from_seeds(config, list(range(size)))
         obs_dim, continuous = trainer.obs_dim, trainer.continuous
     n_out = trainer.act_dim
-    raw_before = raw_sps(job["env_id"], job["raw_seconds"])
+    raws = [raw_sps(job["env_id"], job["raw_seconds"])]
     phases = dict.fromkeys(PHASES, 0.0)
-    start = time.perf_counter()
+    seconds = 0.0
     while trainer.env_steps < job["budget"]:
+        start = time.perf_counter()
         trainer.train_iteration()
+        seconds += time.perf_counter() - start
         for name in PHASES:
             phases[name] += trainer.last_timings[name]
-    seconds = time.perf_counter() - start
+        raws.append(raw_sps(job["env_id"], job["raw_seconds"]))
     steps = trainer.env_steps * size
     trainer.close()
-    raw_after = raw_sps(job["env_id"], job["raw_seconds"])
-    return {"steps": steps, "seconds": seconds, "phases": phases, "raw": (raw_before + raw_after) / 2,
-            "raw_drift": raw_after / raw_before - 1.0,
+    return {"steps": steps, "seconds": seconds, "phases": phases, "raw": sum(raws) / len(raws),
+            "raw_spread": (max(raws) - min(raws)) / (sum(raws) / len(raws)),
             "flops": update_flops(config, obs_dim, n_out, continuous) * steps / config.rollout_steps,
             "peak_rss": _rss_mib("VmHWM"), "base_rss": base_rss}
 
@@ -182,8 +184,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="env steps per member, rounded up to whole rollouts (default: " +
                              ", ".join(f"{c.name} {c.steps}" for c in CASES) + ")")
     parser.add_argument("--p", type=float, default=1.0, help="subsample fraction p (default 1: vanilla)")
-    parser.add_argument("--raw-seconds", type=float, default=1.0,
-                        help="seconds of random-action stepping before and after each run (default 1)")
+    parser.add_argument("--raw-seconds", type=float, default=0.3,
+                        help="seconds of each raw-rate sample, taken before the first and after every "
+                             "training iteration (default 0.3)")
     parser.add_argument("--repeats", type=int, default=1,
                         help="runs per learner and S; the one with the median ratio is shown (default 1)")
     parser.add_argument("--no-torch", action="store_true", help="skip the torch PPOTrainer baseline")
@@ -211,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             r = runs[len(runs) // 2] | job
             results.append(r)
             print(f"  {case.env_id} {learner} S={size}: {r['steps']} steps in {r['seconds']:.1f}s, raw "
-                  f"{r['raw']:.0f}/s (drift {100 * r['raw_drift']:+.0f}%)", flush=True)
+                  f"{r['raw']:.0f}/s (samples spread over {100 * r['raw_spread']:.0f}%)", flush=True)
 
     print()
     print("| env | raw steps/s | learner | S | steps/s (sum) | x raw | x torch | acting | gae | update | eval "
