@@ -8,20 +8,22 @@ stacked ``(S, m, k) @ (S, k, n)`` arrays makes one BLAS GEMM call per member wit
 only, so a member's numbers do not depend on how many members share the stack (the learner's tests check
 this bit for bit).
 
-Why numpy and not torch (measured on the 2-core development machine, one thread, Hopper-shaped nets
-11-128-128-128-3 / 11-128-128-1 and minibatch 256, CartPole-shaped 4-64-128-64-2 and minibatch 96): a
-stacked float32 GEMM runs at the same 90-120 GFLOP/s in numpy (OpenBLAS) as in torch (MKL), but a numpy
-operation costs about 1 us of overhead against 5-10 us for a torch operation with autograd. The torch
-version of this update (``baddbmm``, autograd, foreach Adam, per-member clipping) costs 82 us (Hopper) and
-11 us (CartPole) per member and env step at S = 5; this module's costs are printed by
-``benchmarks/throughput.py`` (phase split). CartPole's small matrices are overhead-bound, where numpy's
-cheaper operations matter most.
+Why numpy and not torch (measured on the 2-core development machine, one thread): a stacked float32
+GEMM runs at 90-110 GFLOP/s in both numpy (OpenBLAS) and torch (MKL, ``bmm``; numpy was 0-20% faster on
+these shapes), but a numpy operation costs about 1 us of overhead against 5-10 us for a torch operation
+under autograd. A torch version of this update (``baddbmm`` layers, autograd, per-member gradient
+clipping, foreach Adam; a scratch prototype) took, per member and env step, 105 us at S = 5 and 85 us at
+S = 10 on Hopper-shaped nets (11-128-128-128-3 / 11-128-128-1, minibatch 256, 80 steps per 2048 env
+steps) and 8.1 / 6.8 us on CartPole-shaped ones (4-64-128-64-2, minibatch 96, 15 steps per 1400); this
+module's update takes about 55 and 4.5 us at S = 5 (``benchmarks/throughput.py`` prints the phase
+split). Hopper's update is arithmetic-bound (3.1 MFLOP per env step; the GEMMs alone are ~60% of it at
+~95 GFLOP/s), CartPole's overhead-bound, where numpy's cheaper operations matter most.
 
 Conventions: ``S`` members, ``B`` rows (a minibatch or a whole rollout), ``P`` parameters of a network.
 Arithmetic follows the array dtype, so the same code runs in float64 for the gradient tests. Gradients
 are those torch autograd gives for the same losses (``tests/test_batched_gradients.py``), including its
-tie rules: ``torch.min(a, b)`` sends half of the gradient to each side where a == b, ``clamp`` passes the
-gradient inside its closed bounds, ``relu`` passes it where the output is > 0.
+rules at the edges: ``clamp`` passes the gradient inside its closed bounds, ``relu`` where its output is
+> 0, and ties of the surrogate's two branches as :func:`surrogate_grad` says.
 """
 
 from __future__ import annotations
