@@ -11,7 +11,7 @@ from trainables.ppo import metrics as M
 from trainables.ppo.__main__ import main
 from trainables.ppo.config import make_config
 from trainables.ppo.presets import paper_preset
-from trainables.ppo.trainer import PPOTrainer
+from trainables.ppo.learner import make_learner
 
 
 def cli_rows(tmp_path: Path, *args: str) -> list[dict]:
@@ -21,11 +21,12 @@ def cli_rows(tmp_path: Path, *args: str) -> list[dict]:
 
 
 def trainer_rows(params: dict) -> list[dict]:
-    trainer = PPOTrainer(make_config(params))
+    """The rows of the learner a study's trial uses for this config (the CLI trains with it too)."""
+    learner = make_learner([make_config(params)])
     rows = []
-    while not trainer.done:
-        rows.append(trainer.train_iteration())
-    trainer.close()
+    while not learner.done:
+        rows.append(learner.train_iteration()[0])
+    learner.close()
     return rows
 
 

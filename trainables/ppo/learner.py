@@ -74,5 +74,10 @@ class SerialSeeds:
 
 
 def make_learner(configs: Sequence[PPOConfig]) -> Learner:
-    """The learner for a trial's seed configs (one per seed, in seed order)."""
+    """The learner for a trial's seed configs (one per seed, in seed order): the seed-batched numpy
+    learner on the CPU, the torch ``PPOTrainer`` per seed for CUDA or fp16 (which only it has)."""
+    from trainables.ppo.batched import SeedBatchTrainer
+
+    if all(c.device == "cpu" and not c.mixed_precision for c in configs):
+        return SeedBatchTrainer(configs)
     return SerialSeeds(configs)
