@@ -3,7 +3,7 @@
     python benchmarks/throughput.py                                  # five envs, S = 1 2 5 10 (~6 min)
     python benchmarks/throughput.py --cases cartpole hopper --sizes 5 --steps 8400 --raw-seconds 0.2
     python benchmarks/throughput.py --repeats 3                      # the median of 3 runs per case
-    python benchmarks/throughput.py --cases hopper --p 0.75          # Method 3 at p = 0.75
+    python benchmarks/throughput.py --cases hopper --p 1 0.75        # vanilla and Method 3 at p = 0.75
 
 For every environment (paper preset at the given p), measured in this run on this machine, on one core
 (one torch thread, one numpy/BLAS thread, as one Tune trial):
@@ -183,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None,
                         help="env steps per member, rounded up to whole rollouts (default: " +
                              ", ".join(f"{c.name} {c.steps}" for c in CASES) + ")")
-    parser.add_argument("--p", type=float, default=1.0, help="subsample fraction p (default 1: vanilla)")
+    parser.add_argument("--p", type=float, nargs="+", default=[1.0],
+                        help="subsample fractions p, each run as its own rows (default 1: vanilla)")
     parser.add_argument("--raw-seconds", type=float, default=0.3,
                         help="seconds of each raw-rate sample, taken before the first and after every "
                              "training iteration (default 0.3)")
@@ -199,21 +200,21 @@ def main(argv: list[str] | None = None) -> int:
     warning = load_warning()
     if warning:
         print(warning)
-    print(f"at start: {load_line()}; one torch thread, one BLAS thread, {os.cpu_count()} CPUs; p={args.p:g}")
+    print(f"at start: {load_line()}; one torch thread, one BLAS thread, {os.cpu_count()} CPUs")
 
     results: list[dict[str, Any]] = []
-    for case in (c for c in CASES if c.name in args.cases):
+    for case, p in ((c, p) for c in CASES if c.name in args.cases for p in args.p):
         jobs = [] if args.no_torch else [("torch", 1)]
         jobs += [("batched", s) for s in args.sizes]
         for learner, size in jobs:
-            job = {"env_id": case.env_id, "p": args.p, "budget": args.steps or case.steps, "learner": learner,
+            job = {"env_id": case.env_id, "p": p, "budget": args.steps or case.steps, "learner": learner,
                    "size": size, "raw_seconds": args.raw_seconds}
             runs = [run_worker(job) for _ in range(args.repeats)]
             # the repeat with the median ratio to the raw rate
             runs.sort(key=lambda r: r["steps"] / r["seconds"] / r["raw"])
             r = runs[len(runs) // 2] | job
             results.append(r)
-            print(f"  {case.env_id} {learner} S={size}: {r['steps']} steps in {r['seconds']:.1f}s, raw "
+            print(f"  {case.env_id} p={p:g} {learner} S={size}: {r['steps']} steps in {r['seconds']:.1f}s, raw "
                   f"{r['raw']:.0f}/s (samples spread over {100 * r['raw_spread']:.0f}%)", flush=True)
 
     print()
@@ -222,13 +223,15 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         rate = r["steps"] / r["seconds"]
-        torch_r = next((t for t in results if t["env_id"] == r["env_id"] and t["learner"] == "torch"), None)
+        torch_r = next((t for t in results if t["env_id"] == r["env_id"] and t["p"] == r["p"]
+                        and t["learner"] == "torch"), None)
         vs_torch = f"{rate / (torch_r['steps'] / torch_r['seconds']):.2f}" if torch_r else "n/a"
         total = sum(r["phases"].values())
         split = " | ".join(f"{r['phases'][name] / total:.2f}" for name in PHASES)
         gflops = r["flops"] / r["phases"]["update"] / 1e9
         per_seed = (r["peak_rss"] - r["base_rss"]) / r["size"]
-        print(f"| {r['env_id']} | {r['raw']:.0f} | {r['learner']} | {r['size']} | {rate:.0f} | {rate / r['raw']:.2f} "
+        name = r["env_id"] if r["p"] == 1.0 else f"{r['env_id']} p={r['p']:g}"
+        print(f"| {name} | {r['raw']:.0f} | {r['learner']} | {r['size']} | {rate:.0f} | {rate / r['raw']:.2f} "
               f"| {vs_torch} | {split} | {gflops:.0f} | {per_seed:.1f} |")
     print("\nx raw: summed training env steps/s over one raw env's random-action steps/s; acting..eval: "
           "fractions of the iterations' time; MiB/seed: (peak RSS - RSS after imports) / S")

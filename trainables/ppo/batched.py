@@ -455,7 +455,7 @@ class SeedBatchTrainer:
 
     def _collect_fast(self) -> tuple[SeedRollouts, list[list[float]]]:
         """The rollout of the every-step methods without normalisation: every array operation serves all
-        members; Python runs per member only at episode ends and for the per-episode action log."""
+        members; Python runs per member only at episode ends (and once per rollout for the action log)."""
         T = self.config.rollout_steps
         members = self._live_members()
         S = len(members)
