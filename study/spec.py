@@ -72,8 +72,10 @@ DEFAULT_SEEDS = {"initial": 5, "step": 5, "max": 20}
 """The threshold stage's default seeds plan: 5 seeds per p, then 5 more for the p values whose verdict is
 still open, up to 20."""
 DEFAULT_SEEDS_PER_TRIAL = 5
-"""Seeds a trial trains together unless the file says otherwise (benchmarks/throughput.py: the
-seed-batched learner's throughput per seed levels off around there)."""
+"""Seeds a trial trains together unless the file says otherwise. benchmarks/throughput.py: the
+seed-batched learner's summed rate over the raw env rate at S = 1 / 5 / 10 is 0.66 / 0.76 / 0.77 on
+Hopper-v5 and 0.17 / 0.44 / 0.59 on CartPole-v1, so on MuJoCo the gain has levelled off by 5; and 5 is
+the threshold stage's seed wave, so a wave is one trial per p."""
 DEFAULT_MAX_FAILURES = 2
 """Retries of a trial whose process dies, from its last checkpoint."""
 REPORTS_PER_TRIAL = 50

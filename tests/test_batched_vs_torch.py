@@ -46,6 +46,7 @@ def compare(config: PPOConfig, updates: int, rtol: float = RTOL) -> int:
             ours = batched.train_iteration()[0]
             theirs = single.train_iteration()
             assert ours is not None
+            assert list(ours) == list(theirs), update  # the same metrics measured, in the same order
             for name, value in ours.items():
                 if name == "sps" or name not in theirs:
                     continue
@@ -76,9 +77,8 @@ def test_hopper_paper_preset_agrees_with_the_torch_trainer_for_two_updates() -> 
     assert compare(config, updates=2, rtol=1e-4) >= 2 * 9
 
 
-def test_subsample_and_random_skip_k_agree_with_the_torch_trainer() -> None:
-    # steps_matched joins this list once PPOTrainer implements it (docs/metrics.md).
-    for method in ("subsample", "random_skip_k"):
-        extra = dict(subsample_fraction=0.75) if method == "subsample" else dict(skip_k=2)
+def test_subsample_steps_matched_and_random_skip_k_agree_with_the_torch_trainer() -> None:
+    for method in ("subsample", "steps_matched", "random_skip_k"):
+        extra = dict(subsample_fraction=0.75) if method in ("subsample", "steps_matched") else dict(skip_k=2)
         params = paper_preset("CartPole-v1") | dict(method=method, seed=1, **extra)
         assert compare(PPOConfig(**params), updates=4, rtol=1e-4) >= 4 * 9
