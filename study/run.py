@@ -123,9 +123,12 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
 
 def measure_rate(spec: StudySpec, seconds: float = 3.0) -> float:
     """Summed env steps per second of one trial (``seeds_per_trial`` seeds) of the study's base config at
-    p = 1, measured on this machine with the learner a trial uses (no Ray), evaluation included.
+    p = 1, measured on this machine with the learner a trial uses (no Ray), evaluations included.
 
-    p < 1 trains faster (fewer transitions in the update), so this bounds the rate from below.
+    The first update (set-up and the first evaluation) is left out of the timing; the training rate is
+    then measured for about ``seconds`` without evaluations, and the measured cost of one evaluation of
+    every seed is added once per ``eval_interval`` env steps. p < 1 trains faster (fewer transitions in
+    the update), so this bounds the rate from below.
     """
     import torch
     from threadpoolctl import threadpool_limits
@@ -138,12 +141,18 @@ def measure_rate(spec: StudySpec, seconds: float = 3.0) -> float:
         configs = trial_configs({**spec.base_params(), "total_steps": 10**12,
                                  "seeds": list(range(spec.seeds_per_trial))})
         learner = make_learner(configs)
-        start = time.perf_counter()
-        while time.perf_counter() - start < seconds:
+        learner.train_iteration()
+        eval_seconds = learner.last_timings.get("eval", 0.0)
+        first = learner.env_steps
+        training = 0.0
+        while training < seconds:
+            start = time.perf_counter()
             learner.train_iteration()
-        rate = learner.env_steps * len(configs) / (time.perf_counter() - start)
+            training += time.perf_counter() - start - learner.last_timings.get("eval", 0.0)
+        steps = (learner.env_steps - first) * len(configs)
         learner.close()
-    return rate
+    per_step = training / steps + eval_seconds / (configs[0].eval_interval * len(configs))
+    return 1.0 / per_step
 
 
 def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> None:
@@ -153,16 +162,26 @@ def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> No
     rate = measure_rate(spec)
     slots = max(1, num_cpus // spec.cpus_per_trial)
     print(f"  rough estimate: one trial of {spec.seeds_per_trial} seed(s) trains {spec.env_id} at {rate:,.0f} "
-          f"env steps/s here (3 s alone, p = 1, early training); {slots} trial(s) at a time on {num_cpus} CPUs")
-    total = 0.0
+          f"env steps/s here (3 s alone after its first update, p = 1, early training, evaluations included); "
+          f"{slots} trial(s) at a time on {num_cpus} CPUs")
+    total = first_wave = 0.0
     for p in plans:
         seconds = p.max_env_steps / (rate * min(slots, p.trials))
         total += seconds
-        bound = {"tune": " at most (ASHA stops weak trials earlier)",
-                 "threshold": " at most (if every wave runs)" if spec.threshold and spec.threshold.seeds.looks > 1
-                 else ""}[p.stage]
+        if p.stage == "threshold" and spec.threshold and spec.threshold.seeds.looks > 1:
+            wave = p.seed_runs * p.budget_steps / (rate * min(slots, p.trials))
+            first_wave += wave
+            print(f"    stage threshold: about {duration_text(wave)} for the first wave, "
+                  f"{duration_text(seconds)} at most (if every wave runs for every p)")
+            continue
+        first_wave += seconds
+        bound = " at most (ASHA stops weak trials earlier)" if p.stage == "tune" else ""
         print(f"    stage {p.stage}: about {duration_text(seconds)}{bound}")
-    print(f"    whole study: about {duration_text(total)}, plus Ray start-up and Tune's overhead (a few %)")
+    if first_wave != total:
+        print(f"    whole study: about {duration_text(first_wave)} with the first wave, {duration_text(total)} at "
+              "most, plus Ray start-up and Tune's overhead (a few %)")
+    else:
+        print(f"    whole study: about {duration_text(total)}, plus Ray start-up and Tune's overhead (a few %)")
 
 
 def print_plan(spec: StudySpec, plans: list[StagePlan]) -> None:

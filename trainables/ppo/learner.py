@@ -29,6 +29,8 @@ class Learner(Protocol):
     def divergence(self) -> list[Divergence | None]: ...
     @property
     def last_eval_return(self) -> list[float]: ...
+    @property
+    def last_timings(self) -> dict[str, float]: ...
     def train_iteration(self) -> list[dict[str, float] | None]: ...
     def state_dict(self) -> dict[str, Any]: ...
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
@@ -57,6 +59,15 @@ class SerialSeeds:
     @property
     def last_eval_return(self) -> list[float]:
         return [t.last_eval_return for t in self.trainers]
+
+    @property
+    def last_timings(self) -> dict[str, float]:
+        """Seconds of the last iteration by phase (acting, gae, update, eval), summed over the seeds."""
+        out: dict[str, float] = {}
+        for t in self.trainers:
+            for phase, seconds in t.last_timings.items():
+                out[phase] = out.get(phase, 0.0) + seconds
+        return out
 
     def train_iteration(self) -> list[dict[str, float] | None]:
         return [None if t.done else t.train_iteration() for t in self.trainers]
