@@ -80,7 +80,8 @@ class StageProgress(tune.Callback):
         best = f"{max(finite):.2f}" if finite else "n/a"
         elapsed = now - self._start
         rate = (steps - self._start_steps) / elapsed if elapsed > 0 else 0.0
-        remaining = max(0.0, self.total_steps - steps)
+        # every trial done: nothing remains, even where ASHA stopped trials short of the budget
+        remaining = max(0.0, self.total_steps - steps) if running or pending > 0 else 0.0
         eta = remaining / rate if rate > 0 else math.inf
         return (f"[{self.stage}] trials {done} done / {running} running / {max(0, pending)} pending; "
                 f"env steps {steps_text(steps)} of {steps_text(self.total_steps)} "

@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Tune storage: a folder every node can reach, or a URI such as s3://... "
                              "(default: ./ray_results)")
     parser.add_argument("--dry-run", action="store_true",
-                        help="print the plan and a wall-time estimate from a 3 s measured rate; no Ray")
+                        help="print the plan and a wall-time estimate from a rate measured here in seconds; no Ray")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted study")
     overrides = parser.add_argument_group("overrides of the study file (checked like its keys)")
     overrides.add_argument("--name", help="the study's name (MLflow experiment, storage folder)")

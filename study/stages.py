@@ -424,6 +424,7 @@ def write_best_config(ctx: Context, best: Mapping[str, Mapping[str, Any]], enume
 
     out = ctx.report_dir / ctx.spec.name
     out.mkdir(parents=True, exist_ok=True)
+    best = {p: {**b, "score": round(float(b["score"]), 6)} for p, b in best.items()}
     top = max(best.items(), key=lambda kv: kv[1]["score"], default=None)
     snippet = None
     if "1" in best:

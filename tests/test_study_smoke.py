@@ -78,7 +78,8 @@ def test_summary_says_where_to_look(smoke) -> None:
     assert "best settings per p (tune stage; score = seed-mean eval_return):" in stdout
     assert f"mlflow ui --backend-store-uri sqlite:///{cwd / 'mlflow.db'} --workers 1" in stdout
     assert "/#/experiments/1/runs?workflowType=machine_learning&searchFilter=" in stdout
-    assert "[tune] trials 4 done / 0 running / 0 pending" in stdout
+    last_tune = [line for line in stdout.splitlines() if line.startswith("[tune] trials 4 done / 0 running")]
+    assert last_tune and last_tune[-1].endswith("ETA 0 s")  # all done, even with ASHA's stopped trials
     assert "[threshold] trials 2 done / 0 running / 0 pending; env steps 11.2k of 11.2k (100%)" in stdout
     assert "Configuration for experiment" not in stdout and "A new study created" not in stdout
 

@@ -50,7 +50,7 @@ from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.lockstep import GymEnvs, member_envs
 from trainables.ppo.metrics import Divergence
 from trainables.ppo.networks import (LOG_STD_MAX, LOG_STD_MIN, Critic, DiscreteActor, TanhGaussianActor,
-                                     discrete_hidden)
+                                     discrete_hidden, relu_layers)
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
 from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, Workspace,
                                     clip_grad_norm, max_last, mlp_backward, mlp_forward, value_loss_grad)
@@ -175,11 +175,7 @@ class _Member:
 
     def coefficients(self) -> tuple[float, float]:
         """(entropy coefficient, learning-rate factor) at the current training progress (as PPOTrainer)."""
-        c = self.config
-        progress = min(1.0, self.env_steps / c.total_steps)
-        ent = c.ent_coef if c.ent_coef_end is None else c.ent_coef + (c.ent_coef_end - c.ent_coef) * progress
-        lr_factor = max(0.0, 1.0 - progress) if c.anneal_lr else 1.0
-        return ent, lr_factor
+        return self.config.coefficients(self.env_steps)
 
     def normalize_obs(self, raw: np.ndarray, update: bool) -> np.ndarray:
         if self.obs_norm is None:
@@ -212,14 +208,7 @@ class _Policy:
     def forward(self, obs: np.ndarray) -> np.ndarray:
         """obs (S, obs_dim) float32 -> logits or means (S, out): NumpyMLP's arithmetic, member by member
         (x @ w, + b, ReLU), one GEMV per member and layer."""
-        x = obs[:, None, :]
-        matmul, add, maximum = np.matmul, np.add, np.maximum
-        for w, b, h in self._hidden:
-            matmul(x, w, out=h)
-            add(h, b, out=h)
-            maximum(h, 0.0, out=h)
-            x = h
-        out = matmul(x, self._out_w)
+        out = np.matmul(relu_layers(obs[:, None, :], self._hidden), self._out_w)
         out += self._out_b
         return out[:, 0, :]
 

@@ -176,6 +176,16 @@ class PPOConfig:
         """Updates needed to reach ``total_steps``."""
         return math.ceil(self.total_steps / self.rollout_steps)
 
+    def coefficients(self, env_steps: int) -> tuple[float, float]:
+        """(entropy coefficient, learning-rate factor) after ``env_steps`` of training: the entropy
+        coefficient moves linearly from ``ent_coef`` to ``ent_coef_end`` (when set) over ``total_steps``,
+        and with ``anneal_lr`` the learning rates fall linearly to 0."""
+        progress = min(1.0, env_steps / self.total_steps)
+        ent = self.ent_coef
+        if self.ent_coef_end is not None:
+            ent += (self.ent_coef_end - self.ent_coef) * progress
+        return ent, (max(0.0, 1.0 - progress) if self.anneal_lr else 1.0)
+
     def to_dict(self) -> dict[str, Any]:
         """All fields as plain values (for JSON, Tune and MLflow params)."""
         return dataclasses.asdict(self)

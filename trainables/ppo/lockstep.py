@@ -41,6 +41,15 @@ CARTPOLE_LOCKSTEP_MIN_MEMBERS = 3
 vectorised step ~14 us, one gym.make step ~7 us)."""
 
 
+def _keep_envs(envs: Sequence[gym.Env], slots: Sequence[int]) -> list[gym.Env]:
+    """The envs of ``slots``, in that order; the others are closed."""
+    kept = set(slots)
+    for i, env in enumerate(envs):
+        if i not in kept:
+            env.close()
+    return [envs[i] for i in slots]
+
+
 class GymEnvs:
     """One gymnasium environment per member, stepped in a Python loop."""
 
@@ -83,11 +92,7 @@ class GymEnvs:
 
     def keep(self, slots: Sequence[int]) -> None:
         """Keep only the members ``slots``, in that order (the others' envs are closed)."""
-        kept = set(slots)
-        for i, env in enumerate(self.envs):
-            if i not in kept:
-                env.close()
-        self.envs = [self.envs[i] for i in slots]
+        self.envs = _keep_envs(self.envs, slots)
         self._steps = [env.step for env in self.envs]
         self._results = self._result_arrays()
 
@@ -210,12 +215,8 @@ class CartPoleLockstep:
         return state[:, 0].astype(np.float32) if len(actions) else obs
 
     def keep(self, slots: Sequence[int]) -> None:
-        """Keep only the members ``slots``, in that order."""
-        kept = set(slots)
-        for i, env in enumerate(self.envs):
-            if i not in kept:
-                env.close()
-        self.envs = [self.envs[i] for i in slots]
+        """Keep only the members ``slots``, in that order (the others' envs are closed)."""
+        self.envs = _keep_envs(self.envs, slots)
         self.state = self.state[:, list(slots)]
         self.elapsed = self.elapsed[list(slots)]
         self._rewards = np.ones(len(self.envs))

@@ -35,6 +35,18 @@ def mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def relu_layers(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """``x`` through hidden layers given as (weight, bias, output buffer): each buffer gets
+    max(x @ w + b, 0), computed in place; returns the last buffer. The acting fast paths share it."""
+    matmul, add, maximum = np.matmul, np.add, np.maximum
+    for w, b, h in layers:
+        matmul(x, w, out=h)
+        add(h, b, out=h)
+        maximum(h, 0.0, out=h)
+        x = h
+    return x
+
+
 def discrete_hidden(d_model: int) -> list[int]:
     """Hidden widths of the discrete networks: d/2, d, d/2."""
     return [max(1, d_model // 2), d_model, max(1, d_model // 2)]
@@ -146,13 +158,7 @@ class NumpyMLP:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if x.ndim != 1:
             return self.forward_plain(x)
-        matmul, add, maximum = np.matmul, np.add, np.maximum
-        for w, b, h in self._hidden:
-            matmul(x, w, out=h)
-            add(h, b, out=h)
-            maximum(h, 0.0, out=h)
-            x = h
-        return x @ self._out_w + self._out_b
+        return relu_layers(x, self._hidden) @ self._out_w + self._out_b
 
     def forward_plain(self, x: np.ndarray) -> np.ndarray:
         """The reference forward, allocating every layer's output; x (obs_dim,) or (B, obs_dim)."""

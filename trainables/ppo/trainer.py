@@ -341,11 +341,7 @@ class PPOTrainer:
 
     def _coefficients(self) -> tuple[float, float]:
         """(entropy coefficient, learning-rate factor) at the current training progress."""
-        c = self.config
-        progress = min(1.0, self.env_steps / c.total_steps)
-        ent = c.ent_coef if c.ent_coef_end is None else c.ent_coef + (c.ent_coef_end - c.ent_coef) * progress
-        lr_factor = max(0.0, 1.0 - progress) if c.anneal_lr else 1.0
-        return ent, lr_factor
+        return self.config.coefficients(self.env_steps)
 
     def update(self, batch: Batch, indices: np.ndarray) -> UpdateResult:
         """PPO update on ``batch[indices]``: clipped surrogate plus entropy bonus for the actor, value MSE
