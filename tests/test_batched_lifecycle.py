@@ -14,6 +14,7 @@ import torch
 from trainables.ppo.batched import PER_MEMBER_FIELDS, SeedBatchTrainer
 from trainables.ppo.config import ConfigError, PPOConfig
 from trainables.ppo.presets import paper_preset
+from trainables.ppo.trainer import PPOTrainer
 
 CARTPOLE = PPOConfig(rollout_steps=300, minibatch_size=64, total_steps=3000, eval_interval=600, eval_episodes=2)
 HOPPER = PPOConfig(**paper_preset("Hopper-v5") | dict(rollout_steps=256, minibatch_size=64, update_epochs=2,
@@ -143,8 +144,8 @@ def test_restoring_into_different_configs_is_refused() -> None:
 
 # ---------------------------------------------------------------------------------------- divergence
 @pytest.mark.parametrize("config, field, metric", [
-    (CARTPOLE, "actor_lr", "kl"), (CARTPOLE, "critic_lr", "critic_loss"),
-    (HOPPER, "actor_lr", "kl"), (HOPPER, "critic_lr", "critic_loss"),
+    (CARTPOLE, "actor_lr", "policy_loss"), (CARTPOLE, "critic_lr", "critic_loss"),
+    (HOPPER, "actor_lr", "actor_grad_norm"), (HOPPER, "critic_lr", "critic_loss"),
 ])
 def test_a_diverging_member_stops_and_the_others_are_unchanged(config: PPOConfig, field: str, metric: str) -> None:
     configs = seeds(config, 0, 1, 2)
@@ -157,7 +158,8 @@ def test_a_diverging_member_stops_and_the_others_are_unchanged(config: PPOConfig
         assert same([rows[0], rows[2]], others)
         if update == 1:
             # the row of the diverging update is returned as it is, non-finite value included
-            assert rows[1] is not None and not math.isfinite(rows[1][metric])
+            assert rows[1] is not None and not all(math.isfinite(v) for v in rows[1].values())
+            assert metric not in rows[1] or not math.isfinite(rows[1][metric])  # grad norms are no row metrics
             assert "eval_return" not in rows[1] and "eval_return" in rows[0]  # no evaluation of a diverged member
         else:
             assert rows[1] is None
@@ -171,6 +173,17 @@ def test_a_diverging_member_stops_and_the_others_are_unchanged(config: PPOConfig
     with_it.train_iteration()
     np.testing.assert_array_equal(with_it.state_dict()["members"][1]["actor"], frozen)
     assert not with_it.done
+
+
+@pytest.mark.parametrize("field", ["actor_lr", "critic_lr"])
+def test_divergence_is_named_as_the_torch_trainer_names_it(field: str) -> None:
+    config = dataclasses.replace(CARTPOLE, seed=1, **{field: 1e6})
+    batched, torch_trainer = SeedBatchTrainer([config]), PPOTrainer(config)
+    batched.train_iteration()
+    torch_trainer.train_iteration()
+    ours, theirs = batched.divergence[0], torch_trainer.divergence
+    assert ours is not None and theirs is not None
+    assert (ours.update, ours.env_steps, ours.metric) == (theirs.update, theirs.env_steps, theirs.metric)
 
 
 def test_a_batch_whose_members_all_diverged_is_done() -> None:

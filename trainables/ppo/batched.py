@@ -22,9 +22,9 @@ The network arithmetic (stacked forward and backward passes, Adam/AdamW, gradien
 :mod:`trainables.ppo.lockstep`.
 
 Divergence (docs/metrics.md): a member whose row holds a non-finite metric, or whose actor or critic
-gradient norm became non-finite during the update, gets its ``Divergence`` (the first non-finite
-quantity in this order: the row's metrics in ``METRIC_NAMES`` order, then ``actor_grad_norm``, then
-``critic_grad_norm``), that update's row is returned as it is, and the member stops: it is taken out of
+gradient norm or minibatch loss became non-finite during the update, gets its ``Divergence`` (the first
+non-finite quantity in PPOTrainer's order, ``metrics.STEP_QUANTITIES``: every optimizer step in the order
+they ran, then the row's metrics in ``METRIC_NAMES`` order), that update's row is returned as it is, and the member stops: it is taken out of
 the stacked arrays (its parameters and optimizer state are kept as they were after that update), its
 environment is no longer stepped and its later rows are ``None``. The other members' numbers do not change.
 """
@@ -65,7 +65,7 @@ PER_MEMBER_FIELDS: tuple[str, ...] = (
 ROLLOUT_BLOCK = 256
 """Rows per block of the forward passes over a whole rollout (old log-probs, values, kl_after)."""
 
-GRAD_NORM_NAMES: tuple[str, str] = ("actor_grad_norm", "critic_grad_norm")
+GRAD_NORM_NAMES: tuple[str, str] = (M.ACTOR_GRAD_NORM, M.CRITIC_GRAD_NORM)
 """``Divergence.metric`` of a non-finite pre-clip gradient norm of the actor / the critic."""
 
 _STAT_NAMES: tuple[str, ...] = (M.KL, M.ENTROPY, M.CRITIC_LOSS, M.POLICY_LOSS, M.CLIP_FRACTION)
@@ -253,23 +253,31 @@ class _Policy:
 
 class _Accumulator:
     """Per-member sums of the minibatch statistics (float64, in step order, as PPOTrainer sums them) and
-    the first non-finite gradient norm of each member."""
+    each member's first non-finite step quantity (``metrics.STEP_QUANTITIES``: in step order, each step's
+    policy loss, actor grad norm, critic loss, critic grad norm)."""
 
     def __init__(self, stack: int) -> None:
         self.sums = np.zeros((stack, len(_STAT_NAMES)))
         self.counts = np.zeros(stack, dtype=np.int64)
-        self.bad_norm: list[tuple[str, float] | None] = [None] * stack
+        self.bad_step: list[tuple[str, float] | None] = [None] * stack
 
     def add(self, rows: np.ndarray | None, stats: Sequence[np.ndarray], norms: tuple[np.ndarray, np.ndarray]) -> None:
         sel = slice(None) if rows is None else rows
-        self.sums[sel] += np.stack([s.astype(np.float64) for s in stats], axis=1)
+        block = np.stack([s.astype(np.float64) for s in stats], axis=1)
+        self.sums[sel] += block
         self.counts[sel] += 1
-        for name, norm in zip(GRAD_NORM_NAMES, norms):
-            if not np.isfinite(norm).all():
-                members = range(len(self.counts)) if rows is None else rows
-                for j, slot in enumerate(members):
-                    if not math.isfinite(float(norm[j])) and self.bad_norm[slot] is None:
-                        self.bad_norm[slot] = (name, float(norm[j]))
+        actor_norm, critic_norm = norms
+        step = np.stack([block[:, _STAT_NAMES.index(M.POLICY_LOSS)], np.asarray(actor_norm, dtype=np.float64),
+                         block[:, _STAT_NAMES.index(M.CRITIC_LOSS)], np.asarray(critic_norm, dtype=np.float64)],
+                        axis=1)  # columns in STEP_QUANTITIES order
+        if np.isfinite(step).all():
+            return
+        members = range(len(self.counts)) if rows is None else rows
+        for j, slot in enumerate(members):
+            if self.bad_step[slot] is None:
+                bad = np.flatnonzero(~np.isfinite(step[j]))
+                if bad.size:
+                    self.bad_step[slot] = (M.STEP_QUANTITIES[bad[0]], float(step[j, bad[0]]))
 
 
 class SeedBatchTrainer:
@@ -751,7 +759,7 @@ class SeedBatchTrainer:
             row[M.KL_AFTER] = float(kl_after[i])
             row.update(diagnostics[i])
             rows_out.append(row)
-        return rows_out, acc.bad_norm
+        return rows_out, acc.bad_step
 
     def _train_step(self, rows: np.ndarray | None, data: SeedBatch, start: int, size: int, hyper: _Hyper,
                     acc: _Accumulator) -> None:
@@ -1102,11 +1110,13 @@ def _opt_state(opt: StackedAdam, slot: int) -> dict[str, Any]:
             "steps": int(opt.steps[slot])}
 
 
-def _first_non_finite(row: dict[str, float], bad_norm: tuple[str, float] | None) -> tuple[str, float] | None:
-    """The first non-finite quantity of an update: the row's metrics in METRIC_NAMES order, then the
-    first non-finite gradient norm."""
+def _first_non_finite(row: dict[str, float], bad_step: tuple[str, float] | None) -> tuple[str, float] | None:
+    """The first non-finite quantity of an update in PPOTrainer's order (``metrics.STEP_QUANTITIES``):
+    the optimizer steps in the order they ran, then the row's metrics in METRIC_NAMES order."""
+    if bad_step is not None:
+        return bad_step
     for name in M.METRIC_NAMES:
         value = row.get(name)
         if value is not None and not math.isfinite(value):
             return name, value
-    return bad_norm
+    return None
