@@ -395,10 +395,21 @@ def check_storage_path(storage: str) -> None:
     """Raise PreflightError unless the local Tune storage folder ``storage`` exists (or is created) and
     is writable: a probe file is written and removed in it.
 
-    A URI (``s3://``, ``gs://``, any ``scheme://``) is not probed: that would need the cloud credentials
-    and network access Tune uses, and Tune (pyarrow) reports its own errors for it at the first write.
+    A URI (``s3://``, ``gs://``, any ``scheme://``) is not written to: that would need the cloud
+    credentials Tune uses. It is resolved as Tune resolves it, with ``pyarrow.fs.FileSystem.from_uri``, so
+    that an unknown scheme (``foo://``) or a URI pyarrow cannot resolve is a one-line PreflightError here
+    instead of a traceback after Ray started. For ``s3://`` pyarrow asks AWS for the bucket's region (a
+    network round trip; no region without network) unless the URI gives ``?region=...``.
     """
     if is_uri(storage):
+        import pyarrow.fs
+
+        try:
+            pyarrow.fs.FileSystem.from_uri(storage)
+        except Exception as exc:  # ArrowInvalid, OSError (region lookup, missing libhdfs), ...
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise PreflightError(f"--storage-path {storage}: pyarrow (which Tune uses) cannot resolve it: "
+                                 f"{first}") from None
         return
     if not storage.strip():
         raise PreflightError("--storage-path is empty; give a folder (default ./ray_results) or a URI such as s3://...")

@@ -299,6 +299,9 @@ def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any],
 
     Returns (the new dict, {"<section>.<key>": "--option"}) so that a value the checks refuse is reported
     against the option, not the file. ``stages``: the stages this run includes (for ``budget_steps``).
+    An option for a stage the file does not have (``--num-samples`` without a tune stage, ``--p-grid`` or
+    ``--seeds`` without a threshold stage) is a SpecError naming the option: it must not add the stage
+    nor blame the file for its missing keys.
     """
     out = copy.deepcopy(dict(data)) if isinstance(data, Mapping) else data
     sources: dict[str, str] = {}
@@ -314,13 +317,13 @@ def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any],
         else:
             targets = [OVERRIDES[option]]
         for path in targets:
+            if len(path) > 1 and path[0] not in out:
+                raise SpecError(f"{flag}: the study has no {path[0]} stage (it sets {'.'.join(path)})")
             where = out
             for part in path[:-1]:
-                if not isinstance(where.get(part), dict):
-                    where[part] = {} if part not in where else where[part]
                 where = where[part]
                 if not isinstance(where, dict):
-                    break
+                    break  # parse_study reports the section that is not a dict
             else:
                 where[path[-1]] = value
                 sources[".".join(path)] = flag
@@ -528,7 +531,9 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
             space=space,
             num_samples=t.get("num_samples", int, check=lambda v: v >= 1, rule="an integer >= 1"),
             budget_steps=budget,
-            seed=t.get("seed", int, 0),
+            # numpy's default_rng (the trials' seeds, the searcher) takes no negative seed: say so here,
+            # not after Ray started.
+            seed=t.get("seed", int, 0, check=lambda v: v >= 0, rule="an integer >= 0"),
             scheduler=sched.get("type", str, "asha", check=lambda v: v in SCHEDULERS,
                                 rule=f"one of {', '.join(SCHEDULERS)}"),
             grace_steps=sched.get("grace_steps", int, 0, check=lambda v: 0 <= v <= budget,
@@ -537,7 +542,7 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
                                              rule="a number > 1")),
             search=search.get("type", str, "optuna", check=lambda v: v in SEARCHERS,
                               rule=f"one of {', '.join(SEARCHERS)}"),
-            search_seed=search.get("seed", int, 0),
+            search_seed=search.get("seed", int, 0, check=lambda v: v >= 0, rule="an integer >= 0"),
         )
         # Every choice and both ends of every range (a range's values are its ends) must make a valid
         # config on their own.

@@ -303,7 +303,11 @@ def test_storage_is_created_and_uris_are_not_probed(tmp_path: Path) -> None:
     target = tmp_path / "a" / "ray_results"
     check_storage_path(str(target))
     assert target.is_dir() and list(target.iterdir()) == []  # the probe file is gone
-    check_storage_path("s3://bucket-that-does-not-exist/results")  # not probed, no network
+    # Resolved as Tune resolves them (pyarrow), never written to; with its region an s3 URI needs no network.
+    check_storage_path("s3://bucket-that-does-not-exist/results?region=us-east-1")
+    check_storage_path("gs://bucket-that-does-not-exist/results")
+    check_storage_path(f"file://{tmp_path}/uri_results")
+    assert not (tmp_path / "uri_results").exists()
     (tmp_path / "file").write_text("x")
     with pytest.raises(PreflightError, match=r"file \(for Tune's storage \(--storage-path\)\) exists but is not a folder"):
         check_storage_path(str(tmp_path / "file"))
@@ -311,6 +315,12 @@ def test_storage_is_created_and_uris_are_not_probed(tmp_path: Path) -> None:
         check_storage_path("/proc/ray_results")
     with pytest.raises(PreflightError, match=r"--storage-path is empty"):
         check_storage_path(" ")
+
+
+def test_a_uri_pyarrow_cannot_resolve_fails_in_one_line() -> None:
+    with pytest.raises(PreflightError, match=r"^--storage-path foo://bucket/x: pyarrow \(which Tune uses\) cannot "
+                                             r"resolve it: Unrecognized filesystem type in URI: foo://bucket/x$"):
+        check_storage_path("foo://bucket/x")
 
 
 def test_an_unwritable_storage_folder_fails_in_one_line(mode_bits_apply: None, tmp_path: Path) -> None:
