@@ -1,17 +1,24 @@
 """The standalone command: JSON lines that hold exactly the trainer's rows; bad input is a clear error."""
 
+import dataclasses
 import json
+import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 
 from trainables.ppo import metrics as M
-from trainables.ppo.__main__ import main
-from trainables.ppo.config import make_config
-from trainables.ppo.presets import paper_preset
+from trainables.ppo.__main__ import build_params, build_parser, main
+from trainables.ppo.batched import SeedBatchTrainer
+from trainables.ppo.config import PPOConfig, make_config
 from trainables.ppo.learner import make_learner
+from trainables.ppo.presets import paper_preset
+from trainables.ppo.trainer import PPOTrainer
+from trainables.trial_config import resolve_config, standalone_command
 
 
 def cli_rows(tmp_path: Path, *args: str) -> list[dict]:
@@ -81,3 +88,95 @@ def test_bad_values_are_errors_without_traceback() -> None:
     assert tiny_p.returncode == 2 and "smaller than minibatch_size=96" in tiny_p.stderr
     for result in (bad_p, bad_env, tiny_p):
         assert "Traceback" not in result.stderr
+
+
+def params_of(*argv: str) -> dict:
+    """The config names the command line ``python -m trainables.ppo ARGV`` trains with."""
+    return build_params(build_parser().parse_args(list(argv)))
+
+
+def config_of_command(command: str) -> PPOConfig:
+    """The config that a ``standalone_command`` line trains, read as the shell and the CLI read it."""
+    words = shlex.split(command)
+    assert words[:3] == ["python", "-m", "trainables.ppo"]
+    return make_config(params_of(*words[3:]))
+
+
+@pytest.mark.parametrize("params", [
+    # A p drawn from a uniform domain has more digits than p_key's 6 significant ones.
+    {"env_id": "Hopper-v5", "subsample_fraction": 0.7234567891, "settings_p": 1.0, "seed": 2},
+    {"env_id": "CartPole-v1", "subsample_fraction": 0.6180339887498949, "method": "steps_matched",
+     "seed": 7, "total_steps": 2800, "gradient_diagnostics": True, "truncation_bootstrap": False,
+     "optimizer": "adam", "ent_coef_end": 0.001, "anneal_lr": True},
+    {"env_id": "CartPole-v1", "preset": None, "method": "random_skip_k", "skip_k": 2, "seed": 11,
+     "log_std_init": -1.25, "normalize_observations": True},
+], ids=["hopper uniform p", "cartpole steps_matched with options", "no preset, Method 2"])
+def test_standalone_command_rebuilds_exactly_the_trials_config(params: dict) -> None:
+    config = resolve_config(params)
+    command = standalone_command(config, params.get("preset", "paper"))
+    assert config_of_command(command) == config, command
+
+
+def test_set_comes_last_and_wins_over_the_options() -> None:
+    assert params_of("CartPole-v1", "--set", "seed=3")["seed"] == 3
+    assert params_of("CartPole-v1", "--seed", "5", "--set", "seed=3")["seed"] == 3
+    assert params_of("CartPole-v1", "--seed", "5")["seed"] == 5
+    assert "seed" not in params_of("CartPole-v1")  # PPOConfig's default, 0
+    given = params_of("CartPole-v1", "--method", "skip_k", "--skip-k", "2", "--total-steps", "2800",
+                      "--gradient-diagnostics", "--no-truncation-bootstrap", "--set", "skip_k=4",
+                      "--set", "total_steps=4200", "--set", "gradient_diagnostics=false",
+                      "--set", "truncation_bootstrap=true")
+    assert (given["skip_k"], given["total_steps"], given["gradient_diagnostics"],
+            given["truncation_bootstrap"]) == (4, 4200, False, True)
+    assert params_of("CartPole-v1", "--set", "optimizer=adam")["optimizer"] == "adam"  # a string key
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (("--set", "anneal_lr=False"), r"'False' is not a JSON value; --set needs JSON values, e.g. "
+                                   r"--set anneal_lr=false"),
+    (("--set", "ent_coef_end=None"), r"e.g. --set ent_coef_end=null"),
+    (("--set", "gamma=0.99x"), r"'0.99x' is not a JSON value"),
+    (("--set", 'gamma="0.99"'), r"gamma='0.99' \(str\) is not allowed: gamma must be a finite number"),
+    (("--set", "method=skip_k"), r"method chooses the preset's settings; give it as --method"),
+    (("--set", "subsample_fraction=0.5"), r"give it as --subsample-fraction"),
+    (("--set", "gama=0.9"), r"unknown config key 'gama'; did you mean 'gamma'"),
+], ids=["Python bool", "Python None", "not JSON", "JSON string for a number", "method", "p", "unknown key"])
+def test_bad_set_values_are_one_error_line(capsys, argv: tuple, message: str) -> None:
+    assert main(["CartPole-v1", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert re.search(message, err), err
+
+
+def test_a_learner_that_cannot_be_built_is_an_error_line(capsys, tmp_path: Path) -> None:
+    assert main(["NoSuchEnv-v0", "--preset", "none"]) == 2
+    assert "error: cannot make environment 'NoSuchEnv-v0'" in capsys.readouterr().err
+    assert main(["FrozenLake-v1", "--preset", "none"]) == 2  # a Discrete observation space
+    assert "error: FrozenLake-v1: only flat Box observations are supported, got Discrete(16)" in capsys.readouterr().err
+    missing = tmp_path / "no" / "such" / "folder" / "m.jsonl"
+    assert main(["CartPole-v1", "--total-steps", "1400", "--metrics-out", str(missing)]) == 2
+    assert f"error: --metrics-out {missing}: No such file or directory" in capsys.readouterr().err
+    assert not missing.parent.exists()
+
+
+class ClosingRecorder(gym.Wrapper):
+    """A real environment that records that it was closed."""
+
+    closed: list[str] = []
+
+    def close(self) -> None:
+        ClosingRecorder.closed.append(self.spec.id if self.spec else "?")
+        super().close()
+
+
+@pytest.mark.parametrize("learner", ["batched", "torch"])
+def test_a_refused_environment_is_closed(learner: str) -> None:
+    ClosingRecorder.closed = []
+    config = make_config({"env_id": "FrozenLake-v1"})
+    factory = lambda env_id: ClosingRecorder(gym.make(env_id))  # noqa: E731
+    with pytest.raises(ValueError, match="only flat Box observations"):
+        if learner == "batched":
+            SeedBatchTrainer([config, dataclasses.replace(config, seed=1)], factory)
+        else:
+            PPOTrainer(config, factory)
+    assert len(ClosingRecorder.closed) == (4 if learner == "batched" else 2)  # training and evaluation envs

@@ -1,8 +1,11 @@
 """Config errors: unknown keys name the closest valid key; impossible values say what is allowed."""
 
+import dataclasses
+
 import pytest
 
-from trainables.ppo.config import ConfigError, PPOConfig, make_config
+from trainables.ppo.config import LOG_STD_RANGE, ConfigError, PPOConfig, field_kind, make_config
+from trainables.ppo.networks import LOG_STD_MAX, LOG_STD_MIN
 
 
 def test_unknown_key_names_closest_valid_key() -> None:
@@ -62,3 +65,48 @@ def test_p_applies_only_to_the_p_methods() -> None:
                                           "'steps_matched'; method='skip_k' needs subsample_fraction=1.0"):
         PPOConfig(method="skip_k", subsample_fraction=0.5)
     assert PPOConfig(method="steps_matched", subsample_fraction=1.0).minibatches_per_epoch == 15
+
+
+@pytest.mark.parametrize(("params", "message"), [
+    ({"gamma": "abc"}, r"gamma='abc' \(str\) is not allowed: gamma must be a finite number"),
+    ({"gamma": True}, r"gamma=True \(bool\) is not allowed: gamma must be a finite number"),
+    ({"device": 1}, r"device=1 \(int\) is not allowed: device must be a string"),
+    ({"optimizer": None}, r"optimizer=None \(NoneType\) is not allowed: optimizer must be a string"),
+    ({"d_model": 64.0}, r"d_model=64.0 \(float\) is not allowed: d_model must be an integer"),
+    ({"seed": False}, r"seed=False \(bool\) is not allowed: seed must be an integer"),
+    ({"log_std_init": "x"}, r"log_std_init='x' \(str\) is not allowed: log_std_init must be a finite number"),
+    ({"log_std_init": float("nan")}, r"log_std_init=nan \(float\) is not allowed"),
+    ({"ent_coef_end": "0.0"}, r"ent_coef_end='0.0' \(str\) is not allowed: ent_coef_end must be None or a "
+                              r"finite number"),
+    ({"ent_coef_end": float("inf")}, r"ent_coef_end=inf \(float\) is not allowed"),
+    ({"subsample_fraction": "0.5", "method": "subsample"}, r"subsample_fraction='0.5' \(str\) is not allowed"),
+])
+def test_wrong_types_are_config_errors_naming_field_value_and_kind(params: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        make_config(params)
+
+
+@pytest.mark.parametrize("name", ["anneal_lr", "truncation_bootstrap", "gradient_diagnostics", "mixed_precision",
+                                  "normalize_observations", "normalize_rewards"])
+@pytest.mark.parametrize("value", ["false", "False", 0, 1, None])
+def test_bool_fields_take_only_bools(name: str, value: object) -> None:
+    # "false" is a truthy string: accepted, it would switch the option on.
+    with pytest.raises(ConfigError, match=rf"{name}={value!r} \(\w+\) is not allowed: {name} must be true or false"):
+        make_config({name: value})
+    assert getattr(make_config({name: False}), name) is False
+
+
+def test_every_field_has_a_kind_and_its_default_passes() -> None:
+    kinds = {f.name: field_kind(f.name) for f in dataclasses.fields(PPOConfig)}
+    assert set(kinds.values()) == {"bool", "int", "float", "optional_float", "str"}
+    assert kinds["ent_coef_end"] == "optional_float" and kinds["method"] == "str" and kinds["seed"] == "int"
+    PPOConfig()  # every default is of its field's kind
+
+
+def test_log_std_init_within_the_clamp_and_seed_not_negative() -> None:
+    assert LOG_STD_RANGE == (LOG_STD_MIN, LOG_STD_MAX)
+    assert make_config({"log_std_init": -2}).log_std_init == -2
+    with pytest.raises(ConfigError, match=r"log_std_init=-3 must be in \[-2, 2\], where the actor clamps"):
+        make_config({"log_std_init": -3})
+    with pytest.raises(ConfigError, match="seed=-1 must be an integer >= 0"):
+        make_config({"seed": -1})

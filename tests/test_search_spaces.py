@@ -158,3 +158,52 @@ def test_the_steps_matched_arm_runs_beside_every_p_below_one(tmp_path: Path) -> 
     assert spec.threshold.num_trials == 5 * 2  # five cells x two seeds
     with pytest.raises(SpecError, match="arms=.*is not allowed: a list of subsample, steps_matched that includes subsample"):
         load_study(write(tmp_path, variant().replace('"threshold": {', '"threshold": {"arms": ["steps_matched"], ')))
+
+
+TUNE_ONLY = """
+STUDY = {"name": "demo", "env_id": "CartPole-v1",
+         "tune": {"space": {"d_model": {"choice": [64, 128]}}, "num_samples": 2, "budget_steps": 2800}}
+"""
+THRESHOLD_ONLY = """
+STUDY = {"name": "demo", "env_id": "CartPole-v1", "threshold": {"p_grid": [1.0, 0.75], "seeds": [0, 1],
+                                                               "budget_steps": 2800}}
+"""
+
+
+def test_an_option_for_a_stage_the_file_lacks_names_the_option(tmp_path: Path) -> None:
+    tune_only, threshold_only = write(tmp_path, TUNE_ONLY), tmp_path / "threshold_only.py"
+    threshold_only.write_text(textwrap.dedent(THRESHOLD_ONLY))
+    with pytest.raises(SpecError, match=r"^--p-grid: the study has no threshold stage \(it sets threshold.p_grid\)$"):
+        load_study(tune_only, {"p_grid": [1.0, 0.5]})
+    with pytest.raises(SpecError, match=r"^--seeds: the study has no threshold stage"):
+        load_study(tune_only, {"seeds": [0, 1, 2]})
+    with pytest.raises(SpecError, match=r"^--num-samples: the study has no tune stage \(it sets tune.num_samples\)$"):
+        load_study(threshold_only, {"num_samples": 3})
+    # Options that apply go where they belong, and the file's stages stay the file's.
+    assert load_study(tune_only, {"num_samples": 3, "budget_steps": 4200}).stages == ("tune",)
+    assert load_study(threshold_only, {"seeds": [0, 1, 2]}).threshold.seeds.fixed == (0, 1, 2)
+
+
+@pytest.mark.parametrize(("section", "option"), [("tune", '"seed": -1'), ("tune", '"search": {"seed": -2}')])
+def test_negative_tune_seeds_are_refused(tmp_path: Path, section: str, option: str) -> None:
+    body = TUNE_ONLY.replace('"budget_steps": 2800}', f'"budget_steps": 2800, {option}}}')
+    with pytest.raises(SpecError, match=r"seed=-[12] is not allowed: an integer >= 0"):
+        load_study(write(tmp_path, body))
+
+
+@pytest.mark.parametrize(("base", "message"), [
+    ('{"gamma": "0.99"}', r"base: gamma='0.99' \(str\) is not allowed: gamma must be a finite number"),
+    ('{"anneal_lr": "false"}', r"base: anneal_lr='false' \(str\) is not allowed: anneal_lr must be true or false"),
+])
+def test_a_base_value_of_the_wrong_type_names_the_file_and_key(tmp_path: Path, base: str, message: str) -> None:
+    body = THRESHOLD_ONLY.replace('"env_id": "CartPole-v1",', f'"env_id": "CartPole-v1", "base": {base},')
+    with pytest.raises(SpecError, match=message):
+        load_study(write(tmp_path, body))
+
+
+def test_cli_reports_a_wrong_type_in_one_error_line(tmp_path: Path) -> None:
+    body = THRESHOLD_ONLY.replace('"env_id": "CartPole-v1",', '"env_id": "CartPole-v1", "base": {"gamma": "0.99"},')
+    result = run_study(str(write(tmp_path, body)), "--dry-run", cwd=tmp_path, timeout=120)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: ") and "gamma='0.99' (str) is not allowed" in lines[0]

@@ -148,9 +148,12 @@ def standalone_command(config: PPOConfig, preset: str | None) -> str:
     """The ``python -m trainables.ppo`` command that trains exactly ``config`` (one seed) on its own.
 
     It names the environment, preset, method, p, seed and budget, and gives every other field whose value
-    differs from what that preset resolves to as ``--set KEY=JSON``.
+    differs from what that preset resolves to as ``--set KEY=JSON`` (shell-quoted). p is written as
+    ``repr(float(p))``, which reads back as the same float (``p_key``'s 6 significant digits would turn a
+    sampled 0.7234567891 into 0.723457, another config).
     """
     import json
+    import shlex
 
     fixed = ("env_id", "method", "subsample_fraction", "seed", "total_steps")
     if preset is None:
@@ -161,7 +164,7 @@ def standalone_command(config: PPOConfig, preset: str | None) -> str:
     sets = {k: v for k, v in config.to_dict().items()
             if k not in fixed and reference.get(k, defaults[k]) != v}
     parts = ["python -m trainables.ppo", config.env_id, "--preset", preset or "none", "--method", config.method,
-             "--subsample-fraction", p_key(config.subsample_fraction), "--seed", str(config.seed),
+             "--subsample-fraction", repr(float(config.subsample_fraction)), "--seed", str(config.seed),
              "--total-steps", str(config.total_steps)]
-    parts += [f"--set {k}={json.dumps(v)}" for k, v in sorted(sets.items())]
+    parts += [f"--set {shlex.quote(f'{k}={json.dumps(v)}')}" for k, v in sorted(sets.items())]
     return " ".join(parts)

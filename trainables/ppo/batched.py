@@ -44,7 +44,8 @@ import numpy as np
 import torch
 
 from trainables.ppo import metrics as M
-from trainables.ppo.config import EVERY_STEP_METHODS, ConfigError, PPOConfig, kept_count, make_config
+from trainables.ppo.config import (EVERY_STEP_METHODS, ConfigError, PPOConfig, evaluation_due, make_config,
+                                   minibatch_bounds, next_gap, update_indices)
 from trainables.ppo.diagnostics import gradient_noise_stats
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.lockstep import GymEnvs, member_envs
@@ -54,7 +55,7 @@ from trainables.ppo.networks import (LOG_STD_MAX, LOG_STD_MIN, Critic, DiscreteA
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
 from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, Workspace,
                                     clip_grad_norm, max_last, mlp_backward, mlp_forward, value_loss_grad)
-from trainables.ppo.trainer import EVAL_SEED_OFFSET, make_env
+from trainables.ppo.trainer import EVAL_SEED_OFFSET, check_spaces, make_env
 
 PER_MEMBER_FIELDS: tuple[str, ...] = (
     "seed", "actor_lr", "critic_lr", "clip_coef", "ent_coef", "ent_coef_end", "gamma", "gae_lambda",
@@ -164,14 +165,6 @@ class _Member:
         self.last_eval_return = math.nan
         self.divergence: Divergence | None = None
         self.frozen: dict[str, Any] | None = None
-
-    def next_gap(self) -> int:
-        """Steps from one stored transition to the next: K (Method 1) or K / K+1 (Method 2)."""
-        k = self.config.skip_k
-        if self.config.method == "random_skip_k":
-            # Paper, Method 2: epsilon ~ N(0, 1); k' = k if epsilon > 0 else k + 1, drawn for every gap.
-            return k if self.rng_gap.standard_normal() > 0 else k + 1
-        return k
 
     def coefficients(self) -> tuple[float, float]:
         """(entropy coefficient, learning-rate factor) at the current training progress (as PPOTrainer)."""
@@ -297,9 +290,8 @@ class SeedBatchTrainer:
         c = self.config
         envs = [env_factory(c.env_id) for _ in self.configs]
         eval_envs = [env_factory(c.env_id) for _ in self.configs]
+        check_spaces(c.env_id, envs + eval_envs)
         obs_space, act_space = envs[0].observation_space, envs[0].action_space
-        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-            raise ValueError(f"{c.env_id}: only flat Box observations are supported, got {obs_space}")
         self.obs_dim = int(obs_space.shape[0])
         self.continuous = isinstance(act_space, gym.spaces.Box)
         self.low: np.ndarray | None = None
@@ -310,12 +302,10 @@ class SeedBatchTrainer:
             self._actor_layout = Layout([self.obs_dim, c.d_model, c.d_model, c.d_model, self.act_dim],
                                         extra=self.act_dim)
             self._critic_layout = Layout([self.obs_dim, c.d_model, c.d_model, 1])
-        elif isinstance(act_space, gym.spaces.Discrete):
+        else:  # Discrete (check_spaces)
             self.act_dim = int(act_space.n)
             self._actor_layout = Layout([self.obs_dim, *discrete_hidden(c.d_model), self.act_dim])
             self._critic_layout = Layout([self.obs_dim, *discrete_hidden(c.d_model), 1])
-        else:
-            raise ValueError(f"{c.env_id}: action space {act_space} is neither Discrete nor Box")
 
         self.members = [_Member(mc, self.obs_dim) for mc in self.configs]
         actor_rows, critic_rows = [], []
@@ -559,7 +549,7 @@ class SeedBatchTrainer:
                     m.pending_reward = 0.0
                     stored[i] = n + 1
                     if not every_step:
-                        m.countdown = m.next_gap() - 1
+                        m.countdown = next_gap(m.config, m.rng_gap) - 1
                 elif not every_step:
                     m.countdown -= 1
                 if episode_end:
@@ -667,49 +657,22 @@ class SeedBatchTrainer:
 
     @staticmethod
     def _rollout_stats(returns: np.ndarray, values: np.ndarray, old_log_prob: np.ndarray | None) -> dict[str, float]:
-        """explained_variance (when not degenerate), value_bias, return_mean (docs/metrics.md); and the
-        squashed entropy -mean(old log-prob) of a continuous policy."""
-        residual = returns - values
-        out: dict[str, float] = {}
-        std = float(np.std(returns))
-        # Degenerate returns (docs/metrics.md): std(R) below EV_MIN_RELATIVE_STD of mean |R|, or exactly 0
-        # (all returns equal, e.g. all 0, where the relative rule alone would divide by zero).
-        if std > 0 and std >= M.EV_MIN_RELATIVE_STD * float(np.mean(np.abs(returns))):
-            out[M.EXPLAINED_VARIANCE] = 1.0 - float(np.var(residual)) / float(np.var(returns))
-        out[M.VALUE_BIAS] = float(residual.mean())  # positive: the critic underestimates
-        out[M.RETURN_MEAN] = float(returns.mean())
+        """``metrics.rollout_metrics`` (explained_variance when not degenerate, value_bias, return_mean;
+        PPOTrainer's definition) of returns and values (N,) float64; and the squashed entropy -mean(old
+        log-prob) of a continuous policy."""
+        out = M.rollout_metrics(returns, values)
         if old_log_prob is not None:
             out[M.ENTROPY_SQUASHED] = -float(old_log_prob.astype(np.float64).mean())
         return out
 
     def update_indices(self, lengths: np.ndarray) -> list[np.ndarray]:
-        """Each member's indices of the transitions that enter this update's gradient steps."""
-        c = self.config
-        out = []
-        for m, n in zip(self._live_members(), lengths.tolist()):
-            if c.method == "subsample":
-                # Paper, Algorithm 1, line 6: after GAE on the full rollout, draw floor(p * T) indices
-                # uniformly without replacement, once per update; every epoch reuses this subset.
-                keep = kept_count(c.subsample_fraction, n)
-                out.append(np.sort(m.rng_update.choice(n, size=keep, replace=False)))
-            else:
-                out.append(np.arange(n))
-        return out
+        """Each member's indices of the transitions that enter this update's gradient steps
+        (``config.update_indices`` with the member's update stream)."""
+        return [update_indices(m.config, n, m.rng_update) for m, n in zip(self._live_members(), lengths.tolist())]
 
     def _schedule(self, n: int) -> list[tuple[int, int]]:
-        """(start, size) of each minibatch of an epoch over n permuted indices."""
-        c = self.config
-        if c.method == "steps_matched":
-            # As many optimizer steps as Method 3 at the same p, over all n transitions: the permutation is
-            # split into ceil(floor(p n) / minibatch_size) contiguous parts whose sizes differ by at most
-            # one, the first n mod parts one larger (numpy.array_split; docs/metrics.md).
-            parts = math.ceil(kept_count(c.subsample_fraction, n) / c.minibatch_size)
-            q, r = divmod(n, parts)
-            sizes = [q + 1] * r + [q] * (parts - r)
-            starts = np.cumsum([0, *sizes[:-1]]).tolist()
-            return list(zip(starts, sizes))
-        mb = c.minibatch_size
-        return [(start, min(mb, n - start)) for start in range(0, n, mb)]
+        """(start, size) of each minibatch of an epoch over n permuted indices (``config.minibatch_bounds``)."""
+        return [(start, stop - start) for start, stop in minibatch_bounds(self.config, n)]
 
     # ------------------------------------------------------------------ update
     def update(self, batch: SeedBatch, indices: list[np.ndarray], lengths: np.ndarray
@@ -946,8 +909,7 @@ class SeedBatchTrainer:
                 m.divergence = Divergence(m.updates, m.env_steps, *divergence)
                 stopped.append(i)
             rows.append(row)
-        due = (members[0].updates == 1 or members[0].env_steps >= c.total_steps
-               or members[0].env_steps // c.eval_interval > steps_before // c.eval_interval)
+        due = evaluation_due(c, members[0].updates, steps_before, members[0].env_steps)
         evaluated = [i for i in range(len(members)) if i not in stopped] if due else []
         if evaluated:
             for i, value in self.evaluate(evaluated).items():
@@ -963,7 +925,7 @@ class SeedBatchTrainer:
         out: list[dict[str, float] | None] = [None] * len(self.members)
         for i, row in enumerate(rows):
             row[M.SPS] = sps
-            out[self._live[i]] = {name: row[name] for name in M.METRIC_NAMES if name in row}
+            out[self._live[i]] = M.ordered_row(row)  # a key that is no metric name is an error
         if stopped:
             self._stop(sorted(set(stopped)))
         return out

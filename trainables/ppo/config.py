@@ -9,9 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
+import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+import numpy as np
 
 METHODS: tuple[str, ...] = ("vanilla", "subsample", "steps_matched", "skip_k", "random_skip_k")
 P_METHODS: tuple[str, ...] = ("subsample", "steps_matched")
@@ -19,6 +24,9 @@ P_METHODS: tuple[str, ...] = ("subsample", "steps_matched")
 EVERY_STEP_METHODS: tuple[str, ...] = ("vanilla", "subsample", "steps_matched")
 """The methods that store every environment step of a rollout (Methods 1 and 2 skip steps)."""
 OPTIMIZERS: tuple[str, ...] = ("adam", "adamw")
+LOG_STD_RANGE: tuple[float, float] = (-2.0, 2.0)
+"""Where the continuous actor clamps its log-std (the author's code; ``networks.LOG_STD_MIN``/``MAX``): an
+initial value outside it would sit in the clamp's flat part, where its gradient is 0."""
 
 
 def check_fraction(p: object) -> float:
@@ -164,12 +172,11 @@ class PPOConfig:
     def minibatches_per_epoch(self) -> int | None:
         """Optimizer steps per epoch: ceil(floor(p * T) / minibatch_size) for ``subsample`` and
         ``steps_matched`` (the control takes Method 3's step count on all T transitions), ceil(T /
-        minibatch_size) for ``vanilla``; None for Methods 1/2, whose stored count varies per rollout."""
-        if self.method in P_METHODS:
-            return math.ceil(kept_count(self.subsample_fraction, self.rollout_steps) / self.minibatch_size)
-        if self.method == "vanilla":
-            return math.ceil(self.rollout_steps / self.minibatch_size)
-        return None
+        minibatch_size) for ``vanilla``; None for Methods 1/2, whose stored count varies per rollout.
+        The count of :func:`minibatch_bounds` of an update's kept transitions."""
+        if self.method not in EVERY_STEP_METHODS:
+            return None
+        return len(minibatch_bounds(self, self.kept_per_update))
 
     @property
     def num_updates(self) -> int:
@@ -221,11 +228,57 @@ def _require(ok: bool, message: str) -> None:
         raise ConfigError(message)
 
 
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: object) -> bool:
+    # bool is an int subclass: True must not pass as the number 1.
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+_KINDS: dict[str, tuple[Callable[[object], bool], str]] = {
+    "bool": (lambda v: isinstance(v, bool), "true or false (a bool; JSON true/false, Python True/False)"),
+    "int": (_is_int, "an integer"),
+    "float": (lambda v: _is_number(v) and math.isfinite(v), "a finite number"),
+    "optional_float": (lambda v: v is None or (_is_number(v) and math.isfinite(v)), "None or a finite number"),
+    "str": (lambda v: isinstance(v, str), "a string"),
+}
+"""Each field kind's type check and how the error says what is allowed."""
+
+
+@functools.cache
+def field_kind(name: str) -> str:
+    """The kind of config field ``name``: ``bool``, ``int``, ``float``, ``optional_float`` or ``str`` (a
+    ``Literal`` of strings is ``str``), from the field's annotation."""
+    hint = get_type_hints(PPOConfig)[name]
+    if hint in (bool, int, float, str):
+        return hint.__name__
+    if get_origin(hint) is Literal and all(isinstance(a, str) for a in get_args(hint)):
+        return "str"
+    if set(get_args(hint)) == {float, type(None)}:
+        return "optional_float"
+    raise TypeError(f"config field {name!r} has an annotation without a kind: {hint!r}")
+
+
+def _check_types(c: PPOConfig) -> None:
+    """ConfigError naming the first field whose value has the wrong type, the value and what is allowed:
+    bool fields take real bools (the string "false" is truthy), numeric fields numbers that are not bools,
+    str fields strings. The range checks after it may then compare and do arithmetic safely."""
+    for f in dataclasses.fields(c):
+        value = getattr(c, f.name)
+        check, allowed = _KINDS[field_kind(f.name)]
+        _require(check(value), f"{f.name}={value!r} ({type(value).__name__}) is not allowed: {f.name} must "
+                               f"be {allowed}")
+
+
 def _validate(c: PPOConfig) -> None:
+    _check_types(c)
     _require(c.method in METHODS, f"method={c.method!r} is not one of {', '.join(METHODS)}")
     _require(
         c.optimizer in OPTIMIZERS, f"optimizer={c.optimizer!r} is not one of {', '.join(OPTIMIZERS)}"
     )
+    _require(bool(c.env_id), "env_id='' must name a gymnasium environment, e.g. 'CartPole-v1'")
     check_fraction(c.subsample_fraction)
     _require(
         c.method in P_METHODS or c.method == "vanilla" or c.subsample_fraction == 1.0,
@@ -240,17 +293,21 @@ def _validate(c: PPOConfig) -> None:
     for name in ("skip_k", "rollout_steps", "minibatch_size", "update_epochs", "d_model",
                  "total_steps", "eval_interval", "eval_episodes"):
         value = getattr(c, name)
-        _require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
-                 f"{name}={value!r} must be an integer >= 1")
+        _require(value >= 1, f"{name}={value!r} must be an integer >= 1")
     for name in ("actor_lr", "critic_lr", "clip_coef", "ent_coef", "actor_max_grad_norm",
                  "critic_max_grad_norm"):
         value = getattr(c, name)
-        _require(isinstance(value, (int, float)) and value >= 0 and math.isfinite(value),
-                 f"{name}={value!r} must be a finite number >= 0")
+        _require(value >= 0, f"{name}={value!r} must be a finite number >= 0")
     _require(c.actor_lr > 0 and c.critic_lr > 0,
              f"learning rates must be > 0 (actor_lr={c.actor_lr}, critic_lr={c.critic_lr})")
-    _require(c.ent_coef_end is None or (math.isfinite(c.ent_coef_end) and c.ent_coef_end >= 0),
+    _require(c.ent_coef_end is None or c.ent_coef_end >= 0,
              f"ent_coef_end={c.ent_coef_end!r} must be None (constant) or a number >= 0")
+    low, high = LOG_STD_RANGE
+    _require(low <= c.log_std_init <= high,
+             f"log_std_init={c.log_std_init!r} must be in [{low:g}, {high:g}], where the actor clamps its "
+             "log-std (outside it the clamp's gradient is 0 and the log-std never moves)")
+    # numpy's SeedSequence, which every RNG stream of a run is spawned from, takes no negative seed.
+    _require(c.seed >= 0, f"seed={c.seed} must be an integer >= 0")
     _require(0.0 <= c.gamma <= 1.0, f"gamma={c.gamma} must be in [0, 1]")
     _require(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda={c.gae_lambda} must be in [0, 1]")
     _require(c.d_model >= 2, f"d_model={c.d_model} must be >= 2")
@@ -275,3 +332,57 @@ def _validate(c: PPOConfig) -> None:
             f"transitions, fewer than minibatch_size={c.minibatch_size}; raise rollout_steps or lower "
             "minibatch_size",
         )
+
+
+# -- the rules both learners follow (PPOTrainer and the seed-batched SeedBatchTrainer) ----------------------
+# One definition each, so that the learners cannot drift apart: the seed-batched learner's numbers are the
+# torch trainer's up to float rounding (tests/test_batched_vs_torch.py), and every RNG call here is the one
+# both made before, in the same order, so every stream stays where it was.
+
+def minibatch_bounds(config: PPOConfig, count: int) -> list[tuple[int, int]]:
+    """(start, stop) of each minibatch of an epoch over a permutation of ``count`` kept transitions.
+
+    ``steps_matched`` (the control for Method 3): every transition, but as many steps per epoch as Method 3
+    takes at the same p, n = ceil(floor(p * count) / minibatch_size), in n contiguous minibatches whose
+    sizes differ by at most one, the first count % n one larger (as ``numpy.array_split``; docs/metrics.md).
+    Every other method: slices of ``minibatch_size``, the last may be smaller.
+    """
+    if config.method == "steps_matched":
+        steps = math.ceil(kept_count(config.subsample_fraction, count) / config.minibatch_size)
+        size, larger = divmod(count, steps)
+        sizes = [size + 1] * larger + [size] * (steps - larger)
+        stops = list(itertools.accumulate(sizes))
+        return list(zip([0, *stops[:-1]], stops))
+    mb = config.minibatch_size
+    return [(start, min(start + mb, count)) for start in range(0, count, mb)]
+
+
+def update_indices(config: PPOConfig, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted indices (int64) of the transitions of a rollout of ``n`` stored ones that enter this update.
+
+    Method 3 (paper, Algorithm 1, line 6): after GAE on the full rollout, floor(p * n) indices drawn
+    uniformly without replacement with ``rng`` (the update stream), once per update; every epoch reuses
+    this subset. Every other method keeps all n and draws nothing.
+    """
+    if config.method == "subsample":
+        keep = kept_count(config.subsample_fraction, n)
+        return np.sort(rng.choice(n, size=keep, replace=False))
+    return np.arange(n)
+
+
+def next_gap(config: PPOConfig, rng: np.random.Generator) -> int:
+    """Steps from one stored transition to the next: K (Method 1), or K / K+1 for Method 2 (paper: epsilon
+    ~ N(0, 1), k' = k if epsilon > 0 else k + 1, one ``rng.standard_normal()`` per gap). Method 1 draws
+    nothing."""
+    k = config.skip_k
+    if config.method == "random_skip_k":
+        return k if rng.standard_normal() > 0 else k + 1
+    return k
+
+
+def evaluation_due(config: PPOConfig, updates: int, steps_before: int, env_steps: int) -> bool:
+    """Whether the update that took env steps from ``steps_before`` to ``env_steps`` (``updates`` run
+    so far, this one included) is followed by an evaluation: after the first update, whenever a multiple
+    of ``eval_interval`` was crossed, and once the budget is spent (so every run ends with one)."""
+    return (updates == 1 or env_steps >= config.total_steps
+            or env_steps // config.eval_interval > steps_before // config.eval_interval)

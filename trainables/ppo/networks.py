@@ -21,7 +21,9 @@ import numpy as np
 import torch
 from torch import nn
 
-LOG_STD_MIN, LOG_STD_MAX = -2.0, 2.0
+from trainables.ppo.config import LOG_STD_RANGE
+
+LOG_STD_MIN, LOG_STD_MAX = LOG_STD_RANGE  # one definition: the config checks log_std_init against it
 _LOG2 = math.log(2.0)
 
 

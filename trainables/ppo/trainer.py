@@ -24,7 +24,8 @@ from torch import nn
 from torch.func import functional_call, grad, vmap
 
 from trainables.ppo import metrics as M
-from trainables.ppo.config import EVERY_STEP_METHODS, PPOConfig, kept_count, make_config
+from trainables.ppo.config import (EVERY_STEP_METHODS, PPOConfig, evaluation_due, make_config, minibatch_bounds,
+                                   next_gap, update_indices)
 from trainables.ppo.diagnostics import gradient_noise_stats
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.networks import (Critic, DiscreteActor, NumpyActor, TanhGaussianActor,
@@ -92,6 +93,22 @@ def make_env(env_id: str) -> gym.Env:
         raise ValueError(f"cannot make environment '{env_id}': {exc}") from exc
 
 
+def check_spaces(env_id: str, envs: list[gym.Env]) -> None:
+    """ValueError unless the first of ``envs`` (all made for ``env_id``) has a flat Box observation space
+    and a Discrete or Box action space, the spaces the learners support; the envs are closed first, so a
+    refused environment leaves nothing open."""
+    obs_space, act_space = envs[0].observation_space, envs[0].action_space
+    problem = None
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        problem = f"only flat Box observations are supported, got {obs_space}"
+    elif not isinstance(act_space, (gym.spaces.Box, gym.spaces.Discrete)):
+        problem = f"action space {act_space} is neither Discrete nor Box"
+    if problem is not None:
+        for env in envs:
+            env.close()
+        raise ValueError(f"{env_id}: {problem}")
+
+
 class PPOTrainer:
     """PPO on one environment that runs on across rollout and episode boundaries."""
 
@@ -111,9 +128,8 @@ class PPOTrainer:
 
         self.env = env_factory(c.env_id)
         self.eval_env = env_factory(c.env_id)
+        check_spaces(c.env_id, [self.env, self.eval_env])
         obs_space, act_space = self.env.observation_space, self.env.action_space
-        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-            raise ValueError(f"{c.env_id}: only flat Box observations are supported, got {obs_space}")
         self.obs_dim = int(obs_space.shape[0])
         self.continuous = isinstance(act_space, gym.spaces.Box)
         if self.continuous:
@@ -122,13 +138,11 @@ class PPOTrainer:
             self.actor: nn.Module = TanhGaussianActor(self.obs_dim, self.act_dim, c.d_model,
                                                       self.low, self.high, c.log_std_init)
             self.critic = Critic(self.obs_dim, [c.d_model, c.d_model])
-        elif isinstance(act_space, gym.spaces.Discrete):
+        else:  # Discrete (check_spaces)
             self.act_dim = int(act_space.n)
             self.low = self.high = None
             self.actor = DiscreteActor(self.obs_dim, self.act_dim, c.d_model)
             self.critic = Critic(self.obs_dim, discrete_hidden(c.d_model))
-        else:
-            raise ValueError(f"{c.env_id}: action space {act_space} is neither Discrete nor Box")
         self.actor.to(self.device)
         self.critic.to(self.device)
         # Parameter lists built once: ``module.parameters()`` walks the module tree on every call.
@@ -198,14 +212,6 @@ class PPOTrainer:
         return self.obs_norm(raw, update)
 
     # ------------------------------------------------------------------ rollout
-    def _next_gap(self) -> int:
-        """Steps from one stored transition to the next: K (Method 1) or K / K+1 (Method 2)."""
-        k = self.config.skip_k
-        if self.config.method == "random_skip_k":
-            # Paper, Method 2: epsilon ~ N(0, 1); k' = k if epsilon > 0 else k + 1, drawn for every gap.
-            return k if self.rng_gap.standard_normal() > 0 else k + 1
-        return k
-
     def collect_rollout(self, actor: NumpyActor | None = None) -> tuple[Rollout, list[float]]:
         """Run the policy for ``rollout_steps`` environment steps; returns the stored transitions and
         the returns of the episodes that finished.
@@ -252,7 +258,7 @@ class PPOTrainer:
                 pending = 0.0
                 n += 1
                 if not every_step:
-                    countdown = self._next_gap() - 1
+                    countdown = next_gap(c, self.rng_gap) - 1
             elif not every_step:
                 countdown -= 1
             if episode_end:
@@ -313,31 +319,14 @@ class PPOTrainer:
         return batch, stats
 
     def update_indices(self, n: int) -> np.ndarray:
-        """Indices of the transitions that enter this update's gradient steps."""
-        c = self.config
-        if c.method == "subsample":
-            # Paper, Algorithm 1, line 6: after GAE on the full rollout, draw floor(p * T) indices
-            # uniformly without replacement, once per update; every epoch reuses this subset.
-            keep = kept_count(c.subsample_fraction, n)
-            return np.sort(self.rng_update.choice(n, size=keep, replace=False))
-        return np.arange(n)
+        """Indices of the transitions that enter this update's gradient steps (``config.update_indices``
+        with the update stream)."""
+        return update_indices(self.config, n, self.rng_update)
 
     def minibatch_bounds(self, count: int) -> list[tuple[int, int]]:
-        """(start, stop) of each minibatch within an epoch's permutation of ``count`` indices.
-
-        ``steps_matched`` (the control for Method 3): every transition, but as many steps per epoch as
-        Method 3 takes at the same p, n = ceil(floor(p * count) / minibatch_size), in n contiguous
-        minibatches whose sizes differ by at most one (the first count % n are one larger, as
-        ``numpy.array_split``). Every other method: slices of ``minibatch_size``, the last may be smaller.
-        """
-        c = self.config
-        if c.method == "steps_matched":
-            steps = math.ceil(kept_count(c.subsample_fraction, count) / c.minibatch_size)
-            size, larger = divmod(count, steps)
-            stops = np.cumsum([size + 1] * larger + [size] * (steps - larger)).tolist()
-            return list(zip([0, *stops[:-1]], stops))
-        mb = c.minibatch_size
-        return [(start, min(start + mb, count)) for start in range(0, count, mb)]
+        """(start, stop) of each minibatch within an epoch's permutation of ``count`` indices
+        (``config.minibatch_bounds``)."""
+        return minibatch_bounds(self.config, count)
 
     def _coefficients(self) -> tuple[float, float]:
         """(entropy coefficient, learning-rate factor) at the current training progress."""
@@ -548,8 +537,7 @@ class PPOTrainer:
             measured[M.ENTROPY_SQUASHED] = result.metrics[M.ENTROPY]  # a categorical policy is not squashed
         measured[M.KEPT_TRANSITIONS] = float(len(indices))
         divergence = self.find_divergence(result.steps, measured)
-        due = (self.updates == 1 or self.budget_spent
-               or self.env_steps // c.eval_interval > steps_before // c.eval_interval)
+        due = evaluation_due(c, self.updates, steps_before, self.env_steps)
         if divergence is None and due:
             measured[M.EVAL_RETURN] = self.last_eval_return = self.evaluate()
             if not math.isfinite(self.last_eval_return):
