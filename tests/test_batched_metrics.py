@@ -21,7 +21,7 @@ import torch
 from trainables.ppo import metrics as M
 from trainables.ppo.batched import SeedBatchTrainer
 from trainables.ppo.config import PPOConfig, kept_count
-from trainables.ppo.diagnostics import gradient_noise_stats
+from trainables.ppo.diagnostics import full_gradient, gradient_noise_stats
 from trainables.ppo.gae import compute_gae
 from trainables.ppo.networks import Critic, DiscreteActor, TanhGaussianActor, discrete_hidden
 from trainables.ppo.presets import paper_preset
@@ -220,8 +220,10 @@ def test_gradient_diagnostics_match_an_autograd_computation(config: PPOConfig) -
             return torch.cat([p.grad.double().ravel() for p in actor.parameters()]).numpy()
 
         minibatches = [order[s:s + config.minibatch_size] for s in range(0, len(order), config.minibatch_size)]
-        expected = gradient_noise_stats(np.stack([grad(mb) for mb in minibatches]),
-                                        np.array([len(mb) for mb in minibatches]), grad(order))
+        g, sizes = np.stack([grad(mb) for mb in minibatches]), np.array([len(mb) for mb in minibatches])
+        # The kept batch's gradient the diagnostics derive from the minibatches' is autograd's on all of it.
+        np.testing.assert_allclose(full_gradient(g, sizes), grad(order), rtol=1e-4, atol=1e-7)
+        expected = gradient_noise_stats(g, sizes)
         assert set(expected) == set(M.GRADIENT_DIAGNOSTICS)
         for name, value in expected.items():
             assert rows[slot][name] == pytest.approx(value, rel=1e-3), name
@@ -243,3 +245,21 @@ def test_entropy_coefficient_decays_linearly_per_member() -> None:
     annealed = SeedBatchTrainer([dataclasses.replace(HOPPER, anneal_lr=True)])
     annealed.members[0].env_steps = 512
     assert annealed.members[0].coefficients()[1] == pytest.approx(0.75)
+
+
+class _MisspeltStats(SeedBatchTrainer):
+    """The seed-batched learner with a defect put in: its rollout statistics carry a misspelt metric."""
+
+    @staticmethod
+    def _rollout_stats(returns: np.ndarray, values: np.ndarray, old_log_prob: np.ndarray | None) -> dict[str, float]:
+        out = SeedBatchTrainer._rollout_stats(returns, values, old_log_prob)
+        out["explained_varience"] = out.pop(M.EXPLAINED_VARIANCE, 0.0)
+        return out
+
+
+def test_a_misspelt_metric_is_an_error_not_a_missing_key() -> None:
+    # As PPOTrainer's rows: metrics.ordered_row refuses a key that is no metric name.
+    trainer = _MisspeltStats.from_seeds(CARTPOLE, [0])
+    with pytest.raises(ValueError, match="not metric names: explained_varience"):
+        trainer.train_iteration()
+    trainer.close()

@@ -2,9 +2,11 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 
-from trainables.ppo.config import LOG_STD_RANGE, ConfigError, PPOConfig, field_kind, make_config
+from trainables.ppo.config import (LOG_STD_RANGE, ConfigError, PPOConfig, evaluation_due, field_kind, make_config,
+                                   minibatch_bounds, next_gap, update_indices)
 from trainables.ppo.networks import LOG_STD_MAX, LOG_STD_MIN
 
 
@@ -110,3 +112,29 @@ def test_log_std_init_within_the_clamp_and_seed_not_negative() -> None:
         make_config({"log_std_init": -3})
     with pytest.raises(ConfigError, match="seed=-1 must be an integer >= 0"):
         make_config({"seed": -1})
+
+
+@pytest.mark.parametrize("count", [1400, 1399, 1050, 97])
+@pytest.mark.parametrize("p", [0.75, 0.5, 1.0])
+def test_the_minibatch_schedule_both_learners_use(count: int, p: float) -> None:
+    matched = PPOConfig(method="steps_matched", subsample_fraction=p, minibatch_size=96)
+    parts = np.array_split(np.arange(count), -(-int(p * count) // 96))  # ceil(floor(p n) / mb) parts
+    assert minibatch_bounds(matched, count) == [(int(a[0]), int(a[-1]) + 1) for a in parts]
+    plain = minibatch_bounds(PPOConfig(minibatch_size=96), count)
+    assert plain[0] == (0, 96) and plain[-1][1] == count and all(b - a == 96 for a, b in plain[:-1])
+    for config in (matched, PPOConfig(method="subsample", subsample_fraction=0.75), PPOConfig()):
+        assert config.minibatches_per_epoch == len(minibatch_bounds(config, config.kept_per_update))
+
+
+def test_the_draws_and_the_evaluation_rule_both_learners_use() -> None:
+    subsample = PPOConfig(method="subsample", subsample_fraction=0.75)
+    rng, replay = np.random.default_rng(3), np.random.default_rng(3)
+    assert np.array_equal(update_indices(subsample, 1400, rng), np.sort(replay.choice(1400, 1050, replace=False)))
+    assert np.array_equal(update_indices(PPOConfig(), 1400, rng), np.arange(1400))  # draws nothing
+    assert rng.bit_generator.state == replay.bit_generator.state
+    gaps = [next_gap(PPOConfig(method="random_skip_k", skip_k=3), rng) for _ in range(2000)]
+    assert set(gaps) == {3, 4} and abs(np.mean(gaps) - 3.5) < 4 * 0.5 / np.sqrt(2000)
+    assert next_gap(PPOConfig(method="skip_k", skip_k=3), rng) == 3
+    config = PPOConfig(rollout_steps=1400, eval_interval=10_000, total_steps=30_800)
+    due = [evaluation_due(config, u, (u - 1) * 1400, u * 1400) for u in range(1, 23)]
+    assert [u for u, d in enumerate(due, start=1) if d] == [1, 8, 15, 22]  # first, crossing 10k/20k, last

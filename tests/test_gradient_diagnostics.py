@@ -9,7 +9,7 @@ import torch
 
 from trainables.ppo import metrics as M
 from trainables.ppo.config import PPOConfig
-from trainables.ppo.diagnostics import gradient_noise_stats, noise_components
+from trainables.ppo.diagnostics import full_gradient, gradient_noise_stats, noise_components
 from trainables.ppo.presets import paper_preset
 from trainables.ppo.trainer import Batch, PPOTrainer, clipped_surrogate
 
@@ -18,10 +18,11 @@ from trainables.ppo.trainer import Batch, PPOTrainer, clipped_surrogate
 def test_identical_gradients_give_cosines_of_one_and_no_noise() -> None:
     v = np.random.default_rng(0).standard_normal(50)
     sizes = np.array([10, 10, 10, 9, 9])
-    out = gradient_noise_stats(np.tile(v, (5, 1)), sizes, v)
+    out = gradient_noise_stats(np.tile(v, (5, 1)), sizes)
     assert out[M.GRAD_COSINE_SUCCESSIVE] == pytest.approx(1.0, abs=1e-12)
     assert out[M.GRAD_COSINE_BATCH] == pytest.approx(1.0, abs=1e-12)
-    assert out[M.GRAD_NOISE_SCALE] == 0.0
+    # G is derived from the minibatch gradients (sum_i b_i v / B): equal to v up to rounding, so ~0 noise.
+    assert out[M.GRAD_NOISE_SCALE] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_successive_cosine_of_independent_gradients_is_zero_within_its_derived_spread() -> None:
@@ -36,7 +37,7 @@ def test_successive_cosine_of_independent_gradients_is_zero_within_its_derived_s
     cosines = []
     for _ in range(draws):
         g = rng.standard_normal((n, P))
-        cosines.append(gradient_noise_stats(g, sizes, g.mean(axis=0))[M.GRAD_COSINE_SUCCESSIVE])
+        cosines.append(gradient_noise_stats(g, sizes)[M.GRAD_COSINE_SUCCESSIVE])
     cosines = np.array(cosines)
     rate = np.mean(np.abs(cosines) > 1.96 * sd)
     print(f"independent gradients: mean cos {cosines.mean():+.4f}, sd {cosines.std():.4f} "
@@ -47,13 +48,16 @@ def test_successive_cosine_of_independent_gradients_is_zero_within_its_derived_s
 
 
 def synthetic_update(rng: np.random.Generator, mu: np.ndarray, sigma: np.ndarray, big: int,
-                     n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     n: int) -> tuple[np.ndarray, np.ndarray]:
     """B per-transition gradients mu + N(0, diag(sigma^2)), randomly partitioned into n minibatches as the
-    trainer does (contiguous slices of a permutation, sizes differing by at most one)."""
+    trainer does (contiguous slices of a permutation, sizes differing by at most one): (g (n, P), sizes)."""
     x = mu + sigma * rng.standard_normal((big, mu.size))
     parts = np.array_split(rng.permutation(big), n)
     g = np.stack([x[part].mean(axis=0) for part in parts])
-    return g, np.array([len(part) for part in parts]), x.mean(axis=0)
+    sizes = np.array([len(part) for part in parts])
+    # The size-weighted mean of the minibatch means is the mean over all B: what full_gradient relies on.
+    np.testing.assert_allclose(full_gradient(g, sizes), x.mean(axis=0), rtol=1e-12, atol=1e-14)
+    return g, sizes
 
 
 def test_noise_components_are_unbiased_and_b_simple_is_right_within_its_sampling_error() -> None:
@@ -80,7 +84,7 @@ def test_noise_components_are_unbiased_and_b_simple_is_right_within_its_sampling
 
 def test_no_noise_scale_from_one_minibatch_or_without_signal() -> None:
     g = np.random.default_rng(3).standard_normal((1, 20))
-    assert set(gradient_noise_stats(g, np.array([64]), g[0])) == {M.GRAD_COSINE_BATCH}
+    assert set(gradient_noise_stats(g, np.array([64]))) == {M.GRAD_COSINE_BATCH}
     # Pure noise around G = 0 with B = 2n: the |G|^2 estimate is then about 0 and often negative.
     rng = np.random.default_rng(4)
     outs = [gradient_noise_stats(*synthetic_update(rng, np.zeros(20), np.ones(20), 8, 4)) for _ in range(50)]
@@ -89,13 +93,13 @@ def test_no_noise_scale_from_one_minibatch_or_without_signal() -> None:
 
 
 def test_bad_shapes_are_refused() -> None:
-    with pytest.raises(ValueError, match=r"expected minibatch_grads \(n, P\), sizes \(n,\), full_grad \(P,\); "
-                                         r"got \(3, 4\), \(2,\), \(4,\)"):
-        gradient_noise_stats(np.zeros((3, 4)), np.ones(2), np.zeros(4))
+    with pytest.raises(ValueError, match=r"expected minibatch_grads \(n, P\) with n >= 1 and sizes \(n,\); "
+                                         r"got \(3, 4\), \(2,\)"):
+        gradient_noise_stats(np.zeros((3, 4)), np.ones(2))
     with pytest.raises(ValueError, match=r"needs at least 2 minibatches, got 1"):
-        noise_components(np.zeros((1, 4)), np.ones(1), np.zeros(4))
+        noise_components(np.zeros((1, 4)), np.ones(1))
     with pytest.raises(ValueError, match=r"at least one transition; sizes=\[3.0, 0.0\]"):
-        gradient_noise_stats(np.zeros((2, 4)), np.array([3, 0]), np.zeros(4))
+        gradient_noise_stats(np.zeros((2, 4)), np.array([3, 0]))
 
 
 # ---------------------------------------------------------------- the trainer's gradients
@@ -164,7 +168,7 @@ def test_the_update_measures_its_first_epochs_minibatches_at_the_pre_update_para
     bounds = trainer.minibatch_bounds(len(indices))
     g = np.stack([plain_policy_gradient(trainer, batch, order[a:b]) for a, b in bounds])
     sizes = np.array([b - a for a, b in bounds])
-    expected = gradient_noise_stats(g, sizes, sizes @ g / sizes.sum())
+    expected = gradient_noise_stats(g, sizes)
     measured = trainer.update(batch, indices).metrics
     for name in M.GRADIENT_DIAGNOSTICS:
         assert measured[name] == pytest.approx(expected[name], rel=1e-4), name

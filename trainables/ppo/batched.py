@@ -779,9 +779,8 @@ class SeedBatchTrainer:
     def _gradient_diagnostics(self, data: SeedBatch, steps: list[tuple[np.ndarray | None, int, int]],
                               schedules: list[list[tuple[int, int]]], hyper: _Hyper) -> list[dict[str, float]]:
         """docs/metrics.md's gradient diagnostics of each member: the policy-loss gradient (no entropy
-        bonus) of every minibatch of the first epoch at the pre-update parameters, and of all kept
-        transitions, G = sum_i (b_i / B) g_i (the mean over the kept batch is the size-weighted mean of
-        the minibatch means, since the first epoch's minibatches partition it)."""
+        bonus) of every minibatch of the first epoch at the pre-update parameters; the gradient of all kept
+        transitions follows from them (``diagnostics.full_gradient``, as PPOTrainer computes it)."""
         S = self._actor_params.shape[0]
         grads: list[list[np.ndarray]] = [[] for _ in range(S)]
         for rows, start, size in steps:
@@ -797,8 +796,7 @@ class SeedBatchTrainer:
         for slot in range(S):
             g = np.stack(grads[slot])
             sizes = np.array([size for _, size in schedules[slot]], dtype=np.float64)
-            full = (sizes / sizes.sum()) @ g
-            out.append(gradient_noise_stats(g, sizes, full))
+            out.append(gradient_noise_stats(g, sizes))
         return out
 
     def _kl_after(self, batch: SeedBatch, lengths: np.ndarray) -> np.ndarray:

@@ -1,8 +1,10 @@
 """Gradient-noise diagnostics of one update: the noise scale B_simple and minibatch-gradient cosines.
 
 Pure numpy, shared by every learner. The learner computes, at the pre-update parameters, the actor's
-policy-loss gradient on each minibatch of the update's first epoch (a partition of the kept transitions)
-and on all kept transitions together; this module turns them into the metrics of docs/metrics.md.
+policy-loss gradient on each minibatch of the update's first epoch (a partition of the kept transitions);
+this module turns them into the metrics of docs/metrics.md. The gradient on all kept transitions
+together, G_B, follows from them (:func:`full_gradient`), so no learner needs another backward pass and
+both compute it the same way.
 
 The noise scale follows McCandlish et al., "An Empirical Model of Large-Batch Training" (2018):
 B_simple = tr(Sigma) / |G|^2, with Sigma the per-transition gradient covariance and G the true gradient.
@@ -39,24 +41,31 @@ def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.divide(dot, norms, out=np.zeros_like(dot), where=norms > 0)
 
 
-def _checked(minibatch_grads: np.ndarray, sizes: np.ndarray,
-             full_grad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _checked(minibatch_grads: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     g = np.asarray(minibatch_grads, dtype=np.float64)
     b = np.asarray(sizes, dtype=np.float64)
-    full = np.asarray(full_grad, dtype=np.float64)
-    if g.ndim != 2 or b.shape != (g.shape[0],) or full.shape != (g.shape[1],) or g.shape[0] < 1:
-        raise ValueError(f"expected minibatch_grads (n, P), sizes (n,), full_grad (P,); got "
-                         f"{g.shape}, {b.shape}, {full.shape}")
+    if g.ndim != 2 or b.shape != (g.shape[0],) or g.shape[0] < 1:
+        raise ValueError(f"expected minibatch_grads (n, P) with n >= 1 and sizes (n,); got {g.shape}, {b.shape}")
     if not (b >= 1).all():
         raise ValueError(f"every minibatch needs at least one transition; sizes={b.tolist()}")
-    return g, b, full
+    return g, b
 
 
-def noise_components(minibatch_grads: np.ndarray, sizes: np.ndarray, full_grad: np.ndarray) -> tuple[float, float]:
+def full_gradient(minibatch_grads: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """G_B (P,) float64, the policy-loss gradient on all B = sum(sizes) kept transitions, from the
+    gradients g_i (n, P) of the n minibatches that partition them and their sizes b_i (n,): the loss is a
+    mean over transitions, so G_B = sum_i (b_i / B) g_i exactly. Computed as an elementwise product and a
+    reduction, not ``sizes @ g`` (see the note on BLAS above)."""
+    g, b = _checked(minibatch_grads, sizes)
+    return np.sum(b[:, None] * g, axis=0) / b.sum()
+
+
+def noise_components(minibatch_grads: np.ndarray, sizes: np.ndarray) -> tuple[float, float]:
     """(tr(Sigma) estimate S^2, |G|^2 estimate) from n >= 2 minibatch gradients (n, P) that partition the
-    kept batch, their sizes (n,) and the kept batch's gradient G_B (P,); both unbiased for independent
+    kept batch and their sizes (n,), with G_B = :func:`full_gradient`; both unbiased for independent
     transitions (module docstring). The |G|^2 estimate can be <= 0 when the signal is small."""
-    g, b, full = _checked(minibatch_grads, sizes, full_grad)
+    g, b = _checked(minibatch_grads, sizes)
+    full = full_gradient(g, b)
     if g.shape[0] < 2:
         raise ValueError(f"the noise estimate needs at least 2 minibatches, got {g.shape[0]}")
     total = float(b.sum())
@@ -65,25 +74,24 @@ def noise_components(minibatch_grads: np.ndarray, sizes: np.ndarray, full_grad: 
     return trace_sigma, float(np.sum(full * full)) - trace_sigma / total
 
 
-def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray,
-                         full_grad: np.ndarray) -> dict[str, float]:
+def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray) -> dict[str, float]:
     """The gradient diagnostics of one update (docs/metrics.md).
 
     Args:
         minibatch_grads: (n, P) flattened gradients g_i of the n minibatches, in the epoch's order.
-        sizes: (n,) transitions in each minibatch; they partition the B = sizes.sum() kept transitions.
-        full_grad: (P,) gradient G_B on all kept transitions.
+        sizes: (n,) transitions in each minibatch; they partition the B = sizes.sum() kept transitions,
+            whose gradient G_B is :func:`full_gradient` of both.
 
     Returns ``grad_cosine_batch`` always, ``grad_cosine_successive`` when n >= 2, and
     ``grad_noise_scale`` when n >= 2 and the |G|^2 estimate is positive (with few minibatches and a
     small signal it can come out <= 0, and a ratio with it means nothing).
     """
-    g, b, full = _checked(minibatch_grads, sizes, full_grad)
-    out = {GRAD_COSINE_BATCH: float(np.mean(_cosine(g, full)))}
+    g, b = _checked(minibatch_grads, sizes)
+    out = {GRAD_COSINE_BATCH: float(np.mean(_cosine(g, full_gradient(g, b))))}
     if g.shape[0] < 2:
         return out
     out[GRAD_COSINE_SUCCESSIVE] = float(np.mean(_cosine(g[:-1], g[1:])))
-    trace_sigma, signal = noise_components(g, b, full)
+    trace_sigma, signal = noise_components(g, b)
     if signal > 0:
         out[GRAD_NOISE_SCALE] = trace_sigma / signal
     return out

@@ -453,16 +453,13 @@ class PPOTrainer:
         """docs/metrics.md's gradient diagnostics on the minibatches ``bounds`` of ``batch`` (the first
         epoch's order), at the current (pre-update) actor parameters.
 
-        G, the gradient on all B kept transitions, is the size-weighted mean sum_i (b_i / B) g_i of the
-        minibatch gradients: the policy loss is a mean over transitions and the minibatches partition
-        the kept set, so this is exactly the full-batch gradient, without another backward pass.
+        G, the gradient on all B kept transitions, follows from the minibatch gradients without another
+        backward pass (``diagnostics.full_gradient``).
         """
         with torch.no_grad():
             g = self.policy_gradients(batch, bounds).double().cpu().numpy()
         sizes = np.array([stop - start for start, stop in bounds], dtype=np.float64)
-        # Elementwise and a reduction, not ``sizes @ g``: see diagnostics.py on BLAS threads.
-        full = np.sum(sizes[:, None] * g, axis=0) / sizes.sum()
-        return gradient_noise_stats(g, sizes, full)
+        return gradient_noise_stats(g, sizes)
 
     @staticmethod
     def _step(params: list[nn.Parameter], opt: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
