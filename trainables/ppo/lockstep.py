@@ -21,7 +21,7 @@ so that the learner can cast them to float32 (as the single-seed trainer does) o
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -234,5 +234,3 @@ def member_envs(envs: Sequence[gym.Env], lockstep: bool) -> GymEnvs | CartPoleLo
         return CartPoleLockstep(envs)
     return GymEnvs(envs)
 
-
-EnvFactory = Callable[[str], gym.Env]
