@@ -192,3 +192,30 @@ def test_a_batch_whose_members_all_diverged_is_done() -> None:
     assert all(r is not None for r in rows) and trainer.done
     with pytest.raises(RuntimeError, match="diverged"):
         trainer.train_iteration()
+
+
+def same_state(a: object, b: object) -> bool:
+    """Deep equality of two state dicts: arrays and floats bit for bit (NaN equal to NaN)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return list(a) == list(b) and all(same_state(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same_state(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return type(a) is type(b) and a == b
+
+
+def test_a_checkpoint_of_a_restored_batch_is_the_one_it_was_restored_from() -> None:
+    configs = seeds(CARTPOLE, 0, 1, 2)
+    configs[1] = dataclasses.replace(configs[1], actor_lr=1e6)  # diverges in its first update, mid-episode
+    trainer = SeedBatchTrainer(configs)
+    for _ in range(2):
+        trainer.train_iteration()
+    saved = trainer.state_dict()
+    assert trainer.divergence[1] is not None and saved["members"][1]["episode"]["actions"]
+    restored = SeedBatchTrainer.from_state(roundtrip(saved))
+    assert same_state(restored.state_dict(), saved)
+    trainer.close()
+    restored.close()

@@ -1007,21 +1007,25 @@ class SeedBatchTrainer:
             opt.exp_avg = np.stack([s[key]["exp_avg"] for s in state["members"]])
             opt.exp_avg_sq = np.stack([s[key]["exp_avg_sq"] for s in state["members"]])
             opt.steps = np.array([s[key]["steps"] for s in state["members"]], dtype=np.int64)
+        # The running episode of every member, a stopped one's too (it is never stepped again, but the
+        # next state_dict() must hold what this one held).
+        for m, s in zip(self.members, state["members"]):
+            episode = s["episode"]
+            m.episode_seed = int(episode["seed"])
+            m.episode_actions = list(episode["actions"])
+            m.episode_return = float(episode["return"])
+            m.episode_length = int(episode["length"])
         stopped = [i for i, m in enumerate(self.members) if m.divergence is not None]
         if stopped:
             self._stop(stopped)
-        for slot, index in enumerate(self._live):
+        for slot, index in enumerate(self._live):  # only the live members' environments are stepped on
             m, episode = self.members[index], state["members"][index]["episode"]
-            m.episode_seed = int(episode["seed"])
             raw = self._envs.replay(slot, m.episode_seed, episode["actions"])
             if episode["raw_obs"] is not None and not np.allclose(raw, episode["raw_obs"], atol=1e-6):
                 warnings.warn(f"{self.config.env_id}: replaying member {index}'s running episode did not "
                               "reproduce its observation; training continues from the replayed state",
                               stacklevel=2)
             self._raw[slot] = raw
-            m.episode_actions = list(episode["actions"])
-            m.episode_return = float(episode["return"])
-            m.episode_length = int(episode["length"])
 
     @classmethod
     def from_state(cls, state: dict[str, Any], env_factory: Callable[[str], gym.Env] = make_env, *,
