@@ -6,10 +6,13 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
+import os
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from trainables.ppo.batched import PER_MEMBER_FIELDS, SeedBatchTrainer
 from trainables.ppo.config import ConfigError, PPOConfig
@@ -219,3 +222,29 @@ def test_a_checkpoint_of_a_restored_batch_is_the_one_it_was_restored_from() -> N
     assert same_state(restored.state_dict(), saved)
     trainer.close()
     restored.close()
+
+
+class BlasThreadsSeen(gym.Wrapper):
+    """A real environment that records the BLAS thread limit in force while the learner steps it."""
+
+    seen: list[int] = []
+
+    def step(self, action):  # noqa: ANN001, ANN201
+        if not BlasThreadsSeen.seen:
+            BlasThreadsSeen.seen.append(max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"))
+        return super().step(action)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_blas_threads_of_an_iteration_are_the_trainers_argument(threads: int) -> None:
+    if threads > 1 and (os.cpu_count() or 1) < threads:
+        pytest.skip(f"needs {threads} CPUs")
+    BlasThreadsSeen.seen = []
+    with threadpool_limits(limits=1, user_api="blas"):  # the caller's setting does not decide it
+        trainer = SeedBatchTrainer(seeds(CARTPOLE, 0), lambda env_id: BlasThreadsSeen(gym.make(env_id)),
+                                   threads=threads)
+        trainer.train_iteration()
+        trainer.close()
+    assert BlasThreadsSeen.seen == [threads]
+    with pytest.raises(ValueError, match=r"threads=0 must be an integer >= 1"):
+        SeedBatchTrainer(seeds(CARTPOLE, 0), threads=0)

@@ -4,6 +4,8 @@ import math
 from pathlib import Path
 
 import pytest
+import torch
+from ray.tune import PlacementGroupFactory
 
 from trainables.ppo.config import ConfigError
 from trainables.ppo.metrics import ENV_STEPS, EVAL_RETURN
@@ -134,3 +136,25 @@ def test_a_diverging_seed_gives_the_worst_score_and_stops_a_tune_trial() -> None
     assert result["done"] and result[ENV_STEPS] < 14_000
     assert result[SCORE] == -math.inf and result["divergence"]
     trainable.stop()
+
+
+class TwoCpuTrainable(PPOTrainable):
+    """The trainable as Tune runs it in a trial that holds two CPUs (Tune sets trial_resources)."""
+
+    @property
+    def trial_resources(self) -> PlacementGroupFactory:
+        return PlacementGroupFactory([{"CPU": 2}])
+
+
+def test_a_trial_uses_as_many_threads_as_cpus_it_holds() -> None:
+    before = torch.get_num_threads()
+    try:
+        trainable = TwoCpuTrainable(config={"env_id": "CartPole-v1", "total_steps": 1400, "seeds": [0, 1]},
+                                    storage=None)
+        assert trainable.learner.threads == 2 and torch.get_num_threads() == 2
+        trainable.stop()
+        single = PPOTrainable(config={"env_id": "CartPole-v1", "total_steps": 1400}, storage=None)
+        assert single.learner.threads == 1
+        single.stop()
+    finally:
+        torch.set_num_threads(before)

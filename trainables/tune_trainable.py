@@ -1,7 +1,7 @@
 """The Ray Tune trainable around the learner: trial params in, per-seed metrics and checkpoints out.
 
 The only trainable code that imports Ray; config resolution is ``trainables.trial_config`` and the
-learner ``trainables.learner`` (both Ray-free). A trial trains the seeds of one configuration together
+learner ``trainables.ppo.learner`` (both Ray-free). A trial trains the seeds of one configuration together
 (``seeds`` in its params, or one ``seed``) and reports every ``report_every_steps`` env steps, in whole
 PPO updates. A result holds:
 
@@ -22,10 +22,14 @@ PPO updates. A result holds:
   scaling benchmark reads them from Tune's result files.
 
 Why batch updates per report: a Tune iteration is a round trip through the driver (result processing,
-callbacks, the MLflow logger). On CartPole an update lasts about 60-80 ms; with a report per update a
-trial spent 3.9% of its time between steps here, with a report every 8 updates 1.1%
-(benchmarks/scaling.py). The batch is a fixed number of updates, not a duration, so a trial's reports,
-and so ASHA's decisions and checkpoints, do not depend on timing.
+callbacks, the MLflow logger), a cost per report that does not shrink with the update; several updates
+per report spread it. ``benchmarks/scaling.py`` measures the share of a trial's time spent between
+steps at the study's report interval. The batch is a fixed number of updates, not a duration, so a
+trial's reports, and so ASHA's decisions and checkpoints, do not depend on timing.
+
+Threads: a trial uses as many threads as the CPUs it holds (``cpus_per_trial``): torch's (the torch
+learner) and the BLAS calls of the seed-batched learner, whose ``threads`` argument it sets on every
+iteration (1 by default, one CPU per trial).
 """
 
 from __future__ import annotations
@@ -83,11 +87,13 @@ class PPOTrainable(tune.Trainable):
         resources = getattr(self, "trial_resources", None)
         if resources is not None:
             cpus = max(1, int(math.floor(resources.required_resources.get("CPU", 1))))
-        # One thread per CPU the trial holds (torch and numpy's BLAS), so concurrent trials do not
-        # oversubscribe cores.
+        # One thread per CPU the trial holds, so that concurrent trials neither oversubscribe cores nor
+        # leave a reserved one idle: torch's and the process-wide BLAS limit (kept for the worker's life)
+        # for the torch learner, and the seed-batched learner's own limit, which it sets around every
+        # iteration (make_learner's threads).
         torch.set_num_threads(cpus)
-        threadpool_limits(limits=cpus, user_api="blas")  # process-wide, kept for the worker's life
-        self.learner: Learner = make_learner(self.configs)
+        threadpool_limits(limits=cpus, user_api="blas")
+        self.learner: Learner = make_learner(self.configs, threads=cpus)
         self.rows: list[list[dict[str, float]]] = [[] for _ in self.seeds]
         self._replay = False
 

@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-truncation-bootstrap", action="store_true",
                         help="treat a time-limit truncation as a termination, as the author's notebooks do")
     parser.add_argument("--metrics-out", type=Path, metavar="FILE", help="write JSON lines here")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch and BLAS threads, as a trial holding that many CPUs (default 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     return parser
 
@@ -117,7 +118,10 @@ def build_params(args: argparse.Namespace) -> dict[str, object]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.threads < 1:
+        parser.error(f"argument --threads: expected an integer >= 1, got {args.threads}")
     try:
         config = make_config(build_params(args))
     except ValueError as exc:  # ConfigError, or an environment without the preset
@@ -137,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # The learners close the environments they made when they refuse them (e.g. a non-Box
         # observation space); here only the output file is left to close.
-        learner = make_learner([config])
+        learner = make_learner([config], threads=args.threads)
     except ValueError as exc:  # an unknown environment, an unsupported observation or action space
         print(f"error: {exc}", file=sys.stderr)
         if out:

@@ -280,11 +280,17 @@ class SeedBatchTrainer:
     differ only in :data:`PER_MEMBER_FIELDS`. ``env_factory(env_id)`` builds each member's training and
     evaluation environment (default: ``gym.make`` with the registered time limit). With
     ``lockstep_envs`` (default) CartPole-v1 members are stepped as one vectorised environment where that
-    is bit-identical to their own envs (:mod:`trainables.ppo.lockstep`).
+    is bit-identical to their own envs (:mod:`trainables.ppo.lockstep`). ``threads``: the BLAS threads
+    of every iteration (default 1: a learner is one CPU's work, as a Tune trial of one CPU; a trial
+    holding more CPUs passes their count). The numbers the tests pin down are those of 1 thread.
     """
 
     def __init__(self, configs: Sequence[PPOConfig | dict[str, Any]],
-                 env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True) -> None:
+                 env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True,
+                 threads: int = 1) -> None:
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads={threads!r} must be an integer >= 1 (BLAS threads per iteration)")
+        self.threads = threads
         self.configs = check_member_configs(configs)
         self.config = self.configs[0]
         c = self.config
@@ -352,12 +358,12 @@ class SeedBatchTrainer:
 
     @classmethod
     def from_seeds(cls, config: PPOConfig | dict[str, Any], seeds: Sequence[int],
-                   env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True
-                   ) -> SeedBatchTrainer:
+                   env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True,
+                   threads: int = 1) -> SeedBatchTrainer:
         """One member per seed, each with ``config`` otherwise."""
         base = config if isinstance(config, PPOConfig) else make_config(dict(config))
         return cls([dataclasses.replace(base, seed=int(s)) for s in seeds], env_factory,
-                   lockstep_envs=lockstep_envs)
+                   lockstep_envs=lockstep_envs, threads=threads)
 
     # ------------------------------------------------------------------ public state
     def __len__(self) -> int:
@@ -873,9 +879,9 @@ class SeedBatchTrainer:
         if self.done:
             raise RuntimeError(f"training is complete: every member reached total_steps="
                                f"{self.config.total_steps} or diverged")
-        # One BLAS thread: a learner is one CPU's work (as a Tune trial), and results must not depend on
-        # the caller's thread settings. Overflow to inf or NaN is handled as divergence, not warned about.
-        with _blas_controller().limit(limits=1, user_api="blas"), np.errstate(all="ignore"):
+        # ``threads`` BLAS threads (default 1: a learner is one CPU's work, as a Tune trial), whatever the
+        # caller's thread settings. Overflow to inf or NaN is handled as divergence, not warned about.
+        with _blas_controller().limit(limits=self.threads, user_api="blas"), np.errstate(all="ignore"):
             return self._train_iteration()
 
     def _train_iteration(self) -> list[dict[str, float] | None]:
@@ -1029,9 +1035,10 @@ class SeedBatchTrainer:
 
     @classmethod
     def from_state(cls, state: dict[str, Any], env_factory: Callable[[str], gym.Env] = make_env, *,
-                   lockstep_envs: bool = True) -> SeedBatchTrainer:
+                   lockstep_envs: bool = True, threads: int = 1) -> SeedBatchTrainer:
         """A trainer rebuilt from a ``state_dict()``."""
-        trainer = cls([make_config(c) for c in state["configs"]], env_factory, lockstep_envs=lockstep_envs)
+        trainer = cls([make_config(c) for c in state["configs"]], env_factory, lockstep_envs=lockstep_envs,
+                      threads=threads)
         trainer.load_state_dict(state)
         return trainer
 

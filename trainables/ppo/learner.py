@@ -84,11 +84,15 @@ class SerialSeeds:
             t.close()
 
 
-def make_learner(configs: Sequence[PPOConfig]) -> Learner:
+def make_learner(configs: Sequence[PPOConfig], threads: int = 1) -> Learner:
     """The learner for a trial's seed configs (one per seed, in seed order): the seed-batched numpy
-    learner on the CPU, the torch ``PPOTrainer`` per seed for CUDA or fp16 (which only it has)."""
+    learner on the CPU, the torch ``PPOTrainer`` per seed for CUDA or fp16 (which only it has).
+
+    ``threads``: the BLAS threads of the seed-batched learner's iterations (the CPUs the trial holds);
+    the torch learner uses torch's process-wide setting (``torch.set_num_threads``), set by the caller.
+    """
     from trainables.ppo.batched import SeedBatchTrainer
 
     if all(c.device == "cpu" and not c.mixed_precision for c in configs):
-        return SeedBatchTrainer(configs)
+        return SeedBatchTrainer(configs, threads=threads)
     return SerialSeeds(configs)
