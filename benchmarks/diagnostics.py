@@ -1,10 +1,14 @@
 """Cost of the gradient diagnostics and of the always-on ``kl_after`` pass, run by hand (not CI).
 
-    python benchmarks/diagnostics.py                       # CartPole-v1 and Hopper-v5 paper presets (~1 min)
-    python benchmarks/diagnostics.py --updates 10 --cases hopper
+    python benchmarks/diagnostics.py                       # both learners, CartPole-v1 and Hopper-v5 (~3 min)
+    python benchmarks/diagnostics.py --learner batched --updates 10 --cases hopper
 
-For every case, two trainers with the same seed, one with ``gradient_diagnostics`` on and one with it off,
-take their updates in turn (on first in even updates, off first in odd ones), so both see the same
+One table per learner (``--learner``, default both): ``torch``, the torch ``PPOTrainer`` of one seed (the
+learner of CUDA trials), and ``batched``, the seed-batched ``SeedBatchTrainer`` that CPU trials use, with
+``--seeds`` seeds (default: a study's seeds per trial), its times those of all seeds together.
+
+For every case, two learners with the same seeds, one with ``gradient_diagnostics`` on and one with it
+off, take their updates in turn (on first in even updates, off first in odd ones), so both see the same
 machine load. The diagnostics draw no random numbers and move no parameter, so the two runs collect the
 same rollouts and train the same networks (tests/test_gradient_diagnostics.py checks this); every update
 is a matched pair. Printed, measured in this run:
@@ -15,8 +19,8 @@ is a matched pair. Printed, measured in this run:
 - the ``kl_after`` pass (one batched no-grad actor pass over the rollout, always on) in ms, as a fraction
   of the update without diagnostics.
 
-Torch runs single-threaded, as a Tune trial on one CPU. Run it under ``flock -x /tmp/cpu.lock`` on the
-shared machine.
+Torch and the seed-batched learner's BLAS run single-threaded, as a Tune trial on one CPU. Run it under
+``flock -x /tmp/cpu.lock`` on the shared machine.
 """
 
 from __future__ import annotations
@@ -31,14 +35,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import load_line, load_warning  # noqa: E402
 
+from study.spec import DEFAULT_SEEDS_PER_TRIAL  # noqa: E402
+from trainables.ppo.batched import SeedBatchTrainer  # noqa: E402
 from trainables.ppo.config import PPOConfig  # noqa: E402
 from trainables.ppo.presets import paper_preset  # noqa: E402
 from trainables.ppo.trainer import PPOTrainer  # noqa: E402
+
+LEARNERS: tuple[str, ...] = ("torch", "batched")
 
 
 @dataclass(frozen=True)
@@ -79,10 +88,17 @@ class Paired:
     """The diagnostics' own seconds per update."""
 
 
-def paired_run(case: Case, updates: int, seed: int) -> Paired:
+def build(learner: str, config: PPOConfig, seeds: int) -> PPOTrainer | SeedBatchTrainer:
+    """The torch trainer of ``config``, or the seed-batched learner of ``seeds`` seeds from config.seed on."""
+    if learner == "torch":
+        return PPOTrainer(config)
+    return SeedBatchTrainer.from_seeds(config, range(config.seed, config.seed + seeds))
+
+
+def paired_run(case: Case, learner: str, updates: int, seed: int, seeds: int) -> Paired:
     params = paper_preset(case.env_id, case.p) | {"seed": seed}
     params["total_steps"] = max(params["total_steps"], updates * params["rollout_steps"])
-    trainers = {on: PPOTrainer(PPOConfig(**params | {"gradient_diagnostics": on})) for on in (False, True)}
+    trainers = {on: build(learner, PPOConfig(**params | {"gradient_diagnostics": on}), seeds) for on in (False, True)}
     out: dict[str, list[float]] = {k: [] for k in ("update_off", "update_on", "iteration_off", "iteration_on",
                                                   "diagnostics")}
     for i in range(updates):
@@ -101,16 +117,22 @@ def paired_run(case: Case, updates: int, seed: int) -> Paired:
     return Paired(**out)
 
 
-def kl_after_seconds(case: Case, seed: int, repeats: int = 20) -> float:
-    """Median seconds of one ``kl_after`` pass over a paper-preset rollout."""
-    trainer = PPOTrainer(PPOConfig(**paper_preset(case.env_id, case.p) | {"seed": seed}))
-    rollout, _ = trainer.collect_rollout()
-    batch, _ = trainer.prepare_batch(rollout)
-    trainer.kl_after(batch)
+def kl_after_seconds(case: Case, learner: str, seed: int, seeds: int, repeats: int = 20) -> float:
+    """Median seconds of one ``kl_after`` pass over a paper-preset rollout (of every seed, batched)."""
+    trainer = build(learner, PPOConfig(**paper_preset(case.env_id, case.p) | {"seed": seed}), seeds)
+    if isinstance(trainer, PPOTrainer):
+        rollout, _ = trainer.collect_rollout()
+        batch, _ = trainer.prepare_batch(rollout)
+        run = lambda: float(trainer.kl_after(batch))  # noqa: E731
+    else:
+        rollouts, _ = trainer.collect_rollout()
+        batch, _ = trainer.prepare_batch(rollouts)
+        run = lambda: trainer._kl_after(batch, rollouts.lengths)  # noqa: E731
+    run()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        float(trainer.kl_after(batch))
+        run()
         times.append(time.perf_counter() - start)
     trainer.close()
     return statistics.median(times)
@@ -122,27 +144,38 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--updates", type=int, default=None,
                         help="paired updates per case (default: " + ", ".join(f"{c.name} {c.updates}" for c in CASES) + ")")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as a Tune trial)")
+    parser.add_argument("--learner", choices=LEARNERS, action="append",
+                        help="torch (PPOTrainer) or batched (SeedBatchTrainer, what CPU trials use); "
+                             "repeatable; default: both, one table each")
+    parser.add_argument("--seeds", type=int, default=DEFAULT_SEEDS_PER_TRIAL,
+                        help=f"seeds of the batched learner (default {DEFAULT_SEEDS_PER_TRIAL}, a study's seeds per trial)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch and BLAS threads (default 1, as a Tune trial on one CPU)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    # The batched learner sets its own BLAS limit per iteration (1); this one covers its kl_after timing.
+    threadpool_limits(limits=args.threads, user_api="blas")
     warning = load_warning()
     if warning:
         print(warning)
     print(f"at start: {load_line()}; torch {torch.__version__}, {args.threads} thread(s), {os.cpu_count()} CPUs")
-    print()
-    print("| case | updates | update ms off / on | update on/off | diagnostics ms | iteration ms off / on "
-          "| iteration on/off | kl_after ms | kl_after / update |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for case in (c for c in CASES if c.name in args.cases):
-        n = args.updates or case.updates
-        r = paired_run(case, n, args.seed)
-        kl_ms = 1e3 * kl_after_seconds(case, args.seed)
-        ms = lambda xs: 1e3 * statistics.median(xs)  # noqa: E731
-        update_ratio = statistics.median(np.array(r.update_on) / np.array(r.update_off))
-        iteration_ratio = statistics.median(np.array(r.iteration_on) / np.array(r.iteration_off))
-        print(f"| {case.env_id} p={case.p:g} | {n} | {ms(r.update_off):.1f} / {ms(r.update_on):.1f} | "
-              f"{update_ratio:.3f} | {ms(r.diagnostics):.1f} | {ms(r.iteration_off):.1f} / {ms(r.iteration_on):.1f} | "
-              f"{iteration_ratio:.3f} | {kl_ms:.2f} | {kl_ms / ms(r.update_off):.3f} |", flush=True)
+    for learner in args.learner or LEARNERS:
+        what = "PPOTrainer, 1 seed" if learner == "torch" else f"SeedBatchTrainer, {args.seeds} seeds together"
+        print(f"\nlearner {learner} ({what})\n")
+        print("| case | updates | update ms off / on | update on/off | diagnostics ms | iteration ms off / on "
+              "| iteration on/off | kl_after ms | kl_after / update |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for case in (c for c in CASES if c.name in args.cases):
+            n = args.updates or case.updates
+            r = paired_run(case, learner, n, args.seed, args.seeds)
+            kl_ms = 1e3 * kl_after_seconds(case, learner, args.seed, args.seeds)
+            ms = lambda xs: 1e3 * statistics.median(xs)  # noqa: E731
+            update_ratio = statistics.median(np.array(r.update_on) / np.array(r.update_off))
+            iteration_ratio = statistics.median(np.array(r.iteration_on) / np.array(r.iteration_off))
+            print(f"| {case.env_id} p={case.p:g} | {n} | {ms(r.update_off):.1f} / {ms(r.update_on):.1f} | "
+                  f"{update_ratio:.3f} | {ms(r.diagnostics):.1f} | {ms(r.iteration_off):.1f} / "
+                  f"{ms(r.iteration_on):.1f} | {iteration_ratio:.3f} | {kl_ms:.2f} | {kl_ms / ms(r.update_off):.3f} |",
+                  flush=True)
     print("\nratios: medians of per-update ratios of the paired runs; ms: medians over updates")
     print(f"at end: {load_line()}")
     return 0

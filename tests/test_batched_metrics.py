@@ -263,3 +263,13 @@ def test_a_misspelt_metric_is_an_error_not_a_missing_key() -> None:
     with pytest.raises(ValueError, match="not metric names: explained_varience"):
         trainer.train_iteration()
     trainer.close()
+
+
+def test_the_diagnostics_are_timed_as_part_of_the_update() -> None:
+    for on in (False, True):
+        trainer = SeedBatchTrainer.from_seeds(dataclasses.replace(CARTPOLE, gradient_diagnostics=on), [0, 1])
+        trainer.train_iteration()
+        timings = trainer.last_timings
+        assert set(timings) == {"acting", "gae", "update", "eval", "diagnostics"}
+        assert (0.0 < timings["diagnostics"] < timings["update"]) if on else timings["diagnostics"] == 0.0
+        trainer.close()

@@ -340,6 +340,9 @@ class SeedBatchTrainer:
         # passes and gradients, one for the forward passes over whole rollouts.
         self._actor_ws, self._critic_ws, self._rollout_ws = Workspace(), Workspace(), Workspace()
         self.last_timings: dict[str, float] = {}
+        """Seconds of the last iteration by phase: acting, gae, update (the gradient diagnostics included),
+        eval, and diagnostics (their share of the update; 0 when off), as PPOTrainer's."""
+        self._diagnostics_seconds = 0.0
 
     def _initial_networks(self, seed: int) -> tuple[torch.nn.Module, torch.nn.Module]:
         """The torch actor and critic PPOTrainer starts from with this seed (manual_seed, then the actor,
@@ -705,6 +708,7 @@ class SeedBatchTrainer:
             critic_max_norm=np.array([float(m.config.critic_max_grad_norm) for m in members]))
         acc = _Accumulator(S)
         diagnostics: list[dict[str, float]] = [{} for _ in range(S)]
+        self._diagnostics_seconds = 0.0
         row_index = np.arange(S)[:, None]
         for epoch in range(c.update_epochs):
             orders = [m.rng_update.permutation(idx) for m, idx in zip(members, indices)]
@@ -717,7 +721,9 @@ class SeedBatchTrainer:
             schedules = [self._schedule(len(o)) for o in orders]
             steps = _group_steps(schedules)
             if epoch == 0 and c.gradient_diagnostics:
+                start_time = time.perf_counter()
                 diagnostics = self._gradient_diagnostics(data, steps, schedules, hyper)
+                self._diagnostics_seconds = time.perf_counter() - start_time
             for rows, start, size in steps:
                 self._train_step(rows, data, start, size, hyper, acc)
         rows_out = []
@@ -924,7 +930,8 @@ class SeedBatchTrainer:
                                                        value)
                     stopped.append(i)
         t4 = time.perf_counter()
-        self.last_timings = {"acting": t1 - t0, "gae": t2 - t1, "update": t3 - t2, "eval": t4 - t3}
+        self.last_timings = {"acting": t1 - t0, "gae": t2 - t1, "update": t3 - t2, "eval": t4 - t3,
+                             "diagnostics": self._diagnostics_seconds}  # part of "update", as PPOTrainer's
         sps = c.rollout_steps / (t4 - t0)
         out: list[dict[str, float] | None] = [None] * len(self.members)
         for i, row in enumerate(rows):
