@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/threshold_calibration.py            # full tables (~10 min on one core)
     .venv/bin/python benchmarks/threshold_calibration.py --quick    # a tenth of the studies (~1 min)
 
-Prints four tables (not a timing measurement; run it under the shared lock on a shared machine):
+Prints three tables (not a timing measurement; run it under the shared lock on a shared machine):
 
 1. Final-return criterion, new rule (study.threshold.analyse on simulated studies) beside the old rule
    (study/threshold.py before the rewrite, loaded from git history): for 3, 5, 10 seeds per side x seed
@@ -15,9 +15,9 @@ Prints four tables (not a timing measurement; run it under the shared lock on a 
    The old rule's SD is pooled over 7 groups of seeds (the default grid), as in a real study.
 2. Whole grids (p = 1, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5; seed SD 4%, 10%, 20% of the mean, the last
    Hopper-like): true p* = 0.75 (p <= 0.7 lose 25% of the return), and a null grid (no p differs: true
-   p* = 0.5). Rates of
-   a wrong claim (a p* below the truth: a p with a 25% drop accepted), of the right p*, and of a
-   stop for lack of evidence (the new rule's "inconclusive"/"insufficient"; p* above the truth).
+   p* = 0.5). Rates of a wrong claim (a p* below the truth: a p with a 25% drop accepted), of the right
+   p*, and of a stop for lack of evidence (the new rule's "inconclusive"/"insufficient"; p* above the
+   truth).
 3. Coverage of the two-sided 90% and 95% intervals of a difference of seed means: Welch t against the
    percentile bootstrap (scipy.stats.bootstrap, 2000 resamples), normal seeds, equal and unequal SDs.
 """
