@@ -44,7 +44,8 @@ import numpy as np
 import torch
 
 from trainables.ppo import metrics as M
-from trainables.ppo.config import EVERY_STEP_METHODS, ConfigError, PPOConfig, kept_count, make_config
+from trainables.ppo.config import (EVERY_STEP_METHODS, ConfigError, PPOConfig, evaluation_due, make_config,
+                                   minibatch_bounds, next_gap, update_indices)
 from trainables.ppo.diagnostics import gradient_noise_stats
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.lockstep import GymEnvs, member_envs
@@ -54,7 +55,7 @@ from trainables.ppo.networks import (LOG_STD_MAX, LOG_STD_MIN, Critic, DiscreteA
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
 from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, Workspace,
                                     clip_grad_norm, max_last, mlp_backward, mlp_forward, value_loss_grad)
-from trainables.ppo.trainer import EVAL_SEED_OFFSET, make_env
+from trainables.ppo.trainer import EVAL_SEED_OFFSET, check_spaces, make_env
 
 PER_MEMBER_FIELDS: tuple[str, ...] = (
     "seed", "actor_lr", "critic_lr", "clip_coef", "ent_coef", "ent_coef_end", "gamma", "gae_lambda",
@@ -164,14 +165,6 @@ class _Member:
         self.last_eval_return = math.nan
         self.divergence: Divergence | None = None
         self.frozen: dict[str, Any] | None = None
-
-    def next_gap(self) -> int:
-        """Steps from one stored transition to the next: K (Method 1) or K / K+1 (Method 2)."""
-        k = self.config.skip_k
-        if self.config.method == "random_skip_k":
-            # Paper, Method 2: epsilon ~ N(0, 1); k' = k if epsilon > 0 else k + 1, drawn for every gap.
-            return k if self.rng_gap.standard_normal() > 0 else k + 1
-        return k
 
     def coefficients(self) -> tuple[float, float]:
         """(entropy coefficient, learning-rate factor) at the current training progress (as PPOTrainer)."""
@@ -287,19 +280,24 @@ class SeedBatchTrainer:
     differ only in :data:`PER_MEMBER_FIELDS`. ``env_factory(env_id)`` builds each member's training and
     evaluation environment (default: ``gym.make`` with the registered time limit). With
     ``lockstep_envs`` (default) CartPole-v1 members are stepped as one vectorised environment where that
-    is bit-identical to their own envs (:mod:`trainables.ppo.lockstep`).
+    is bit-identical to their own envs (:mod:`trainables.ppo.lockstep`). ``threads``: the BLAS threads
+    of every iteration (default 1: a learner is one CPU's work, as a Tune trial of one CPU; a trial
+    holding more CPUs passes their count). The numbers the tests pin down are those of 1 thread.
     """
 
     def __init__(self, configs: Sequence[PPOConfig | dict[str, Any]],
-                 env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True) -> None:
+                 env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True,
+                 threads: int = 1) -> None:
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads={threads!r} must be an integer >= 1 (BLAS threads per iteration)")
+        self.threads = threads
         self.configs = check_member_configs(configs)
         self.config = self.configs[0]
         c = self.config
         envs = [env_factory(c.env_id) for _ in self.configs]
         eval_envs = [env_factory(c.env_id) for _ in self.configs]
+        check_spaces(c.env_id, envs + eval_envs)
         obs_space, act_space = envs[0].observation_space, envs[0].action_space
-        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-            raise ValueError(f"{c.env_id}: only flat Box observations are supported, got {obs_space}")
         self.obs_dim = int(obs_space.shape[0])
         self.continuous = isinstance(act_space, gym.spaces.Box)
         self.low: np.ndarray | None = None
@@ -310,12 +308,10 @@ class SeedBatchTrainer:
             self._actor_layout = Layout([self.obs_dim, c.d_model, c.d_model, c.d_model, self.act_dim],
                                         extra=self.act_dim)
             self._critic_layout = Layout([self.obs_dim, c.d_model, c.d_model, 1])
-        elif isinstance(act_space, gym.spaces.Discrete):
+        else:  # Discrete (check_spaces)
             self.act_dim = int(act_space.n)
             self._actor_layout = Layout([self.obs_dim, *discrete_hidden(c.d_model), self.act_dim])
             self._critic_layout = Layout([self.obs_dim, *discrete_hidden(c.d_model), 1])
-        else:
-            raise ValueError(f"{c.env_id}: action space {act_space} is neither Discrete nor Box")
 
         self.members = [_Member(mc, self.obs_dim) for mc in self.configs]
         actor_rows, critic_rows = [], []
@@ -344,6 +340,9 @@ class SeedBatchTrainer:
         # passes and gradients, one for the forward passes over whole rollouts.
         self._actor_ws, self._critic_ws, self._rollout_ws = Workspace(), Workspace(), Workspace()
         self.last_timings: dict[str, float] = {}
+        """Seconds of the last iteration by phase: acting, gae, update (the gradient diagnostics included),
+        eval, and diagnostics (their share of the update; 0 when off), as PPOTrainer's."""
+        self._diagnostics_seconds = 0.0
 
     def _initial_networks(self, seed: int) -> tuple[torch.nn.Module, torch.nn.Module]:
         """The torch actor and critic PPOTrainer starts from with this seed (manual_seed, then the actor,
@@ -362,12 +361,12 @@ class SeedBatchTrainer:
 
     @classmethod
     def from_seeds(cls, config: PPOConfig | dict[str, Any], seeds: Sequence[int],
-                   env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True
-                   ) -> SeedBatchTrainer:
+                   env_factory: Callable[[str], gym.Env] = make_env, *, lockstep_envs: bool = True,
+                   threads: int = 1) -> SeedBatchTrainer:
         """One member per seed, each with ``config`` otherwise."""
         base = config if isinstance(config, PPOConfig) else make_config(dict(config))
         return cls([dataclasses.replace(base, seed=int(s)) for s in seeds], env_factory,
-                   lockstep_envs=lockstep_envs)
+                   lockstep_envs=lockstep_envs, threads=threads)
 
     # ------------------------------------------------------------------ public state
     def __len__(self) -> int:
@@ -559,7 +558,7 @@ class SeedBatchTrainer:
                     m.pending_reward = 0.0
                     stored[i] = n + 1
                     if not every_step:
-                        m.countdown = m.next_gap() - 1
+                        m.countdown = next_gap(m.config, m.rng_gap) - 1
                 elif not every_step:
                     m.countdown -= 1
                 if episode_end:
@@ -667,49 +666,22 @@ class SeedBatchTrainer:
 
     @staticmethod
     def _rollout_stats(returns: np.ndarray, values: np.ndarray, old_log_prob: np.ndarray | None) -> dict[str, float]:
-        """explained_variance (when not degenerate), value_bias, return_mean (docs/metrics.md); and the
-        squashed entropy -mean(old log-prob) of a continuous policy."""
-        residual = returns - values
-        out: dict[str, float] = {}
-        std = float(np.std(returns))
-        # Degenerate returns (docs/metrics.md): std(R) below EV_MIN_RELATIVE_STD of mean |R|, or exactly 0
-        # (all returns equal, e.g. all 0, where the relative rule alone would divide by zero).
-        if std > 0 and std >= M.EV_MIN_RELATIVE_STD * float(np.mean(np.abs(returns))):
-            out[M.EXPLAINED_VARIANCE] = 1.0 - float(np.var(residual)) / float(np.var(returns))
-        out[M.VALUE_BIAS] = float(residual.mean())  # positive: the critic underestimates
-        out[M.RETURN_MEAN] = float(returns.mean())
+        """``metrics.rollout_metrics`` (explained_variance when not degenerate, value_bias, return_mean;
+        PPOTrainer's definition) of returns and values (N,) float64; and the squashed entropy -mean(old
+        log-prob) of a continuous policy."""
+        out = M.rollout_metrics(returns, values)
         if old_log_prob is not None:
             out[M.ENTROPY_SQUASHED] = -float(old_log_prob.astype(np.float64).mean())
         return out
 
     def update_indices(self, lengths: np.ndarray) -> list[np.ndarray]:
-        """Each member's indices of the transitions that enter this update's gradient steps."""
-        c = self.config
-        out = []
-        for m, n in zip(self._live_members(), lengths.tolist()):
-            if c.method == "subsample":
-                # Paper, Algorithm 1, line 6: after GAE on the full rollout, draw floor(p * T) indices
-                # uniformly without replacement, once per update; every epoch reuses this subset.
-                keep = kept_count(c.subsample_fraction, n)
-                out.append(np.sort(m.rng_update.choice(n, size=keep, replace=False)))
-            else:
-                out.append(np.arange(n))
-        return out
+        """Each member's indices of the transitions that enter this update's gradient steps
+        (``config.update_indices`` with the member's update stream)."""
+        return [update_indices(m.config, n, m.rng_update) for m, n in zip(self._live_members(), lengths.tolist())]
 
     def _schedule(self, n: int) -> list[tuple[int, int]]:
-        """(start, size) of each minibatch of an epoch over n permuted indices."""
-        c = self.config
-        if c.method == "steps_matched":
-            # As many optimizer steps as Method 3 at the same p, over all n transitions: the permutation is
-            # split into ceil(floor(p n) / minibatch_size) contiguous parts whose sizes differ by at most
-            # one, the first n mod parts one larger (numpy.array_split; docs/metrics.md).
-            parts = math.ceil(kept_count(c.subsample_fraction, n) / c.minibatch_size)
-            q, r = divmod(n, parts)
-            sizes = [q + 1] * r + [q] * (parts - r)
-            starts = np.cumsum([0, *sizes[:-1]]).tolist()
-            return list(zip(starts, sizes))
-        mb = c.minibatch_size
-        return [(start, min(mb, n - start)) for start in range(0, n, mb)]
+        """(start, size) of each minibatch of an epoch over n permuted indices (``config.minibatch_bounds``)."""
+        return [(start, stop - start) for start, stop in minibatch_bounds(self.config, n)]
 
     # ------------------------------------------------------------------ update
     def update(self, batch: SeedBatch, indices: list[np.ndarray], lengths: np.ndarray
@@ -736,6 +708,7 @@ class SeedBatchTrainer:
             critic_max_norm=np.array([float(m.config.critic_max_grad_norm) for m in members]))
         acc = _Accumulator(S)
         diagnostics: list[dict[str, float]] = [{} for _ in range(S)]
+        self._diagnostics_seconds = 0.0
         row_index = np.arange(S)[:, None]
         for epoch in range(c.update_epochs):
             orders = [m.rng_update.permutation(idx) for m, idx in zip(members, indices)]
@@ -748,7 +721,9 @@ class SeedBatchTrainer:
             schedules = [self._schedule(len(o)) for o in orders]
             steps = _group_steps(schedules)
             if epoch == 0 and c.gradient_diagnostics:
+                start_time = time.perf_counter()
                 diagnostics = self._gradient_diagnostics(data, steps, schedules, hyper)
+                self._diagnostics_seconds = time.perf_counter() - start_time
             for rows, start, size in steps:
                 self._train_step(rows, data, start, size, hyper, acc)
         rows_out = []
@@ -816,9 +791,8 @@ class SeedBatchTrainer:
     def _gradient_diagnostics(self, data: SeedBatch, steps: list[tuple[np.ndarray | None, int, int]],
                               schedules: list[list[tuple[int, int]]], hyper: _Hyper) -> list[dict[str, float]]:
         """docs/metrics.md's gradient diagnostics of each member: the policy-loss gradient (no entropy
-        bonus) of every minibatch of the first epoch at the pre-update parameters, and of all kept
-        transitions, G = sum_i (b_i / B) g_i (the mean over the kept batch is the size-weighted mean of
-        the minibatch means, since the first epoch's minibatches partition it)."""
+        bonus) of every minibatch of the first epoch at the pre-update parameters; the gradient of all kept
+        transitions follows from them (``diagnostics.full_gradient``, as PPOTrainer computes it)."""
         S = self._actor_params.shape[0]
         grads: list[list[np.ndarray]] = [[] for _ in range(S)]
         for rows, start, size in steps:
@@ -834,8 +808,7 @@ class SeedBatchTrainer:
         for slot in range(S):
             g = np.stack(grads[slot])
             sizes = np.array([size for _, size in schedules[slot]], dtype=np.float64)
-            full = (sizes / sizes.sum()) @ g
-            out.append(gradient_noise_stats(g, sizes, full))
+            out.append(gradient_noise_stats(g, sizes))
         return out
 
     def _kl_after(self, batch: SeedBatch, lengths: np.ndarray) -> np.ndarray:
@@ -912,9 +885,9 @@ class SeedBatchTrainer:
         if self.done:
             raise RuntimeError(f"training is complete: every member reached total_steps="
                                f"{self.config.total_steps} or diverged")
-        # One BLAS thread: a learner is one CPU's work (as a Tune trial), and results must not depend on
-        # the caller's thread settings. Overflow to inf or NaN is handled as divergence, not warned about.
-        with _blas_controller().limit(limits=1, user_api="blas"), np.errstate(all="ignore"):
+        # ``threads`` BLAS threads (default 1: a learner is one CPU's work, as a Tune trial), whatever the
+        # caller's thread settings. Overflow to inf or NaN is handled as divergence, not warned about.
+        with _blas_controller().limit(limits=self.threads, user_api="blas"), np.errstate(all="ignore"):
             return self._train_iteration()
 
     def _train_iteration(self) -> list[dict[str, float] | None]:
@@ -946,8 +919,7 @@ class SeedBatchTrainer:
                 m.divergence = Divergence(m.updates, m.env_steps, *divergence)
                 stopped.append(i)
             rows.append(row)
-        due = (members[0].updates == 1 or members[0].env_steps >= c.total_steps
-               or members[0].env_steps // c.eval_interval > steps_before // c.eval_interval)
+        due = evaluation_due(c, members[0].updates, steps_before, members[0].env_steps)
         evaluated = [i for i in range(len(members)) if i not in stopped] if due else []
         if evaluated:
             for i, value in self.evaluate(evaluated).items():
@@ -958,12 +930,13 @@ class SeedBatchTrainer:
                                                        value)
                     stopped.append(i)
         t4 = time.perf_counter()
-        self.last_timings = {"acting": t1 - t0, "gae": t2 - t1, "update": t3 - t2, "eval": t4 - t3}
+        self.last_timings = {"acting": t1 - t0, "gae": t2 - t1, "update": t3 - t2, "eval": t4 - t3,
+                             "diagnostics": self._diagnostics_seconds}  # part of "update", as PPOTrainer's
         sps = c.rollout_steps / (t4 - t0)
         out: list[dict[str, float] | None] = [None] * len(self.members)
         for i, row in enumerate(rows):
             row[M.SPS] = sps
-            out[self._live[i]] = {name: row[name] for name in M.METRIC_NAMES if name in row}
+            out[self._live[i]] = M.ordered_row(row)  # a key that is no metric name is an error
         if stopped:
             self._stop(sorted(set(stopped)))
         return out
@@ -1047,27 +1020,32 @@ class SeedBatchTrainer:
             opt.exp_avg = np.stack([s[key]["exp_avg"] for s in state["members"]])
             opt.exp_avg_sq = np.stack([s[key]["exp_avg_sq"] for s in state["members"]])
             opt.steps = np.array([s[key]["steps"] for s in state["members"]], dtype=np.int64)
+        # The running episode of every member, a stopped one's too (it is never stepped again, but the
+        # next state_dict() must hold what this one held).
+        for m, s in zip(self.members, state["members"]):
+            episode = s["episode"]
+            m.episode_seed = int(episode["seed"])
+            m.episode_actions = list(episode["actions"])
+            m.episode_return = float(episode["return"])
+            m.episode_length = int(episode["length"])
         stopped = [i for i, m in enumerate(self.members) if m.divergence is not None]
         if stopped:
             self._stop(stopped)
-        for slot, index in enumerate(self._live):
+        for slot, index in enumerate(self._live):  # only the live members' environments are stepped on
             m, episode = self.members[index], state["members"][index]["episode"]
-            m.episode_seed = int(episode["seed"])
             raw = self._envs.replay(slot, m.episode_seed, episode["actions"])
             if episode["raw_obs"] is not None and not np.allclose(raw, episode["raw_obs"], atol=1e-6):
                 warnings.warn(f"{self.config.env_id}: replaying member {index}'s running episode did not "
                               "reproduce its observation; training continues from the replayed state",
                               stacklevel=2)
             self._raw[slot] = raw
-            m.episode_actions = list(episode["actions"])
-            m.episode_return = float(episode["return"])
-            m.episode_length = int(episode["length"])
 
     @classmethod
     def from_state(cls, state: dict[str, Any], env_factory: Callable[[str], gym.Env] = make_env, *,
-                   lockstep_envs: bool = True) -> SeedBatchTrainer:
+                   lockstep_envs: bool = True, threads: int = 1) -> SeedBatchTrainer:
         """A trainer rebuilt from a ``state_dict()``."""
-        trainer = cls([make_config(c) for c in state["configs"]], env_factory, lockstep_envs=lockstep_envs)
+        trainer = cls([make_config(c) for c in state["configs"]], env_factory, lockstep_envs=lockstep_envs,
+                      threads=threads)
         trainer.load_state_dict(state)
         return trainer
 
