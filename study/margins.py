@@ -142,8 +142,6 @@ def env_facts(env_id: str) -> EnvFacts:
 
 LOG_LEVEL_METRICS: tuple[str, ...] = (KL, CRITIC_LOSS)
 """Metrics whose level is compared as a log ratio of per-seed levels (scale-free, positive quantities)."""
-DIFF_LEVEL_METRICS: tuple[str, ...] = (ENTROPY, EXPLAINED_VARIANCE, VALUE_BIAS)
-"""Metrics whose level is compared as a difference of per-seed levels."""
 LEVEL_METRICS: tuple[str, ...] = tuple(m for m in STABILITY_METRICS if m != EVAL_RETURN)
 """The five non-return stability metrics (level and variability criteria)."""
 

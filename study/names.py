@@ -4,8 +4,9 @@ docs/mlflow.md describes the layout; in short:
 
 - One MLflow experiment per study, named by the search-space file's ``name``.
 - One parent run per stage (tag ``role=stage``, ``stage=tune|threshold``), run name = the stage; at the
-  end it holds the stage's summary metrics (``STAGE_METRICS``) and its status (FINISHED, or FAILED with
-  tag ``error``).
+  end it holds the stage's summary metrics (trials, seed_runs, env_steps, wall_time_s, best_eval_return,
+  failed_trials, diverged_seeds) and its status (FINISHED, or FAILED with tag ``error``); the threshold
+  stage run also records what its analysis uses (``PARAM_MARGINS``, ``PARAM_ALPHA``, ``PARAM_LOOKS``).
 - One nested run per (trial, seed) (tag ``role=trial``; ``mlflow.parentRunId`` = its stage run), named
   for what it is (``threshold p=0.75 seed=3``, ``tune p=0.75 epochs=8 d_model=96 #a1b2c seed=0``), with
   the fully resolved PPOConfig as params (config names; p written as in the tags), tags ``env_id``,
@@ -41,7 +42,6 @@ STATUS_DIVERGED = "diverged"
 """A non-finite loss, gradient or metric ended the seed (tags ``diverged_*`` say where)."""
 STATUS_FAILED = "failed"
 """The trial's process failed for good (after its retries); tag ``error`` says why."""
-TRIAL_STATUSES: tuple[str, ...] = (STATUS_COMPLETED, STATUS_STOPPED, STATUS_DIVERGED, STATUS_FAILED)
 
 TAG_ERROR = "error"
 TAG_DIVERGED_METRIC = "diverged_metric"
@@ -55,9 +55,12 @@ TAG_REPRO_DIRTY = "repro.git_dirty"
 TAG_REPRO_PREFIX = "repro.version."
 """Followed by a package name: its installed version."""
 
-STAGE_METRICS: tuple[str, ...] = ("trials", "seed_runs", "env_steps", "wall_time_s", "best_eval_return",
-                                  "failed_trials", "diverged_seeds")
-"""Summary metrics of a stage run, logged when the stage ends."""
+PARAM_MARGINS = "analysis.margins"
+"""Param of the threshold stage run: the declared margins it is analysed with (JSON of Margins.to_dict)."""
+PARAM_ALPHA = "analysis.alpha"
+"""Param of the threshold stage run: the overall error rate alpha."""
+PARAM_LOOKS = "analysis.looks"
+"""Param of the threshold stage run: the planned looks (seed waves) alpha is split over."""
 
 TAG_P_STAR = "p_star"
 """Tag and metric of p* on the analysis run (``p_star_<env>`` when the study has several envs)."""

@@ -9,8 +9,9 @@ second arm shown beside it. Runs whose ``trial_status`` is completed or diverged
 ``reports/<experiment>``) ``report.md``, ``summary.json`` and per environment a curves PNG and a
 verdict-grid PNG, and logs them to an analysis MLflow run (tag role=analysis, stage=threshold) nested
 under the latest threshold stage run, with p* as metric and tag and the summary table as its
-description. A rerun deletes the stage's previous analysis run(s) once the new one is complete. The
-study runner calls ``write_report`` at the end of a threshold stage. docs/analysis.md has the method.
+description. A rerun deletes that stage run's previous analysis run(s) once the new one is complete
+(those of other stage runs stay). The study runner calls ``write_report`` at the end of a threshold
+stage; by hand, the margins, alpha and looks are those the stage run recorded (``AnalysisSettings``). docs/analysis.md has the method.
 """
 
 from __future__ import annotations
@@ -40,9 +41,9 @@ from scipy import stats  # noqa: E402
 from study import names, tracking  # noqa: E402
 from study.margins import EnvFacts, MarginError, Margins, env_facts  # noqa: E402
 from study.threshold import (  # noqa: E402
-    BASELINE_P, MIN_SEEDS, PAPER_P_STAR, EnvResult, History, RunKey,
+    BASELINE_P, DEFAULT_ALPHA, MIN_SEEDS, PAPER_P_STAR, EnvResult, History, RunKey,
     SeedRun, ThresholdAnalysis, ThresholdError, ThresholdWarning, Verdict, analyse, final_return, open_p,
-    window_values,
+    union_grid, window_values,
 )
 from trainables.ppo.metrics import (  # noqa: E402
     ENTROPY_SQUASHED, EVAL_RETURN, GRAD_NOISE_SCALE, KL_AFTER, RETURN_MEAN, STABILITY_METRICS,
@@ -215,10 +216,45 @@ def analysed_stage_run(client: MlflowClient, experiment: Experiment) -> Run | No
     return None
 
 
-def analysis_runs(client: MlflowClient, experiment: Experiment) -> list[Run]:
-    """The live analysis runs of the threshold stage (what a new report replaces)."""
-    return tracking.search_all(client, experiment.experiment_id, f"tags.{names.TAG_ROLE} = '{names.ROLE_ANALYSIS}' "
-                               f"and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")
+def analysis_runs(client: MlflowClient, experiment: Experiment, stage_run_id: str | None) -> list[Run]:
+    """The live analysis runs of one threshold stage run (what a new report of it replaces); None: the
+    analysis runs nested under no stage run (stores written before stage runs). Those of other stage
+    runs are kept."""
+    found = tracking.search_all(client, experiment.experiment_id, f"tags.{names.TAG_ROLE} = '{names.ROLE_ANALYSIS}' "
+                                f"and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")
+    return [r for r in found if r.data.tags.get(names.TAG_PARENT) == stage_run_id]
+
+
+@dataclass(frozen=True)
+class AnalysisSettings:
+    """What a threshold analysis uses beyond the runs; the threshold stage run records it as params
+    (``names.PARAM_MARGINS``, ``PARAM_ALPHA``, ``PARAM_LOOKS``) so that a report written by hand later
+    analyses the stage as the study did."""
+
+    margins: Margins
+    """The declared margins (defaults with the study file's overrides)."""
+    alpha: float = DEFAULT_ALPHA
+    """Overall error rate of an equivalence claim."""
+    looks: int = 1
+    """Planned looks (seed waves) alpha is split over."""
+
+    def to_params(self) -> dict[str, str]:
+        """The stage run's params."""
+        return {names.PARAM_MARGINS: json.dumps(self.margins.to_dict(), sort_keys=True),
+                names.PARAM_ALPHA: repr(float(self.alpha)), names.PARAM_LOOKS: str(int(self.looks))}
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, str]) -> AnalysisSettings | None:
+        """The settings a stage run recorded; None when it recorded none (a store written before they
+        were recorded). Raises ReportError for a recorded value that cannot be read."""
+        if not any(k in params for k in (names.PARAM_MARGINS, names.PARAM_ALPHA, names.PARAM_LOOKS)):
+            return None
+        try:
+            margins = Margins.from_dict(json.loads(params.get(names.PARAM_MARGINS, "{}")), names.PARAM_MARGINS)
+            return cls(margins, float(params.get(names.PARAM_ALPHA, DEFAULT_ALPHA)),
+                       int(params.get(names.PARAM_LOOKS, 1)))
+        except (ValueError, TypeError) as exc:  # MarginError is a ValueError, as is a JSON error
+            raise ReportError(f"the threshold stage run's analysis params cannot be read: {exc}") from None
 
 
 # -- small statistics for the report -------------------------------------------------------------------
@@ -238,21 +274,11 @@ def mean_ci(values: Sequence[float], level: float) -> tuple[float, float, float]
 def mean_band(histories: Sequence[History], level: float = 0.9) -> tuple[np.ndarray, ...]:
     """Mean across seeds and a t-interval band at each env_step of the union grid.
 
-    Each seed is linearly interpolated onto the sorted union of all seeds' env_steps, within its own
-    range only (non-finite values dropped). Band: mean +- t_{(1+level)/2, n-1} sd / sqrt(n) over the n
+    The seeds on their union grid (study.threshold.union_grid: each linearly interpolated within its own
+    range only, non-finite values dropped). Band: mean +- t_{(1+level)/2, n-1} sd / sqrt(n) over the n
     seeds present (n >= 2). Returns (steps, mean, low, high), each shape (G,).
     """
-    cleaned = []
-    for h in histories:
-        keep = np.isfinite(h.values)
-        order = np.argsort(h.steps[keep])
-        if keep.sum():
-            cleaned.append((h.steps[keep][order], h.values[keep][order]))
-    grid = np.unique(np.concatenate([s for s, _ in cleaned])) if cleaned else np.zeros(0)
-    y = np.full((max(len(cleaned), 1), grid.size), np.nan)
-    for i, (s, v) in enumerate(cleaned):
-        inside = (grid >= s[0]) & (grid <= s[-1])
-        y[i, inside] = np.interp(grid[inside], s, v)
+    grid, y = union_grid(histories)
     n = np.sum(np.isfinite(y), axis=0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns and n = 1 give NaN, as they should
@@ -589,7 +615,7 @@ def render_markdown(
 # -- the report ----------------------------------------------------------------------------------------
 
 def write_report(
-    experiment_name: str, tracking_uri: str, out_dir: Path, margins: Margins | None = None, alpha: float = 0.05,
+    experiment_name: str, tracking_uri: str, out_dir: Path, margins: Margins | None = None, alpha: float = DEFAULT_ALPHA,
     looks: int = 1, facts: Mapping[str, EnvFacts] | None = None,
 ) -> ReportResult:
     """Analyse the experiment's threshold-stage runs, write the files, log them to a new analysis run.
@@ -624,7 +650,7 @@ def write_report(
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     figure_paths = tuple(p for pair in figures.values() for p in pair)
 
-    previous = [r.info.run_id for r in analysis_runs(client, experiment)]
+    previous = [r.info.run_id for r in analysis_runs(client, experiment, stage.info.run_id if stage else None)]
     tags = {names.TAG_ROLE: names.ROLE_ANALYSIS, names.TAG_STAGE: names.STAGE_THRESHOLD,
             names.TAG_NOTE: "\n".join([f"Threshold analysis of {experiment.name!r}", "", *summary_table(analysis)])}
     if stage is not None:
@@ -654,6 +680,20 @@ def _print_summary(result: ReportResult) -> None:
           + (f", replaces {', '.join(result.replaced_runs)}" if result.replaced_runs else ""))
 
 
+def recorded_settings(client: MlflowClient, experiment_name: str) -> AnalysisSettings:
+    """The analysis settings the analysed threshold stage run recorded; else the defaults, with a printed
+    note (a store written before the settings were recorded, or runs under no stage run)."""
+    experiment = find_experiment(client, experiment_name)
+    stage = analysed_stage_run(client, experiment)
+    settings = AnalysisSettings.from_params(stage.data.params) if stage is not None else None
+    if settings is not None:
+        return settings
+    where = f"stage run {stage.info.run_id}" if stage is not None else "no threshold stage run"
+    print(f"note: {where} records no analysis settings; using the default margins, alpha {DEFAULT_ALPHA:g} "
+          "and 1 look (a study's margins overrides and seed waves are not known here)")
+    return AnalysisSettings(Margins())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line; exit code 0 on success, 2 on bad input (message on stderr, no traceback)."""
     parser = argparse.ArgumentParser(prog="python -m study.report", description=__doc__.split("\n\n")[0])
@@ -668,9 +708,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if experiment is None:
             experiment = find_experiment(MlflowClient(tracking_uri=args.tracking_uri), None).name
         out = args.out or default_out_dir(experiment)
+        settings = recorded_settings(MlflowClient(tracking_uri=args.tracking_uri), experiment)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            result = write_report(experiment, args.tracking_uri, out)
+            result = write_report(experiment, args.tracking_uri, out, settings.margins, settings.alpha,
+                                  settings.looks)
     except (ReportError, ThresholdError, MarginError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

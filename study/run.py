@@ -31,7 +31,7 @@ os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
 
 from study import names as N  # noqa: E402
 from study.preflight import (PreflightError, check_env_id, check_storage_path, check_tracking_uri,  # noqa: E402
-                             existing_file, positive_int, study_lock)
+                             existing_file, is_uri, positive_int, study_lock)
 from study.spec import SpecError, StudySpec, load_study, smoke_variant, steps_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,7 +85,7 @@ class StagePlan:
 
 
 def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
-    from study.stages import stage_intervals, tune_seeds
+    from study.stages import stage_intervals, tune_seeds, tune_trials
     from trainables.trial_config import updates_per_report
 
     def report_note(budget: int) -> str:
@@ -104,8 +104,9 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
                     if t.scheduler == "asha" else ""),
                  f"each trial trains seeds {tune_seeds(spec)} together; ranked by their mean eval_return",
                  report_note(t.budget_steps)]
-        runs = t.num_samples * spec.seeds_per_trial
-        plans.append(StagePlan("tune", t.num_samples, runs, t.budget_steps, runs * t.budget_steps, notes))
+        trials = tune_trials(t)  # an enumerated space runs each configuration once
+        runs = trials * spec.seeds_per_trial
+        plans.append(StagePlan("tune", trials, runs, t.budget_steps, runs * t.budget_steps, notes))
     if "threshold" in stages and spec.threshold is not None:
         th = spec.threshold
         first = th.num_trials
@@ -266,8 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     quiet_libraries()
     tracking_uri = resolve_tracking_uri(args.tracking_uri)
     storage = args.storage_path or "ray_results"
-    if "://" not in storage:
-        storage = str(Path(storage).resolve())
+    if not is_uri(storage):
+        storage = str(Path(storage).expanduser().resolve())  # "~/results" as the preflight and the lock read it
     try:
         # Seconds, not minutes: an unreachable or read-only store or storage fails here, before Ray.
         check_tracking_uri(tracking_uri)
@@ -284,39 +285,43 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     from mlflow.tracking import MlflowClient
 
     from study import stages as S
-    from study.state import FINISHED, StudyState
+    from study.state import StudyState
     from study.tracking import get_or_create_experiment
     from trainables.trial_config import standalone_command
 
     state = StudyState.load(storage, spec.name)
     ctx = S.Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
                     standalone_command)
-    # A changed study is never resumed silently: compare the plans before Ray starts.
+    # A changed study is never resumed silently: compare the plans before Ray starts. The threshold plan
+    # depends on the tune stage's choice, so it is compared here only when the tune stage will not run
+    # again; otherwise run_threshold compares it once the tune stage has chosen.
+    tune_done = args.resume and _finished(state, N.STAGE_TUNE)
     try:
         if "tune" in stages and spec.tune is not None:
             S.check_resumable(ctx, N.STAGE_TUNE, S.tune_plan(spec))
-        if "threshold" in stages and spec.threshold is not None:
+        if "threshold" in stages and spec.threshold is not None and ("tune" not in stages or tune_done):
             S.check_resumable(ctx, N.STAGE_THRESHOLD, S.threshold_plan(spec, _tune_choice(state)))
     except S.PlanChanged as exc:
         return error(str(exc))
-    ctx.experiment_id = get_or_create_experiment(MlflowClient(tracking_uri), spec.name)
     start = time.monotonic()
     failed: list[str] = []
     from study.ray_setup import init_ray
 
     address = args.address or os.environ.get("RAY_ADDRESS")
-    init_ray(address, args.num_cpus or (2 if args.smoke and not address else None))
     try:
+        # Inside the try: Ctrl-C while the experiment is created or Ray starts is an interruption too.
+        ctx.experiment_id = get_or_create_experiment(MlflowClient(tracking_uri), spec.name)
+        init_ray(address, args.num_cpus or (2 if args.smoke and not address else None))
         if "tune" in stages:
-            previous = state.stages.get(N.STAGE_TUNE)
-            if args.resume and previous is not None and previous.status == FINISHED:
+            if tune_done:
+                previous = state.stages[N.STAGE_TUNE]
                 print(f"[tune] finished before (MLflow run {previous.mlflow_run_id}); using its best settings per p")
             else:
                 S.run_tune(ctx)
                 failed += state.stages[N.STAGE_TUNE].failed_trials
         if "threshold" in stages:
-            previous = state.stages.get(N.STAGE_THRESHOLD)
-            if args.resume and previous is not None and previous.status == FINISHED:
+            if args.resume and _finished(state, N.STAGE_THRESHOLD):
+                previous = state.stages[N.STAGE_THRESHOLD]
                 print(f"[threshold] finished before (MLflow run {previous.mlflow_run_id}); nothing to run")
             else:
                 failed += S.run_threshold(ctx, _tune_choice(state)).failed
@@ -326,6 +331,12 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
         print(f"\ninterrupted ({exc or 'Ctrl-C'}); continue with: python -m study.run {args.file} --resume"
               + (" --smoke" if args.smoke else ""), file=sys.stderr)
         return 130
+    except S.PlanChanged as exc:
+        # Raised by run_threshold before its stage run is reopened: that run is left as it was (its
+        # state says what it was), and the tune stage run ended normally.
+        return error(str(exc))
+    except PreflightError:
+        raise  # a bad cluster address or token, before any stage ran: main prints it (exit 2)
     except Exception as exc:
         _mark_failed(ctx, stages, f"{type(exc).__name__}: {exc}")
         raise
@@ -339,6 +350,14 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
               f"with: python -m study.run {args.file} --resume", file=sys.stderr)
         return 1
     return 0
+
+
+def _finished(state: Any, stage: str) -> bool:
+    """True when the state file says the stage finished (no trial failed for good)."""
+    from study.state import FINISHED
+
+    previous = state.stages.get(stage)
+    return previous is not None and previous.status == FINISHED
 
 
 def _tune_choice(state: Any) -> dict[str, dict[str, Any]] | None:
@@ -376,6 +395,8 @@ def _report(spec: StudySpec, tracking_uri: str) -> None:
     """The threshold analysis (study.report) of the study's experiment; its warnings as ``warning:`` lines."""
     import warnings
 
+    from mlflow.exceptions import MlflowException
+
     from study.report import default_out_dir, write_report
     from study.threshold import ThresholdWarning
 
@@ -387,6 +408,9 @@ def _report(spec: StudySpec, tracking_uri: str) -> None:
                                   margins=th.margins if th else None, looks=th.seeds.looks if th else 1)
     except ValueError as exc:  # ReportError / ThresholdError: the runs are kept; say why there is no report
         print(f"warning: no threshold report: {exc}", file=sys.stderr)
+        return
+    except MlflowException as exc:  # the store failed while the report read or logged: the runs are kept
+        print(f"warning: no threshold report: MLflow at {tracking_uri}: {exc.message}", file=sys.stderr)
         return
     for w in caught:
         if issubclass(w.category, ThresholdWarning):

@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from study import names as N
-from study.spec import StudySpec, steps_text
+from study.preflight import is_uri
+from study.spec import StudySpec, TuneStageSpec, steps_text
 from study.state import FAILED, FINISHED, RUNNING, StageState, StudyState, Wave, fingerprint, study_folder
 from trainables.trial_config import p_key, resolve_config, updates_per_report
 
@@ -266,6 +267,10 @@ def _stage_run(ctx: Context, stage: str, plan: dict[str, Any], params: Mapping[s
     previous = ctx.state.stages.get(stage)
     if ctx.resume and previous is not None:
         reopen_run(client, previous.mlflow_run_id)
+        # The state says what MLflow says: RUNNING, so an interrupt or an error from here on ends the
+        # MLflow run (run.py ends the stage runs whose state is RUNNING).
+        previous.status = RUNNING
+        ctx.save_state()
         return previous
     if ctx.resume:
         print(f"[{stage}] nothing to resume; starting the stage")
@@ -343,12 +348,31 @@ def best_per_p(results: Any, keys: Sequence[str]) -> dict[str, dict[str, Any]]:
 
 def _optuna_storage(ctx: Context) -> Any:
     """The tune stage's persisted Optuna storage (sqlite in the study folder), or None for a URI storage."""
-    if "://" in ctx.storage:
+    if is_uri(ctx.storage):
         return None
     import optuna
 
     Path(ctx.folder).mkdir(parents=True, exist_ok=True)
     return optuna.storages.RDBStorage(f"sqlite:///{Path(ctx.folder) / 'optuna.db'}")
+
+
+def enumerates(t: TuneStageSpec) -> bool:
+    """True when the tune stage runs its space as a grid, each configuration once: every domain is a
+    choice and the space has no more configurations than ``num_samples``."""
+    return all(d.kind == "choice" for d in t.space.values()) and t.space_size <= t.num_samples
+
+
+def tune_trials(t: TuneStageSpec) -> int:
+    """Trials the tune stage runs: the space's size when it is enumerated (:func:`enumerates`), else
+    ``num_samples``."""
+    return int(t.space_size) if enumerates(t) else t.num_samples
+
+
+def random_search(seed: int) -> Any:
+    """Tune's random search, seeded so that a study proposes the same configurations every time."""
+    from ray.tune.search.basic_variant import BasicVariantGenerator
+
+    return BasicVariantGenerator(random_state=seed)
 
 
 def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
@@ -368,20 +392,21 @@ def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
     keys = tuple(t.space)
     wave = run.waves[-1] if (ctx.resume and run.waves) else _new_wave(ctx, N.STAGE_TUNE, run, [])
     run.result["optuna_study"] = f"{spec.name}-{wave.path.rsplit('/', 1)[-1]}"
-    enumerate_space = all(d.kind == "choice" for d in t.space.values()) and t.space_size <= t.num_samples
+    enumerate_space = enumerates(t)
     if enumerate_space:
         space = {k: tune.grid_search(list(d.values)) for k, d in t.space.items()}
-        search_alg, samples, trials = None, 1, int(t.space_size)
+        search_alg, samples, trials = None, 1, tune_trials(t)
         print(f"[tune] the space has {trials} configurations (<= num_samples={t.num_samples}): each runs once")
     else:
         space = {k: _tune_domain(d) for k, d in t.space.items()}
-        searcher = None
         if t.search == "optuna":
             # Optuna's TPE, seeded (its first proposals are seeded random draws, then TPE); persisted so
             # that optuna-dashboard and optuna.visualization can open it.
             searcher = OptunaSearch(seed=t.search_seed, storage=_optuna_storage(ctx),
                                     study_name=run.result["optuna_study"])
-        search_alg = DistinctConfigs(searcher, keys) if searcher is not None else None
+            search_alg = DistinctConfigs(searcher, keys)
+        else:
+            search_alg = random_search(t.search_seed)
         samples = trials = t.num_samples
     param_space = {**spec.base_params(), "total_steps": t.budget_steps, "seeds": tune_seeds(spec),
                    "stop_on_divergence": True, **space}
@@ -398,7 +423,8 @@ def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
 
     results = _fit(ctx, N.STAGE_TUNE, run, wave, param_space, tune_config, t.budget_steps, trials,
                    trials * spec.seeds_per_trial, keys, describe)
-    wave.status = FINISHED
+    failed = failed_trials(results)
+    wave.status = FAILED if failed else FINISHED
     if t.scheduler == "asha":
         stopped = sum(1 for r in results if r.metrics and r.metrics.get("env_steps", 0) < t.budget_steps)
         print(f"[tune] ASHA stopped {stopped} of {len(results)} trials before {steps_text(t.budget_steps)} steps")
@@ -406,7 +432,6 @@ def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
     best = best_per_p(results, swept)
     chosen = {p: b["settings"] for p, b in best.items()}
     run.result["best_per_p"] = chosen
-    failed = failed_trials(results)
     _finish(ctx, N.STAGE_TUNE, run, failed, _seed_summary(results), started)
     write_best_config(ctx, best, t.space_size if enumerate_space else None)
     print("\nbest settings per p (tune stage; score = seed-mean eval_return):")
@@ -424,8 +449,10 @@ def write_best_config(ctx: Context, best: Mapping[str, Mapping[str, Any]], enume
 
     out = ctx.report_dir / ctx.spec.name
     out.mkdir(parents=True, exist_ok=True)
-    best = {p: {**b, "score": round(float(b["score"]), 6)} for p, b in best.items()}
-    top = max(best.items(), key=lambda kv: kv[1]["score"], default=None)
+    # JSON has no -Infinity: an unscored or diverged trial's score is null (strict JSON readers, jq).
+    best = {p: {**b, "score": round(float(b["score"]), 6) if math.isfinite(float(b["score"])) else None}
+            for p, b in best.items()}
+    top = max(best.items(), key=lambda kv: -math.inf if kv[1]["score"] is None else kv[1]["score"], default=None)
     snippet = None
     if "1" in best:
         base = {**ctx.spec.base, **best["1"]["settings"]}
@@ -436,7 +463,7 @@ def write_best_config(ctx: Context, best: Mapping[str, Mapping[str, Any]], enume
                 "per_p": dict(best), "best": {"p": top[0], **top[1]} if top else None,
                 "search_space_snippet": snippet}
     path = out / "best_config.json"
-    path.write_text(json.dumps(document, indent=1, default=str) + "\n")
+    path.write_text(json.dumps(document, indent=1, default=str, allow_nan=False) + "\n")
     files = [path]
     if ctx.spec.tune is not None and ctx.spec.tune.search == "optuna" and not enumerated:
         files += optuna_plots(ctx, out)
@@ -493,8 +520,11 @@ def seed_groups(seeds: Sequence[int], size: int) -> list[list[int]]:
     return [list(seeds[i:i + size]) for i in range(0, len(seeds), size)]
 
 
-def open_p_after_waves(ctx: Context, stage_run_id: str) -> list[float]:
-    """The p values whose verdict can still change p*, from an analysis of the stage's runs so far.
+def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[float] | None:
+    """The p values whose verdict can still change p*, from an analysis of the stage's runs so far
+    (before wave ``k``, 0-based); None when no analysis is possible (e.g. every p = 1 trial failed for
+    good): a warning line says why and the stage adds no more waves (``--resume`` retries the failed
+    trials, then goes on).
 
     The same analysis as the final report (``study.threshold``, the study's margins), with alpha split
     over the planned looks (``SeedPlan.looks``), so each look is one of the looks the report's method
@@ -509,11 +539,15 @@ def open_p_after_waves(ctx: Context, stage_run_id: str) -> list[float]:
     th = ctx.spec.threshold
     assert th is not None
     client = MlflowClient(ctx.tracking_uri)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the final report lists what the analysis warns about
-        loaded = load_threshold_runs(client, client.get_experiment(ctx.experiment_id), stage_run_id)
-        envs = sorted({k.env_id for k in loaded.runs})
-        analysis = analyse(loaded.runs, {e: env_facts(e) for e in envs}, th.margins, looks=th.seeds.looks)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the final report lists what the analysis warns about
+            loaded = load_threshold_runs(client, client.get_experiment(ctx.experiment_id), stage_run_id)
+            envs = sorted({key.env_id for key in loaded.runs})
+            analysis = analyse(loaded.runs, {e: env_facts(e) for e in envs}, th.margins, looks=th.seeds.looks)
+    except ValueError as exc:  # ReportError, ThresholdError, MarginError: the runs so far cannot be analysed
+        print(f"[threshold] warning: no analysis before wave {k + 1} ({exc}); no more waves are added")
+        return None
     opened: set[float] = set()
     for env_id, env in analysis.envs.items():
         opened.update(open_p(env))
@@ -522,42 +556,52 @@ def open_p_after_waves(ctx: Context, stage_run_id: str) -> list[float]:
 
 
 def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
-                  next_open: Callable[[int], Sequence[float]] | None = None) -> StageOutcome:
+                  next_open: Callable[[int], Sequence[float] | None] | None = None) -> StageOutcome:
     """Run (or continue) the threshold stage, wave by wave.
 
     ``next_open(k)``: the p values that wave ``k`` (0-based, after the first) should add seeds to (empty:
-    the answer is settled); default: :func:`open_p_after_waves`. A fixed seed list has one wave.
+    the answer is settled; None: no analysis was possible, add no wave); default:
+    :func:`open_p_after_waves`. A fixed seed list has one wave. A resumed stage skips its finished waves
+    and restores the others (a failed wave's errored trials are retried); its summary covers every wave.
+
+    Raises PlanChanged (before anything runs) when --resume meets a stage planned with another choice.
     """
     from ray import tune
+
+    from study.report import AnalysisSettings
 
     spec, th = ctx.spec, ctx.spec.threshold
     assert th is not None
     plan = threshold_plan(spec, choice)
     params = threshold_params(spec, choice)
+    check_resumable(ctx, N.STAGE_THRESHOLD, plan)  # a resumed tune stage may have changed the choice
     used = params.get("per_p") or {}
     print(f"[threshold] settings: {th.settings} "
           + {"baseline": f"(every p runs the p = 1 settings: {used.get('1') or 'the preset'})",
              "paper_table": "(the preset's column of each p)",
              "per_p": f"(each p with the tune stage's best: {used or 'none: the preset'})"}[th.settings])
-    run = _stage_run(ctx, N.STAGE_THRESHOLD, plan, {"p_grid": list(th.p_grid), "seeds": th.seeds.describe(),
-                                                    "budget_steps": th.budget_steps, "settings": th.settings,
-                                                    "arms": list(th.arms), "seeds_per_trial": spec.seeds_per_trial})
+    run = _stage_run(ctx, N.STAGE_THRESHOLD, plan, {
+        "p_grid": list(th.p_grid), "seeds": th.seeds.describe(), "budget_steps": th.budget_steps,
+        "settings": th.settings, "arms": list(th.arms), "seeds_per_trial": spec.seeds_per_trial,
+        **AnalysisSettings(th.margins, looks=th.seeds.looks).to_params()})
     started = time.monotonic()
-    outcome = StageOutcome()
-    all_results: list[Any] = []
+    session_results: list[Any] = []
     if next_open is None:
-        def next_open(k: int) -> Sequence[float]:
-            return open_p_after_waves(ctx, run.mlflow_run_id)
+        def next_open(k: int) -> Sequence[float] | None:
+            return open_p_after_waves(ctx, run.mlflow_run_id, k)
     for k in range(th.seeds.looks):
         if k < len(run.waves) and run.waves[k].status == FINISHED:
-            continue
+            continue  # its summary is in the state file; a failed wave is restored and retried below
         if k < len(run.waves):
             wave = run.waves[k]
             ps = sorted({t["p"] for t in wave.trials}, reverse=True)
             seeds = sorted({s for t in wave.trials for s in t["seeds"]})
         else:
             seeds = list(th.seeds.wave(k))
-            ps = list(th.p_grid) if k == 0 else list(next_open(k) if next_open else [])
+            opened = list(th.p_grid) if k == 0 else next_open(k)
+            if opened is None:  # no analysis was possible (open_p_after_waves said why)
+                break
+            ps = list(opened)
             if not seeds or not ps:
                 print(f"[threshold] wave {k + 1}: no p left open; the answer is settled" if not ps else
                       f"[threshold] wave {k + 1}: no seeds left in the plan")
@@ -581,14 +625,29 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
 
         results = _fit(ctx, N.STAGE_THRESHOLD, run, wave, param_space, tune_config, th.budget_steps, trials,
                        len(cells) * len(seeds), ("subsample_fraction", "method"), describe)
-        wave.status = FINISHED
+        wave.failed = failed_trials(results)
+        wave.summary = _seed_summary(results)
+        # A wave with a trial that failed for good is not finished: --resume restores it (resume_errored).
+        wave.status = FAILED if wave.failed else FINISHED
         ctx.save_state()
-        all_results.extend(results)
-        outcome.failed += failed_trials(results)
-    _finish(ctx, N.STAGE_THRESHOLD, run, outcome.failed, _seed_summary(all_results), started)
-    _print_failures(N.STAGE_THRESHOLD, outcome.failed)
-    print_final_returns(all_results)
-    return outcome
+        session_results.extend(results)
+    failed = [f for w in run.waves for f in w.failed]
+    _finish(ctx, N.STAGE_THRESHOLD, run, failed, sum_summaries([w.summary for w in run.waves]), started)
+    _print_failures(N.STAGE_THRESHOLD, failed)
+    print_final_returns(session_results)
+    return StageOutcome(failed=failed)
+
+
+def sum_summaries(summaries: Sequence[Mapping[str, float]]) -> dict[str, float]:
+    """The stage's seed summary from its waves' (``_seed_summary``): counts summed, the best return the
+    largest."""
+    total: dict[str, float] = {"trials": 0, "seed_runs": 0, "env_steps": 0.0, "diverged_seeds": 0}
+    for summary in summaries:
+        for key in total:
+            total[key] += summary.get(key, 0)
+        if "best_eval_return" in summary:
+            total["best_eval_return"] = max(total.get("best_eval_return", -math.inf), summary["best_eval_return"])
+    return total
 
 
 def print_final_returns(results: Sequence[Any]) -> None:

@@ -72,6 +72,12 @@ class Wave:
     trials: list[dict[str, Any]]
     """What the wave runs: for the threshold stage ``{"p": p, "seeds": [...]}`` per trial."""
     status: str = RUNNING
+    """running; finished (every trial ended well); failed (a trial failed for good: --resume retries it)."""
+    summary: dict[str, float] = field(default_factory=dict)
+    """The wave's seed summary when it last ended (trials, seed_runs, env_steps, diverged_seeds,
+    best_eval_return): a resumed stage sums its waves' summaries."""
+    failed: list[str] = field(default_factory=list)
+    """The wave's trials that failed for good when it last ended (as in ``StageState.failed_trials``)."""
 
 
 @dataclass
@@ -85,9 +91,10 @@ class StageState:
     started: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M:%S"))
     waves: list[Wave] = field(default_factory=list)
     result: dict[str, Any] = field(default_factory=dict)
-    """What the stage chose or found: the tune stage's ``best_per_p``; the threshold stage's p*."""
+    """What the stage chose: the tune stage's ``best_per_p`` and ``optuna_study`` (the threshold stage's
+    p* is on its analysis run in MLflow, not here)."""
     failed_trials: list[str] = field(default_factory=list)
-    """Trials that failed for good (after their retries), as "<trial id>: <reason>"."""
+    """Trials that failed for good (after their retries), as "<trial id> (p=<p>, seeds [...]): <reason>"."""
 
 
 @dataclass

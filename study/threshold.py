@@ -41,6 +41,9 @@ from trainables.ppo.metrics import EVAL_RETURN, RETURN_MEAN, STABILITY_METRICS
 PAPER_P_STAR = 0.75
 """The paper's reported threshold: the lowest p at which all six metrics still agree with vanilla PPO."""
 
+DEFAULT_ALPHA = 0.05
+"""The study's overall error rate of an equivalence claim (split over the planned looks)."""
+
 BASELINE_P = 1.0
 """The p every other p is compared with (vanilla PPO)."""
 
@@ -532,9 +535,10 @@ def final_return(run: SeedRun, span: Span, random_return: float) -> tuple[float,
     return (float(np.mean(values)) if values.size else math.nan), int(values.size)
 
 
-def seed_mean_curve(histories: Sequence[History]) -> tuple[np.ndarray, np.ndarray]:
-    """(grid, mean): seeds linearly interpolated onto the union of their env_steps (each within its own
-    range only; non-finite values dropped), averaged over the seeds present at each point; shape (G,)."""
+def union_grid(histories: Sequence[History]) -> tuple[np.ndarray, np.ndarray]:
+    """(grid, values): every seed linearly interpolated onto the sorted union of the seeds' env_steps,
+    each within its own range only (NaN outside it; non-finite values dropped first). Shapes (G,) and
+    (S, G) for S seeds with a finite value (one all-NaN row when none has)."""
     cleaned = []
     for h in histories:
         steps, values = np.asarray(h.steps, dtype=float), np.asarray(h.values, dtype=float)
@@ -542,13 +546,18 @@ def seed_mean_curve(histories: Sequence[History]) -> tuple[np.ndarray, np.ndarra
         order = np.argsort(steps[keep], kind="stable")
         if keep.sum():
             cleaned.append((steps[keep][order], values[keep][order]))
-    if not cleaned:
-        return np.zeros(0), np.zeros(0)
-    grid = np.unique(np.concatenate([s for s, _ in cleaned]))
-    y = np.full((len(cleaned), grid.size), np.nan)
+    grid = np.unique(np.concatenate([s for s, _ in cleaned])) if cleaned else np.zeros(0)
+    y = np.full((max(len(cleaned), 1), grid.size), np.nan)
     for i, (s, v) in enumerate(cleaned):
         inside = (grid >= s[0]) & (grid <= s[-1])
         y[i, inside] = np.interp(grid[inside], s, v)
+    return grid, y
+
+
+def seed_mean_curve(histories: Sequence[History]) -> tuple[np.ndarray, np.ndarray]:
+    """(grid, mean): the seeds on their union grid (:func:`union_grid`), averaged over the seeds present
+    at each point; shape (G,)."""
+    grid, y = union_grid(histories)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         return grid, np.nanmean(y, axis=0)
@@ -557,12 +566,6 @@ def seed_mean_curve(histories: Sequence[History]) -> tuple[np.ndarray, np.ndarra
 # -- one environment -----------------------------------------------------------------------------------
 
 _LEVEL_WINDOWS: tuple[str, ...] = ("tail", "learning")
-
-
-def _criterion_names(metric: str) -> tuple[str, ...]:
-    if metric == EVAL_RETURN:
-        return ("final_return",)
-    return tuple(f"{kind}_{w}" for kind in ("level", "variability") for w in _LEVEL_WINDOWS)
 
 
 def _range(counts: Sequence[int]) -> tuple[int, int]:
@@ -808,7 +811,7 @@ def analyse(
     runs: Mapping[RunKey, SeedRun],
     facts: Mapping[str, EnvFacts],
     margins: Margins | None = None,
-    alpha: float = 0.05,
+    alpha: float = DEFAULT_ALPHA,
     looks: int = 1,
     windows: Windows | None = None,
 ) -> ThresholdAnalysis:

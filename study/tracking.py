@@ -93,17 +93,16 @@ def search_all(client: MlflowClient, experiment_id: str, filter_string: str = ""
             return runs
 
 
+def seed_run_filter(parent_run_id: str, trial_id: str, seed: int) -> str:
+    """The filter of one seed's run of a trial under a stage run (at most one run matches)."""
+    return (f"tags.{N.TAG_PARENT} = '{parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial_id}' "
+            f"and tags.{N.TAG_SEED} = '{seed}'")
+
+
 def trial_filter(stage: str, parent_run_id: str | None = None) -> str:
     """The filter of a stage's seed runs (under one stage run, if given)."""
     text = f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}' and tags.{N.TAG_STAGE} = '{stage}'"
     return text + (f" and tags.{N.TAG_PARENT} = '{parent_run_id}'" if parent_run_id else "")
-
-
-def latest_stage_run(client: MlflowClient, experiment_id: str, stage: str) -> Run | None:
-    """The most recently started stage run of ``stage`` (tags role=stage, stage=...), if any."""
-    found = search_all(client, experiment_id, f"tags.{N.TAG_ROLE} = '{N.ROLE_STAGE}' and "
-                       f"tags.{N.TAG_STAGE} = '{stage}'")
-    return max(found, key=lambda r: r.info.start_time or 0) if found else None
 
 
 def experiments_with(client: MlflowClient, filter_string: str) -> tuple[list[Experiment], list[Experiment]]:
@@ -269,9 +268,8 @@ class SeedRunLogger:
         key = (trial.trial_id, seed)
         if key in self._runs:
             return self._runs[key]
-        found = self.client.search_runs([self.experiment_id], filter_string=(
-            f"tags.{N.TAG_PARENT} = '{self.parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial.trial_id}' "
-            f"and tags.{N.TAG_SEED} = '{seed}'"), max_results=1)
+        found = self.client.search_runs([self.experiment_id], filter_string=seed_run_filter(
+            self.parent_run_id, trial.trial_id, seed), max_results=1)
         if found:
             run_id = found[0].info.run_id
             self._logged[run_id] = {int(m.step) for m in self.client.get_metric_history(run_id, ENV_STEPS)}
@@ -432,9 +430,8 @@ def reconcile(tracking_uri: str, experiment_id: str, parent_run_id: str, results
         if trial_id is None:
             continue
         for config, rows in zip(trial_configs(result.config), rows_per_seed):
-            found = client.search_runs([experiment_id], filter_string=(
-                f"tags.{N.TAG_PARENT} = '{parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial_id}' "
-                f"and tags.{N.TAG_SEED} = '{config.seed}'"), max_results=1)
+            found = client.search_runs([experiment_id], filter_string=seed_run_filter(
+                parent_run_id, trial_id, config.seed), max_results=1)
             if not found:
                 continue
             run_id = found[0].info.run_id

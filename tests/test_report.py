@@ -256,14 +256,15 @@ def test_analysis_run_is_nested_holds_p_star_and_the_files(
 def test_a_rerun_replaces_the_previous_analysis_run(empty_db: Path, tmp_path: Path) -> None:
     uri = _copy_store(empty_db, tmp_path)
     client = MlflowClient(tracking_uri=uri)
-    log_threshold_study(client, tmp_path, "two-envs", (1.0, 0.9, 0.6), n_seeds=3, envs=(ENV, "Acrobot-v1"))
+    _, stage_id = log_threshold_study(client, tmp_path, "two-envs", (1.0, 0.9, 0.6), n_seeds=3,
+                                      envs=(ENV, "Acrobot-v1"))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         first = write_report("two-envs", uri, tmp_path / "r1")
         second = write_report("two-envs", uri, tmp_path / "r2", alpha=0.1, looks=2)
     assert second.replaced_runs == (first.analysis_run_id,)
     assert client.get_run(first.analysis_run_id).info.lifecycle_stage == "deleted"
-    live = analysis_runs(client, find_experiment(client, "two-envs"))
+    live = analysis_runs(client, find_experiment(client, "two-envs"), stage_id)
     assert [r.info.run_id for r in live] == [second.analysis_run_id]
     run = client.get_run(second.analysis_run_id)
     assert set(run.data.metrics) == {"p_star_CartPole-v1", "p_star_Acrobot-v1"}  # one per env
@@ -326,3 +327,60 @@ def test_module_entry_point_reports_errors_without_traceback(store: tuple[str, P
                           cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 2
     assert "error: unknown experiment 'nope'" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def _second_stage(client: MlflowClient, exp_id: str, ps: tuple[float, ...], n_seeds: int,
+                  params: dict[str, str] | None = None) -> str:
+    """Another threshold stage run (started later) of the experiment, with its own trial runs."""
+    rng = np.random.default_rng(7)
+    stage = client.create_run(exp_id, run_name=names.STAGE_THRESHOLD,
+                              tags={names.TAG_ROLE: names.ROLE_STAGE, names.TAG_STAGE: names.STAGE_THRESHOLD})
+    if params:
+        client.log_batch(stage.info.run_id, params=[Param(k, v) for k, v in params.items()])
+    for i, (p, s) in enumerate((p, s) for p in ps for s in range(n_seeds)):
+        log_trial(client, exp_id, stage.info.run_id, p, s, _histories(rng, p),
+                  method="vanilla" if p == 1.0 else "subsample", trial_id=f"u{i:03d}")
+    client.set_terminated(stage.info.run_id)
+    return stage.info.run_id
+
+
+def test_a_report_replaces_only_the_analysis_runs_of_the_stage_run_it_analyses(empty_db: Path, tmp_path: Path) -> None:
+    uri = _copy_store(empty_db, tmp_path)
+    client = MlflowClient(tracking_uri=uri)
+    exp_id, first_stage = log_threshold_study(client, tmp_path, "rerun", (1.0, 0.9), n_seeds=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        first = write_report("rerun", uri, tmp_path / "r1")
+        second_stage = _second_stage(client, exp_id, (1.0, 0.8), n_seeds=3)  # the stage run afresh
+        second = write_report("rerun", uri, tmp_path / "r2")
+    assert client.get_run(second.analysis_run_id).data.tags[names.TAG_PARENT] == second_stage
+    assert second.replaced_runs == ()
+    # The first stage run keeps its own analysis.
+    assert client.get_run(first.analysis_run_id).info.lifecycle_stage == "active"
+    experiment = find_experiment(client, "rerun")
+    assert [r.info.run_id for r in analysis_runs(client, experiment, first_stage)] == [first.analysis_run_id]
+
+
+def test_a_report_by_hand_uses_the_settings_the_stage_run_recorded(
+    empty_db: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from study.margins import Margins
+    from study.report import AnalysisSettings
+
+    uri = _copy_store(empty_db, tmp_path)
+    client = MlflowClient(tracking_uri=uri)
+    exp_id, _ = log_threshold_study(client, tmp_path, "recorded", (1.0, 0.9), n_seeds=3)
+    # Without recorded settings: the defaults, and a note that says so.
+    assert main(["--tracking-uri", uri, "--experiment", "recorded", "--out", str(tmp_path / "r0")]) == 0
+    assert "records no analysis settings; using the default margins, alpha 0.05 and 1 look" in capsys.readouterr().out
+    settings = AnalysisSettings(Margins(eval_return=0.2, kl=2.0), alpha=0.05, looks=3)
+    _second_stage(client, exp_id, (1.0, 0.9), n_seeds=3, params=settings.to_params())
+    assert main(["--tracking-uri", uri, "--experiment", "recorded", "--out", str(tmp_path / "r1")]) == 0
+    assert "records no analysis settings" not in capsys.readouterr().out
+    summary = json.loads((tmp_path / "r1" / "summary.json").read_text())
+    assert summary["margins"]["eval_return"] == 0.2 and summary["margins"]["kl"] == 2.0
+    text = (tmp_path / "r1" / "report.md").read_text()
+    assert "3 planned looks (seed waves): Bonferroni split, alpha / looks = 0.05 / 3 = 0.01667 per look" in text
+    assert AnalysisSettings.from_params(settings.to_params()) == settings
+    with pytest.raises(ValueError, match=r"analysis params cannot be read: .*unknown margin 'kll'"):
+        AnalysisSettings.from_params({names.PARAM_MARGINS: '{"kll": 2}'})
