@@ -328,7 +328,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
             _report(spec, tracking_uri)
     except (KeyboardInterrupt, S.StudyInterrupted) as exc:
         _mark_interrupted(ctx, stages)
-        print(f"\ninterrupted ({exc or 'Ctrl-C'}); continue with: python -m study.run {args.file} --resume"
+        print(f"\ninterrupted ({str(exc) or 'Ctrl-C'}); continue with: python -m study.run {args.file} --resume"
               + (" --smoke" if args.smoke else ""), file=sys.stderr)
         return 130
     except S.PlanChanged as exc:

@@ -1,7 +1,8 @@
 """The tune stage's searcher: seeded Optuna TPE, persisted, that never runs one configuration twice.
 
 - Persisted: the Optuna study lives in ``optuna.db`` (sqlite) in the study's folder of a local Tune
-  storage, named ``<study name>-tune``, so ``optuna-dashboard sqlite:///.../optuna.db`` and
+  storage, named ``<study name>-<the tune stage's Tune folder>`` (``hopper-tune-20250101-120000``: a
+  stage run afresh gets a study of its own), so ``optuna-dashboard sqlite:///.../optuna.db`` and
   ``optuna.visualization`` open it during and after the study (for a cloud storage it stays in memory).
 - No duplicates: TPE proposes a configuration it already proposed when the space is small (the demo's
   12-configuration space gave the same configuration twice in 6 trials). :class:`DistinctConfigs` asks

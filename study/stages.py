@@ -244,13 +244,24 @@ def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dic
     return results
 
 
+def result_configs(results: Any) -> list[tuple[Any, dict[str, Any]]]:
+    """(result, its trial's config) for every result of a ResultGrid.
+
+    A result's own ``config`` comes from its last report, so a trial that failed before its first report
+    (e.g. its environment could not be built) has none; its Trial object (the grid's experiment
+    analysis, by trial id = the trial's folder name) still has it.
+    """
+    analysis = getattr(results, "_experiment_analysis", None)
+    by_id = {t.trial_id: dict(t.config) for t in getattr(analysis, "trials", None) or []}
+    return [(r, r.config or by_id.get(Path(r.path).name, {})) for r in results]
+
+
 def failed_trials(results: Any) -> list[str]:
     """"<trial id> (p=<p>, seeds <s>): <last line of its error>" for every trial that failed for good."""
     out = []
-    for r in results:
+    for r, config in result_configs(results):
         if r.error is None:
             continue
-        config = r.config or {}
         reason = str(r.error).strip().splitlines()[-1] if str(r.error).strip() else type(r.error).__name__
         trial_id = (r.metrics or {}).get("trial_id") or Path(r.path).name
         out.append(f"{trial_id} ({trial_cell(config)}, seeds {config.get('seeds') or config.get('seed')}): {reason}")
@@ -313,9 +324,9 @@ def _seed_summary(results: Any) -> dict[str, float]:
     """Stage metrics from a ResultGrid: trials, seed runs, env steps, best seed-mean eval_return, diverged."""
     trials = seed_runs = diverged = 0
     steps, best = 0.0, -math.inf
-    for r in results:
+    for r, config in result_configs(results):
         trials += 1
-        metrics, config = r.metrics or {}, r.config or {}
+        metrics = r.metrics or {}
         seeds = len(config.get("seeds") or [config.get("seed", 0)])
         seed_runs += seeds
         steps += float(metrics.get("env_steps", 0.0)) * seeds

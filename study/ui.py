@@ -19,8 +19,10 @@ Chromium against ``mlflow ui`` on a finished study (``benchmarks/ui_screenshots.
   hidden under it). Sorting by the ``subsample_fraction`` tag lists the seed runs flat and, descending,
   puts p = 1 first. Tag values sort as strings; for p in (0, 1] written as ``f"{p:g}"`` (``1``, ``0.9``,
   ``0.85``, ``0.8``, ...) string order is numeric order.
-- The charts draw only the first 10 rows of the run list by default. Sorted this way, the p = 1 seeds
-  are among them (a trial has at most 10 seeds); when grouped by p, a group counts as one row.
+- The charts draw only the first 10 rows of the run list by default. Sorted this way, the first rows
+  are p = 1 seeds, but only 10 of them when p = 1 has more (the seeds per p have no upper bound:
+  ``seeds_per_trial`` and the seed waves set them), which is why the saved view shows every run; when
+  grouped by p, a group counts as one row.
 - ``viewStateShareKey=<key>`` (the "Views" menu's saved views) loads the experiment tag
   ``mlflow.sharedViewState.<key>``: a JSON envelope ``{"name", "createdAt", "updatedAt", "state"}``
   whose ``state`` is a JSON text of search facets and UI state (or the same, deflated, after

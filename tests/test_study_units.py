@@ -1,0 +1,123 @@
+"""Parts of study.run and study.stages that need no Ray: resumed stage state, the threshold plan check,
+best_config.json, the dry run's trial count, the report's MLflow errors. Real sqlite MLflow in tmp_path."""
+
+from __future__ import annotations
+
+import json
+import math
+import textwrap
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from study import names as N
+from study import run as R
+from study import stages as S
+from study.spec import StudySpec, load_study
+from study.state import FAILED, RUNNING, StageState, StudyState, fingerprint
+from study.tracking import end_stage_run, get_or_create_experiment, new_stage_run
+
+STUDY = """
+STUDY = {
+    "name": "units", "env_id": "CartPole-v1", "seeds_per_trial": 1,
+    "base": {"eval_interval": 1400, "eval_episodes": 1},
+    "tune": {"space": {"subsample_fraction": {"choice": [1.0, 0.75]}, "critic_lr": {"choice": [5e-4, 1e-3]}},
+             "num_samples": 10, "budget_steps": 2800, "scheduler": {"type": "none"}},
+    "threshold": {"p_grid": [1.0, 0.75], "seeds": [0, 1], "budget_steps": 2800},
+}
+"""
+
+
+def load(tmp_path: Path, text: str = STUDY) -> StudySpec:
+    path = tmp_path / "units_space.py"
+    path.write_text(textwrap.dedent(text))
+    return load_study(path)
+
+
+def context(spec: StudySpec, tmp_path: Path, resume: bool) -> S.Context:
+    storage, uri = str(tmp_path / "ray_results"), f"sqlite:///{tmp_path / 'mlflow.db'}"
+    experiment_id = get_or_create_experiment(MlflowClient(uri), spec.name)
+    return S.Context(spec, storage, uri, experiment_id, StudyState.load(storage, spec.name), resume,
+                     report_dir=tmp_path / "reports")
+
+
+def failed_stage(ctx: S.Context, stage: str, plan: dict, result: dict | None = None) -> str:
+    """A stage that ended FAILED in an earlier session: its state and its MLflow stage run."""
+    client = MlflowClient(ctx.tracking_uri)
+    run_id = new_stage_run(client, ctx.experiment_id, stage, {})
+    end_stage_run(client, run_id, "FAILED", error="1 trial failed for good")
+    ctx.state.stages[stage] = StageState(FAILED, fingerprint(plan), plan, run_id, result=result or {})
+    ctx.save_state()
+    return run_id
+
+
+def test_a_resumed_failed_stage_is_running_in_the_state_and_an_interrupt_ends_its_mlflow_run(tmp_path: Path) -> None:
+    spec = load(tmp_path)
+    ctx = context(spec, tmp_path, resume=True)
+    plan = S.threshold_plan(spec, None)
+    run_id = failed_stage(ctx, N.STAGE_THRESHOLD, plan)
+    resumed = S._stage_run(ctx, N.STAGE_THRESHOLD, plan, {})
+    client = MlflowClient(ctx.tracking_uri)
+    assert resumed.mlflow_run_id == run_id and client.get_run(run_id).info.status == "RUNNING"
+    assert resumed.status == RUNNING
+    assert StudyState.load(ctx.storage, spec.name).stages[N.STAGE_THRESHOLD].status == RUNNING  # saved
+    R._mark_interrupted(ctx, (N.STAGE_THRESHOLD,))  # what run_study does on Ctrl-C
+    run = client.get_run(run_id)
+    assert run.info.status == "KILLED" and run.data.tags[N.TAG_ERROR] == "interrupted; continue with --resume"
+
+
+def test_run_threshold_refuses_a_plan_the_tune_stage_changed_before_anything_runs(tmp_path: Path) -> None:
+    spec = load(tmp_path)
+    ctx = context(spec, tmp_path, resume=True)
+    before = {"1": {"critic_lr": 1e-3}}
+    run_id = failed_stage(ctx, N.STAGE_THRESHOLD, S.threshold_plan(spec, before))
+    with pytest.raises(S.PlanChanged, match=r"the threshold stage of study 'units' started with another plan"
+                                            r"(.|\n)*critic_lr: 0\.001 -> 0\.0005"):
+        S.run_threshold(ctx, {"1": {"critic_lr": 5e-4}})
+    # Nothing was reopened: the stage and its MLflow run are as the earlier session left them.
+    assert ctx.state.stages[N.STAGE_THRESHOLD].status == FAILED
+    assert MlflowClient(ctx.tracking_uri).get_run(run_id).info.status == "FAILED"
+
+
+def test_best_config_json_is_strict_json_with_null_for_an_unscored_trial(tmp_path: Path) -> None:
+    spec = load(tmp_path)
+    ctx = context(spec, tmp_path, resume=False)
+    ctx.state.stages[N.STAGE_TUNE] = StageState(RUNNING, "f", {}, new_stage_run(
+        MlflowClient(ctx.tracking_uri), ctx.experiment_id, N.STAGE_TUNE, {}))
+    best = {"1": {"settings": {"critic_lr": 5e-4}, "score": 21.1234567, "env_steps": 2800.0, "trial_id": "a"},
+            "0.75": {"settings": {"critic_lr": 1e-3}, "score": -math.inf, "env_steps": 1400.0, "trial_id": "b"}}
+    path = S.write_best_config(ctx, best, 4)
+
+    def no_constants(name: str) -> None:
+        raise ValueError(f"not JSON: {name}")
+
+    document = json.loads(path.read_text(), parse_constant=no_constants)
+    assert document["per_p"]["0.75"]["score"] is None and document["per_p"]["1"]["score"] == 21.123457
+    assert document["best"]["p"] == "1"
+
+
+def test_the_dry_run_counts_an_enumerated_space_once(tmp_path: Path) -> None:
+    spec = load(tmp_path)
+    assert spec.tune is not None and spec.tune.space_size == 4 < spec.tune.num_samples
+    tune_plan = R.plan(spec, ("tune",))[0]
+    assert tune_plan.trials == S.tune_trials(spec.tune) == 4 and tune_plan.seed_runs == 4
+    assert tune_plan.max_env_steps == 4 * 2800
+    sampled = load(tmp_path, STUDY.replace('"num_samples": 10', '"num_samples": 3'))
+    assert R.plan(sampled, ("tune",))[0].trials == 3  # a sample of 3 of the 4 configurations
+
+
+def test_an_mlflow_error_in_the_report_is_one_warning_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed once the block ends: nothing listens there
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "5")
+    R._report(load(tmp_path), f"http://127.0.0.1:{port}")
+    err = capsys.readouterr().err
+    assert err.startswith(f"warning: no threshold report: MLflow at http://127.0.0.1:{port}: "), err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err

@@ -1,0 +1,135 @@
+"""The threshold stage's seed waves with trials that fail for good: --resume retries them, the stage's
+summary covers every wave, an analysis that cannot run between waves stops the waves with one warning.
+
+Real Ray (two CPUs, in this process), real sqlite MLflow in tmp_path; the trials fail because their real
+environment (tests.flaky_env) raises while a flag file exists.
+"""
+
+from __future__ import annotations
+
+import os
+import textwrap
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+import study.run  # noqa: F401 - its Tune environment settings (no CSV/TensorBoard loggers, quiet output)
+from study import names as N
+from study import stages as S
+from study.spec import StudySpec, load_study
+from study.state import FAILED, FINISHED, StudyState
+from study.tracking import get_or_create_experiment
+from tests.flaky_env import ENV_ID, FLAG_VARIABLE
+from tests.study_helpers import ROOT
+
+BUDGET = 2800  # 2 CartPole updates per seed
+
+
+@pytest.fixture(scope="module")
+def flag(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A local Ray whose workers see the flaky environment's flag file (absent at first)."""
+    import ray
+
+    from study.ray_setup import init_ray
+
+    path = tmp_path_factory.mktemp("flag") / "fail"
+    saved = {k: os.environ.get(k) for k in (FLAG_VARIABLE, "PYTHONPATH")}
+    os.environ[FLAG_VARIABLE] = str(path)  # before Ray starts: its workers inherit the environment
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), saved["PYTHONPATH"]]))
+    init_ray(None, 2)
+    yield path
+    ray.shutdown()
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+
+
+def load(tmp_path: Path, name: str) -> StudySpec:
+    path = tmp_path / f"{name}_space.py"
+    path.write_text(textwrap.dedent(f"""
+        STUDY = {{
+            "name": "{name}", "env_id": "{ENV_ID}", "preset": None, "seeds_per_trial": 2, "max_failures": 0,
+            "report_every_steps": 0, "base": {{"eval_interval": 1400, "eval_episodes": 1}},
+            "threshold": {{"p_grid": [1.0, 0.75], "seeds": {{"initial": 2, "step": 2, "max": 4}},
+                           "budget_steps": {BUDGET}}},
+        }}
+    """))
+    return load_study(path)
+
+
+def context(spec: StudySpec, tmp_path: Path, resume: bool) -> S.Context:
+    """What run_study builds: the state from the storage's file, the experiment."""
+    storage, uri = str(tmp_path / "ray_results"), f"sqlite:///{tmp_path / 'mlflow.db'}"
+    experiment_id = get_or_create_experiment(MlflowClient(uri), spec.name)
+    return S.Context(spec, storage, uri, experiment_id, StudyState.load(storage, spec.name), resume,
+                     report_dir=tmp_path / "reports")
+
+
+def test_a_failed_wave_is_retried_on_resume_and_the_summary_counts_every_wave(flag: Path, tmp_path: Path) -> None:
+    spec = load(tmp_path, "retry")
+    ctx = context(spec, tmp_path, resume=False)
+
+    def fail_wave_2(k: int) -> list[float]:
+        flag.touch()  # every trial of wave 2 fails for good (max_failures 0)
+        return [1.0]
+
+    first = S.run_threshold(ctx, None, fail_wave_2)
+    assert len(first.failed) == 1 and "(p=1, seeds [2, 3]): " in first.failed[0], first.failed
+    waves = StudyState.load(ctx.storage, "retry").stages[N.STAGE_THRESHOLD].waves
+    assert [w.status for w in waves] == [FAILED if w.failed else FINISHED for w in waves] == [FINISHED, FAILED]
+
+    flag.unlink()
+    ctx = context(spec, tmp_path, resume=True)
+    again = S.run_threshold(ctx, None, lambda k: pytest.fail("no wave is added after the last look"))
+    assert again.failed == []
+    stage = StudyState.load(ctx.storage, "retry").stages[N.STAGE_THRESHOLD]
+    assert stage.status == FINISHED and stage.failed_trials == [] and [w.status for w in stage.waves] == [FINISHED] * 2
+    client = MlflowClient(ctx.tracking_uri)
+    run = client.get_run(stage.mlflow_run_id)
+    assert run.info.status == "FINISHED"
+    # Both waves: 2 trials of wave 1 (p = 1, 0.75; seeds 0-1) and the retried one of wave 2 (p = 1, seeds 2-3).
+    assert run.data.metrics["trials"] == 3 and run.data.metrics["seed_runs"] == 6
+    assert run.data.metrics["env_steps"] == 6 * BUDGET and run.data.metrics["failed_trials"] == 0
+    seeds = client.search_runs([ctx.experiment_id], f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}'")
+    assert sorted((r.data.tags[N.TAG_P], r.data.tags[N.TAG_SEED], r.data.tags[N.TAG_TRIAL_STATUS]) for r in seeds) == [
+        ("0.75", "0", "completed"), ("0.75", "1", "completed"),
+        ("1", "0", "completed"), ("1", "1", "completed"), ("1", "2", "completed"), ("1", "3", "completed")]
+
+
+def test_an_analysis_error_between_waves_stops_the_waves_with_one_warning(
+    flag: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    spec = load(tmp_path, "noanalysis")
+    ctx = context(spec, tmp_path, resume=False)
+    flag.touch()  # every trial of wave 1 fails for good: nothing to analyse before wave 2
+    try:
+        outcome = S.run_threshold(ctx, None)  # the default: the analysis of the runs so far
+    finally:
+        flag.unlink()
+    assert len(outcome.failed) == 2
+    out = capsys.readouterr().out
+    warning = [line for line in out.splitlines() if "warning" in line]
+    assert len(warning) == 1 and warning[0].startswith("[threshold] warning: no analysis before wave 2 ("), out
+    assert "no more waves are added" in warning[0] and "wave 2:" not in out
+    stage = StudyState.load(ctx.storage, "noanalysis").stages[N.STAGE_THRESHOLD]
+    assert stage.status == FAILED and len(stage.waves) == 1 and len(stage.failed_trials) == 2
+
+
+def test_random_search_proposes_the_same_configurations_for_the_same_seed(flag: Path, tmp_path: Path) -> None:
+    from ray import tune
+
+    def trainable(config: dict) -> None:
+        tune.report({"score": config["lr"]})
+
+    def proposals(seed: int, name: str) -> list[tuple[float, int]]:
+        tuner = tune.Tuner(trainable, param_space={"lr": tune.loguniform(1e-5, 1e-2), "epochs": tune.randint(1, 9)},
+                           tune_config=tune.TuneConfig(search_alg=S.random_search(seed), num_samples=4),
+                           run_config=tune.RunConfig(name=name, storage_path=str(tmp_path), verbose=0))
+        return sorted((r.config["lr"], r.config["epochs"]) for r in tuner.fit())
+
+    first = proposals(3, "a")
+    assert proposals(3, "b") == first and proposals(4, "c") != first
