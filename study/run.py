@@ -5,7 +5,8 @@ directory (a plain ``mlflow ui`` there shows the study) and Tune storage in ``./
 interrupted study can be resumed with ``--resume``). ``--smoke`` is the local two-core test mode.
 
 Exit codes: 0 done; 1 done, but trials failed for good (named in the output; ``--resume`` retries
-them); 2 bad input (a one-line ``error:``, before Ray starts); 130 interrupted (``--resume`` continues).
+them); 2 bad input (a one-line ``error:``, before Ray starts; with ``--resume`` also after a rerun tune
+stage chose settings that change the threshold stage's plan); 130 interrupted (``--resume`` continues).
 """
 
 from __future__ import annotations
