@@ -251,6 +251,8 @@ def result_configs(results: Any) -> list[tuple[Any, dict[str, Any]]]:
     (e.g. its environment could not be built) has none; its Trial object (the grid's experiment
     analysis, by trial id = the trial's folder name) still has it.
     """
+    # Private: Ray 2.60's ResultGrid has no public way to a trial's config besides the result's own; read
+    # defensively, so a Ray without the attribute only loses the config of trials that never reported.
     analysis = getattr(results, "_experiment_analysis", None)
     by_id = {t.trial_id: dict(t.config) for t in getattr(analysis, "trials", None) or []}
     return [(r, r.config or by_id.get(Path(r.path).name, {})) for r in results]
