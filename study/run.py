@@ -222,6 +222,24 @@ def reproducibility_record() -> dict[str, str]:
 
 
 # --------------------------------------------------------------------------------------------- main
+def _start_ray(init_ray: Any, address: str | None, num_cpus: int | None) -> None:
+    """``init_ray``, with a Ctrl-C during Ray's start-up kept and raised once Ray is up.
+
+    A SIGINT that arrives while ``ray.init`` starts its processes was seen to be lost now and then (the
+    study then ran to its end); holding it in a flag makes the interruption certain, a few seconds late.
+    """
+    import signal
+
+    pressed: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: pressed.append(signum))
+    try:
+        init_ray(address, num_cpus)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if pressed:
+        raise KeyboardInterrupt
+
+
 def error(message: str) -> int:
     print(f"error: {message}", file=sys.stderr)
     return 2
@@ -312,7 +330,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     try:
         # Inside the try: Ctrl-C while the experiment is created or Ray starts is an interruption too.
         ctx.experiment_id = get_or_create_experiment(MlflowClient(tracking_uri), spec.name)
-        init_ray(address, args.num_cpus or (2 if args.smoke and not address else None))
+        _start_ray(init_ray, address, args.num_cpus or (2 if args.smoke and not address else None))
         if "tune" in stages:
             if tune_done:
                 previous = state.stages[N.STAGE_TUNE]

@@ -203,7 +203,7 @@ def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dic
     from ray.tune.logger import JsonLoggerCallback
 
     from study.progress import StageProgress
-    from study.callbacks import MlflowTrialLogger
+    from study.callbacks import CheckpointPruner, MlflowTrialLogger
     from study.tracking import reconcile
     from trainables.tune_trainable import PPOTrainable
 
@@ -227,10 +227,11 @@ def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dic
         folder, name = wave.path.rsplit("/", 1)
         run_config = tune.RunConfig(
             name=name, storage_path=folder, verbose=0,
-            callbacks=[logger, progress, JsonLoggerCallback()],
+            callbacks=[logger, progress, JsonLoggerCallback(), CheckpointPruner()],
             failure_config=tune.FailureConfig(max_failures=spec.max_failures),
+            # num_to_keep=None: CheckpointPruner deletes old checkpoints once no saved state names them
             checkpoint_config=tune.CheckpointConfig(checkpoint_frequency=every, checkpoint_at_end=True,
-                                                    num_to_keep=2),
+                                                    num_to_keep=None),
         )
         tuner = tune.Tuner(trainable, param_space={**param_space, "report_every_steps": report_steps},
                            tune_config=tune_config, run_config=run_config)

@@ -95,10 +95,15 @@ def test_driver_killed_twice_then_resumed_gives_complete_histories(tmp_path: Pat
     assert_complete(tmp_path, "killed", seed_runs=4)
 
 
-def worker_pids() -> list[int]:
-    # Ray titles a trial worker after the class Tune wraps the trainable in, e.g. ray::ResourceTrainable.train.
-    out = subprocess.run(["pgrep", "-f", r"ray::\w*Trainable\.train"], capture_output=True, text=True).stdout
-    return [int(pid) for pid in out.split()]
+def worker_pids(timeout: float = 10.0) -> list[int]:
+    # Ray titles a trial worker after the class Tune wraps the trainable in and the task it runs, e.g.
+    # ray::ResourceTrainable.train, ray::ResourceTrainable.save; between tasks, ray::ResourceTrainable.
+    deadline = time.monotonic() + timeout
+    while True:
+        out = subprocess.run(["pgrep", "-f", r"ray::\w*Trainable"], capture_output=True, text=True).stdout
+        if out.split() or time.monotonic() > deadline:
+            return [int(pid) for pid in out.split()]
+        time.sleep(0.1)
 
 
 def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) -> None:

@@ -1,10 +1,12 @@
 """Parts of study.run and study.stages that need no Ray: resumed stage state, the threshold plan check,
-best_config.json, the dry run's trial count, the report's MLflow errors. Real sqlite MLflow in tmp_path."""
+best_config.json, the dry run's trial count, the report's MLflow errors, the checkpoint pruner. Real sqlite
+MLflow in tmp_path."""
 
 from __future__ import annotations
 
 import json
 import math
+import pickle
 import textwrap
 from pathlib import Path
 
@@ -121,3 +123,29 @@ def test_an_mlflow_error_in_the_report_is_one_warning_line(
     err = capsys.readouterr().err
     assert err.startswith(f"warning: no threshold report: MLflow at http://127.0.0.1:{port}: "), err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_the_checkpoint_pruner_deletes_only_checkpoints_no_saved_state_can_name(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from ray import tune
+
+    from study.callbacks import CheckpointPruner
+
+    def checkpoint(i: int) -> tune.Checkpoint:
+        folder = tmp_path / f"checkpoint_{i:06d}"
+        folder.mkdir()
+        (folder / "state.pt").write_bytes(b"x")
+        return tune.Checkpoint.from_directory(str(folder))
+
+    trial = SimpleNamespace(trial_id="t0")
+    settled = CheckpointPruner(keep=2, settle_s=0.0)  # every newer checkpoint counts as saved at once
+    for i in range(5):
+        settled.on_checkpoint(iteration=i, trials=[trial], trial=trial, checkpoint=checkpoint(i))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint_000003", "checkpoint_000004"]
+
+    fresh = CheckpointPruner(keep=2, settle_s=3600.0)  # nothing newer has settled: nothing is deleted
+    for i in range(5, 9):
+        fresh.on_checkpoint(iteration=i, trials=[trial], trial=trial, checkpoint=checkpoint(i))
+    assert len(list(tmp_path.iterdir())) == 6
+    assert pickle.loads(pickle.dumps(fresh))._registered == {}  # a restored driver prunes only its own
