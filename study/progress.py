@@ -43,6 +43,7 @@ class StageProgress(tune.Callback):
                  every: float = 30.0, printer: Callable[[str], None] = print) -> None:
         self.stage, self.trials, self.total_steps = stage, trials, total_steps
         self.describe, self.every, self.printer = describe, every, printer
+        self._best = -math.inf  # the best seed-mean eval_return any trial reported: it never goes down
         self._start_session()
 
     def _start_session(self) -> None:
@@ -77,7 +78,8 @@ class StageProgress(tune.Callback):
             self._start_steps = steps
         evals = [(t.last_result or {}).get("eval_return") for t in trials]
         finite = [e for e in evals if e is not None and math.isfinite(e)]
-        best = f"{max(finite):.2f}" if finite else "n/a"
+        self._best = max([getattr(self, "_best", -math.inf), *finite])
+        best = f"{self._best:.2f}" if math.isfinite(self._best) else "n/a"
         elapsed = now - self._start
         rate = (steps - self._start_steps) / elapsed if elapsed > 0 else 0.0
         # every trial done: nothing remains, even where ASHA stopped trials short of the budget
