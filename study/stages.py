@@ -470,8 +470,8 @@ def write_best_config(ctx: Context, best: Mapping[str, Mapping[str, Any]], enume
     snippet = None
     if "1" in best:
         base = {**ctx.spec.base, **best["1"]["settings"]}
-        snippet = (f'STUDY = {{"name": "{ctx.spec.name}-best", "env_id": "{ctx.spec.env_id}", '
-                   f'"preset": {ctx.spec.preset!r}, "base": {base!r}, "threshold": {{}}}}')
+        snippet = "STUDY = " + repr({"name": f"{ctx.spec.name}-best", "env_id": ctx.spec.env_id,
+                                     "preset": ctx.spec.preset, "base": base, "threshold": {}})
     document = {"study": ctx.spec.name, "env_id": ctx.spec.env_id,
                 "score": "seed-mean eval_return of the trial's seeds at its last report",
                 "per_p": dict(best), "best": {"p": top[0], **top[1]} if top else None,

@@ -11,6 +11,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from study import names as N
+from study.spec import load_study
 from tests.study_helpers import ROOT, run_study, study_runs
 from trainables.ppo.config import config_keys
 from trainables.ppo.metrics import STABILITY_METRICS
@@ -84,10 +85,15 @@ def test_summary_says_where_to_look(smoke) -> None:
     assert "Configuration for experiment" not in stdout and "A new study created" not in stdout
 
 
-def test_best_config_and_optuna_study_are_written(smoke) -> None:
+def test_best_config_and_optuna_study_are_written(smoke, tmp_path: Path) -> None:
     cwd, _ = smoke
     best = json.loads((cwd / "reports" / "cartpole-smoke" / "best_config.json").read_text())
     assert best["per_p"] and all("settings" in v and "score" in v for v in best["per_p"].values())
+    snippet = tmp_path / "best_space.py"  # the snippet is a study file that runs the best p = 1 settings
+    snippet.write_text(best["search_space_snippet"] + "\n")
+    spec = load_study(snippet)
+    assert spec.name == "cartpole-smoke-best" and spec.tune is None and spec.threshold is not None
+    assert all(spec.base[k] == v for k, v in best["per_p"]["1"]["settings"].items())
     import optuna
 
     storage = f"sqlite:///{cwd / 'ray_results' / 'cartpole-smoke' / 'optuna.db'}"
