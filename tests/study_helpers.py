@@ -44,3 +44,16 @@ def study_runs(cwd: Path, experiment: str) -> dict[str, list]:
     for run in runs:
         by_role.setdefault(run.data.tags.get(N.TAG_ROLE, ""), []).append(run)
     return by_role
+
+
+def study_context(spec, tmp_path: Path, resume: bool):
+    """What run_study builds for a stage (``study.stages.Context``): the state from the storage's file and
+    the experiment, with the store, storage and report folder in ``tmp_path``."""
+    from study import stages
+    from study.state import StudyState
+    from study.tracking import get_or_create_experiment
+
+    storage, uri = str(tmp_path / "ray_results"), f"sqlite:///{tmp_path / 'mlflow.db'}"
+    experiment_id = get_or_create_experiment(MlflowClient(uri), spec.name)
+    return stages.Context(spec, storage, uri, experiment_id, StudyState.load(storage, spec.name), resume,
+                          report_dir=tmp_path / "reports")

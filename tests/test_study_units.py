@@ -16,9 +16,10 @@ from mlflow.tracking import MlflowClient
 from study import names as N
 from study import run as R
 from study import stages as S
+from tests.study_helpers import study_context
 from study.spec import StudySpec, load_study
 from study.state import FAILED, RUNNING, StageState, StudyState, fingerprint
-from study.tracking import end_stage_run, get_or_create_experiment, new_stage_run
+from study.tracking import end_stage_run, new_stage_run
 
 STUDY = """
 STUDY = {
@@ -37,11 +38,7 @@ def load(tmp_path: Path, text: str = STUDY) -> StudySpec:
     return load_study(path)
 
 
-def context(spec: StudySpec, tmp_path: Path, resume: bool) -> S.Context:
-    storage, uri = str(tmp_path / "ray_results"), f"sqlite:///{tmp_path / 'mlflow.db'}"
-    experiment_id = get_or_create_experiment(MlflowClient(uri), spec.name)
-    return S.Context(spec, storage, uri, experiment_id, StudyState.load(storage, spec.name), resume,
-                     report_dir=tmp_path / "reports")
+context = study_context
 
 
 def failed_stage(ctx: S.Context, stage: str, plan: dict, result: dict | None = None) -> str:

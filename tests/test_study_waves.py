@@ -20,9 +20,8 @@ from study import names as N
 from study import stages as S
 from study.spec import StudySpec, load_study
 from study.state import FAILED, FINISHED, StudyState
-from study.tracking import get_or_create_experiment
 from tests.flaky_env import ENV_ID, FLAG_VARIABLE
-from tests.study_helpers import ROOT
+from tests.study_helpers import ROOT, study_context
 
 BUDGET = 2800  # 2 CartPole updates per seed
 
@@ -61,12 +60,7 @@ def load(tmp_path: Path, name: str) -> StudySpec:
     return load_study(path)
 
 
-def context(spec: StudySpec, tmp_path: Path, resume: bool) -> S.Context:
-    """What run_study builds: the state from the storage's file, the experiment."""
-    storage, uri = str(tmp_path / "ray_results"), f"sqlite:///{tmp_path / 'mlflow.db'}"
-    experiment_id = get_or_create_experiment(MlflowClient(uri), spec.name)
-    return S.Context(spec, storage, uri, experiment_id, StudyState.load(storage, spec.name), resume,
-                     report_dir=tmp_path / "reports")
+context = study_context
 
 
 def test_a_failed_wave_is_retried_on_resume_and_the_summary_counts_every_wave(flag: Path, tmp_path: Path) -> None:
