@@ -96,7 +96,7 @@ class TokenSource:
     """Where the token Ray would use comes from."""
 
     where: str
-    """Human-readable source, e.g. ``RAY_AUTH_TOKEN_PATH=/x/token`` or ``/home/u/.ray/auth_token``."""
+    """Human-readable source, e.g. ``RAY_AUTH_TOKEN_PATH=/x/token`` or ``~/.ray/auth_token``."""
     path: Path | None
     """The token file, None when the token is in ``RAY_AUTH_TOKEN``."""
 

@@ -16,13 +16,12 @@ import warnings
 import numpy as np
 import pytest
 
-from study.margins import EnvFacts, Margins
-from study.threshold import (
-    History, Harm, RunKey, SeedRun, ThresholdWarning, Verdict, analyse, criterion_power, decide,
-    welch_interval,
-)
+from benchmarks.threshold_calibration import ENV as SIM_ENV
+from benchmarks.threshold_calibration import FACTS as SIM_FACTS
+from benchmarks.threshold_calibration import grid_study
+from study.margins import Margins
+from study.threshold import Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, welch_interval
 from threshold_helpers import ENV, FACTS, synthetic_runs
-from trainables.ppo.metrics import EVAL_RETURN, RETURN_MEAN, STABILITY_METRICS
 
 ALPHA = 0.05
 
@@ -99,18 +98,6 @@ def test_small_noise_and_no_difference_finds_every_p_equivalent() -> None:
     assert found == studies
 
 
-def return_study(rng: np.random.Generator, drops: dict[float, float], n: int, sd: float) -> dict[RunKey, SeedRun]:
-    """A study whose only noise is in the return: 100 updates, an evaluation every 2, a learning curve up
-    to 100 x (1 - drop) at 40% of training, seed SD sd x 100; every other stability metric identical in
-    every run (so it is exactly equivalent and the walk turns on the return alone)."""
-    steps = np.arange(1, 101) * 1000.0
-    flat = History(steps, np.linspace(1.0, 0.5, steps.size))
-    others = {m: flat for m in STABILITY_METRICS if m != EVAL_RETURN} | {RETURN_MEAN: flat}
-    curve = np.minimum(steps[1::2] / 40_000.0, 1.0) * 100.0
-    return {RunKey(ENV, p, s): SeedRun({**others, EVAL_RETURN: History(steps[1::2], curve * rng.normal(1.0 - d, sd))})
-            for p, d in drops.items() for s in range(n)}
-
-
 def test_the_walk_claims_a_p_past_the_margin_at_most_alpha_often() -> None:
     # p = 1, 0.9, 0.8 have no drop; p = 0.7 loses exactly the margin (10% of the gap over random 0), the
     # hardest case. "p* <= 0.7" is the false claim; fixed-sequence testing bounds it by alpha with no
@@ -121,7 +108,7 @@ def test_the_walk_claims_a_p_past_the_margin_at_most_alpha_often() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ThresholdWarning)
         for _ in range(studies):
-            env = analyse(return_study(rng, drops, 5, 0.02), {ENV: EnvFacts(0.0, 1)}, Margins()).envs[ENV]
+            env = analyse(grid_study(drops, 5, 0.02, rng), SIM_FACTS, Margins()).envs[SIM_ENV]
             false += env.p_star <= 0.7
             reached += env.p_star == 0.8
     assert false / studies <= mc_bound(ALPHA, studies), false  # 0.05 + 0.038
