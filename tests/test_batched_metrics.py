@@ -23,7 +23,7 @@ from trainables.ppo.batched import SeedBatchTrainer
 from trainables.ppo.config import PPOConfig, kept_count
 from trainables.ppo.diagnostics import full_gradient, gradient_noise_stats
 from trainables.ppo.gae import compute_gae
-from trainables.ppo.networks import Critic, DiscreteActor, TanhGaussianActor, discrete_hidden
+from trainables.ppo.networks import make_networks
 from trainables.ppo.presets import paper_preset
 
 CARTPOLE = PPOConfig(rollout_steps=300, minibatch_size=64, update_epochs=2, total_steps=3000, eval_interval=600,
@@ -35,13 +35,8 @@ HOPPER = PPOConfig(**paper_preset("Hopper-v5") | dict(rollout_steps=256, minibat
 def torch_nets(trainer: SeedBatchTrainer, slot: int) -> tuple[torch.nn.Module, torch.nn.Module]:
     """The torch actor and critic holding member ``slot``'s current parameters."""
     c = trainer.config
-    if trainer.continuous:
-        actor: torch.nn.Module = TanhGaussianActor(trainer.obs_dim, trainer.act_dim, c.d_model, trainer.low,
-                                                   trainer.high, c.log_std_init)
-        critic = Critic(trainer.obs_dim, [c.d_model, c.d_model])
-    else:
-        actor = DiscreteActor(trainer.obs_dim, trainer.act_dim, c.d_model)
-        critic = Critic(trainer.obs_dim, discrete_hidden(c.d_model))
+    actor, critic = make_networks(trainer.obs_dim, trainer.act_dim, c.d_model,
+                                  trainer.low, trainer.high, c.log_std_init)
     for net, layout, flat in ((actor, trainer._actor_layout, trainer._actor_params[slot]),
                               (critic, trainer._critic_layout, trainer._critic_params[slot])):
         weights, biases, extra = layout.views(flat[None])

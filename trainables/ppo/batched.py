@@ -50,8 +50,7 @@ from trainables.ppo.diagnostics import gradient_noise_stats
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.lockstep import GymEnvs, member_envs
 from trainables.ppo.metrics import Divergence
-from trainables.ppo.networks import (LOG_STD_MAX, LOG_STD_MIN, Critic, DiscreteActor, TanhGaussianActor,
-                                     discrete_hidden, relu_layers)
+from trainables.ppo.networks import LOG_STD_MAX, LOG_STD_MIN, discrete_hidden, make_networks, relu_layers
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
 from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, Workspace,
                                     clip_grad_norm, max_last, mlp_backward, mlp_forward, value_loss_grad)
@@ -350,14 +349,8 @@ class SeedBatchTrainer:
         c = self.config
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            if self.continuous:
-                actor: torch.nn.Module = TanhGaussianActor(self.obs_dim, self.act_dim, c.d_model, self.low,
-                                                           self.high, c.log_std_init)
-                critic = Critic(self.obs_dim, [c.d_model, c.d_model])
-            else:
-                actor = DiscreteActor(self.obs_dim, self.act_dim, c.d_model)
-                critic = Critic(self.obs_dim, discrete_hidden(c.d_model))
-        return actor, critic
+            return make_networks(self.obs_dim, self.act_dim, c.d_model, self.low,
+                                 self.high, c.log_std_init)
 
     @classmethod
     def from_seeds(cls, config: PPOConfig | dict[str, Any], seeds: Sequence[int],

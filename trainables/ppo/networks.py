@@ -220,3 +220,15 @@ class NumpyActor:
             env_action += self.low
             return env_action
         return action
+
+
+def make_networks(obs_dim: int, act_dim: int, d_model: int, low: np.ndarray | None = None,
+                  high: np.ndarray | None = None, log_std_init: float = 0.0) -> tuple[nn.Module, nn.Module]:
+    """(actor, critic) of the presets' shapes, built in this order (the torch RNG draws their initial
+    weights in it): with action bounds ``low``/``high`` a TanhGaussianActor and a critic of two ``d_model``
+    layers; without, a DiscreteActor of ``act_dim`` actions and a critic of :func:`discrete_hidden` layers."""
+    if low is not None:
+        assert high is not None
+        actor: nn.Module = TanhGaussianActor(obs_dim, act_dim, d_model, low, high, log_std_init)
+        return actor, Critic(obs_dim, [d_model, d_model])
+    return DiscreteActor(obs_dim, act_dim, d_model), Critic(obs_dim, discrete_hidden(d_model))

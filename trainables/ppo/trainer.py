@@ -28,8 +28,7 @@ from trainables.ppo.config import (EVERY_STEP_METHODS, PPOConfig, evaluation_due
                                    next_gap, update_indices)
 from trainables.ppo.diagnostics import gradient_noise_stats
 from trainables.ppo.gae import compute_gae, normalize
-from trainables.ppo.networks import (Critic, DiscreteActor, NumpyActor, TanhGaussianActor,
-                                     discrete_hidden)
+from trainables.ppo.networks import NumpyActor, make_networks
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
 
 EVAL_SEED_OFFSET = 1_000_000
@@ -135,14 +134,11 @@ class PPOTrainer:
         if self.continuous:
             self.act_dim = int(act_space.shape[0])
             self.low, self.high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
-            self.actor: nn.Module = TanhGaussianActor(self.obs_dim, self.act_dim, c.d_model,
-                                                      self.low, self.high, c.log_std_init)
-            self.critic = Critic(self.obs_dim, [c.d_model, c.d_model])
         else:  # Discrete (check_spaces)
             self.act_dim = int(act_space.n)
             self.low = self.high = None
-            self.actor = DiscreteActor(self.obs_dim, self.act_dim, c.d_model)
-            self.critic = Critic(self.obs_dim, discrete_hidden(c.d_model))
+        self.actor, self.critic = make_networks(self.obs_dim, self.act_dim, c.d_model, self.low, self.high,
+                                                c.log_std_init)
         self.actor.to(self.device)
         self.critic.to(self.device)
         # Parameter lists built once: ``module.parameters()`` walks the module tree on every call.
