@@ -8,6 +8,8 @@ the optimizers in float32 against torch's own float32 steps.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 import torch
@@ -59,6 +61,20 @@ COEFS = np.array([[0.1], [0.2], [0.35]])  # per-member clip_coef
 ENTS = np.array([[0.0], [0.01], [0.5]])  # per-member ent_coef
 
 
+def torch_actor_loss(out: Any, old: np.ndarray, adv: np.ndarray, s: int) -> tuple[torch.Tensor, ...]:
+    """Member ``s``'s clipped-surrogate loss in torch from its actor output, backpropagated as the learner's
+    (policy loss - entropy coefficient x entropy); returns (log_ratio, ratio, clip range, policy_loss,
+    entropy) for the comparisons."""
+    log_ratio = out.log_prob - torch.as_tensor(old[s])
+    ratio = log_ratio.exp()
+    c = float(COEFS[s, 0])
+    a = torch.as_tensor(adv[s])
+    policy_loss = -torch.min(ratio * a, ratio.clamp(1 - c, 1 + c) * a).mean()
+    entropy = out.entropy.mean()
+    (policy_loss - float(ENTS[s, 0]) * entropy).backward()
+    return log_ratio, ratio, c, policy_loss, entropy
+
+
 @pytest.mark.parametrize("n_actions", [2, 3, 6])
 def test_categorical_actor_gradient_matches_autograd(n_actions: int) -> None:
     rng = np.random.default_rng(n_actions)
@@ -79,13 +95,7 @@ def test_categorical_actor_gradient_matches_autograd(n_actions: int) -> None:
     outside = 0
     for s, actor in enumerate(actors):
         out = actor.evaluate(torch.as_tensor(obs[s]), torch.as_tensor(actions[s]))
-        log_ratio = out.log_prob - torch.as_tensor(old[s])
-        ratio = log_ratio.exp()
-        c = float(COEFS[s, 0])
-        a = torch.as_tensor(adv[s])
-        policy_loss = -torch.min(ratio * a, ratio.clamp(1 - c, 1 + c) * a).mean()
-        entropy = out.entropy.mean()
-        (policy_loss - float(ENTS[s, 0]) * entropy).backward()
+        log_ratio, ratio, c, policy_loss, entropy = torch_actor_loss(out, old, adv, s)
         outside += int(((ratio - 1).abs() > c).sum())
         np.testing.assert_allclose(stats.policy_loss[s], policy_loss.item(), rtol=RTOL)
         np.testing.assert_allclose(stats.entropy[s], entropy.item(), rtol=RTOL)
@@ -130,13 +140,7 @@ def test_tanh_gaussian_actor_gradient_matches_autograd(act_dim: int) -> None:
         out = actor.evaluate(torch.as_tensor(obs[s]), torch.as_tensor(pre_tanh[s]))
         np.testing.assert_allclose(new[s], out.log_prob.detach().numpy(), rtol=RTOL)
         assert np.isfinite(new[s]).all()
-        log_ratio = out.log_prob - torch.as_tensor(old[s])
-        ratio = log_ratio.exp()
-        c = float(COEFS[s, 0])
-        a = torch.as_tensor(adv[s])
-        policy_loss = -torch.min(ratio * a, ratio.clamp(1 - c, 1 + c) * a).mean()
-        entropy = out.entropy.mean()
-        (policy_loss - float(ENTS[s, 0]) * entropy).backward()
+        log_ratio, _, _, policy_loss, entropy = torch_actor_loss(out, old, adv, s)
         np.testing.assert_allclose(stats.policy_loss[s], policy_loss.item(), rtol=RTOL)
         np.testing.assert_allclose(stats.entropy[s], entropy.item(), rtol=RTOL)
         np.testing.assert_allclose(stats.kl[s], -log_ratio.mean().item(), rtol=RTOL)
