@@ -1,5 +1,5 @@
 """The seed-batched learner's acting and environments: the lockstep CartPole is bit-identical to
-``gym.make("CartPole-v1")``, the batched policy samples exactly what ``NumpyActor`` samples, and a member's
+``gym.make("CartPole-v1")``, the lockstep Hopper and HalfCheetah to theirs, the batched policy samples exactly what ``NumpyActor`` samples, and a member's
 rollout is what a plain gymnasium env gives for its episode seeds and actions."""
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from gymnasium.wrappers import TransformReward
 
 from trainables.ppo.batched import SeedBatchTrainer, _Policy
 from trainables.ppo.config import PPOConfig
-from trainables.ppo.lockstep import CartPoleLockstep, GymEnvs, cartpole_lockstep_applies, member_envs
+from trainables.ppo.lockstep import (CartPoleLockstep, GymEnvs, MujocoLockstep, cartpole_lockstep_applies,
+                                     member_envs, mujoco_lockstep_applies)
 from trainables.ppo.networks import DiscreteActor, NumpyActor, TanhGaussianActor
 from trainables.ppo.stacked import Layout
 
@@ -76,6 +77,91 @@ def test_lockstep_applies_only_to_plain_cartpole() -> None:
     assert isinstance(member_envs([gym.make("CartPole-v1") for _ in range(3)], lockstep=True), CartPoleLockstep)
     assert isinstance(member_envs([gym.make("CartPole-v1") for _ in range(3)], lockstep=False), GymEnvs)
     assert isinstance(member_envs([gym.make("CartPole-v1")], lockstep=True), GymEnvs)  # too few to gain
+
+
+@pytest.mark.parametrize("env_id, kwargs", [
+    ("Hopper-v5", {}),
+    ("HalfCheetah-v5", {"max_episode_steps": 150}),
+    # other constants and a short time limit: terminations and truncations both occur
+    ("Hopper-v5", {"max_episode_steps": 60, "ctrl_cost_weight": 0.3, "healthy_reward": 0.5,
+                   "exclude_current_positions_from_observation": False}),
+    ("Hopper-v5", {"max_episode_steps": 80, "terminate_when_unhealthy": False}),
+])
+def test_lockstep_mujoco_is_bit_identical_to_the_gym_env(env_id: str, kwargs: dict) -> None:
+    S = 3
+    reference = [gym.make(env_id, **kwargs) for _ in range(S)]
+    lockstep = member_envs([gym.make(env_id, **kwargs) for _ in range(S)], lockstep=True)
+    assert isinstance(lockstep, MujocoLockstep)
+    rng = np.random.default_rng(5)
+    for i, env in enumerate(reference):
+        seed = int(rng.integers(2**31 - 1))
+        np.testing.assert_array_equal(lockstep.reset(i, seed), env.reset(seed=seed)[0])
+    out = np.zeros((S, reference[0].observation_space.shape[0]))
+    act_dim = reference[0].action_space.shape[0]
+    ends = {"terminated": 0, "truncated": 0}
+    for t in range(1500):
+        # mostly in the action box, every 7th step far outside it (MuJoCo clamps, the cost does not)
+        actions = rng.uniform(-1.0, 1.0, (S, act_dim)) * (3.0 if t % 7 == 0 else 0.7)
+        slots = None if t % 5 else [0, 2]  # evaluation steps only the members still running
+        rewards, terminated, truncated = lockstep.step(actions, out, slots)
+        for i, env in enumerate(reference):
+            if slots is not None and i not in slots:
+                continue
+            obs, reward, term, trunc, _ = env.step(actions[i])
+            assert np.array_equal(out[i], obs), (t, i)
+            assert (rewards[i], terminated[i], truncated[i]) == (reward, term, trunc), (t, i)
+            if term or trunc:
+                ends["terminated"] += term
+                ends["truncated"] += trunc
+                seed = int(rng.integers(2**31 - 1))
+                np.testing.assert_array_equal(lockstep.reset(i, seed), env.reset(seed=seed)[0])
+    if env_id == "HalfCheetah-v5":
+        assert ends["terminated"] == 0 and ends["truncated"] >= 20
+    elif kwargs.get("terminate_when_unhealthy", True):
+        assert ends["terminated"] > 20 and (ends["truncated"] > 0) == ("max_episode_steps" in kwargs)
+    else:
+        assert ends["terminated"] == 0 and ends["truncated"] >= 15
+
+
+def test_lockstep_mujoco_replay_and_keep() -> None:
+    envs = MujocoLockstep([gym.make("Hopper-v5") for _ in range(3)])
+    for i in range(3):
+        envs.reset(i, 20 + i)
+    actions = np.random.default_rng(0).uniform(-1, 1, (6, 3, 3))
+    out = np.zeros((3, 11))
+    for step in actions:
+        envs.step(step, out)
+    other = MujocoLockstep([gym.make("Hopper-v5") for _ in range(3)])
+    np.testing.assert_array_equal(other.replay(1, 21, list(actions[:, 1])), out[1])
+    assert other.elapsed[1] == 6
+    envs.keep([0, 2])
+    assert len(envs) == 2 and envs.elapsed.tolist() == [6, 6]
+    before = out[[0, 2]].copy()
+    step_out = np.zeros((2, 11))
+    envs.step(np.zeros((2, 3)), step_out)
+    reference = gym.make("Hopper-v5")
+    reference.reset(seed=22)
+    for a in actions[:, 2]:
+        obs = reference.step(a)[0]
+    np.testing.assert_array_equal(obs, before[1])
+    np.testing.assert_array_equal(reference.step(np.zeros(3))[0], step_out[1])
+
+
+def test_mujoco_lockstep_applies_only_to_plain_v5_hopper_and_halfcheetah() -> None:
+    assert mujoco_lockstep_applies(gym.make("Hopper-v5"))
+    assert mujoco_lockstep_applies(gym.make("HalfCheetah-v5", forward_reward_weight=2.0))
+    assert not mujoco_lockstep_applies(gym.make("Hopper-v4"))
+    assert not mujoco_lockstep_applies(gym.make("Walker2d-v5"))
+    assert not mujoco_lockstep_applies(gym.make("Hopper-v5", render_mode="rgb_array"))
+    assert not mujoco_lockstep_applies(TransformReward(gym.make("Hopper-v5"), lambda r: 2 * r))
+    assert not mujoco_lockstep_applies(gym.make("Hopper-v5", max_episode_steps=None).unwrapped)
+    assert isinstance(member_envs([gym.make("Hopper-v5")], lockstep=True), MujocoLockstep)
+    assert isinstance(member_envs([gym.make("Hopper-v5")], lockstep=False), GymEnvs)
+    # members whose envs differ are stepped one by one
+    mixed = [gym.make("Hopper-v5"), gym.make("Hopper-v5", healthy_reward=2.0)]
+    assert isinstance(member_envs(mixed, lockstep=True), GymEnvs)
+    with pytest.raises(ValueError, match="same settings"):
+        MujocoLockstep(mixed)
 
 
 def test_action_draws_in_one_call_equal_one_draw_per_step() -> None:
@@ -144,11 +230,11 @@ class _Fixed:
         return np.asarray(self.value)
 
 
-@pytest.mark.parametrize("env_id, lockstep", [("CartPole-v1", True), ("Pendulum-v1", False)])
+@pytest.mark.parametrize("env_id, lockstep", [("CartPole-v1", True), ("Pendulum-v1", False), ("Hopper-v5", True)])
 def test_a_members_rollout_is_its_own_gym_episodes(env_id: str, lockstep: bool) -> None:
     config = PPOConfig(env_id=env_id, rollout_steps=450, minibatch_size=64, d_model=32)
     trainer = SeedBatchTrainer.from_seeds(config, [4, 9, 2], lockstep_envs=lockstep)
-    assert isinstance(trainer._envs, CartPoleLockstep) == lockstep
+    assert isinstance(trainer._envs, (CartPoleLockstep, MujocoLockstep)) == lockstep
     rollouts, finished = trainer.collect_rollout()
     for slot, seed in enumerate((4, 9, 2)):
         env = gym.make(env_id)
@@ -156,7 +242,8 @@ def test_a_members_rollout_is_its_own_gym_episodes(env_id: str, lockstep: bool) 
         obs, _ = env.reset(seed=int(rng_env.integers(2**31 - 1)))
         returns, total = [], 0.0
         for t in range(config.rollout_steps):
-            np.testing.assert_array_equal(rollouts.obs[slot, t], obs)
+            # stored as float32, as the single-seed trainer stores it
+            np.testing.assert_array_equal(rollouts.obs[slot, t], obs.astype(np.float32))
             action = rollouts.actions[slot, t]
             if trainer.continuous:
                 action = trainer.low + (np.tanh(action, dtype=np.float64) + 1.0) * (trainer.high - trainer.low) / 2
@@ -167,7 +254,7 @@ def test_a_members_rollout_is_its_own_gym_episodes(env_id: str, lockstep: bool) 
             assert rollouts.rewards[slot, t] == reward and rollouts.terminated[slot, t] == terminated
             assert rollouts.episode_end[slot, t] == (terminated or truncated)
             # the final observation of an episode, not the next episode's first
-            np.testing.assert_array_equal(rollouts.next_obs[slot, t], obs)
+            np.testing.assert_array_equal(rollouts.next_obs[slot, t], obs.astype(np.float32))
             if terminated or truncated:
                 returns.append(total)
                 total = 0.0

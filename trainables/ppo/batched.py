@@ -212,21 +212,33 @@ class _Policy:
         # actions column by column (a reduction over a short axis costs an inner loop per row): the
         # same max, the same left-to-right running sum as cumsum, the same count.
         n = logits.shape[1]
-        logits -= max_last(logits)[:, None]
-        np.exp(logits, out=logits)
         if n > 8:
+            logits -= max_last(logits)[:, None]
+            np.exp(logits, out=logits)
             cdf = np.add.accumulate(logits, axis=1)
             threshold = uniforms * cdf[:, -1]
             index = np.add.reduce(cdf <= threshold[:, None], axis=1)
-        else:
-            cdf = logits
-            for j in range(1, n):
-                cdf[:, j] += cdf[:, j - 1]
-            threshold = uniforms * cdf[:, -1]
-            index = (cdf[:, 0] <= threshold).astype(np.int64)
-            for j in range(1, n):
-                index += cdf[:, j] <= threshold
-        return np.minimum(index, self._last_action, out=index)
+            return np.minimum(index, self._last_action, out=index)
+        if n == 1:
+            return np.zeros(len(logits), dtype=np.int64)
+        # Column views; every operation below is one whole-column operation (a few of them: this runs at
+        # every environment step).
+        columns = [logits[:, j] for j in range(n)]
+        top = np.maximum(columns[0], columns[1])
+        for j in range(2, n):
+            np.maximum(top, columns[j], out=top)
+        logits -= top[:, None]
+        np.exp(logits, out=logits)
+        for j in range(1, n):
+            columns[j] += columns[j - 1]
+        threshold = uniforms * columns[-1]
+        # The count of cdf entries <= threshold, capped at n - 1, is the count over the first n - 1 entries:
+        # the running sum of non-negative terms never decreases, so cdf[n - 1] <= threshold implies every
+        # entry is, and the cap takes the count n back to n - 1.
+        index = (columns[0] <= threshold).astype(np.int64)
+        for j in range(1, n - 1):
+            index += columns[j] <= threshold
+        return index
 
     def sample_continuous(self, means: np.ndarray, noise: np.ndarray) -> np.ndarray:
         """Pre-tanh samples u = mean + std * float32(N(0, 1) draw), (S, A) float32 (``NumpyActor``).

@@ -1,4 +1,5 @@
-"""The environments of S learners stepped together: one env per member, or one vectorised CartPole.
+"""The environments of S learners stepped together: one env per member, a vectorised CartPole, or MuJoCo
+Hopper / HalfCheetah stepped without gymnasium's per-step Python.
 
 The seed-batched learner steps every live member's environment once per time step. :class:`GymEnvs` does
 that with the members' own gymnasium environments (any env). :class:`CartPoleLockstep` computes the S
@@ -17,12 +18,23 @@ It is used only where it is bit-identical to ``gym.make("CartPole-v1")``:
 
 Observations come back as float64 raw observations (S, obs_dim): exact copies of what each env returned,
 so that the learner can cast them to float32 (as the single-seed trainer does) or normalise them.
+
+:class:`MujocoLockstep` does the same for ``gym.make("Hopper-v5")`` and ``gym.make("HalfCheetah-v5")``.
+Their ``step`` is one C call (``mujoco.mj_step`` over ``frame_skip`` substeps, then
+``mj_rnePostConstraint``) wrapped in about 30 us of Python per step on the development machine (three
+wrappers, the action-shape check, ``_get_obs``, the reward terms and the health check, each on numpy
+scalars or 6-element arrays, and an info dict), a quarter of Hopper's step. The lockstep makes the same
+two MuJoCo calls on each member's own ``model`` and ``data`` and computes the observation, reward,
+termination and truncation of all members as array operations: the same float64 operations in the same
+order as ``HopperEnv.step`` / ``HalfCheetahEnv.step`` (the constants are read from each env, so its
+keyword arguments are honoured), checked bit for bit against the gym env in ``tests/test_batched_envs.py``.
+Resets are the member's own ``env.reset(seed=...)`` on the same ``data``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -129,6 +141,19 @@ def _max_episode_steps(env: gym.Env) -> int:
     raise ValueError("the environment has no TimeLimit wrapper")
 
 
+class _CartPoleConstants(NamedTuple):
+    """CartPole's constants broadcast to k members: (k,) rows, tau (4, k), thresholds (2, k)."""
+
+    polemass_length: np.ndarray
+    total_mass: np.ndarray
+    gravity: np.ndarray
+    masspole: np.ndarray
+    length: np.ndarray
+    four_thirds: np.ndarray
+    tau: np.ndarray
+    thresholds: np.ndarray
+
+
 class CartPoleLockstep:
     """S CartPole-v1 environments as one (4, S) float64 state, stepped with one set of numpy operations.
 
@@ -148,6 +173,7 @@ class CartPoleLockstep:
         self._forces = np.array([-p.force_mag, p.force_mag])
         self._thresholds = np.array([[p.x_threshold], [p.theta_threshold_radians]])
         self.max_episode_steps = _max_episode_steps(self.envs[0])
+        self._constant_arrays: dict[int, _CartPoleConstants] = {}
         self.state = np.zeros((4, len(self.envs)))
         self.elapsed = np.zeros(len(self.envs), dtype=np.int64)
         self._rewards = np.ones(len(self.envs))
@@ -162,31 +188,57 @@ class CartPoleLockstep:
         self.elapsed[slot] = 0
         return obs
 
+    def _constants(self, k: int) -> _CartPoleConstants:
+        """The physical constants as arrays of k members' width (an operation between two arrays costs
+        about 0.3 us here, one with a Python float operand 0.5-0.7 us, and the step is ~30 of them)."""
+        constants = self._constant_arrays.get(k)
+        if constants is None:
+            row = [np.full(k, v) for v in (self._polemass_length, self._total_mass, self._gravity,
+                                           self._masspole, self._length, 4.0 / 3.0)]
+            constants = self._constant_arrays[k] = _CartPoleConstants(
+                *row, np.full((4, k), self._tau), np.repeat(self._thresholds, k, axis=1))
+        return constants
+
     def _dynamics(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One Euler step of state (4, k) under actions (k,) in {0, 1}: (new state (4, k), terminated (k,)).
 
-        Every element is computed with CartPoleEnv.step's float64 operations in its order; only the
-        bookkeeping around them is vectorised: the force is looked up (exactly +-force_mag), the four
-        Euler updates x + tau * x' are one array operation, and |x| > threshold is the env's
-        x < -threshold or x > threshold.
+        Every element is computed with CartPoleEnv.step's float64 operations in its order (a + b and
+        a * b are commutative in IEEE arithmetic, so an operand may come first or second; np.square(x) is
+        x * x); only the bookkeeping around them is vectorised: the force is looked up (exactly
+        +-force_mag), the four Euler updates x + tau * x' are one array operation, and |x| > threshold is
+        the env's x < -threshold or x > threshold.
         """
-        x, x_dot, theta, theta_dot = state
-        force = self._forces[actions]
+        c = self._constants(state.shape[1])
+        theta, theta_dot = state[2], state[3]
         costheta = np.cos(theta)
         sintheta = np.sin(theta)
-        temp = (force + self._polemass_length * np.square(theta_dot) * sintheta) / self._total_mass
-        thetaacc = (self._gravity * sintheta - costheta * temp) / (
-            self._length * (4.0 / 3.0 - self._masspole * np.square(costheta) / self._total_mass))
-        xacc = temp - self._polemass_length * thetaacc * costheta / self._total_mass
+        # temp = (force + polemass_length * theta_dot^2 * sintheta) / total_mass
+        temp = theta_dot * theta_dot
+        temp *= c.polemass_length
+        temp *= sintheta
+        temp += self._forces[actions]
+        temp /= c.total_mass
+        # thetaacc = (gravity * sintheta - costheta * temp)
+        #            / (length * (4 / 3 - masspole * costheta^2 / total_mass))
+        numerator = sintheta * c.gravity
+        numerator -= costheta * temp
+        denominator = costheta * costheta
+        denominator *= c.masspole
+        denominator /= c.total_mass
+        denominator = c.four_thirds - denominator
+        denominator *= c.length
         rates = np.empty_like(state)
-        rates[0] = x_dot
-        rates[1] = xacc
-        rates[2] = theta_dot
-        rates[3] = thetaacc
-        rates *= self._tau
+        thetaacc = np.divide(numerator, denominator, out=rates[3])
+        # xacc = temp - polemass_length * thetaacc * costheta / total_mass
+        correction = thetaacc * c.polemass_length
+        correction *= costheta
+        correction /= c.total_mass
+        np.subtract(temp, correction, out=rates[1])
+        rates[0::2] = state[1::2]  # x_dot, theta_dot
+        rates *= c.tau
         rates += state
-        outside = np.abs(rates[0::2]) > self._thresholds
-        return rates, np.logical_or(outside[0], outside[1])
+        outside = np.abs(rates[0::2]) > c.thresholds
+        return rates, outside[0] | outside[1]
 
     def step(self, actions: Sequence[Any] | np.ndarray, out: np.ndarray,
              slots: Sequence[int] | None = None) -> StepResult:
@@ -226,11 +278,175 @@ class CartPoleLockstep:
             env.close()
 
 
-def member_envs(envs: Sequence[gym.Env], lockstep: bool) -> GymEnvs | CartPoleLockstep:
-    """The stepping layer for these members' envs: CartPoleLockstep when ``lockstep`` is allowed, the envs
-    are gym.make's CartPole-v1 and there are enough of them to gain from it; GymEnvs otherwise."""
-    if (lockstep and len(envs) >= CARTPOLE_LOCKSTEP_MIN_MEMBERS
-            and all(cartpole_lockstep_applies(env) for env in envs)):
-        return CartPoleLockstep(envs)
+def _mujoco_classes() -> tuple[type, ...]:
+    """The MuJoCo env classes MujocoLockstep reproduces (none when gymnasium's MuJoCo envs cannot load)."""
+    try:
+        from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+        from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
+    except ImportError:  # pragma: no cover - mujoco is a dependency
+        return ()
+    return HopperEnv, HalfCheetahEnv
+
+
+def mujoco_lockstep_applies(env: gym.Env) -> bool:
+    """True when ``env`` is Hopper-v5 or HalfCheetah-v5 as ``gym.make`` builds them: the plain v5 class
+    (any keyword arguments), no rendering, a TimeLimit, and no wrapper that could change numbers."""
+    base = env.unwrapped
+    chain = _wrapper_chain(env)
+    return (type(base) in _mujoco_classes()
+            and base.render_mode is None
+            and TimeLimit in chain
+            and all(kind in _BENIGN_WRAPPERS for kind in chain))
+
+
+class MujocoLockstep:
+    """S Hopper-v5 or S HalfCheetah-v5 environments (one kind), stepped as ``MujocoEnv.step`` steps them,
+    with the per-step arithmetic around the MuJoCo calls done for all members at once.
+
+    ``envs`` are the members' own ``gym.make`` environments (see :func:`mujoco_lockstep_applies`); their
+    ``model`` and ``data`` are stepped directly and they reset themselves.
+    """
+
+    def __init__(self, envs: Sequence[gym.Env]) -> None:
+        kinds = {type(env.unwrapped) for env in envs}
+        if not envs or len(kinds) != 1 or not all(mujoco_lockstep_applies(env) for env in envs):
+            raise ValueError("MujocoLockstep needs gym.make-built Hopper-v5 or HalfCheetah-v5 environments "
+                             "of one kind")
+        self.envs = list(envs)
+        base = self.envs[0].unwrapped
+        self._hopper = type(base).__name__ == "HopperEnv"
+        # The constants are read from the env (its keyword arguments honoured); every member's must agree.
+        if not self.same_settings(self.envs):
+            raise ValueError("MujocoLockstep needs members whose environments have the same settings")
+        (self._frame_skip, self._dt, self._forward_weight, self._ctrl_weight, self._exclude_x,
+         self._healthy_reward, self._terminate_unhealthy, self._state_range, self._z_range,
+         self._angle_range) = self._constants(base)
+        self.max_episode_steps = _max_episode_steps(self.envs[0])
+        self._bind()
+
+    @classmethod
+    def same_settings(cls, envs: Sequence[gym.Env]) -> bool:
+        """Whether these envs' step constants (frame skip, reward weights, health ranges, time limit) all
+        agree."""
+        constants = [(cls._constants(env.unwrapped), _max_episode_steps(env)) for env in envs]
+        return all(c == constants[0] for c in constants[1:])
+
+    @staticmethod
+    def _constants(base: Any) -> tuple[Any, ...]:
+        hopper = type(base).__name__ == "HopperEnv"
+        return (base.frame_skip, base.dt, base._forward_reward_weight, base._ctrl_cost_weight,
+                base._exclude_current_positions_from_observation,
+                base._healthy_reward if hopper else None, base._terminate_when_unhealthy if hopper else None,
+                tuple(base._healthy_state_range) if hopper else None,
+                tuple(base._healthy_z_range) if hopper else None,
+                tuple(base._healthy_angle_range) if hopper else None)
+
+    def _bind(self) -> None:
+        bases = [env.unwrapped for env in self.envs]
+        self._sims = [(b.model, b.data) for b in bases]
+        n, nq, nv = len(bases), bases[0].model.nq, bases[0].model.nv
+        self._qpos = np.zeros((n, nq))
+        self._qvel = np.zeros((n, nv))
+        self._x_before = np.zeros(n)
+        self._terminated = np.zeros(n, dtype=bool)
+        self.elapsed = getattr(self, "elapsed", np.zeros(n, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def reset(self, slot: int, seed: int) -> np.ndarray:
+        """Reset member ``slot`` through its own env (the single env's seeding); returns its observation."""
+        obs, _ = self.envs[slot].reset(seed=seed)
+        self.elapsed[slot] = 0
+        return obs
+
+    def step(self, actions: np.ndarray, out: np.ndarray, slots: Sequence[int] | None = None) -> StepResult:
+        """Step the members ``slots`` (all when None) with ``actions[slot]`` (float64 env actions); their
+        next raw observations go into ``out[slot]``. The returned arrays are reused by the next call;
+        entries of members not stepped hold stale values."""
+        import mujoco
+
+        mj_step, mj_rne = mujoco.mj_step, mujoco.mj_rnePostConstraint
+        qpos, qvel, x_before, frame_skip = self._qpos, self._qvel, self._x_before, self._frame_skip
+        sims = self._sims
+        for i in range(len(sims)) if slots is None else slots:
+            model, data = sims[i]
+            x_before[i] = data.qpos[0]
+            data.ctrl[:] = actions[i]
+            mj_step(model, data, nstep=frame_skip)
+            mj_rne(model, data)
+            qpos[i] = data.qpos
+            qvel[i] = data.qvel
+        # MujocoEnv.step: x_velocity = (x_after - x_before) / dt; forward reward = weight * x_velocity;
+        # control cost = weight * sum(square(action)) (numpy sums a short row left to right, as here).
+        forward = self._forward_weight * ((qpos[:, 0] - x_before) / self._dt)
+        ctrl_cost = self._ctrl_weight * np.add.reduce(np.square(actions), axis=1)
+        start = 1 if self._exclude_x else 0
+        width = qpos.shape[1] - start
+        obs = out if slots is None else np.empty_like(out)
+        obs[:, :width] = qpos[:, start:]
+        if self._hopper:
+            # HopperEnv: the velocities clipped to [-10, 10] in the observation; healthy when every entry
+            # of state_vector()[2:] (qpos[2:], the unclipped qvel) and z = qpos[1], angle = qpos[2] lie
+            # strictly inside their ranges; reward = (forward + healthy * healthy_reward) - ctrl_cost.
+            np.clip(qvel, -10, 10, out=obs[:, width:])
+            (min_state, max_state), (min_z, max_z), (min_angle, max_angle) = (
+                self._state_range, self._z_range, self._angle_range)
+            state = np.concatenate((qpos[:, 2:], qvel), axis=1)
+            healthy = np.logical_and(min_state < state, state < max_state).all(axis=1)
+            z, angle = qpos[:, 1], qpos[:, 2]
+            healthy &= (min_z < z) & (z < max_z)
+            healthy &= (min_angle < angle) & (angle < max_angle)
+            rewards = (forward + healthy * self._healthy_reward) - ctrl_cost
+            terminated = np.logical_and(~healthy, bool(self._terminate_unhealthy), out=self._terminated)
+        else:
+            # HalfCheetahEnv: reward = forward - ctrl_cost; it never terminates.
+            obs[:, width:] = qvel
+            rewards = forward - ctrl_cost
+            terminated = self._terminated
+        if slots is None:
+            self.elapsed += 1
+        else:
+            out[slots] = obs[slots]
+            self.elapsed[slots] += 1
+        truncated = self.elapsed >= self.max_episode_steps
+        return rewards, terminated, truncated
+
+    def replay(self, slot: int, seed: int, actions: Sequence[Any]) -> np.ndarray:
+        """Reset member ``slot`` with ``seed`` and take ``actions`` with the same stepping."""
+        obs = self.reset(slot, seed)
+        out = np.zeros((len(self.envs), len(obs)))
+        out[slot] = obs
+        for action in actions:
+            batch = np.zeros((len(self.envs), len(action)))
+            batch[slot] = action
+            self.step(batch, out, [slot])
+        return out[slot].copy()
+
+    def keep(self, slots: Sequence[int]) -> None:
+        """Keep only the members ``slots``, in that order (the others' envs are closed)."""
+        self.envs = _keep_envs(self.envs, slots)
+        self.elapsed = self.elapsed[list(slots)]
+        self._bind()
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+EnvLayer = GymEnvs | CartPoleLockstep | MujocoLockstep
+
+
+def member_envs(envs: Sequence[gym.Env], lockstep: bool) -> EnvLayer:
+    """The stepping layer for these members' envs: where ``lockstep`` is allowed, CartPoleLockstep for
+    gym.make's CartPole-v1 when there are enough members to gain from it, MujocoLockstep for gym.make's
+    Hopper-v5 or HalfCheetah-v5 (any number: it saves gymnasium's per-step Python even for one); GymEnvs
+    otherwise."""
+    if lockstep and envs:
+        if len(envs) >= CARTPOLE_LOCKSTEP_MIN_MEMBERS and all(cartpole_lockstep_applies(env) for env in envs):
+            return CartPoleLockstep(envs)
+        if (all(mujoco_lockstep_applies(env) for env in envs)
+                and len({type(env.unwrapped) for env in envs}) == 1 and MujocoLockstep.same_settings(envs)):
+            return MujocoLockstep(envs)
     return GymEnvs(envs)
 
