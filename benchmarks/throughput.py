@@ -16,6 +16,11 @@ For every environment (paper preset at the given p), measured in this run on thi
 - batched S=n: ``SeedBatchTrainer`` training n seeds together: the summed env steps per second of all
   members (n x T per iteration over the iteration's wall time);
 - x raw: that rate over the raw rate; x torch: over the torch trainer's rate;
+- env layer: the random-action rate of the batched learner's own environment layer for its S members
+  (``lockstep.member_envs``: the vectorised CartPole, the MuJoCo lockstep or one gym env per member;
+  seeded resets as in training, no policy), summed over the members, over the raw rate. Where the layer
+  steps faster than ``gym.make``'s env (the lockstep layers skip gymnasium's per-step Python), the
+  learner can exceed 1.0 x raw; x raw over this column is the learner's share of its own env's speed;
 - acting / gae / update / eval: the split of the iterations' time (``last_timings``);
 - update GFLOP/s: the update's floating-point work (forward and backward GEMMs of both networks over the
   update's minibatches, plus kl_after's forward over the rollout; counted from the layer sizes) over the
@@ -86,6 +91,40 @@ def raw_sps(env_id: str, seconds: float, seed: int = 0) -> float:
         steps += 1000
     elapsed = time.perf_counter() - start
     env.close()
+    return steps / elapsed
+
+
+def layer_sps(env_id: str, size: int, seconds: float, seed: int = 0) -> float:
+    """Random-action env steps per second summed over ``size`` members of the seed-batched learner's
+    environment layer (``lockstep.member_envs`` with lockstep allowed, as the learner builds it), seeded
+    resets included, stepped until at least ``seconds`` have passed."""
+    import numpy as np
+
+    from trainables.ppo.lockstep import GymEnvs, member_envs
+
+    envs = [gym.make(env_id) for _ in range(size)]
+    layer = member_envs(envs, lockstep=True)
+    space = envs[0].action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
+    as_list = discrete and isinstance(layer, GymEnvs)  # GymEnvs takes Python ints for a discrete env
+    rng = np.random.default_rng(seed)
+    out = np.zeros((size, envs[0].observation_space.shape[0]))
+    for i in range(size):
+        layer.reset(i, int(rng.integers(2**31 - 1)))
+    steps, start = 0, time.perf_counter()
+    while steps == 0 or time.perf_counter() - start < seconds:
+        for _ in range(200):
+            if discrete:
+                actions: Any = rng.integers(space.n, size=size)
+                actions = actions.tolist() if as_list else actions
+            else:
+                actions = rng.uniform(space.low, space.high, (size, space.shape[0]))
+            _, terminated, truncated = layer.step(actions, out)
+            for i in np.flatnonzero(terminated | truncated).tolist():
+                layer.reset(i, int(rng.integers(2**31 - 1)))
+        steps += 200 * size
+    elapsed = time.perf_counter() - start
+    layer.close()
     return steps / elapsed
 
 
@@ -160,7 +199,8 @@ def worker(job: dict[str, Any]) -> dict[str, Any]:
         raws.append(raw_sps(job["env_id"], job["raw_seconds"]))
     steps = trainer.env_steps * size
     trainer.close()
-    return {"steps": steps, "seconds": seconds, "phases": phases, "raw": sum(raws) / len(raws),
+    layer = layer_sps(job["env_id"], size, job["raw_seconds"] * 3) if job["learner"] == "batched" else None
+    return {"steps": steps, "seconds": seconds, "phases": phases, "raw": sum(raws) / len(raws), "layer": layer,
             "raw_spread": (max(raws) - min(raws)) / (sum(raws) / len(raws)),
             "flops": update_flops(config, obs_dim, n_out, continuous) * steps / config.rollout_steps,
             "peak_rss": _rss_mib("VmHWM"), "base_rss": base_rss}
@@ -218,9 +258,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['raw']:.0f}/s (samples spread over {100 * r['raw_spread']:.0f}%)", flush=True)
 
     print()
-    print("| env | raw steps/s | learner | S | steps/s (sum) | x raw | x torch | acting | gae | update | eval "
-          "| update GFLOP/s | MiB/seed |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| env | raw steps/s | learner | S | steps/s (sum) | x raw | x torch | env layer x raw | acting | gae "
+          "| update | eval | update GFLOP/s | MiB/seed |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         rate = r["steps"] / r["seconds"]
         torch_r = next((t for t in results if t["env_id"] == r["env_id"] and t["p"] == r["p"]
@@ -231,9 +271,11 @@ def main(argv: list[str] | None = None) -> int:
         gflops = r["flops"] / r["phases"]["update"] / 1e9
         per_seed = (r["peak_rss"] - r["base_rss"]) / r["size"]
         name = r["env_id"] if r["p"] == 1.0 else f"{r['env_id']} p={r['p']:g}"
+        layer = f"{r['layer'] / r['raw']:.2f}" if r["layer"] else "n/a"
         print(f"| {name} | {r['raw']:.0f} | {r['learner']} | {r['size']} | {rate:.0f} | {rate / r['raw']:.2f} "
-              f"| {vs_torch} | {split} | {gflops:.0f} | {per_seed:.1f} |")
-    print("\nx raw: summed training env steps/s over one raw env's random-action steps/s; acting..eval: "
+              f"| {vs_torch} | {layer} | {split} | {gflops:.0f} | {per_seed:.1f} |")
+    print("\nx raw: summed training env steps/s over one raw env's random-action steps/s; env layer x raw: the "
+          "batched learner's env layer for S members, random actions, over the same raw rate; acting..eval: "
           "fractions of the iterations' time; MiB/seed: (peak RSS - RSS after imports) / S")
     print(f"at end: {load_line()}")
     if args.json:

@@ -144,10 +144,13 @@ def test_kl_after_is_zero_when_the_actor_does_not_move() -> None:
     trainer = SeedBatchTrainer.from_seeds(CARTPOLE, [0, 1])
     trainer._actor_opt.step = lambda *args, **kwargs: None  # the actor's optimizer takes no step
     rows = trainer.train_iteration()
-    assert [r[M.KL_AFTER] for r in rows] == [0.0, 0.0]
-    assert all(r[M.KL] == 0.0 for r in rows)  # every minibatch measured the unchanged policy
+    # The old log-probs come from the acting forward (one-row GEMVs), the new ones from a batched forward
+    # (GEMMs): the same policy up to float32 rounding, so the KLs are at rounding level, not exactly 0
+    # (k3 is second order in the log-ratio, k1 first order).
+    assert all(0.0 <= r[M.KL_AFTER] < 1e-12 for r in rows)
+    assert all(abs(r[M.KL]) < 1e-7 for r in rows)  # every minibatch measured the unchanged policy
     normal = SeedBatchTrainer.from_seeds(CARTPOLE, [0, 1]).train_iteration()
-    assert all(r[M.KL_AFTER] > 0 for r in normal)
+    assert all(r[M.KL_AFTER] > 1e-5 for r in normal)
 
 
 def test_discrete_squashed_entropy_is_the_entropy() -> None:

@@ -114,7 +114,8 @@ class SeedRollouts(NamedTuple):
 
     obs (S, N, obs_dim) float32; actions (S, N) int64 or (S, N, act_dim) float32 pre-tanh samples;
     rewards (S, N) float64; next_obs (S, N, obs_dim) float32; terminated, episode_end (S, N) bool;
-    lengths (S,) int64, the stored transitions of each member.
+    lengths (S,) int64, the stored transitions of each member; policy_out (S, N, out) float32, the actor's
+    output (logits or means) that the action was drawn from.
     """
 
     obs: np.ndarray
@@ -124,6 +125,7 @@ class SeedRollouts(NamedTuple):
     terminated: np.ndarray
     episode_end: np.ndarray
     lengths: np.ndarray
+    policy_out: np.ndarray
 
 
 class SeedBatch(NamedTuple):
@@ -443,6 +445,7 @@ class SeedBatchTrainer:
 
     def _buffers(self, S: int) -> tuple[np.ndarray, ...]:
         T = self.config.rollout_steps
+        policy_out = np.zeros((T, S, self.act_dim), dtype=np.float32)
         obs = np.zeros((T, S, self.obs_dim), dtype=np.float32)
         next_obs = np.zeros((T, S, self.obs_dim), dtype=np.float32)
         if self.continuous:
@@ -452,7 +455,7 @@ class SeedBatchTrainer:
         rewards = np.zeros((T, S))
         terminated = np.zeros((T, S), dtype=bool)
         episode_end = np.zeros((T, S), dtype=bool)
-        return obs, next_obs, actions, rewards, terminated, episode_end
+        return obs, next_obs, actions, rewards, terminated, episode_end, policy_out
 
     def _collect_fast(self) -> tuple[SeedRollouts, list[list[float]]]:
         """The rollout of the every-step methods without normalisation: every array operation serves all
@@ -460,7 +463,7 @@ class SeedBatchTrainer:
         T = self.config.rollout_steps
         members = self._live_members()
         S = len(members)
-        obs_buf, next_buf, act_buf, rew_buf, term_buf, end_buf = self._buffers(S)
+        obs_buf, next_buf, act_buf, rew_buf, term_buf, end_buf, out_buf = self._buffers(S)
         policy, draws = self._policy(), self._draws(members)
         envs, continuous = self._envs, self.continuous
         lockstep = not isinstance(envs, GymEnvs)
@@ -474,6 +477,7 @@ class SeedBatchTrainer:
             obs = obs_buf[t]
             obs[...] = raw  # float32, as np.asarray(raw, dtype=float32) per member
             out = forward(obs)
+            out_buf[t] = out  # sampling works in place on out
             if continuous:
                 action = policy.sample_continuous(out, draws[t])
                 act_buf[t] = action
@@ -516,7 +520,8 @@ class SeedBatchTrainer:
             np.ascontiguousarray(obs_buf.transpose(1, 0, 2)),
             np.ascontiguousarray(np.moveaxis(act_buf, 0, 1)),
             np.ascontiguousarray(rew_buf.T), np.ascontiguousarray(next_buf.transpose(1, 0, 2)),
-            np.ascontiguousarray(term_buf.T), np.ascontiguousarray(end_buf.T), np.full(S, T, dtype=np.int64))
+            np.ascontiguousarray(term_buf.T), np.ascontiguousarray(end_buf.T), np.full(S, T, dtype=np.int64),
+            np.ascontiguousarray(out_buf.transpose(1, 0, 2)))
         return rollouts, finished
 
     def _collect_general(self) -> tuple[SeedRollouts, list[list[float]]]:
@@ -527,7 +532,7 @@ class SeedBatchTrainer:
         members = self._live_members()
         S = len(members)
         every_step = c.method in EVERY_STEP_METHODS
-        obs_buf, next_buf, act_buf, rew_buf, term_buf, end_buf = self._buffers(S)
+        obs_buf, next_buf, act_buf, rew_buf, term_buf, end_buf, out_buf = self._buffers(S)
         policy, draws = self._policy(), self._draws(members)
         lockstep = not isinstance(self._envs, GymEnvs)
         raw, raw_next = self._raw, np.empty_like(self._raw)
@@ -538,6 +543,7 @@ class SeedBatchTrainer:
             for i, m in enumerate(members):
                 obs[i] = m.normalize_obs(raw[i], update=True)
             out = policy.forward(obs)
+            drawn_from = out.copy()  # sampling works in place on out
             if self.continuous:
                 action = policy.sample_continuous(out, draws[t])
                 env_actions: Any = policy.to_env(action)
@@ -557,6 +563,7 @@ class SeedBatchTrainer:
                     n = stored[i]
                     obs_buf[n, i] = obs[i]
                     act_buf[n, i] = action[i]
+                    out_buf[n, i] = drawn_from[i]
                     rew_buf[n, i] = m.pending_reward
                     term_buf[n, i] = terminated[i]
                     end_buf[n, i] = episode_end
@@ -587,7 +594,8 @@ class SeedBatchTrainer:
             np.ascontiguousarray(obs_buf[:N].transpose(1, 0, 2)),
             np.ascontiguousarray(np.moveaxis(act_buf[:N], 0, 1)),
             np.ascontiguousarray(rew_buf[:N].T), np.ascontiguousarray(next_buf[:N].transpose(1, 0, 2)),
-            np.ascontiguousarray(term_buf[:N].T), np.ascontiguousarray(end_buf[:N].T), lengths)
+            np.ascontiguousarray(term_buf[:N].T), np.ascontiguousarray(end_buf[:N].T), lengths,
+            np.ascontiguousarray(out_buf[:N].transpose(1, 0, 2)))
         return rollouts, finished
 
     # ------------------------------------------------------------------ GAE
@@ -629,15 +637,23 @@ class SeedBatchTrainer:
         return CategoricalHead.log_prob(out, actions)
 
     def prepare_batch(self, rollouts: SeedRollouts) -> tuple[SeedBatch, list[dict[str, float]]]:
-        """One batched pass for old log-probs and values, then GAE on each member's full rollout.
+        """Old log-probs from the actor outputs the actions were drawn from, one batched pass for values,
+        then GAE on each member's full rollout.
 
         Returns the update arrays and each member's pre-update rollout metrics (explained variance when
         not degenerate, value bias, return mean; the squashed entropy of a continuous policy).
         """
         members = self._live_members()
         squash = TanhGaussianHead.squash_term(rollouts.actions) if self.continuous else None
-        old_log_prob = self._actor_log_prob(self._actor_params, rollouts.obs, rollouts.actions, squash,
-                                            rollouts.lengths)
+        # The acting forward already gave each stored transition's logits or means (the parameters do not
+        # change during a rollout): the same values as a batched forward up to rounding (a one-row GEMV
+        # against a many-row GEMM), so a second actor pass over the rollout is not needed.
+        if self.continuous:
+            log_std = self._actor_layout.views(self._actor_params)[2]
+            old_log_prob = TanhGaussianHead.log_prob(rollouts.policy_out, log_std, rollouts.actions, squash,
+                                                     self._log_half_range_sum)
+        else:
+            old_log_prob = CategoricalHead.log_prob(rollouts.policy_out, rollouts.actions)
         values = self._rollout_forward(self._critic_layout, self._critic_params, rollouts.obs,
                                        rollouts.lengths, self._rollout_ws)[..., 0].astype(np.float64)
         cw, cb, _ = self._critic_layout.views(self._critic_params)
