@@ -181,7 +181,8 @@ class _Policy:
     """The live members' actor for acting: one batched forward for one observation per member.
 
     Built after each update (the parameters do not change during a rollout or an evaluation). The layers
-    write into buffers allocated once; ``forward`` returns a new array, which the caller may modify.
+    write into buffers allocated once; ``forward`` returns the output buffer, which the caller may modify
+    and which the next ``forward`` overwrites.
     """
 
     def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray], log_std: np.ndarray | None,
@@ -191,7 +192,11 @@ class _Policy:
         self._hidden = [(w, b, np.empty((stack, 1, w.shape[2]), dtype=np.float32))
                         for w, b in zip(weights[:-1], biases[:-1])]
         self._out_w, self._out_b = weights[-1], biases[-1]
-        self._last_action = np.int64(weights[-1].shape[2] - 1)
+        n_out = weights[-1].shape[2]
+        self._out = np.empty((stack, 1, n_out), dtype=np.float32)
+        self._out_rows = self._out[:, 0, :]
+        self._out_columns = [self._out_rows[:, j] for j in range(n_out)]
+        self._last_action = np.int64(n_out - 1)
         self.continuous = log_std is not None
         if log_std is not None:
             assert low is not None and high is not None
@@ -202,9 +207,9 @@ class _Policy:
     def forward(self, obs: np.ndarray) -> np.ndarray:
         """obs (S, obs_dim) float32 -> logits or means (S, out): NumpyMLP's arithmetic, member by member
         (x @ w, + b, ReLU), one GEMV per member and layer."""
-        out = np.matmul(relu_layers(obs[:, None, :], self._hidden), self._out_w)
+        out = np.matmul(relu_layers(obs[:, None, :], self._hidden), self._out_w, out=self._out)
         out += self._out_b
-        return out[:, 0, :]
+        return self._out_rows
 
     def sample_discrete(self, logits: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
         """Inverse-CDF draw of softmax(logits) (S, A) with one uniform per member (S,) float32: the
@@ -225,7 +230,7 @@ class _Policy:
             return np.zeros(len(logits), dtype=np.int64)
         # Column views; every operation below is one whole-column operation (a few of them: this runs at
         # every environment step).
-        columns = [logits[:, j] for j in range(n)]
+        columns = self._out_columns if logits is self._out_rows else [logits[:, j] for j in range(n)]
         top = np.maximum(columns[0], columns[1])
         for j in range(2, n):
             np.maximum(top, columns[j], out=top)

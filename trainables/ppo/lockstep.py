@@ -142,7 +142,8 @@ def _max_episode_steps(env: gym.Env) -> int:
 
 
 class _CartPoleConstants(NamedTuple):
-    """CartPole's constants broadcast to k members: (k,) rows, tau (4, k), thresholds (2, k)."""
+    """CartPole's constants broadcast to k members: (k,) rows, tau (4, k), thresholds (2, k); and per
+    member step's int64 one and time limit (k,), and a (k, 4) float32 scratch for the observations."""
 
     polemass_length: np.ndarray
     total_mass: np.ndarray
@@ -152,6 +153,9 @@ class _CartPoleConstants(NamedTuple):
     four_thirds: np.ndarray
     tau: np.ndarray
     thresholds: np.ndarray
+    one: np.ndarray
+    time_limit: np.ndarray
+    obs32: np.ndarray
 
 
 class CartPoleLockstep:
@@ -196,7 +200,9 @@ class CartPoleLockstep:
             row = [np.full(k, v) for v in (self._polemass_length, self._total_mass, self._gravity,
                                            self._masspole, self._length, 4.0 / 3.0)]
             constants = self._constant_arrays[k] = _CartPoleConstants(
-                *row, np.full((4, k), self._tau), np.repeat(self._thresholds, k, axis=1))
+                *row, np.full((4, k), self._tau), np.repeat(self._thresholds, k, axis=1),
+                np.ones(k, dtype=np.int64), np.full(k, self.max_episode_steps, dtype=np.int64),
+                np.zeros((k, 4), dtype=np.float32))
         return constants
 
     def _dynamics(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -249,10 +255,12 @@ class CartPoleLockstep:
         shared between calls: read it, do not modify it.
         """
         self.state, terminated = self._dynamics(self.state, np.asarray(actions))
-        self.elapsed += 1
-        truncated = self.elapsed >= self.max_episode_steps
+        c = self._constants(len(self.envs))
+        self.elapsed += c.one
+        truncated = self.elapsed >= c.time_limit
         # The single env returns np.array(state, dtype=float32); the learner receives it as float64.
-        out[:] = self.state.T.astype(np.float32)
+        c.obs32[...] = self.state.T
+        out[...] = c.obs32
         # Reward 1 for every step, the terminating one included (CartPole-v1's default reward).
         return self._rewards, terminated, truncated
 
