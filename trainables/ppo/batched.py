@@ -187,6 +187,10 @@ class _Policy:
 
     def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray], log_std: np.ndarray | None,
                  low: np.ndarray | None, high: np.ndarray | None) -> None:
+        # The biases as contiguous copies: a (S, 1, width) view into the flat parameters has a member
+        # stride of a whole network, and numpy's one-row addition with such an operand took 1.1 us
+        # against 0.4 us (2-3 us of a 13-16 us CartPole forward).
+        biases = [np.ascontiguousarray(b) for b in biases]
         self.weights, self.biases = weights, biases
         stack = weights[0].shape[0]
         self._hidden = [(w, b, np.empty((stack, 1, w.shape[2]), dtype=np.float32))
