@@ -300,6 +300,8 @@ def mujoco_lockstep_applies(env: gym.Env) -> bool:
     """True when ``env`` is Hopper-v5 or HalfCheetah-v5 as ``gym.make`` builds them: the plain v5 class
     (any keyword arguments), no rendering, a TimeLimit, and no wrapper that could change numbers."""
     base = env.unwrapped
+    if not type(base).__module__.startswith("gymnasium.envs.mujoco."):
+        return False  # without importing MuJoCo (about 20 MiB) for an env that is not one of its
     chain = _wrapper_chain(env)
     return (type(base) in _mujoco_classes()
             and base.render_mode is None
@@ -350,6 +352,9 @@ class MujocoLockstep:
                 tuple(base._healthy_angle_range) if hopper else None)
 
     def _bind(self) -> None:
+        import mujoco  # only the MuJoCo layer needs it (gymnasium's MuJoCo envs have imported it already)
+
+        self._mj_step, self._mj_rne = mujoco.mj_step, mujoco.mj_rnePostConstraint
         bases = [env.unwrapped for env in self.envs]
         self._sims = [(b.model, b.data) for b in bases]
         n, nq, nv = len(bases), bases[0].model.nq, bases[0].model.nv
@@ -372,9 +377,7 @@ class MujocoLockstep:
         """Step the members ``slots`` (all when None) with ``actions[slot]`` (float64 env actions); their
         next raw observations go into ``out[slot]``. The returned arrays are reused by the next call;
         entries of members not stepped hold stale values."""
-        import mujoco
-
-        mj_step, mj_rne = mujoco.mj_step, mujoco.mj_rnePostConstraint
+        mj_step, mj_rne = self._mj_step, self._mj_rne
         qpos, qvel, x_before, frame_skip = self._qpos, self._qvel, self._x_before, self._frame_skip
         sims = self._sims
         for i in range(len(sims)) if slots is None else slots:
