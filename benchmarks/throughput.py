@@ -199,11 +199,12 @@ def worker(job: dict[str, Any]) -> dict[str, Any]:
         raws.append(raw_sps(job["env_id"], job["raw_seconds"]))
     steps = trainer.env_steps * size
     trainer.close()
+    peak_rss = _rss_mib("VmHWM")  # the learner's peak, before the env layer's own measurement
     layer = layer_sps(job["env_id"], size, job["raw_seconds"] * 3) if job["learner"] == "batched" else None
     return {"steps": steps, "seconds": seconds, "phases": phases, "raw": sum(raws) / len(raws), "layer": layer,
             "raw_spread": (max(raws) - min(raws)) / (sum(raws) / len(raws)),
             "flops": update_flops(config, obs_dim, n_out, continuous) * steps / config.rollout_steps,
-            "peak_rss": _rss_mib("VmHWM"), "base_rss": base_rss}
+            "peak_rss": peak_rss, "base_rss": base_rss}
 
 
 def run_worker(job: dict[str, Any]) -> dict[str, Any]:

@@ -142,8 +142,8 @@ def _max_episode_steps(env: gym.Env) -> int:
 
 
 class _CartPoleConstants(NamedTuple):
-    """CartPole's constants broadcast to k members: (k,) rows, tau (4, k), thresholds (2, k); and per
-    member step's int64 one and time limit (k,), and a (k, 4) float32 scratch for the observations."""
+    """CartPole's constants broadcast to k members: (k,) rows, tau (4, k), thresholds (2, k); the int64
+    step increment and time limit (k,); a (k, 4) float32 scratch for the observations."""
 
     polemass_length: np.ndarray
     total_mass: np.ndarray
@@ -301,7 +301,7 @@ def mujoco_lockstep_applies(env: gym.Env) -> bool:
     (any keyword arguments), no rendering, a TimeLimit, and no wrapper that could change numbers."""
     base = env.unwrapped
     if not type(base).__module__.startswith("gymnasium.envs.mujoco."):
-        return False  # without importing MuJoCo (about 20 MiB) for an env that is not one of its
+        return False  # decided without importing MuJoCo (about 20 MiB) for every other env
     chain = _wrapper_chain(env)
     return (type(base) in _mujoco_classes()
             and base.render_mode is None
