@@ -205,8 +205,10 @@ class CartPoleLockstep:
                 np.zeros((k, 4), dtype=np.float32))
         return constants
 
-    def _dynamics(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One Euler step of state (4, k) under actions (k,) in {0, 1}: (new state (4, k), terminated (k,)).
+    def _dynamics(self, state: np.ndarray, actions: np.ndarray, c: _CartPoleConstants
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """One Euler step of state (4, k) under actions (k,) in {0, 1} with ``c = self._constants(k)``:
+        (new state (4, k), terminated (k,)).
 
         Every element is computed with CartPoleEnv.step's float64 operations in its order (a + b and
         a * b are commutative in IEEE arithmetic, so an operand may come first or second; np.square(x) is
@@ -214,7 +216,6 @@ class CartPoleLockstep:
         +-force_mag), the four Euler updates x + tau * x' are one array operation, and |x| > threshold is
         the env's x < -threshold or x > threshold.
         """
-        c = self._constants(state.shape[1])
         theta, theta_dot = state[2], state[3]
         costheta = np.cos(theta)
         sintheta = np.sin(theta)
@@ -254,8 +255,8 @@ class CartPoleLockstep:
         same), and a caller that names slots ignores the others' results. The rewards array returned is
         shared between calls: read it, do not modify it.
         """
-        self.state, terminated = self._dynamics(self.state, np.asarray(actions))
         c = self._constants(len(self.envs))
+        self.state, terminated = self._dynamics(self.state, np.asarray(actions), c)
         self.elapsed += c.one
         truncated = self.elapsed >= c.time_limit
         # The single env returns np.array(state, dtype=float32); the learner receives it as float64.
@@ -267,9 +268,9 @@ class CartPoleLockstep:
     def replay(self, slot: int, seed: int, actions: Sequence[Any]) -> np.ndarray:
         """Reset member ``slot`` with ``seed`` and take ``actions`` with the same dynamics."""
         obs = self.reset(slot, seed)
-        state = self.state[:, slot:slot + 1]
+        state, one = self.state[:, slot:slot + 1], self._constants(1)
         for action in actions:
-            state, _ = self._dynamics(state, np.asarray([action]))
+            state, _ = self._dynamics(state, np.asarray([action]), one)
         self.state[:, slot] = state[:, 0]
         self.elapsed[slot] = len(actions)
         return state[:, 0].astype(np.float32) if len(actions) else obs
@@ -332,6 +333,7 @@ class MujocoLockstep:
          self._healthy_reward, self._terminate_unhealthy, self._state_range, self._z_range,
          self._angle_range) = self._constants(base)
         self.max_episode_steps = _max_episode_steps(self.envs[0])
+        self.elapsed = np.zeros(len(self.envs), dtype=np.int64)
         self._bind()
 
     @classmethod
@@ -362,7 +364,6 @@ class MujocoLockstep:
         self._qvel = np.zeros((n, nv))
         self._x_before = np.zeros(n)
         self._terminated = np.zeros(n, dtype=bool)
-        self.elapsed = getattr(self, "elapsed", np.zeros(n, dtype=np.int64))
 
     def __len__(self) -> int:
         return len(self.envs)
