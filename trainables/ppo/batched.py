@@ -640,9 +640,15 @@ class SeedBatchTrainer:
                         squash: np.ndarray | None, lengths: np.ndarray) -> np.ndarray:
         """log pi(a | s) of the stored actions, (S, N) float32, for the members whose actor is ``params``."""
         out = self._rollout_forward(self._actor_layout, params, obs, lengths, self._rollout_ws)
-        log_std = self._actor_layout.views(params)[2]
+        return self._head_log_prob(params, out, actions, squash)
+
+    def _head_log_prob(self, params: np.ndarray, out: np.ndarray, actions: np.ndarray,
+                       squash: np.ndarray | None) -> np.ndarray:
+        """log pi(a | s), (S, N) float32, from the actor's outputs ``out`` (S, N, out) (logits or means)
+        of the members whose actor is ``params`` (the continuous head's log-std is a parameter)."""
         if self.continuous:
             assert squash is not None
+            log_std = self._actor_layout.views(params)[2]
             return TanhGaussianHead.log_prob(out, log_std, actions, squash, self._log_half_range_sum)
         return CategoricalHead.log_prob(out, actions)
 
@@ -658,12 +664,7 @@ class SeedBatchTrainer:
         # The acting forward already gave each stored transition's logits or means (the parameters do not
         # change during a rollout): the same values as a batched forward up to rounding (a one-row GEMV
         # against a many-row GEMM), so a second actor pass over the rollout is not needed.
-        if self.continuous:
-            log_std = self._actor_layout.views(self._actor_params)[2]
-            old_log_prob = TanhGaussianHead.log_prob(rollouts.policy_out, log_std, rollouts.actions, squash,
-                                                     self._log_half_range_sum)
-        else:
-            old_log_prob = CategoricalHead.log_prob(rollouts.policy_out, rollouts.actions)
+        old_log_prob = self._head_log_prob(self._actor_params, rollouts.policy_out, rollouts.actions, squash)
         values = self._rollout_forward(self._critic_layout, self._critic_params, rollouts.obs,
                                        rollouts.lengths, self._rollout_ws)[..., 0].astype(np.float64)
         cw, cb, _ = self._critic_layout.views(self._critic_params)
