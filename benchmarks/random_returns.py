@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from study.margins import ENV_FACTS, RANDOM_EPISODES, RANDOM_SEED, measure_random_return  # noqa: E402
+from analysis.margins import ENV_FACTS, RANDOM_EPISODES, RANDOM_SEED, measure_random_return  # noqa: E402
 
 ENVS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3", "HalfCheetah-v5", "Hopper-v5")
 

@@ -41,9 +41,9 @@ from scipy import stats
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from study.margins import EnvFacts, Margins  # noqa: E402
-from study.threshold import (  # noqa: E402
-    History, RunKey, SeedRun, ThresholdWarning, Verdict, analyse, welch_interval,
+from analysis.margins import EnvFacts, Margins  # noqa: E402
+from analysis import (  # noqa: E402
+    History, RunKey, SeedRun, ThresholdWarning, Verdict, analyse, difference_interval,
 )
 from trainables.ppo.metrics import EVAL_RETURN, RETURN_MEAN, STABILITY_METRICS  # noqa: E402
 
@@ -214,7 +214,7 @@ def table_3(studies: int) -> None:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")  # degenerate resamples at n = 3
                     for level, key in ((0.9, "90"), (0.95, "95")):
-                        w = welch_interval(a, b, level)
+                        w = difference_interval(a, b, level)
                         hits["w" + key] += w.low <= 0.0 <= w.high
                         lo, hi = bootstrap_interval(a, b, level, seed=i)
                         hits["b" + key] += lo <= 0.0 <= hi

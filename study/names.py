@@ -6,7 +6,8 @@ docs/mlflow.md describes the layout; in short:
 - One parent run per stage (tag ``role=stage``, ``stage=tune|threshold``), run name = the stage; at the
   end it holds the stage's summary metrics (trials, seed_runs, env_steps, wall_time_s, best_eval_return,
   failed_trials, diverged_seeds) and its status (FINISHED, or FAILED with tag ``error``); the threshold
-  stage run also records what its analysis uses (``PARAM_MARGINS``, ``PARAM_ALPHA``, ``PARAM_LOOKS``).
+  stage run also records what its analysis uses (``PARAM_MARGINS``, ``PARAM_ALPHA``, ``PARAM_LOOKS``,
+  ``PARAM_KL_ESTIMATE``, ``PARAM_MAX_SEEDS``).
 - One nested run per (trial, seed) (tag ``role=trial``; ``mlflow.parentRunId`` = its stage run), named
   for what it is (``threshold p=0.75 seed=3``, ``tune p=0.75 epochs=8 d_model=96 #a1b2c seed=0``), with
   the fully resolved PPOConfig as params (config names; p written as in the tags), tags ``env_id``,
@@ -61,6 +62,10 @@ PARAM_ALPHA = "analysis.alpha"
 """Param of the threshold stage run: the overall error rate alpha."""
 PARAM_LOOKS = "analysis.looks"
 """Param of the threshold stage run: the planned looks (seed waves) alpha is split over."""
+PARAM_KL_ESTIMATE = "analysis.kl_estimate"
+"""Param of the threshold stage run: which logged KL the kl criteria judge (kl_after or kl)."""
+PARAM_MAX_SEEDS = "analysis.max_seeds"
+"""Param of the threshold stage run: the plan's largest seeds per p (seeds-needed figures above it are flagged)."""
 
 TAG_P_STAR = "p_star"
 """Tag and metric of p* on the analysis run (``p_star_<env>`` when the study has several envs)."""

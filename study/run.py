@@ -411,20 +411,21 @@ def _end_running(ctx: Any, stages: tuple[str, ...], status: str, reason: str) ->
 
 
 def _report(spec: StudySpec, tracking_uri: str) -> None:
-    """The threshold analysis (study.report) of the study's experiment; its warnings as ``warning:`` lines."""
+    """The threshold analysis (analysis.report) of the study's experiment; its warnings as ``warning:`` lines."""
     import warnings
 
     from mlflow.exceptions import MlflowException
 
-    from study.report import default_out_dir, write_report
-    from study.threshold import ThresholdWarning
+    from analysis import ThresholdWarning
+    from analysis.report import default_out_dir, write_report
 
     th = spec.threshold
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", ThresholdWarning)
             result = write_report(spec.name, tracking_uri, default_out_dir(spec.name),
-                                  margins=th.margins if th else None, looks=th.seeds.looks if th else 1)
+                                  margins=th.margins if th else None, looks=th.seeds.looks if th else 1,
+                                  **({"kl_estimate": th.kl_estimate, "max_seeds": th.seeds.max} if th else {}))
     except ValueError as exc:  # ReportError / ThresholdError: the runs are kept; say why there is no report
         print(f"warning: no threshold report: {exc}", file=sys.stderr)
         return

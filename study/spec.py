@@ -28,7 +28,8 @@ preset and the defaults below. Every key::
             "seeds": {"initial": 5, "step": 5, "max": 20},              # the default; or a list [0, 1, 2]
             "settings": "baseline",            # baseline (default) | paper_table | per_p
             "arms": ["subsample", "steps_matched"],  # default ["subsample"]; the control at every p < 1
-            "margins": {"eval_return": 0.1},   # overrides of the declared margins (study.margins)
+            "margins": {"eval_return": 0.1},   # overrides of the declared margins (analysis.margins)
+            "kl_estimate": "kl_after",         # the KL the kl criteria judge: kl_after (default) | kl
         },
     }
 
@@ -54,7 +55,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from study.margins import MarginError, Margins
+from analysis.margins import MarginError, Margins
+from analysis.model import DEFAULT_KL_ESTIMATE, KL_ESTIMATES
 from trainables.ppo.config import ConfigError, PPOConfig, check_fraction, closest_hint, config_keys
 from trainables.trial_config import resolve_config
 
@@ -203,9 +205,11 @@ class ThresholdStageSpec:
     settings: str = "baseline"
     """baseline, paper_table or per_p (module docstring)."""
     margins: Margins = field(default_factory=Margins)
-    """The declared margins (``study.margins`` defaults, with the file's overrides)."""
+    """The declared margins (``analysis.margins`` defaults, with the file's overrides)."""
     arms: tuple[str, ...] = ("subsample",)
     """``subsample`` and optionally ``steps_matched`` (run at every p < 1 beside it)."""
+    kl_estimate: str = DEFAULT_KL_ESTIMATE
+    """The logged KL the kl criteria judge (analysis.model.KL_ESTIMATES)."""
 
     def cells(self, ps: tuple[float, ...] | list[float]) -> list[dict[str, Any]]:
         """The grid cells (config names) of these p values: every p, and the control at every p < 1."""
@@ -471,7 +475,7 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
     threshold_spec = None
     if "threshold" in data:
         th = _Reader(path, "threshold", data["threshold"], ("p_grid", "seeds", "budget_steps", "settings",
-                                                             "margins", "arms"), sources)
+                                                             "margins", "arms", "kl_estimate"), sources)
         grid = th.get("p_grid", (list, tuple), list(DEFAULT_P_GRID), check=lambda v: len(v) > 0,
                       rule="a non-empty list of p")
         for p in grid:
@@ -504,7 +508,10 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
         if seeds.max < 3:
             spec_warnings.append(f"threshold: {seeds.max} seed(s) per p; every verdict needs at least 3 seeds "
                                  "on each side and will say 'insufficient'")
-        threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, margins, tuple(arms))
+        kl_estimate = th.get("kl_estimate", str, DEFAULT_KL_ESTIMATE, check=lambda v: v in KL_ESTIMATES,
+                             rule=f"one of {', '.join(KL_ESTIMATES)}")
+        threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, margins, tuple(arms),
+                                            kl_estimate)
 
     tune_spec = None
     if "tune" in data:

@@ -540,15 +540,15 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
     good): a warning line says why and the stage adds no more waves (``--resume`` retries the failed
     trials, then goes on).
 
-    The same analysis as the final report (``study.threshold``, the study's margins), with alpha split
+    The same analysis as the final report (``analysis``, the study's margins), with alpha split
     over the planned looks (``SeedPlan.looks``), so each look is one of the looks the report's method
     section counts.
     """
     from mlflow.tracking import MlflowClient
 
-    from study.margins import env_facts
-    from study.report import load_threshold_runs
-    from study.threshold import analyse, open_p
+    from analysis import analyse, open_p
+    from analysis.loader import load_threshold_runs
+    from analysis.margins import env_facts
 
     th = ctx.spec.threshold
     assert th is not None
@@ -558,7 +558,8 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
             warnings.simplefilter("ignore")  # the final report lists what the analysis warns about
             loaded = load_threshold_runs(client, client.get_experiment(ctx.experiment_id), stage_run_id)
             envs = sorted({key.env_id for key in loaded.runs})
-            analysis = analyse(loaded.runs, {e: env_facts(e) for e in envs}, th.margins, looks=th.seeds.looks)
+            analysis = analyse(loaded.runs, {e: env_facts(e) for e in envs}, th.margins, looks=th.seeds.looks,
+                               kl_estimate=th.kl_estimate, max_seeds=th.seeds.max)
     except ValueError as exc:  # ReportError, ThresholdError, MarginError: the runs so far cannot be analysed
         print(f"[threshold] warning: no analysis before wave {k + 1} ({exc}); no more waves are added")
         return None
@@ -582,7 +583,7 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
     """
     from ray import tune
 
-    from study.report import AnalysisSettings
+    from analysis.loader import AnalysisSettings
 
     spec, th = ctx.spec, ctx.spec.threshold
     assert th is not None
@@ -597,7 +598,8 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
     run = _stage_run(ctx, N.STAGE_THRESHOLD, plan, {
         "p_grid": list(th.p_grid), "seeds": th.seeds.describe(), "budget_steps": th.budget_steps,
         "settings": th.settings, "arms": list(th.arms), "seeds_per_trial": spec.seeds_per_trial,
-        **AnalysisSettings(th.margins, looks=th.seeds.looks).to_params()})
+        **AnalysisSettings(th.margins, looks=th.seeds.looks, kl_estimate=th.kl_estimate,
+                           max_seeds=th.seeds.max).to_params()})
     started = time.monotonic()
     session_results: list[Any] = []
     if next_open is None:

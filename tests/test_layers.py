@@ -36,9 +36,10 @@ CORE = sorted((ROOT / "trainables" / "ppo").glob("*.py"))
 @pytest.mark.parametrize(("paths", "forbidden"), [
     (CORE, ("ray", "mlflow", "optuna", "study", "trainables.tune_trainable", "trainables.trial_config")),
     ([ROOT / "trainables" / "trial_config.py"], ("ray", "mlflow", "optuna", "study", "trainables.tune_trainable")),
-    ([ROOT / "study" / "threshold.py"], ("ray", "mlflow", "optuna", "torch", "trainables.tune_trainable")),
+    ([ROOT / "analysis" / f"{m}.py" for m in ("model", "margins", "statistics", "criteria", "walk", "summary")],
+     ("ray", "mlflow", "optuna", "torch", "matplotlib", "trainables.tune_trainable", "study.tracking")),
     ([ROOT / "study" / "spec.py", ROOT / "study" / "state.py"], ("ray", "mlflow", "optuna")),
-], ids=["core", "trial_config", "threshold", "spec-and-state"])
+], ids=["core", "trial_config", "analysis-statistics", "spec-and-state"])
 def test_layer_imports(paths: list[Path], forbidden: tuple[str, ...]) -> None:
     assert paths and all(p.exists() for p in paths)
     assert offending(paths, forbidden) == []

@@ -17,8 +17,8 @@ from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
 from study import names
-from study.margins import ENV_FACTS, EnvFacts
-from study.report import (
+from analysis.margins import ENV_FACTS, EnvFacts
+from analysis.report import (
     ReportResult, analysis_runs, find_experiment, grid_metrics, main, write_report,
 )
 from trainables.ppo.metrics import (
@@ -165,18 +165,21 @@ def test_report_finds_the_known_p_star(study_report: tuple[ReportResult, list[st
     assert env.n_seeds == {1.0: 5, 0.9: 5, 0.8: 5, 0.7: 5, 0.65: 5, 0.5: 6}  # extra runs were not read
     assert env.facts == ENV_FACTS[ENV]
     text = result.report_path.read_text()
-    assert re.search(r"^\| CartPole-v1 \| 0\.7 \| \[0\.65, 0\.7\] \| p = 0\.65: entropy level_tail different"
-                     r"[^|]* \| 0\.75 \|$", text, re.M), text[:2000]
-    assert re.search(r"^\| 0\.65 \| entropy \| level_tail \(deciding\) \| different \|", text, re.M)
+    assert re.search(r"^\| CartPole-v1 \| 0\.7 \| \(0\.65, 0\.7\]: p\* = 0\.7, p = 0\.65 shown different \(Holm\) "
+                     r"\| kl [\d.]+, entropy 0\.7, [^|]* \| p = 0\.65: entropy level_tail different[^|]* \| 0\.75 \|$",
+                     text, re.M), text[:2000]
+    assert re.search(r"^\| 0\.65 \| entropy \| level_tail \(deciding\) \| different \(Holm\) \|", text, re.M)
+    assert "| entropy | 0.7 | p = 0.65: level_tail different | not tested |" in text  # its own walk
 
 
 def test_method_section_states_the_margins_and_alpha_used(study_report: tuple[ReportResult, list[str]]) -> None:
     text = study_report[0].report_path.read_text()
     assert "at level 0.9 (two one-sided tests at 0.05)" in text
     assert "1 look (a fixed seed list): alpha is not split" in text
-    assert "| kl | level (log ratio) | factor 1.5 either way: log(1.5) = 0.4055 |" in text
+    assert "| kl | level (ratio of means, Fieller) | factor 1.5 either way: log(1.5) = 0.4055 |" in text
+    assert "The kl criteria judge `kl_after`" in text
     assert "| eval_return | final_return (a drop hurts) | 0.1 x (baseline final return - random return) |" in text
-    assert "random-policy return 23.68 (from the table in study/margins.py)" in text
+    assert "random-policy return 23.68 (from the table in analysis/margins.py); return range 0 to 500" in text
     assert re.search(r"windows \(env_steps\): final \[48000, 60000\]; tail \[30000, 60000\]; learning \[0, \d+\]",
                      text)
 
@@ -208,9 +211,9 @@ def test_summary_json_is_the_analysis_summary(study_report: tuple[ReportResult, 
 def test_mechanism_inputs_and_the_steps_matched_arm_are_shown(study_report: tuple[ReportResult, list[str]]) -> None:
     text = study_report[0].report_path.read_text()
     assert "### Mechanism inputs (not judged)" in text
-    assert "| p | kl_after | entropy_squashed | grad_noise_scale |" in text
+    assert "| p | kl | entropy_squashed | grad_noise_scale |" in text  # kl_after is judged: the in-update kl is shown
     assert "B_simple / T at p = 1: 0.25 [0.25, 0.25] (B_simple 250, T = rollout_steps 1000), beside p* = 0.7" in text
-    assert "### steps_matched arm" in text
+    assert "### Control arms" in text and "| p | subsample | steps_matched |" in text
     assert re.search(r"^\| 0\.7 \| [\d.]+ \[[\d.]+, [\d.]+\] \(5\) \| [\d.]+ \[[\d.]+, [\d.]+\] \(3\) \|$", text, re.M)
     assert re.search(r"^\| 0\.9 \| [\d.]+ \[[\d.]+, [\d.]+\] \(5\) \| - \|$", text, re.M)
 
@@ -247,7 +250,7 @@ def test_analysis_run_is_nested_holds_p_star_and_the_files(
     assert run.data.tags[names.TAG_STAGE] == names.STAGE_THRESHOLD
     assert run.data.tags[names.TAG_PARENT] == store[2]  # the stage run whose trials it analysed
     assert run.data.tags["p_star"] == "0.7" and run.data.metrics["p_star"] == 0.7
-    assert "| CartPole-v1 | 0.7 | [0.65, 0.7] |" in run.data.tags[names.TAG_NOTE]
+    assert "| CartPole-v1 | 0.7 | (0.65, 0.7]: p* = 0.7, p = 0.65 shown different (Holm) |" in run.data.tags[names.TAG_NOTE]
     assert run.info.run_name == "analysis" and run.info.status == "FINISHED"
     artifacts = {a.path for a in client.list_artifacts(result.analysis_run_id)}
     assert artifacts == {"report.md", "summary.json", "CartPole-v1_curves.png", "CartPole-v1_verdicts.png"}
@@ -314,7 +317,8 @@ def test_two_seeds_warn_and_still_write_an_insufficient_report(
     assert main(["--tracking-uri", uri]) == 0  # the only experiment with threshold runs; default --out
     captured = capsys.readouterr()
     assert "warning: env 'CartPole-v1': a verdict needs >= 3 seeds per side (p=1: 2, p=0.75: 2 seed(s))" in captured.err
-    summary_row = r"^CartPole-v1\s+1\s+\[none, 1\]\s+p = 0\.75: \w+ \w+ insufficient .*\s+0\.75$"
+    summary_row = (r"^CartPole-v1\s+1\s+no p < 1 shown equivalent; no p shown different \(Holm\)\s+kl 1, .*"
+                   r"p = 0\.75: \w+ \w+ insufficient .*\s+0\.75$")
     assert re.search(summary_row, captured.out, re.M), captured.out
     out = tmp_path / "reports" / "few"
     assert (out / "report.md").is_file() and (out / "CartPole-v1_verdicts.png").is_file()
@@ -364,15 +368,15 @@ def test_a_report_replaces_only_the_analysis_runs_of_the_stage_run_it_analyses(e
 def test_a_report_by_hand_uses_the_settings_the_stage_run_recorded(
     empty_db: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from study.margins import Margins
-    from study.report import AnalysisSettings
+    from analysis.margins import Margins
+    from analysis.loader import AnalysisSettings
 
     uri = _copy_store(empty_db, tmp_path)
     client = MlflowClient(tracking_uri=uri)
     exp_id, _ = log_threshold_study(client, tmp_path, "recorded", (1.0, 0.9), n_seeds=3)
     # Without recorded settings: the defaults, and a note that says so.
     assert main(["--tracking-uri", uri, "--experiment", "recorded", "--out", str(tmp_path / "r0")]) == 0
-    assert "records no analysis settings; using the default margins, alpha 0.05 and 1 look" in capsys.readouterr().out
+    assert "records no analysis settings; using the default margins, alpha 0.05, 1 look and kl_after" in capsys.readouterr().out
     settings = AnalysisSettings(Margins(eval_return=0.2, kl=2.0), alpha=0.05, looks=3)
     _second_stage(client, exp_id, (1.0, 0.9), n_seeds=3, params=settings.to_params())
     assert main(["--tracking-uri", uri, "--experiment", "recorded", "--out", str(tmp_path / "r1")]) == 0

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from study.margins import EnvFacts, Margins
-from study.threshold import (
+from analysis.margins import EnvFacts, Margins
+from analysis import (
     Harm, History, RunKey, SeedRun, ThresholdError, ThresholdWarning, Verdict, Windows, analyse, combine,
-    decide, open_p, variability, welch_interval,
+    decide, open_p, variability, difference_interval,
 )
 from threshold_helpers import ENTROPY, ENV, EVAL_RETURN, FACTS, KL, PS, synthetic_runs
-from trainables.ppo.metrics import STABILITY_METRICS
+from trainables.ppo.metrics import KL_AFTER, STABILITY_METRICS
 
 
 def quiet_analyse(runs: dict[RunKey, SeedRun], **kwargs: object):  # type: ignore[no-untyped-def]
@@ -50,13 +50,16 @@ def test_entropy_drift_below_07_stops_the_walk_there() -> None:
 
 
 def test_kl_noisier_below_08_is_caught_by_variability() -> None:
-    env = quiet_analyse(synthetic_runs(5, n_seeds=10, noise_factor=lambda p: 2.0 if p < 0.8 else 1.0)).envs[ENV]
+    # Noise 0.1 per update: above the resolution floor (0.1 x the kl level margin, about 0.03 here).
+    env = quiet_analyse(synthetic_runs(5, n_seeds=10, noise_sd=0.1,
+                                       noise_factor=lambda p: 2.0 if p < 0.8 else 1.0)).envs[ENV]
     assert (env.p_star, env.stop_p, env.stop_metric) == (0.8, 0.75, KL), env.stop_reason
     tail = next(c for c in env.verdicts[(0.75, KL)].criteria if c.name == "variability_tail")
     assert tail.verdict is Verdict.DIFFERENT and tail.scale == "log ratio"
     assert tail.estimate == pytest.approx(math.log(2.0), abs=0.08)
     # A steadier kl (half the noise) is never held against p.
-    env = quiet_analyse(synthetic_runs(6, n_seeds=10, noise_factor=lambda p: 0.5 if p < 1 else 1.0)).envs[ENV]
+    env = quiet_analyse(synthetic_runs(6, n_seeds=10, noise_sd=0.1,
+                                       noise_factor=lambda p: 0.5 if p < 1 else 1.0)).envs[ENV]
     assert all(env.verdicts[(p, KL)].verdict is Verdict.EQUIVALENT for p in env.p_values)
 
 
@@ -127,19 +130,26 @@ def test_looks_split_alpha_and_widen_every_interval() -> None:
     assert (b.ci_high - b.ci_low) == pytest.approx((a.ci_high - a.ci_low) * ratio, rel=1e-9)
 
 
-def test_welch_interval_and_decide_by_hand() -> None:
-    x, y = np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0, 8.0])
-    ci = welch_interval(x, y, 0.9)
-    a, b = 1.0 / 3, (20.0 / 3) / 4  # var/n per side
-    df = (a + b) ** 2 / (a * a / 2 + b * b / 3)
+def test_difference_interval_and_decide_by_hand() -> None:
+    x, y = np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0])
+    ci = difference_interval(x, y, 0.9)
+    a, b = 1.0 / 3, 4.0 / 3  # var/n per side
+    df = (a + b) ** 2 / (a * a / 2 + b * b / 2)
     half = stats.t.ppf(0.95, df) * math.sqrt(a + b)
-    assert (ci.estimate, ci.df) == (pytest.approx(-3.0), pytest.approx(df))
-    assert (ci.low, ci.high) == (pytest.approx(-3.0 - half), pytest.approx(-3.0 + half))
-    # scipy's Welch test agrees on the degrees of freedom and the standard error.
+    assert (ci.estimate, ci.df) == (pytest.approx(-2.0), pytest.approx(df))
+    assert (ci.low, ci.high) == (pytest.approx(-2.0 - half), pytest.approx(-2.0 + half))
+    # scipy's Welch test agrees on the degrees of freedom and the standard error (equal counts).
     res = stats.ttest_ind(x, y, equal_var=False)
-    assert res.df == pytest.approx(df) and res.statistic == pytest.approx(-3.0 / math.sqrt(a + b))
-    # Zero noise: the interval is the point.
-    assert welch_interval(np.full(3, 5.0), np.full(3, 5.0), 0.9)[:3] == (0.0, 0.0, 0.0)
+    assert res.df == pytest.approx(df) and res.statistic == pytest.approx(-2.0 / math.sqrt(a + b))
+    # Unequal counts: Hsu's df, min(n) - 1, with the same standard error.
+    y4 = np.array([2.0, 4.0, 6.0, 8.0])
+    ci4 = difference_interval(x, y4, 0.9)
+    se4 = math.sqrt(1.0 / 3 + (20.0 / 3) / 4)
+    assert ci4.df == 2.0 and ci4.high - ci4.estimate == pytest.approx(stats.t.ppf(0.95, 2) * se4)
+    # Zero noise without a floor: the interval is the point; with a floor it is not.
+    assert difference_interval(np.full(3, 5.0), np.full(3, 5.0), 0.9)[:3] == (0.0, 0.0, 0.0)
+    floored = difference_interval(np.full(3, 5.0), np.full(3, 5.0), 0.9, sd_floor=0.1)
+    assert floored.low == pytest.approx(-stats.t.ppf(0.95, 4) * 0.1 * math.sqrt(2 / 3))
     m = 1.0
     assert decide(-0.5, 0.5, m, Harm.BOTH) is Verdict.EQUIVALENT
     assert decide(-1.5, 0.5, m, Harm.BOTH) is Verdict.INCONCLUSIVE
@@ -204,12 +214,13 @@ def test_bad_arguments_are_clear_errors() -> None:
         analyse({RunKey(ENV, 1.0, 0): {KL: History(np.zeros(1), np.zeros(1))}}, FACTS)  # type: ignore[dict-item]
 
 
-def test_metric_missing_everywhere_is_insufficient_not_an_error() -> None:
-    runs = {k: SeedRun({m: h for m, h in r.histories.items() if m != KL}) for k, r in
+def test_metric_missing_everywhere_is_not_decidable_not_an_error() -> None:
+    runs = {k: SeedRun({m: h for m, h in r.histories.items() if m not in (KL, KL_AFTER)}) for k, r in
             synthetic_runs(0, ps=(1.0, 0.9), n_seeds=4).items()}
-    with pytest.warns(ThresholdWarning, match=r"metric 'kl' is missing from every run"):
+    with pytest.warns(ThresholdWarning, match=r"metric 'kl_after' is missing from every run"):
         env = analyse(runs, FACTS).envs[ENV]
-    assert env.verdicts[(0.9, KL)].verdict is Verdict.INSUFFICIENT
+    assert env.verdicts[(0.9, KL)].verdict is Verdict.NOT_DECIDABLE
+    assert open_p(env) == ()  # more seeds cannot bring a metric nobody logged
     assert env.stop_metric == KL and env.p_star == 1.0
 
 

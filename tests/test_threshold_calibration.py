@@ -4,7 +4,7 @@ Monte-Carlo bound: a rate whose true value is at most alpha, estimated from N in
 below alpha + 3 sqrt(alpha (1 - alpha) / N) with probability 0.9987 (normal approximation of the
 binomial), so a correct rule fails one of these tests about once in 700 runs; the seeds are fixed, so
 in practice the outcome is fixed too. Criterion-level simulations use the rule's own interval and
-decision (welch_interval, decide: exactly what analyse applies to each criterion); whole studies go
+decision (difference_interval, decide: exactly what analyse applies to each criterion); whole studies go
 through analyse.
 """
 
@@ -19,8 +19,8 @@ import pytest
 from benchmarks.threshold_calibration import ENV as SIM_ENV
 from benchmarks.threshold_calibration import FACTS as SIM_FACTS
 from benchmarks.threshold_calibration import grid_study
-from study.margins import Margins
-from study.threshold import Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, welch_interval
+from analysis.margins import Margins
+from analysis import Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, difference_interval
 from threshold_helpers import ENV, FACTS, synthetic_runs
 
 ALPHA = 0.05
@@ -38,7 +38,7 @@ def return_verdicts(n: int, sd: float, drop: float, studies: int, seed: int, alp
     for _ in range(studies):
         base, test = rng.normal(1.0, sd, n), rng.normal(1.0 - drop, sd, n)
         margin = 0.1 * float(np.mean(base))  # Margins().return_margin with random return 0
-        ci = welch_interval(test, base, 1.0 - 2.0 * alpha)
+        ci = difference_interval(test, base, 1.0 - 2.0 * alpha)
         out.append(decide(ci.low, ci.high, margin, Harm.DECREASE))
     return out
 
@@ -61,7 +61,7 @@ def test_noise_too_large_for_the_seeds_never_turns_into_equivalence(n: int) -> N
     rng = np.random.default_rng(7 + n)
     level = []
     for _ in range(studies):
-        ci = welch_interval(rng.normal(0.0, 0.3, n), rng.normal(0.0, 0.3, n), 1.0 - 2.0 * ALPHA)
+        ci = difference_interval(rng.normal(0.0, 0.3, n), rng.normal(0.0, 0.3, n), 1.0 - 2.0 * ALPHA)
         level.append(decide(ci.low, ci.high, 0.1, Harm.BOTH))
     assert level.count(Verdict.EQUIVALENT) / studies <= mc_bound(ALPHA, studies)
     assert level.count(Verdict.INCONCLUSIVE) / studies > 0.95

@@ -7,8 +7,8 @@ import warnings
 import numpy as np
 import pytest
 
-from study.margins import ENV_FACTS, EnvFacts, env_facts
-from study.threshold import History, RunKey, SeedRun, Span, ThresholdWarning, Verdict, analyse, final_return
+from analysis.margins import ENV_FACTS, EnvFacts, env_facts
+from analysis import History, RunKey, SeedRun, Span, ThresholdWarning, Verdict, analyse, final_return
 from threshold_helpers import ENV, FACTS, synthetic_runs
 from trainables.ppo.metrics import EVAL_RETURN
 
@@ -96,7 +96,8 @@ def test_negative_returns_get_a_margin_from_the_gap_over_random() -> None:
     assert close.margin == pytest.approx(41.708)
     assert close.verdict is Verdict.EQUIVALENT  # 20 worse: within 41.7
     assert far.verdict is Verdict.DIFFERENT  # 70 worse: beyond it
-    # A baseline no better than random has no return margin: insufficient, said so.
+    # A baseline no better than random has no return margin: not decidable (no number of seeds
+    # settles it), said so.
     runs = eval_only_runs("Acrobot-v1", {1.0: [-500.0, -499.0, -498.0], 0.9: [-500.0] * 3})
     v = judge_return(runs, facts, "Acrobot-v1", 0.9)
-    assert v.verdict is Verdict.INSUFFICIENT and "does not beat the random policy" in v.deciding.note
+    assert v.verdict is Verdict.NOT_DECIDABLE and "does not beat the random policy" in v.deciding.note

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from study.margins import EnvFacts
-from study.threshold import History, RunKey, SeedRun, ThresholdWarning, Verdict, analyse
+from analysis.margins import EnvFacts
+from analysis import History, RunKey, SeedRun, ThresholdWarning, Verdict, analyse
 from threshold_helpers import ENV, STEP, T, synthetic_runs
 from trainables.ppo.metrics import EVAL_RETURN, KL
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from study.margins import ENV_FACTS, EnvFacts, MarginError, Margins, env_facts, measure_random_return
+from analysis.margins import ENV_FACTS, EnvFacts, MarginError, Margins, env_facts, measure_random_return
 from trainables.ppo.metrics import CRITIC_LOSS, ENTROPY, EXPLAINED_VARIANCE, KL, VALUE_BIAS
 
 WHERE = "hopper.py: threshold.margins"
@@ -16,7 +16,7 @@ def test_defaults_are_the_declared_ones() -> None:
     m = Margins()
     assert m.to_dict() == {"eval_return": 0.1, "kl": 1.5, "critic_loss": 1.5, "entropy": 0.05,
                            "explained_variance": 0.1, "value_bias": 0.05, "value_bias_fallback": None,
-                           "variability": 1.25}
+                           "variability": 1.25, "resolution": 0.1}
     facts = EnvFacts(random_return=-100.0, action_dims=3)
     assert m.return_margin(500.0, -100.0) == pytest.approx(60.0)  # 10% of the gap over random
     assert math.isnan(m.return_margin(-120.0, -100.0))  # no better than random: no margin
@@ -41,7 +41,7 @@ def test_from_dict_reads_a_study_files_margins() -> None:
     ({"kll": 2.0}, r"^hopper\.py: threshold\.margins: unknown margin 'kll'; did you mean 'kl'\?$"),
     ({"explained_var": 0.2}, r"unknown margin 'explained_var'; did you mean 'explained_variance'\?"),
     ({"zzz": 1}, r"unknown margin 'zzz'; valid margins are: eval_return, kl, critic_loss, entropy, "
-                 r"explained_variance, value_bias, value_bias_fallback, variability$"),
+                 r"explained_variance, value_bias, value_bias_fallback, variability, resolution$"),
     ({"kl": 0.8}, r"^hopper\.py: threshold\.margins: margin 'kl' = 0\.8 is out of range: a factor > 1$"),
     ({"eval_return": 10}, r"margin 'eval_return' = 10\.0 is out of range: a fraction of the baseline's gap "
                           r"over random, strictly between 0 and 1"),

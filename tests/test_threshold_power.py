@@ -8,8 +8,8 @@ import warnings
 import numpy as np
 import pytest
 
-from study.threshold import (
-    SEEDS_CAP, Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, seeds_needed, welch_interval,
+from analysis import (
+    SEEDS_CAP, Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, seeds_needed, difference_interval,
 )
 from threshold_helpers import ENV, EVAL_RETURN, FACTS, synthetic_runs
 
@@ -22,7 +22,7 @@ def test_one_sided_case_matches_the_textbook_sample_size() -> None:
     assert needed.n == 51
     assert criterion_power(-0.5, 1.0, 1.0, 1.0, 50, Harm.DECREASE, 0.05) < 0.8
     assert criterion_power(-0.5, 1.0, 1.0, 1.0, 51, Harm.DECREASE, 0.05) >= 0.8
-    assert "80% power to show equivalent if the true difference is the estimate -0.5" in needed.note
+    assert "80% power to show equivalent if the true difference is -0.5" in needed.note
     # The same for variability, mirrored (an increase hurts).
     assert seeds_needed(0.5, 1.0, 1.0, 1.0, Harm.INCREASE, alpha=0.05).n == 51
 
@@ -34,7 +34,7 @@ def simulated_power(delta: float, margin: float, sd: float, n: int, harm: Harm, 
     hits = 0
     for _ in range(studies):
         a, b = rng.normal(delta, sd, n), rng.normal(0.0, sd, n)
-        ci = welch_interval(a, b, 1.0 - 2.0 * alpha)
+        ci = difference_interval(a, b, 1.0 - 2.0 * alpha)
         hits += decide(ci.low, ci.high, margin, harm) is goal
     return hits / studies
 

@@ -7,7 +7,7 @@ import warnings
 
 import pytest
 
-from study.threshold import ThresholdWarning, analyse
+from analysis import ThresholdWarning, analyse
 from threshold_helpers import ENV, FACTS, synthetic_runs
 from trainables.ppo.metrics import STABILITY_METRICS
 

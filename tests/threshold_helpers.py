@@ -4,6 +4,7 @@ Every run has the six stability metrics and return_mean over T updates of 1000 e
 
 - kl, entropy, explained_variance, value_bias, critic_loss: level 1 - 0.5 x ramp (a slow trend) + a
   per-seed offset (SD ``offset_sd``) + white noise (SD ``noise_sd``, varying 2% across seeds);
+- kl_after: the same series as kl (the analysis judges kl_after by default);
 - return_mean: 50 + the same kind of noise (value_bias margin 0.05 x 50 = 2.5);
 - eval_return: an evaluation every ``EVAL_EVERY`` updates, a learning curve rising linearly from 0 to
   100 over the first 40% of training, then flat, times (1 - return_drop(p)), plus a per-seed offset
@@ -19,10 +20,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from study.margins import EnvFacts
-from study.threshold import History, RunKey, SeedRun
+from analysis.margins import EnvFacts
+from analysis import History, RunKey, SeedRun
 from trainables.ppo.metrics import (
-    CRITIC_LOSS, ENTROPY, EVAL_RETURN, EXPLAINED_VARIANCE, KL, RETURN_MEAN, STABILITY_METRICS, VALUE_BIAS,
+    CRITIC_LOSS, ENTROPY, EVAL_RETURN, EXPLAINED_VARIANCE, KL, KL_AFTER, RETURN_MEAN, STABILITY_METRICS, VALUE_BIAS,
 )
 
 ENV = "Synth-v0"
@@ -82,6 +83,7 @@ def synthetic_runs(
                 if metric == ENTROPY:
                     values = values + entropy_drift(p) * ramp
                 h[metric] = History(steps, values)
+            h[KL_AFTER] = h[KL]  # the KL the analysis judges by default: here the same series
             h[RETURN_MEAN] = History(steps, 50.0 + rng.normal(0.0, 1.0, n_updates))
             curve = eval_curve(eval_steps, budget) * (1.0 - return_drop(p))
             h[EVAL_RETURN] = History(eval_steps, curve + rng.normal(0.0, return_sd * 100.0)

@@ -48,10 +48,19 @@ class EnvFacts:
     """Action dimensions: 1 for a discrete action space, the Box's size for a continuous one."""
     source: str = "table"
     """``table`` (ENV_FACTS, measured once by benchmarks/random_returns.py) or ``measured`` (at report time)."""
+    return_range: tuple[float, float] | None = None
+    """(lowest, highest) episode return the environment allows, where it has a hard bound that trained
+    seeds reach (CartPole-v1's 500-step cap): the final-return criterion then guards against seeds at
+    the bound hiding a collapse rate (docs/analysis.md, "Ceilings"). None: no such bound."""
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.random_return):
             raise MarginError(f"EnvFacts.random_return must be finite, got {self.random_return}")
+        if self.return_range is not None:
+            low, high = self.return_range
+            if not (math.isfinite(low) and math.isfinite(high) and low < high):
+                raise MarginError(f"EnvFacts.return_range must be (low, high) with low < high, got "
+                                  f"{self.return_range}")
         if self.action_dims < 1:
             raise MarginError(f"EnvFacts.action_dims must be >= 1, got {self.action_dims}")
 
@@ -123,8 +132,10 @@ ENV_FACTS: Mapping[str, EnvFacts] = {
     # Measured with benchmarks/random_returns.py (measure_random_return: RANDOM_EPISODES = 100 episodes,
     # reset seeds 0-99, uniformly random actions, gymnasium.make with its registered time limit;
     # gymnasium 1.4, mujoco 4.0, box2d). Mean return (SD across episodes, standard error; mean length):
-    "CartPole-v1": EnvFacts(23.68, 1),        # SD 12.26, SE 1.23; 23.7 steps
-    "Acrobot-v1": EnvFacts(-497.08, 1),       # SD 19.18, SE 1.92; 497.1 steps (nearly all hit the limit)
+    # return_range: the bounds the reward structure allows (CartPole: +1 per step up to the 500-step
+    # limit; Acrobot: -1 per step up to its 500-step limit, 0 at best).
+    "CartPole-v1": EnvFacts(23.68, 1, return_range=(0.0, 500.0)),   # SD 12.26, SE 1.23; 23.7 steps
+    "Acrobot-v1": EnvFacts(-497.08, 1, return_range=(-500.0, 0.0)),  # SD 19.18, SE 1.92; 497.1 steps
     "LunarLander-v3": EnvFacts(-191.96, 1),   # SD 115.13, SE 11.51; 90.0 steps
     "HalfCheetah-v5": EnvFacts(-282.49, 6),   # SD 72.63, SE 7.26; 1000 steps (time limit only)
     "Hopper-v5": EnvFacts(16.67, 3),          # SD 17.69, SE 1.77; 22.0 steps
@@ -140,8 +151,13 @@ def env_facts(env_id: str) -> EnvFacts:
     return EnvFacts(measured.mean, measured.action_dims, source="measured")
 
 
-LOG_LEVEL_METRICS: tuple[str, ...] = (KL, CRITIC_LOSS)
+LOG_LEVEL_METRICS: tuple[str, ...] = (CRITIC_LOSS,)
 """Metrics whose level is compared as a log ratio of per-seed levels (scale-free, positive quantities)."""
+RATIO_LEVEL_METRICS: tuple[str, ...] = (KL,)
+"""Metrics whose level is compared as the ratio of arithmetic seed means (Fieller): positive in truth,
+but a per-seed estimate can average at or below 0, which a log cannot hold."""
+FACTOR_METRICS: tuple[str, ...] = (*RATIO_LEVEL_METRICS, *LOG_LEVEL_METRICS)
+"""Metrics whose level margin is a factor (either way)."""
 LEVEL_METRICS: tuple[str, ...] = tuple(m for m in STABILITY_METRICS if m != EVAL_RETURN)
 """The five non-return stability metrics (level and variability criteria)."""
 
@@ -170,6 +186,11 @@ class Margins:
     """Absolute ``value_bias`` margin used when a baseline run lacks ``return_mean`` (None: insufficient)."""
     variability: float = 1.25
     """Largest tolerated factor by which a metric's update-to-update variability may grow."""
+    resolution: float = 0.1
+    """Below this fraction of a margin, spread is not trusted: each side's across-seed SD is at least
+    resolution x the criterion's margin, and a seed's update-to-update noise at least resolution x the
+    metric's level margin (in the metric's units), so zero spread is never read as certainty and a
+    constant series is a value, equal to any series whose noise is below that floor."""
 
     def __post_init__(self) -> None:
         for name in _FIELDS:
@@ -215,11 +236,11 @@ class Margins:
     def level_margin(self, metric: str, facts: EnvFacts, return_scale: float | None) -> float:
         """Level margin of a non-return metric, on the scale its criterion compares.
 
-        kl, critic_loss: log(factor) on the log ratio; entropy: per-dimension margin x action_dims;
+        kl, critic_loss: log(factor) on the log (ratio) scale; entropy: per-dimension margin x action_dims;
         explained_variance: absolute; value_bias: fraction x ``return_scale`` (the baseline's mean
         |return_mean| over the window), or value_bias_fallback when return_scale is None (NaN if none).
         """
-        if metric in LOG_LEVEL_METRICS:
+        if metric in FACTOR_METRICS:
             return math.log(getattr(self, metric))
         if metric == ENTROPY:
             return self.entropy * facts.action_dims
@@ -230,6 +251,15 @@ class Margins:
                 return self.value_bias * return_scale
             return self.value_bias_fallback if self.value_bias_fallback is not None else math.nan
         raise MarginError(f"no level margin for metric {metric!r}; level metrics are {', '.join(LEVEL_METRICS)}")
+
+    def raw_level_margin(self, metric: str, facts: EnvFacts, return_scale: float | None,
+                         baseline_level: float) -> float:
+        """The level margin in the metric's own units (what the variability floor is a fraction of):
+        the level margin for additive metrics; (factor - 1) x the baseline's mean level for kl and
+        critic_loss (NaN when that level is not positive)."""
+        if metric in FACTOR_METRICS:
+            return (getattr(self, metric) - 1.0) * baseline_level if baseline_level > 0 else math.nan
+        return self.level_margin(metric, facts, return_scale)
 
     @property
     def variability_margin(self) -> float:
@@ -247,4 +277,5 @@ _ALLOWED: dict[str, tuple[float, float, str]] = {
     "value_bias": (0.0, math.inf, "a fraction of the baseline's mean |return_mean|, > 0"),
     "value_bias_fallback": (0.0, math.inf, "an absolute value-bias margin > 0, or None"),
     "variability": (1.0, math.inf, "a factor > 1"),
+    "resolution": (0.0, 1.0, "a fraction of each margin, strictly between 0 and 1"),
 }

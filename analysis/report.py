@@ -1,0 +1,463 @@
+"""Threshold report: read a study's threshold-stage runs from MLflow, find p* per environment, write it down.
+
+    python -m study.report [--experiment NAME] [--tracking-uri URI] [--out DIR]
+
+Reads the threshold trial runs (analysis.loader), analyses them (analysis.walk.analyse) and writes into DIR
+(default ``reports/<experiment>``) ``report.md``, ``summary.json`` and per environment a curves PNG and a
+verdict-grid PNG, and logs them to an analysis MLflow run (tag role=analysis, stage=threshold) nested
+under the latest threshold stage run, with p* as metric and tag and the summary table as its
+description. A rerun deletes that stage run's previous analysis run(s) once the new one is complete
+(those of other stage runs stay). The study runner calls ``write_report`` at the end of a threshold
+stage; by hand, the margins, alpha, looks, KL estimate and seed maximum are those the stage run recorded
+(``AnalysisSettings``). docs/analysis.md has the method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mlflow.exceptions import MlflowException
+from mlflow.tracking import MlflowClient
+
+from analysis.criteria import final_return, window_values
+from analysis.loader import (
+    MECHANISM_METRICS,     LoadedRuns, ReportError, analysed_stage_run, analysis_runs, find_experiment, load_threshold_runs,
+    recorded_settings,
+)
+from analysis.margins import EnvFacts, MarginError, Margins, env_facts
+from analysis.model import (
+    BASELINE_P, DEFAULT_ALPHA, DEFAULT_KL_ESTIMATE, MIN_SEEDS, POWER, EnvResult, RunKey, SeedRun,
+    ThresholdAnalysis, ThresholdError, ThresholdWarning, Verdict,
+)
+from analysis.plots import grid_metrics, plot_curves, plot_grid
+from analysis.statistics import mean_ci
+from analysis.summary import above_max
+from analysis.walk import analyse, open_p
+from study import names, tracking
+from trainables.ppo.metrics import GRAD_NOISE_SCALE, KL, STABILITY_METRICS
+
+
+def default_out_dir(experiment: str) -> Path:
+    """Where a report goes unless told otherwise: ``reports/<experiment>``."""
+    return Path("reports") / file_stem(experiment)
+
+
+def file_stem(text: str) -> str:
+    """A file-name-safe version of an env id or experiment name ("ALE/Pong-v5" -> "ALE_Pong-v5")."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "unnamed"
+
+
+@dataclass(frozen=True)
+class ReportResult:
+    """What write_report produced."""
+
+    experiment: str
+    p_star: dict[str, float]
+    """env_id -> p*."""
+    report_path: Path
+    figure_paths: tuple[Path, ...]
+    analysis_run_id: str
+    analysis: ThresholdAnalysis
+    summary_path: Path
+    replaced_runs: tuple[str, ...] = ()
+    """Ids of the earlier analysis runs of the stage that this run replaced (deleted)."""
+
+
+
+# -- Markdown ------------------------------------------------------------------------------------------
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.4g}"
+
+
+def interval_text(env: EnvResult) -> str:
+    """Where the threshold lies, in words that match what is controlled."""
+    if env.p_star >= BASELINE_P:
+        upper = "no p < 1 shown equivalent"
+    else:
+        upper = f"p* = {env.p_star:g}"
+    if env.p_different is None:
+        return f"{upper}; no p shown different (Holm)"
+    return f"({env.p_different:g}, {env.p_star:g}]: {upper}, p = {env.p_different:g} shown different (Holm)"
+
+
+def per_metric_text(env: EnvResult) -> str:
+    """Each metric's own threshold, in one cell: ``kl 0.75, entropy 1, ...``."""
+    return ", ".join(f"{m} {w.p_star:g}" for m, w in env.per_metric.items())
+
+
+def summary_rows(analysis: ThresholdAnalysis) -> list[tuple[str, ...]]:
+    """One row per environment for SUMMARY_HEADER."""
+    return [(env.env_id, f"{env.p_star:g}", interval_text(env), per_metric_text(env), env.stop_reason,
+             f"{env.paper_p_star:g}") for env in analysis.envs.values()]
+
+
+SUMMARY_HEADER = ("env", "p* (all metrics)", "threshold interval", "each metric's own threshold", "stop reason",
+                  "paper's p*")
+
+
+def summary_table(analysis: ThresholdAnalysis) -> list[str]:
+    """The summary table as Markdown lines (report.md and the analysis run's description)."""
+    return ([f"| {' | '.join(SUMMARY_HEADER)} |", "|" + "---|" * len(SUMMARY_HEADER)]
+            + [f"| {' | '.join(row)} |" for row in summary_rows(analysis)])
+
+
+def per_metric_table(env: EnvResult) -> list[str]:
+    """Each metric's own walk, with its stop reason and its verdict at the paper's p."""
+    paper = next((p for p in env.p_values if math.isclose(p, env.paper_p_star)), None)
+    lines = ["| metric | own threshold | stop | verdict at the paper's p = "
+             f"{env.paper_p_star:g} |", "|---|---|---|---|"]
+    for metric, walk in env.per_metric.items():
+        at_paper = "not tested" if paper is None else env.verdicts[(paper, metric)].verdict.value
+        lines.append(f"| {metric} | {walk.p_star:g} | {walk.stop_reason} | {at_paper} |")
+    return lines
+
+
+def method_lines(analysis: ThresholdAnalysis) -> list[str]:
+    """The method section, generated from the margins, alpha, windows and KL estimate actually used."""
+    m, w = analysis.margins, analysis.windows
+    fallback = ("none declared: value_bias is not decidable where return_mean is missing"
+                if m.value_bias_fallback is None else f"{m.value_bias_fallback:g} (absolute)")
+    looks = (f"{analysis.looks} planned looks (seed waves): Bonferroni split, alpha / looks = "
+             f"{analysis.alpha:g} / {analysis.looks} = {analysis.alpha_per_look:.4g} per look"
+             if analysis.looks > 1 else "1 look (a fixed seed list): alpha is not split")
+    kl_line = (f"The kl criteria judge `{analysis.kl_estimate}` (old vs new policy over the whole rollout after "
+               "the update); the paper's in-update `kl` is shown, not judged: it falls with the number of "
+               "optimizer steps, so a method that takes fewer steps shows a lower kl for that reason alone."
+               if analysis.kl_estimate != KL else
+               "The kl criteria judge the paper's in-update `kl` (chosen by the study; it depends on the "
+               "number of optimizer steps).")
+    return [
+        "## Method", "",
+        f"- Per seed: final return = mean of the evaluations (each point of the `eval_return` history is one "
+        f"evaluation) in the last {w.final_fraction:.0%} of training; a diverged seed counts as the random "
+        "policy's return. For kl, entropy, explained_variance, value_bias and critic_loss, on two windows: "
+        "level = window mean, variability = log of std(diff(x)) / sqrt(2), at least "
+        f"{m.resolution:g} x the metric's level margin (a constant series is a value). A seed with fewer "
+        f"than {w.min_values} values in a window has no value there. " + kl_line,
+        f"- Windows: tail = last {w.tail_fraction:.0%} of training; learning = first update to where the "
+        f"baseline's seed-mean eval curve first reaches random + {w.learning_level:g} x (baseline final "
+        "return - random). Their env_steps are stated per environment below.",
+        f"- Each criterion: a t interval of (seed mean at p) - (seed mean at p = 1) at level "
+        f"{analysis.ci_level:.4g} (two one-sided tests at {analysis.alpha_per_look:.4g}), each side's SD at "
+        f"least {m.resolution:g} x the margin, Welch df for equal seed counts and min(n) - 1 for unequal "
+        "ones; kl as Fieller's interval of the ratio of mean levels (every seed counts, at or below 0 "
+        "too), critic_loss as the ratio of geometric means. Where the environment has a return bound "
+        "(CartPole's 500), the final return's lower end is also bounded by the ceiling guard: the exact "
+        "(Clopper-Pearson) bound on how many more seeds than seen may fall below the bound, each losing "
+        "the whole range. Equivalent if the interval lies inside the margin, different (unadjusted) if "
+        f"it lies beyond it, inconclusive otherwise, insufficient with fewer than {MIN_SEEDS} seeds on a "
+        "side, not decidable where no number of seeds can settle it (no window, a window too short for "
+        "the statistic, no margin). Return and variability are one-sided.",
+        f"- Error rate: alpha = {analysis.alpha:g}; {looks}.",
+        "- A metric takes the most serious verdict of its decidable criteria: different > insufficient > "
+        "inconclusive > not decidable > equivalent. p* = the last p of the walk down from p = 1 that is "
+        "equivalent on all six metrics (fixed-sequence: 'every p >= p* is equivalent' holds at alpha' "
+        "without further correction). Each metric's own threshold is the same walk on that metric alone "
+        "(each holds at alpha' on its own, not jointly). p_different = the largest p with a criterion "
+        "shown different after Holm's correction over every decidable criterion at every p (family-wise "
+        "alpha'); with p*, the threshold lies in (p_different, p*] with probability at least 1 - 2 alpha'.",
+        f"- Seeds needed (inconclusive criteria), seeds per side for {POWER:.0%} power at the observed SDs: "
+        "plug-in (if the observed estimate is the true difference) and design (if the true difference is "
+        "0; with a return bound, at least the seeds the ceiling guard needs); a design figure above the "
+        "plan's seed maximum is flagged.",
+        "",
+        "| metric | criterion | margin (declared) |", "|---|---|---|",
+        f"| eval_return | final_return (a drop hurts) | {m.eval_return:g} x (baseline final return - random "
+        "return) |",
+        f"| kl | level (ratio of means, Fieller) | factor {m.kl:g} either way: log({m.kl:g}) = "
+        f"{math.log(m.kl):.4g} |",
+        f"| critic_loss | level (log ratio) | factor {m.critic_loss:g} either way: log({m.critic_loss:g}) = "
+        f"{math.log(m.critic_loss):.4g} |",
+        f"| entropy | level (difference) | {m.entropy:g} nats x action dimensions |",
+        f"| explained_variance | level (difference) | {m.explained_variance:g} |",
+        f"| value_bias | level (difference) | {m.value_bias:g} x baseline's mean abs(return_mean) in the window; "
+        f"fallback: {fallback} |",
+        f"| all five above | variability (log ratio, an increase hurts) | factor {m.variability:g}: "
+        f"log({m.variability:g}) = {math.log(m.variability):.4g} |",
+        f"| all | resolution | {m.resolution:g} x each margin |",
+        "",
+    ]
+
+
+def _needed(env: EnvResult, c) -> str:  # type: ignore[no-untyped-def]
+    """'plug-in / design' seeds needed, the design figure flagged above the plan's maximum."""
+    if c.seeds_needed is None:
+        return ""
+    plug = str(c.seeds_needed.n) if c.seeds_needed.n is not None else "n/a"
+    design = "n/a" if c.seeds_design is None or c.seeds_design.n is None else str(c.seeds_design.n)
+    flag = " (above the plan's maximum of " + f"{env.max_seeds})" if above_max(c.seeds_design, env.max_seeds) else ""
+    return f"{plug} / {design}{flag}"
+
+
+def _criteria_table(env: EnvResult) -> list[str]:
+    lines = ["| p | metric | criterion | verdict | estimate | CI | margin | seeds (p / 1) | seeds needed "
+             "(plug-in / design) | values per seed (p; 1) | note |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in env.p_values:
+        for metric in grid_metrics(env):
+            v = env.verdicts[(p, metric)]
+            for c in v.criteria:
+                mark = " (deciding)" if c is v.deciding and len(v.criteria) > 1 else ""
+                verdict = c.verdict.value + (" (Holm)" if c.different_holm else "")
+                note = c.note.replace("|", "/") if c.note else ""
+                lines.append(
+                    f"| {p:g} | {metric} | {c.name}{mark} | {verdict} "
+                    f"| {_fmt(c.estimate)} | [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {_fmt(c.margin)} "
+                    f"| {c.n_p} / {c.n_baseline} | {_needed(env, c)} "
+                    f"| {c.values_p[0]}-{c.values_p[1]}; {c.values_baseline[0]}-{c.values_baseline[1]} | {note} |")
+    return lines
+
+
+def open_lines(env: EnvResult) -> list[str]:
+    """What stays open at the stop p: each inconclusive or insufficient criterion with its seeds needed."""
+    if env.stop_p is None or env.stop_verdict not in (Verdict.INCONCLUSIVE, Verdict.INSUFFICIENT):
+        return []
+    lines = []
+    for metric in STABILITY_METRICS:
+        for c in env.verdicts[(env.stop_p, metric)].criteria:
+            if c.verdict in (Verdict.INCONCLUSIVE, Verdict.INSUFFICIENT):
+                lines.append(f"  - {metric} {c.name} {c.verdict.value}"
+                             + (f": seeds per side needed {_needed(env, c)} (plug-in / design)"
+                                if c.seeds_needed is not None else f" ({c.note})" if c.note else ""))
+    return lines
+
+
+def _tail_level(run: SeedRun, metric: str, env: EnvResult, median: bool = False) -> float:
+    history = run.histories.get(metric)
+    tail = env.windows.get("tail")
+    if history is None or tail is None:
+        return math.nan
+    values = window_values(history, tail)
+    if not values.size:
+        return math.nan
+    return float(np.median(values) if median else np.mean(values))
+
+
+def mechanism_lines(
+    env: EnvResult, runs: Mapping[RunKey, SeedRun], arms: Mapping[str, Mapping[RunKey, SeedRun]],
+    rollout_steps: float | None, level: float,
+) -> list[str]:
+    """Mechanism inputs (not judged): tail levels per p of every mechanism metric present (medians over
+    updates for the noise scales), B_simple / T at p = 1 beside p* and the per-metric thresholds, and each
+    control arm's final return beside subsample's. Empty when none is present."""
+    lines: list[str] = []
+    present = [m for m in MECHANISM_METRICS if m != env.kl_estimate and any(m in r.histories for r in runs.values())]
+    ps = sorted({k.p for k in runs}, reverse=True)
+    medians = {m for m in present if "noise_scale" in m}
+    if present:
+        lines += ["### Mechanism inputs (not judged)", "",
+                  f"Tail window, seed mean [{level:.0%} t interval]; noise scales: median over updates per seed. "
+                  f"Beside: p* = {env.p_star:g}; each metric's own threshold: {per_metric_text(env)}.", "",
+                  "| p | " + " | ".join(present) + " |", "|---|" + "---|" * len(present)]
+        for p in ps:
+            cells = []
+            for metric in present:
+                values = [_tail_level(r, metric, env, median=metric in medians) for k, r in runs.items() if k.p == p]
+                mean, low, high = mean_ci(values, level)
+                cells.append(f"{_fmt(mean)} [{_fmt(low)}, {_fmt(high)}]")
+            lines.append(f"| {p:g} | " + " | ".join(cells) + " |")
+        lines.append("")
+    if GRAD_NOISE_SCALE in present:
+        b = mean_ci([_tail_level(r, GRAD_NOISE_SCALE, env, median=True)
+                     for k, r in runs.items() if k.p == BASELINE_P], level)
+        if rollout_steps:
+            lines += [f"B_simple / T at p = 1: {_fmt(b[0] / rollout_steps)} [{_fmt(b[1] / rollout_steps)}, "
+                      f"{_fmt(b[2] / rollout_steps)}] (B_simple {_fmt(b[0])}, T = rollout_steps "
+                      f"{rollout_steps:g}), beside p* = {env.p_star:g}", ""]
+        else:
+            lines += [f"B_simple at p = 1: {_fmt(b[0])} (no rollout_steps param on the p = 1 runs, so no "
+                      f"B_simple / T), beside p* = {env.p_star:g}", ""]
+    if arms:
+        final = env.windows["final"]
+        assert final is not None
+        arm_ps = sorted({k.p for group in arms.values() for k in group} | set(ps), reverse=True)
+        names_ = list(arms)
+        lines += ["### Control arms", "",
+                  f"Final return per seed (as in the analysis), seed mean [{level:.0%} t interval] (seeds).", "",
+                  "| p | subsample | " + " | ".join(names_) + " |", "|---|---|" + "---|" * len(names_)]
+        for p in arm_ps:
+            cells = []
+            for group in (runs, *(arms[n] for n in names_)):
+                values = [final_return(r, final, env.facts.random_return)[0] for k, r in group.items() if k.p == p]
+                mean, low, high = mean_ci(values, level)
+                cells.append("-" if not values else
+                             f"{_fmt(mean)} [{_fmt(low)}, {_fmt(high)}] ({len(values)})")
+            lines.append(f"| {p:g} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def render_markdown(
+    experiment: str, analysis: ThresholdAnalysis, figures: Mapping[str, tuple[Path, Path]], out_dir: Path,
+    loaded: LoadedRuns,
+) -> str:
+    """report.md text; figures: env_id -> (curves PNG, grid PNG), embedded relative to out_dir."""
+    lines = [f"# Threshold report: {experiment}", "",
+             "p* is the lowest subsampling fraction p such that it and every larger tested p are shown "
+             "equivalent to p = 1 on all six stability metrics; each metric's own threshold is the same "
+             "walk on that metric alone. The threshold lies in (p_different, p*], p_different being shown "
+             "different after Holm's correction. 'inconclusive' and 'insufficient' mean more seeds are "
+             "needed, 'not decidable' that no number of seeds can settle it; neither means 'agrees'. "
+             f"The kl criteria judge `{analysis.kl_estimate}`.", ""]
+    lines += summary_table(analysis) + [""]
+    for env in analysis.envs.values():
+        lines += [f"### {env.env_id}: each metric on its own", ""] + per_metric_table(env) + [""]
+    lines += method_lines(analysis)
+    for env in analysis.envs.values():
+        curves, grid = figures[env.env_id]
+        env_runs = {k: r for k, r in loaded.runs.items() if k.env_id == env.env_id}
+        env_arms = {name: {k: r for k, r in group.items() if k.env_id == env.env_id}
+                    for name, group in loaded.arms.items()}
+        env_arms = {name: group for name, group in env_arms.items() if group}
+        seeds = ", ".join(f"p={p:g}: {n}" for p, n in sorted(env.n_seeds.items(), reverse=True))
+        spans = []
+        for name in ("final", "tail", "learning"):
+            span = env.windows.get(name)
+            spans.append(f"{name} [{span.start:g}, {span.end:g}]" if span is not None else f"{name}: none")
+        source = ("from the table in analysis/margins.py" if env.facts.source == "table"
+                  else "measured at report time (100 seeded episodes of uniform random actions)")
+        bound = ("" if env.facts.return_range is None else
+                 f"; return range {env.facts.return_range[0]:g} to {env.facts.return_range[1]:g} (ceiling guard on)")
+        opened = open_p(env)
+        lines += [f"## {env.env_id}", "",
+                  f"- p* = {env.p_star:g}; {interval_text(env)} (paper: {env.paper_p_star:g}); {env.stop_reason}",
+                  "- p shown different without adjustment: "
+                  + ("none" if env.p_different_unadjusted is None else f"largest {env.p_different_unadjusted:g}")
+                  + f" (Holm family: {env.holm_family} tests)",
+                  f"- seeds per p: {seeds}; budget {env.budget:g} env_steps"
+                  + (f"; plan's maximum {env.max_seeds} seeds per p" if env.max_seeds else ""),
+                  f"- windows (env_steps): {'; '.join(spans)}; learning target return "
+                  f"{_fmt(env.learning_target)}",
+                  f"- random-policy return {env.facts.random_return:g} ({source}){bound}; action dimensions "
+                  f"{env.facts.action_dims}",
+                  "- non-monotone: " + (", ".join(f"p = {p:g}" for p in env.non_monotone) +
+                                        " look equivalent below the stop" if env.non_monotone else "none"),
+                  "- open p (more seeds can change p*): " + (", ".join(f"{p:g}" for p in opened) or "none"),
+                  *open_lines(env),
+                  "- diverged seeds: " + (", ".join(f"p={d.p:g} seed {d.seed} (at {d.last_env_steps:g})"
+                                                    for d in env.diverged) or "none"),
+                  "", f"![curves]({curves.relative_to(out_dir).as_posix()})", "",
+                  f"![verdicts]({grid.relative_to(out_dir).as_posix()})", ""]
+        lines += mechanism_lines(env, env_runs, env_arms, loaded.rollout_steps.get(env.env_id), analysis.ci_level)
+        lines += ["### Criteria", ""] + _criteria_table(env) + [""]
+    if loaded.left_out:
+        lines += ["## Runs left out by status", ""] + [f"- {w}" for w in loaded.left_out] + [""]
+    if loaded.notes or analysis.warnings:
+        lines += ["## Notes", ""] + [f"- {w}" for w in (*loaded.notes, *analysis.warnings)] + [""]
+    return "\n".join(lines)
+
+
+# -- the report ----------------------------------------------------------------------------------------
+
+def write_report(
+    experiment_name: str, tracking_uri: str, out_dir: Path, margins: Margins | None = None, alpha: float = DEFAULT_ALPHA,
+    looks: int = 1, facts: Mapping[str, EnvFacts] | None = None, kl_estimate: str = DEFAULT_KL_ESTIMATE,
+    max_seeds: int | None = None,
+) -> ReportResult:
+    """Analyse the experiment's threshold-stage runs, write the files, log them to a new analysis run.
+
+    ``facts``: EnvFacts per env_id to use instead of analysis.margins.env_facts (which uses its table or
+    measures the random policy now). Raises ReportError (unknown experiment, no threshold runs) or
+    ThresholdError (e.g. no p = 1 runs). Loader notes are issued as ThresholdWarnings too.
+    """
+    client = MlflowClient(tracking_uri=tracking_uri)
+    experiment = find_experiment(client, experiment_name)
+    stage = analysed_stage_run(client, experiment)
+    loaded = load_threshold_runs(client, experiment, stage.info.run_id if stage is not None else None)
+    for text in (*loaded.left_out, *loaded.notes):
+        warnings.warn(text, ThresholdWarning, stacklevel=2)
+    env_ids = sorted({k.env_id for k in loaded.runs})
+    given = dict(facts or {})
+    used_facts = {e: given[e] if e in given else env_facts(e) for e in env_ids}
+    analysis = analyse(loaded.runs, used_facts, margins, alpha, looks, kl_estimate=kl_estimate, max_seeds=max_seeds)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures: dict[str, tuple[Path, Path]] = {}
+    for env_id, env in analysis.envs.items():
+        stem = file_stem(env_id)
+        env_runs = {k: v for k, v in loaded.runs.items() if k.env_id == env_id}
+        figures[env_id] = (plot_curves(env, env_runs, out_dir / f"{stem}_curves.png", analysis.ci_level),
+                           plot_grid(env, out_dir / f"{stem}_verdicts.png"))
+    report_path = out_dir / "report.md"
+    report_path.write_text(render_markdown(experiment.name, analysis, figures, out_dir, loaded))
+    summary = analysis.to_summary(experiment.name)
+    summary["left_out_runs"] = list(loaded.left_out)
+    summary_path = out_dir / "summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    figure_paths = tuple(p for pair in figures.values() for p in pair)
+
+    previous = [r.info.run_id for r in analysis_runs(client, experiment, stage.info.run_id if stage else None)]
+    tags = {names.TAG_ROLE: names.ROLE_ANALYSIS, names.TAG_STAGE: names.STAGE_THRESHOLD,
+            names.TAG_NOTE: "\n".join([f"Threshold analysis of {experiment.name!r}", "", *summary_table(analysis)])}
+    if stage is not None:
+        tags[names.TAG_PARENT] = stage.info.run_id
+    single = len(analysis.envs) == 1
+    p_stars = {names.TAG_P_STAR if single else f"{names.TAG_P_STAR}_{file_stem(env_id)}": env.p_star
+               for env_id, env in analysis.envs.items()}
+    tags.update({k: f"{v:g}" for k, v in p_stars.items()})
+    run_id = tracking.log_analysis_run(client, experiment.experiment_id, names.ANALYSIS_RUN_NAME, tags, p_stars,
+                                       {"alpha": analysis.alpha, "looks": analysis.looks},
+                                       (report_path, summary_path, *figure_paths))
+    # Only now that the new run is complete: the earlier analysis runs of the stage go (soft delete:
+    # MLflow keeps them in its trash until `mlflow gc`), so exactly one live analysis run remains.
+    tracking.delete_runs(client, previous)
+    return ReportResult(experiment.name, {e: a.p_star for e, a in analysis.envs.items()}, report_path,
+                        figure_paths, run_id, analysis, summary_path, tuple(previous))
+
+
+def _print_summary(result: ReportResult) -> None:
+    rows = [SUMMARY_HEADER] + summary_rows(result.analysis)
+    widths = [max(len(r[i]) for r in rows) for i in range(len(SUMMARY_HEADER))]
+    for row in rows:
+        print("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())
+    print(f"report: {result.report_path}")
+    print(f"summary: {result.summary_path}")
+    print(f"analysis run: {result.analysis_run_id} (experiment {result.experiment!r})"
+          + (f", replaces {', '.join(result.replaced_runs)}" if result.replaced_runs else ""))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line; exit code 0 on success, 2 on bad input (message on stderr, no traceback)."""
+    parser = argparse.ArgumentParser(prog="python -m study.report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--experiment", help="MLflow experiment (default: the only one with threshold runs)")
+    parser.add_argument("--tracking-uri", default=None,
+                        help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {names.DEFAULT_TRACKING_URI})")
+    parser.add_argument("--out", type=Path, help="output folder (default reports/<experiment>)")
+    args = parser.parse_args(argv)
+    args.tracking_uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    try:
+        experiment = args.experiment
+        if experiment is None:
+            experiment = find_experiment(MlflowClient(tracking_uri=args.tracking_uri), None).name
+        out = args.out or default_out_dir(experiment)
+        settings = recorded_settings(MlflowClient(tracking_uri=args.tracking_uri), experiment)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = write_report(experiment, args.tracking_uri, out, settings.margins, settings.alpha,
+                                  settings.looks, kl_estimate=settings.kl_estimate, max_seeds=settings.max_seeds)
+    except (ReportError, ThresholdError, MarginError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except MlflowException as err:  # an unreachable server or a URI MLflow does not know
+        print(f"error: MLflow at {args.tracking_uri}: {err.message}", file=sys.stderr)
+        return 2
+    for w in caught:
+        if issubclass(w.category, ThresholdWarning):
+            print(f"warning: {w.message}", file=sys.stderr)
+        else:  # not ours (MLflow, matplotlib): show as Python would have
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    _print_summary(result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
