@@ -162,9 +162,11 @@ class CriterionSpec:
             raise ValueError(f"CriterionSpec.scale must be one of {', '.join(SCALES)}, got {self.scale!r}")
 
 
-def judge(spec: CriterionSpec, x_p: Sample | np.ndarray, x_1: Sample | np.ndarray, alpha: float) -> CriterionResult:
+def judge(spec: CriterionSpec, x_p: Sample | np.ndarray, x_1: Sample | np.ndarray, alpha: float,
+          plan: bool = True) -> CriterionResult:
     """The three-way verdict of one criterion from each side's per-seed values, at one-sided level alpha
-    (the interval's level is 1 - 2 alpha)."""
+    (the interval's level is 1 - 2 alpha). ``plan``: work out the seeds needed of an inconclusive verdict
+    (the only costly part; simulations of verdict rates leave it out)."""
     s_p = x_p if isinstance(x_p, Sample) else Sample.of(x_p)
     s_1 = x_1 if isinstance(x_1, Sample) else Sample.of(x_1)
     a, b = s_p.array(), s_1.array()
@@ -206,7 +208,7 @@ def judge(spec: CriterionSpec, x_p: Sample | np.ndarray, x_1: Sample | np.ndarra
     verdict = decide(low, interval.high, spec.margin, spec.harm)
     p_value = p_value_different(interval.estimate, interval.se, interval.df, spec.margin, spec.harm)
     needed = design = None
-    if verdict is Verdict.INCONCLUSIVE:
+    if verdict is Verdict.INCONCLUSIVE and plan:
         # On the estimate's scale: for a ratio of means the delta-method SDs of the log of each mean.
         if ratio:
             m_p, m_1 = float(np.mean(a)), float(np.mean(b))
