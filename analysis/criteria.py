@@ -219,8 +219,10 @@ def judge(spec: CriterionSpec, x_p: Sample | np.ndarray, x_1: Sample | np.ndarra
         if math.isfinite(e_p) and math.isfinite(e_1):
             needed = seeds_needed(estimate, spec.margin, e_p, e_1, spec.harm, alpha)
             design = seeds_needed(0.0, spec.margin, e_p, e_1, spec.harm, alpha)
-            if spec.ceiling is not None:
+            if spec.ceiling is not None:  # showing equivalence also needs the seeds the guard asks for
                 design = _with_ceiling(design, spec.margin, spec.ceiling.width, alpha)
+                if decide(estimate, estimate, spec.margin, spec.harm) is not Verdict.DIFFERENT:
+                    needed = _with_ceiling(needed, spec.margin, spec.ceiling.width, alpha)
         else:
             needed = design = SeedsNeeded(None, "a mean at or below 0: no ratio to plan for")
     return CriterionResult(**common, verdict=verdict, ci_low=low, ci_high=interval.high, df=interval.df,

@@ -190,12 +190,13 @@ def method_lines(analysis: ThresholdAnalysis) -> list[str]:
 
 
 def _needed(env: EnvResult, c) -> str:  # type: ignore[no-untyped-def]
-    """'plug-in / design' seeds needed, the design figure flagged above the plan's maximum."""
+    """'plug-in / design' seeds needed per side (n/a: more than the cap, or never), flagged where the
+    design figure is above the plan's maximum."""
     if c.seeds_needed is None:
         return ""
     plug = str(c.seeds_needed.n) if c.seeds_needed.n is not None else "n/a"
     design = "n/a" if c.seeds_design is None or c.seeds_design.n is None else str(c.seeds_design.n)
-    flag = " (above the plan's maximum of " + f"{env.max_seeds})" if above_max(c.seeds_design, env.max_seeds) else ""
+    flag = f", above the plan's maximum of {env.max_seeds}" if above_max(c.seeds_design, env.max_seeds) else ""
     return f"{plug} / {design}{flag}"
 
 
@@ -226,7 +227,7 @@ def open_lines(env: EnvResult) -> list[str]:
         for c in env.verdicts[(env.stop_p, metric)].criteria:
             if c.verdict in (Verdict.INCONCLUSIVE, Verdict.INSUFFICIENT):
                 lines.append(f"  - {metric} {c.name} {c.verdict.value}"
-                             + (f": seeds per side needed {_needed(env, c)} (plug-in / design)"
+                             + (f": seeds per side needed (plug-in / design) {_needed(env, c)}"
                                 if c.seeds_needed is not None else f" ({c.note})" if c.note else ""))
     return lines
 

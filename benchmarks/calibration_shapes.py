@@ -102,16 +102,18 @@ SHAPES = ("normal", "lognormal-left", "t3")
 
 
 def level_rates(n_p: int, n_1: int, shape: str, alpha: float, studies: int, seed: int,
-                side: float = 1.0) -> tuple[float, float]:
-    """(new, old) false-equivalent rates of a two-sided level criterion (margin 1, seed SD 1 on both
-    sides, true difference ``side`` x the margin: at its edge)."""
+                side: float = 1.0, harm: Harm = Harm.BOTH) -> tuple[float, float]:
+    """(new, old) false-equivalent rates of a difference criterion (margin 1, seed SD 1 on both sides,
+    true difference ``side`` x the margin: at its edge). harm BOTH: a two-sided level; DECREASE (with
+    side -1): the final return without a bound, where a left-skewed small side is the liberal case."""
     rng = np.random.default_rng(seed)
-    spec = CriterionSpec("entropy", "level_tail", "tail", SCALE_DIFFERENCE, Harm.BOTH, 1.0, RESOLUTION * 1.0)
+    name = "level_tail" if harm is Harm.BOTH else "final_return"
+    spec = CriterionSpec("entropy", name, "tail", SCALE_DIFFERENCE, harm, 1.0, RESOLUTION * 1.0)
     new = old = 0
     for _ in range(studies):
         x_p, x_1 = side + draw(shape, rng, n_p), draw(shape, rng, n_1)
         new += judge(spec, x_p, x_1, alpha, plan=False).verdict is Verdict.EQUIVALENT
-        old += old_verdict(x_p, x_1, 1.0, Harm.BOTH, alpha) is Verdict.EQUIVALENT
+        old += old_verdict(x_p, x_1, 1.0, harm, alpha) is Verdict.EQUIVALENT
     return new / studies, old / studies
 
 
@@ -247,8 +249,10 @@ def main(argv: list[str] | None = None) -> int:
     for alpha in (a4, 0.05):
         for shape in SHAPES:
             for n_p, n_1 in ((5, 20), (10, 20), (5, 5)):
-                new, old = level_rates(n_p, n_1, shape, alpha, n, seed=n_p * 31 + n_1)
-                print(f"| level | {shape} | {n_p} vs {n_1} | {alpha:g} | {new / alpha:.2f} | {old / alpha:.2f} |")
+                for label, side, harm in (("level, upper edge", 1.0, Harm.BOTH), ("level, lower edge", -1.0, Harm.BOTH),
+                                          ("return (one-sided)", -1.0, Harm.DECREASE)):
+                    new, old = level_rates(n_p, n_1, shape, alpha, n, seed=n_p * 31 + n_1, side=side, harm=harm)
+                    print(f"| {label} | {shape} | {n_p} vs {n_1} | {alpha:g} | {new / alpha:.2f} | {old / alpha:.2f} |")
         for noise in ("normal", "spiky"):
             for n_p, n_1 in ((5, 20), (10, 20), (5, 5)):
                 new, old = variability_rates(n_p, n_1, noise, alpha, n // 2, seed=n_p * 37 + n_1)

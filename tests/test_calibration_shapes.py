@@ -16,6 +16,7 @@ import pytest
 
 from analysis import History, RunKey, SeedRun, ThresholdWarning, Verdict, analyse, open_p
 from analysis.margins import EnvFacts
+from analysis.model import Harm
 from benchmarks.calibration_shapes import (
     CARTPOLE, adaptive_rates, ceiling_rates, holm_family_rates, kl_ratio_rates, level_rates, variability_rates,
 )
@@ -65,16 +66,17 @@ def test_the_ceiling_guard_still_detects_a_real_drop_and_admits_its_seed_cost() 
 @pytest.mark.parametrize("shape", ["normal", "lognormal-left", "t3"])
 @pytest.mark.parametrize(("n_p", "n_1"), [(5, 20), (10, 20)])
 def test_unequal_counts_keep_the_level_of_a_level_criterion(shape: str, n_p: int, n_1: int) -> None:
-    studies = 2000
-    new, _ = level_rates(n_p, n_1, shape, ALPHA, studies, seed=n_p * 31 + n_1 + len(shape))
-    assert new <= bound(ALPHA, studies, 1.2 if shape == "normal" else 1.5), new
+    studies = 1500
+    factor = 1.2 if shape == "normal" else 1.5
+    for side, harm in ((1.0, Harm.BOTH), (-1.0, Harm.BOTH), (-1.0, Harm.DECREASE)):  # each edge, and a return
+        new, _ = level_rates(n_p, n_1, shape, ALPHA, studies, seed=n_p * 31 + n_1 + len(shape), side=side, harm=harm)
+        assert new <= bound(ALPHA, studies, factor), (side, harm, new)
 
 
 def test_unequal_counts_of_left_skewed_seeds_were_liberal_before() -> None:
     # The same check on the rule before: Welch df at 5 vs 20 lets a drop at the margin through about
     # twice as often as alpha.
     from benchmarks.calibration_shapes import draw, old_verdict
-    from analysis.model import Harm
 
     rng = np.random.default_rng(3)
     studies = 3000
