@@ -257,7 +257,9 @@ def mechanism_lines(
     if present:
         lines += ["### Mechanism inputs (not judged)", "",
                   f"Tail window, seed mean [{level:.0%} t interval]; noise scales: median over updates per seed. "
-                  f"Beside: p* = {env.p_star:g}; each metric's own threshold: {per_metric_text(env)}.", "",
+                  f"Beside: p* = {env.p_star:g}; each metric's own threshold: {per_metric_text(env)}."
+                  + (f" `{KL}` is the paper's in-update estimate, which depends on the number of optimizer steps "
+                     f"(the kl criteria judge `{env.kl_estimate}`)." if KL in present else ""), "",
                   "| p | " + " | ".join(present) + " |", "|---|" + "---|" * len(present)]
         for p in ps:
             cells = []
