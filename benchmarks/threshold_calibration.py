@@ -5,8 +5,8 @@
 
 Prints three tables (not a timing measurement; run it under the shared lock on a shared machine):
 
-1. Final-return criterion, new rule (study.threshold.analyse on simulated studies) beside the old rule
-   (study/threshold.py before the rewrite, loaded from git history): for 3, 5, 10 seeds per side x seed
+1. Final-return criterion, new rule (analysis.analyse on simulated studies) beside the first rule
+   (study/threshold.py before its first rewrite, loaded from git history): for 3, 5, 10 seeds per side x seed
    SD 4%, 10%, 20% of the mean x true return drop 0, 10%, 20%, 30%. Baseline mean 100, random-policy
    return 0, so the new margin is 10% of the baseline's seed mean (about 10); the old margin was
    max(10% of |baseline mean|, 4 pooled across-seed SDs). A drop >= 10% (the margin) makes a claim of
@@ -56,13 +56,17 @@ GRID = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
 
 
 def old_rule_module() -> ModuleType | None:
-    """study/threshold.py as it was before the rewrite (the newest version with AgreementCriteria)."""
+    """study/threshold.py as it was before the first rewrite (the newest version with AgreementCriteria;
+    the analysis now lives in analysis/)."""
     try:
         revs = subprocess.run(["git", "log", "--format=%H", "--", "study/threshold.py"], cwd=ROOT, check=True,
                               capture_output=True, text=True).stdout.split()
         for rev in revs:
-            text = subprocess.run(["git", "show", f"{rev}:study/threshold.py"], cwd=ROOT, check=True,
-                                  capture_output=True, text=True).stdout
+            shown = subprocess.run(["git", "show", f"{rev}:study/threshold.py"], cwd=ROOT, capture_output=True,
+                                   text=True)
+            if shown.returncode:  # the commit that moved the analysis into analysis/ has no such file
+                continue
+            text = shown.stdout
             if "class AgreementCriteria" in text:
                 path = Path(tempfile.mkdtemp()) / "old_threshold.py"
                 path.write_text(text)
