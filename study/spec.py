@@ -27,7 +27,7 @@ preset and the defaults below. Every key::
             "p_grid": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5],     # the default
             "seeds": {"initial": 5, "step": 5, "max": 20},              # the default; or a list [0, 1, 2]
             "settings": "baseline",            # baseline (default) | paper_table | per_p
-            "arms": ["subsample", "steps_matched"],  # default ["subsample"]; the control at every p < 1
+            "arms": ["subsample", "steps_matched"],  # default ["subsample"]; controls (steps_matched, resampled) at every p < 1
             "margins": {"eval_return": 0.1},   # overrides of the declared margins (study.margins)
         },
     }
@@ -62,9 +62,10 @@ DOMAINS: tuple[str, ...] = ("choice", "uniform", "loguniform", "int")
 SCHEDULERS: tuple[str, ...] = ("asha", "none")
 SEARCHERS: tuple[str, ...] = ("optuna", "random")
 THRESHOLD_SETTINGS: tuple[str, ...] = ("baseline", "paper_table", "per_p")
-THRESHOLD_ARMS: tuple[str, ...] = ("subsample", "steps_matched")
-"""The threshold stage's arms: ``subsample`` (Method 3, the compared arm; p = 1 is vanilla) and the
-``steps_matched`` control (every transition, Method 3's number of optimizer steps at the same p)."""
+THRESHOLD_ARMS: tuple[str, ...] = ("subsample", "steps_matched", "resampled")
+"""The threshold stage's arms: ``subsample`` (Method 3, the compared arm; p = 1 is vanilla), the
+``steps_matched`` control (every transition, Method 3's number of optimizer steps at the same p) and the
+``resampled`` control (Method 3's minibatches, drawn afresh from all transitions every epoch)."""
 DEFAULT_P_GRID: tuple[float, ...] = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
 """The p values every threshold stage should cover (a warning names any that are missing), the default
 grid, and the default p choice of a tune space that names none."""
@@ -205,13 +206,14 @@ class ThresholdStageSpec:
     margins: Margins = field(default_factory=Margins)
     """The declared margins (``study.margins`` defaults, with the file's overrides)."""
     arms: tuple[str, ...] = ("subsample",)
-    """``subsample`` and optionally ``steps_matched`` (run at every p < 1 beside it)."""
+    """``subsample`` and optionally ``steps_matched`` and ``resampled`` (run at every p < 1 beside it)."""
 
     def cells(self, ps: tuple[float, ...] | list[float]) -> list[dict[str, Any]]:
         """The grid cells (config names) of these p values: every p, and the control at every p < 1."""
         out: list[dict[str, Any]] = [{"subsample_fraction": p} for p in ps]
-        if "steps_matched" in self.arms:
-            out += [{"subsample_fraction": p, "method": "steps_matched"} for p in ps if p < 1.0]
+        for arm in ("steps_matched", "resampled"):
+            if arm in self.arms:
+                out += [{"subsample_fraction": p, "method": arm} for p in ps if p < 1.0]
         return out
 
     @property

@@ -21,7 +21,7 @@ import torch
 from trainables.ppo import metrics as M
 from trainables.ppo.batched import SeedBatchTrainer
 from trainables.ppo.config import PPOConfig, kept_count
-from trainables.ppo.diagnostics import full_gradient, gradient_noise_stats
+from trainables.ppo.diagnostics import block_bounds, full_gradient, gradient_noise_stats, per_transition_cosines
 from trainables.ppo.gae import compute_gae
 from trainables.ppo.networks import make_networks
 from trainables.ppo.presets import paper_preset
@@ -221,10 +221,20 @@ def test_gradient_diagnostics_match_an_autograd_computation(config: PPOConfig) -
         g, sizes = np.stack([grad(mb) for mb in minibatches]), np.array([len(mb) for mb in minibatches])
         # The kept batch's gradient the diagnostics derive from the minibatches' is autograd's on all of it.
         np.testing.assert_allclose(full_gradient(g, sizes), grad(order), rtol=1e-4, atol=1e-7)
-        expected = gradient_noise_stats(g, sizes)
-        assert set(expected) == set(M.GRADIENT_DIAGNOSTICS)
+        times = np.sort(order)
+        blocks = np.stack([grad(times[a:b]) for a, b in block_bounds(sizes)])
+        # One plain backward pass per transition: the batched learner's factored dot products must give
+        # the same cosines.
+        singles = np.stack([grad(times[t:t + 1]) for t in range(len(times))])
+        expected = gradient_noise_stats(g, sizes, blocks, sizes)
+        expected.update(per_transition_cosines(singles, times, trainer.members[slot].config.seed,
+                                               trainer.members[slot].env_steps))
+        # The same keys (whichever estimates this trajectory happens to define), then the same values.
+        assert set(rows[slot]) & set(M.GRADIENT_DIAGNOSTICS) == set(expected)
+        signal_scale = expected[M.GRAD_NOISE_TRACE] / sizes.sum()  # what the |G|^2 estimates subtract
         for name, value in expected.items():
-            assert rows[slot][name] == pytest.approx(value, rel=1e-3), name
+            slack = 1e-3 * signal_scale if "signal" in name else 1e-5
+            assert rows[slot][name] == pytest.approx(value, rel=1e-3, abs=slack), name
 
 
 # ---------------------------------------------------------------------------------------- coefficients

@@ -51,7 +51,7 @@ def test_restored_trainer_continues_identically_steps_matched_with_diagnostics()
                        gradient_diagnostics=True, seed=4)
     a, b = continue_both(config, before=2, after=3)
     assert_same(a, b)
-    assert all("grad_noise_scale" in row for row in a)
+    assert all("grad_noise_trace" in row and "grad_cosine_lag1" in row for row in a)
 
 
 def test_restored_trainer_continues_identically_continuous_with_normalisation() -> None:

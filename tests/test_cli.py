@@ -56,7 +56,8 @@ def test_json_lines_hold_exactly_the_trainers_rows(tmp_path: Path, args: tuple, 
     assert all(list(row) == [m for m in M.METRIC_NAMES if m in row] for row in rows)
     # eval_interval 10,000 > the budget: the first and the last update evaluate, the second does not.
     assert [M.EVAL_RETURN in row for row in rows] == [True, False, True]
-    assert all(set(M.GRADIENT_DIAGNOSTICS) <= set(row) for row in rows) == bool(overrides.get("gradient_diagnostics"))
+    always = {M.GRAD_NOISE_TRACE, M.GRAD_NOISE_SIGNAL, M.GRAD_COSINE_LEAVE_ONE_OUT, M.GRAD_COSINE_RANDOM_PAIRS}
+    assert all(always <= set(row) for row in rows) == bool(overrides.get("gradient_diagnostics"))
 
 
 def test_skip_k_keeps_working(tmp_path: Path) -> None:

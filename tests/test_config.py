@@ -63,8 +63,9 @@ def test_config_is_frozen_and_derived_values_are_properties() -> None:
 
 
 def test_p_applies_only_to_the_p_methods() -> None:
-    with pytest.raises(ConfigError, match="subsample_fraction=0.5 only applies to method 'subsample' or "
-                                          "'steps_matched'; method='skip_k' needs subsample_fraction=1.0"):
+    with pytest.raises(ConfigError, match="subsample_fraction=0.5 only applies to method 'subsample', "
+                                          "'steps_matched' or 'resampled'; method='skip_k' needs "
+                                          "subsample_fraction=1.0"):
         PPOConfig(method="skip_k", subsample_fraction=0.5)
     assert PPOConfig(method="steps_matched", subsample_fraction=1.0).minibatches_per_epoch == 15
 

@@ -1,5 +1,6 @@
 """Gradient diagnostics: the estimator on synthetic gradients with known answers (seeded simulations
-that show its error rates), and the trainer's minibatch gradients against plain autograd."""
+that show its error rates), and the trainer's minibatch, block and per-transition gradients against
+plain autograd (tests/test_mechanism_diagnostics.py: correlated gradients, the design effect, pooling)."""
 
 import math
 
@@ -9,7 +10,8 @@ import torch
 
 from trainables.ppo import metrics as M
 from trainables.ppo.config import PPOConfig
-from trainables.ppo.diagnostics import full_gradient, gradient_noise_stats, noise_components
+from trainables.ppo.diagnostics import (block_bounds, block_noise_components, full_gradient, gradient_noise_stats,
+                                        noise_components, per_transition_cosines)
 from trainables.ppo.presets import paper_preset
 from trainables.ppo.trainer import Batch, PPOTrainer, clipped_surrogate
 
@@ -18,14 +20,15 @@ from trainables.ppo.trainer import Batch, PPOTrainer, clipped_surrogate
 def test_identical_gradients_give_cosines_of_one_and_no_noise() -> None:
     v = np.random.default_rng(0).standard_normal(50)
     sizes = np.array([10, 10, 10, 9, 9])
-    out = gradient_noise_stats(np.tile(v, (5, 1)), sizes)
-    assert out[M.GRAD_COSINE_SUCCESSIVE] == pytest.approx(1.0, abs=1e-12)
-    assert out[M.GRAD_COSINE_BATCH] == pytest.approx(1.0, abs=1e-12)
+    out = gradient_noise_stats(np.tile(v, (5, 1)), sizes, np.tile(v, (5, 1)), sizes)
+    assert out[M.GRAD_COSINE_SUCCESSIVE_BLOCKS] == pytest.approx(1.0, abs=1e-12)
+    assert out[M.GRAD_COSINE_LEAVE_ONE_OUT] == pytest.approx(1.0, abs=1e-12)
     # G is derived from the minibatch gradients (sum_i b_i v / B): equal to v up to rounding, so ~0 noise.
     assert out[M.GRAD_NOISE_SCALE] == pytest.approx(0.0, abs=1e-12)
+    assert out[M.GRAD_NOISE_SCALE_BLOCKS] == pytest.approx(0.0, abs=1e-12)
 
 
-def test_successive_cosine_of_independent_gradients_is_zero_within_its_derived_spread() -> None:
+def test_successive_block_cosine_of_independent_gradients_is_zero_within_its_derived_spread() -> None:
     # For independent isotropic g_i in P dimensions, cos(g_i, g_{i+1}) has mean 0 and variance exactly
     # 1/P, and the n - 1 successive cosines are uncorrelated, so their mean has sd 1/sqrt(P (n - 1)).
     # Checked as a test of a 5% two-sided z-test: its rejection rate over 400 draws must be 5% within
@@ -37,7 +40,7 @@ def test_successive_cosine_of_independent_gradients_is_zero_within_its_derived_s
     cosines = []
     for _ in range(draws):
         g = rng.standard_normal((n, P))
-        cosines.append(gradient_noise_stats(g, sizes)[M.GRAD_COSINE_SUCCESSIVE])
+        cosines.append(gradient_noise_stats(g, sizes, g, sizes)[M.GRAD_COSINE_SUCCESSIVE_BLOCKS])
     cosines = np.array(cosines)
     rate = np.mean(np.abs(cosines) > 1.96 * sd)
     print(f"independent gradients: mean cos {cosines.mean():+.4f}, sd {cosines.std():.4f} "
@@ -84,12 +87,16 @@ def test_noise_components_are_unbiased_and_b_simple_is_right_within_its_sampling
 
 def test_no_noise_scale_from_one_minibatch_or_without_signal() -> None:
     g = np.random.default_rng(3).standard_normal((1, 20))
-    assert set(gradient_noise_stats(g, np.array([64]))) == {M.GRAD_COSINE_BATCH}
-    # Pure noise around G = 0 with B = 2n: the |G|^2 estimate is then about 0 and often negative.
+    assert gradient_noise_stats(g, np.array([64])) == {}
+    # Pure noise around G = 0 with B = 2n: the |G|^2 estimate is then about 0 and often negative; the
+    # trace and the signal estimate are reported either way, the ratio only with a positive signal.
     rng = np.random.default_rng(4)
     outs = [gradient_noise_stats(*synthetic_update(rng, np.zeros(20), np.ones(20), 8, 4)) for _ in range(50)]
     assert any(M.GRAD_NOISE_SCALE not in out for out in outs)
-    assert all(out[M.GRAD_NOISE_SCALE] > 0 for out in outs if M.GRAD_NOISE_SCALE in out)
+    for out in outs:
+        assert (M.GRAD_NOISE_SCALE in out) == (out[M.GRAD_NOISE_SIGNAL] > 0)
+        if M.GRAD_NOISE_SCALE in out:
+            assert out[M.GRAD_NOISE_SCALE] == pytest.approx(out[M.GRAD_NOISE_TRACE] / out[M.GRAD_NOISE_SIGNAL])
 
 
 def test_bad_shapes_are_refused() -> None:
@@ -100,6 +107,8 @@ def test_bad_shapes_are_refused() -> None:
         noise_components(np.zeros((1, 4)), np.ones(1))
     with pytest.raises(ValueError, match=r"at least one transition; sizes=\[3.0, 0.0\]"):
         gradient_noise_stats(np.zeros((2, 4)), np.array([3, 0]))
+    with pytest.raises(ValueError, match=r"needs at least 3 blocks, got 2"):
+        block_noise_components(np.zeros((2, 4)), np.ones(2))
 
 
 # ---------------------------------------------------------------- the trainer's gradients
@@ -147,14 +156,15 @@ def test_identical_transitions_in_the_trainer_give_cosines_of_one_and_no_noise()
     with torch.no_grad():
         old = trainer.actor.evaluate(obs, actions).log_prob
     batch = Batch(obs, actions, old, torch.ones(700), torch.ones(700))
-    out = trainer.gradient_diagnostics(batch, trainer.minibatch_bounds(700))
-    assert out[M.GRAD_COSINE_SUCCESSIVE] == pytest.approx(1.0, abs=1e-6)
-    assert out[M.GRAD_COSINE_BATCH] == pytest.approx(1.0, abs=1e-6)
-    assert 0.0 <= out[M.GRAD_NOISE_SCALE] < 1e-6
+    out = trainer.gradient_diagnostics(batch, np.random.default_rng(0).permutation(700), trainer.minibatch_bounds(700))
+    for name in (M.GRAD_COSINE_SUCCESSIVE_BLOCKS, M.GRAD_COSINE_LEAVE_ONE_OUT, *M.GRAD_COSINE_LAGS,
+                 M.GRAD_COSINE_RANDOM_PAIRS):
+        assert out[name] == pytest.approx(1.0, abs=1e-6), name
+    assert 0.0 <= out[M.GRAD_NOISE_SCALE] < 1e-6 and 0.0 <= out[M.GRAD_NOISE_SCALE_BLOCKS] < 1e-6
     trainer.close()
 
 
-def test_the_update_measures_its_first_epochs_minibatches_at_the_pre_update_parameters() -> None:
+def test_the_update_measures_its_first_epochs_transitions_at_the_pre_update_parameters() -> None:
     config = PPOConfig(method="subsample", subsample_fraction=0.75, rollout_steps=700, minibatch_size=64,
                        update_epochs=2, gradient_diagnostics=True, seed=5)
     trainer = PPOTrainer(config)
@@ -168,10 +178,15 @@ def test_the_update_measures_its_first_epochs_minibatches_at_the_pre_update_para
     bounds = trainer.minibatch_bounds(len(indices))
     g = np.stack([plain_policy_gradient(trainer, batch, order[a:b]) for a, b in bounds])
     sizes = np.array([b - a for a, b in bounds])
-    expected = gradient_noise_stats(g, sizes)
+    times = np.sort(order)
+    blocks = np.stack([plain_policy_gradient(trainer, batch, times[a:b]) for a, b in block_bounds(sizes)])
+    singles = np.stack([plain_policy_gradient(trainer, batch, times[t:t + 1]) for t in range(len(times))])
+    expected = gradient_noise_stats(g, sizes, blocks, sizes)
+    expected.update(per_transition_cosines(singles, times, config.seed, trainer.env_steps))
     measured = trainer.update(batch, indices).metrics
-    for name in M.GRADIENT_DIAGNOSTICS:
-        assert measured[name] == pytest.approx(expected[name], rel=1e-4), name
+    assert set(expected) == set(measured) & set(M.GRADIENT_DIAGNOSTICS)
+    for name in expected:
+        assert measured[name] == pytest.approx(expected[name], rel=1e-4, abs=1e-6), name
     trainer.close()
 
 
@@ -180,16 +195,28 @@ def test_the_update_measures_its_first_epochs_minibatches_at_the_pre_update_para
     paper_preset("Hopper-v5") | dict(rollout_steps=1024, minibatch_size=128, update_epochs=2, total_steps=4096,
                                      eval_episodes=1),
 ], ids=["cartpole", "hopper"])
-def test_an_end_to_end_run_reports_all_three_finite_and_changes_nothing_else(params: dict) -> None:
+def test_an_end_to_end_run_reports_consistent_finite_diagnostics_and_changes_nothing_else(params: dict) -> None:
     rows = {}
     for on in (True, False):
         trainer = PPOTrainer(PPOConfig(**params | dict(gradient_diagnostics=on, seed=6)))
         rows[on] = [trainer.train_iteration() for _ in range(trainer.config.num_updates)]
         trainer.close()
     for with_diag, without in zip(rows[True], rows[False], strict=True):
-        assert all(math.isfinite(with_diag[name]) for name in M.GRADIENT_DIAGNOSTICS)
-        assert -1 <= with_diag[M.GRAD_COSINE_SUCCESSIVE] <= 1 and 0 < with_diag[M.GRAD_COSINE_BATCH] <= 1
-        assert with_diag[M.GRAD_NOISE_SCALE] > 0
-        # The diagnostics draw no random numbers and move no parameter: the run is otherwise the same.
+        present = set(with_diag) & set(M.GRADIENT_DIAGNOSTICS)
+        # With 8+ minibatches and 1024+ transitions every estimate but the two ratios is defined.
+        assert present >= set(M.GRADIENT_DIAGNOSTICS) - {M.GRAD_NOISE_SCALE, M.GRAD_NOISE_SCALE_BLOCKS}
+        assert all(math.isfinite(with_diag[name]) for name in present)
+        for scale, trace, signal in ((M.GRAD_NOISE_SCALE, M.GRAD_NOISE_TRACE, M.GRAD_NOISE_SIGNAL),
+                                     (M.GRAD_NOISE_SCALE_BLOCKS, M.GRAD_NOISE_TRACE_BLOCKS, M.GRAD_NOISE_SIGNAL_BLOCKS)):
+            assert (scale in present) == (with_diag[signal] > 0)
+            if scale in present:
+                assert with_diag[scale] == pytest.approx(with_diag[trace] / with_diag[signal])
+        cosines = [M.GRAD_COSINE_LEAVE_ONE_OUT, M.GRAD_COSINE_SUCCESSIVE_BLOCKS, *M.GRAD_COSINE_LAGS,
+                   M.GRAD_COSINE_RANDOM_PAIRS]
+        assert all(-1 <= with_diag[name] <= 1 for name in cosines)
+        assert with_diag[M.GRAD_DESIGN_EFFECT] == pytest.approx(
+            with_diag[M.GRAD_NOISE_TRACE_BLOCKS] / with_diag[M.GRAD_NOISE_TRACE])
+        # The diagnostics draw no random numbers from the training streams and move no parameter: the
+        # run is otherwise the same.
         rest = {k: v for k, v in with_diag.items() if k not in M.GRADIENT_DIAGNOSTICS and k != M.SPS}
         assert rest == {k: v for k, v in without.items() if k != M.SPS}

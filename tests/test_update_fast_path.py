@@ -42,8 +42,14 @@ def plain_update(trainer: PPOTrainer, batch: Batch, indices: np.ndarray) -> tupl
         scaler.update()
         return norm
 
+    trained: set[int] = set()
     for _ in range(c.update_epochs):
-        order = trainer.rng_update.permutation(indices)
+        epoch_indices = indices
+        if c.method == "resampled":  # a fresh floor(p n) of all n every epoch, drawn as Method 3 draws
+            keep = math.floor(c.subsample_fraction * len(indices))
+            epoch_indices = indices[np.sort(trainer.rng_update.choice(len(indices), size=keep, replace=False))]
+        order = trainer.rng_update.permutation(epoch_indices)
+        trained.update(order.tolist())
         for rows in plain_minibatches(order, c):
             mb = torch.as_tensor(rows)
             obs, adv = batch.obs[mb], batch.advantages[mb]
@@ -66,6 +72,7 @@ def plain_update(trainer: PPOTrainer, batch: Batch, indices: np.ndarray) -> tupl
                 sums[M.CLIP_FRACTION] += float(((ratio - 1.0).abs() > c.clip_coef).float().mean())
                 steps.append((float(policy_loss), actor_norm, float(critic_loss), critic_norm))
     metrics = {k: v / len(steps) for k, v in sums.items()}
+    metrics[M.KEPT_TRANSITIONS] = float(len(trained))
     with torch.no_grad():
         new = trainer.actor.evaluate(batch.obs, batch.actions).log_prob.double()
         r = torch.exp(new - batch.old_log_prob.double())
@@ -90,6 +97,8 @@ CONFIGS = {
                                                           update_epochs=3, seed=12),
     "continuous steps_matched": paper_preset("Hopper-v5", 0.75, "steps_matched") | dict(
         rollout_steps=512, minibatch_size=64, update_epochs=2, seed=14),
+    "discrete resampled": dict(method="resampled", subsample_fraction=0.6, rollout_steps=700,
+                               minibatch_size=64, update_epochs=3, seed=15),
 }
 
 

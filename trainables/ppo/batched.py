@@ -44,16 +44,18 @@ import numpy as np
 import torch
 
 from trainables.ppo import metrics as M
-from trainables.ppo.config import (EVERY_STEP_METHODS, ConfigError, PPOConfig, evaluation_due, make_config,
+from trainables.ppo.config import (EVERY_STEP_METHODS, ConfigError, PPOConfig, epoch_order, evaluation_due,
+                                   make_config,
                                    minibatch_bounds, next_gap, update_indices)
-from trainables.ppo.diagnostics import gradient_noise_stats
+from trainables.ppo.diagnostics import gradient_noise_stats, transition_cosines, transition_pairs
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.lockstep import GymEnvs, member_envs
 from trainables.ppo.metrics import Divergence
 from trainables.ppo.networks import LOG_STD_MAX, LOG_STD_MIN, discrete_hidden, make_networks, relu_layers
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
 from trainables.ppo.stacked import (CategoricalHead, Layout, StackedAdam, TanhGaussianHead, Workspace,
-                                    clip_grad_norm, max_last, mlp_backward, mlp_forward, value_loss_grad)
+                                    clip_grad_norm, max_last, mlp_backward, mlp_deltas, mlp_forward,
+                                    surrogate_grad, value_loss_grad)
 from trainables.ppo.trainer import EVAL_SEED_OFFSET, check_spaces, make_env
 
 PER_MEMBER_FIELDS: tuple[str, ...] = (
@@ -722,8 +724,9 @@ class SeedBatchTrainer:
         bonus for the actor, value MSE for the critic, separate optimizers and gradient clips. ``lengths``
         (S,): each member's stored transitions (kl_after averages over them).
 
-        Returns each member's update metrics (the minibatch means, kl_after, gradient diagnostics) and
-        its first non-finite gradient norm (name, value) or None.
+        Returns each member's update metrics (the minibatch means, kl_after, kept_transitions: those any
+        epoch trained on, gradient diagnostics) and its first non-finite gradient norm (name, value) or
+        None.
         """
         c = self.config
         members = self._live_members()
@@ -742,19 +745,21 @@ class SeedBatchTrainer:
         diagnostics: list[dict[str, float]] = [{} for _ in range(S)]
         self._diagnostics_seconds = 0.0
         row_index = np.arange(S)[:, None]
+        used = np.zeros(batch.advantages.shape, dtype=bool)  # the transitions any epoch trained on
         for epoch in range(c.update_epochs):
-            orders = [m.rng_update.permutation(idx) for m, idx in zip(members, indices)]
+            orders = [epoch_order(m.config, idx, m.rng_update) for m, idx in zip(members, indices)]
             width = max(len(o) for o in orders)
             order = np.zeros((S, width), dtype=np.int64)
             for i, o in enumerate(orders):
                 order[i, :len(o)] = o
+                used[i, o] = True
             # One gather per epoch; every minibatch is then a contiguous slice of it.
             data = SeedBatch(*(None if a is None else a[row_index, order] for a in batch))
             schedules = [self._schedule(len(o)) for o in orders]
             steps = _group_steps(schedules)
             if epoch == 0 and c.gradient_diagnostics:
                 start_time = time.perf_counter()
-                diagnostics = self._gradient_diagnostics(data, steps, schedules, hyper)
+                diagnostics = self._gradient_diagnostics(batch, orders, data, steps, schedules, hyper)
                 self._diagnostics_seconds = time.perf_counter() - start_time
             for rows, start, size in steps:
                 self._train_step(rows, data, start, size, hyper, acc)
@@ -764,6 +769,7 @@ class SeedBatchTrainer:
             means = acc.sums[i] / acc.counts[i]
             row = {name: float(v) for name, v in zip(_STAT_NAMES, means)}
             row[M.KL_AFTER] = float(kl_after[i])
+            row[M.KEPT_TRANSITIONS] = float(used[i].sum())
             row.update(diagnostics[i])
             rows_out.append(row)
         return rows_out, acc.bad_step
@@ -820,11 +826,38 @@ class SeedBatchTrainer:
         mlp_backward(weights, cache, d_out, gw, gb, self._actor_ws)
         return stats
 
-    def _gradient_diagnostics(self, data: SeedBatch, steps: list[tuple[np.ndarray | None, int, int]],
+    def _gradient_diagnostics(self, batch: SeedBatch, orders: list[np.ndarray], data: SeedBatch,
+                              steps: list[tuple[np.ndarray | None, int, int]],
                               schedules: list[list[tuple[int, int]]], hyper: _Hyper) -> list[dict[str, float]]:
-        """docs/metrics.md's gradient diagnostics of each member: the policy-loss gradient (no entropy
-        bonus) of every minibatch of the first epoch at the pre-update parameters; the gradient of all kept
-        transitions follows from them (``diagnostics.full_gradient``, as PPOTrainer computes it)."""
+        """docs/metrics.md's gradient diagnostics of each member at the pre-update parameters, on the first
+        epoch's transitions (``orders``, gathered as ``data``): the policy-loss gradient (no entropy bonus)
+        of every minibatch, the same on the blocks of those transitions in rollout order cut at the same
+        sizes (the gradient of all of them follows from the minibatches, ``diagnostics.full_gradient``, as
+        PPOTrainer computes it), and the per-transition gradients' lag cosines in factored form."""
+        S = self._actor_params.shape[0]
+        members = self._live_members()
+        times = [np.sort(o) for o in orders]
+        in_time = np.zeros((S, max(len(t) for t in times)), dtype=np.int64)
+        for i, t in enumerate(times):
+            in_time[i, :len(t)] = t
+        row_index = np.arange(S)[:, None]
+        data_t = SeedBatch(*(None if a is None else a[row_index, in_time] for a in batch))
+        grads = self._step_gradients(data, steps, hyper)
+        blocks = self._step_gradients(data_t, steps, hyper)
+        out = []
+        for slot in range(S):
+            sizes = np.array([size for _, size in schedules[slot]], dtype=np.float64)
+            stats = gradient_noise_stats(np.stack(grads[slot]), sizes, np.stack(blocks[slot]), sizes)
+            dots, norms_sq = self._transition_dots(slot, data_t, len(times[slot]), hyper)
+            pairs = transition_pairs(times[slot], members[slot].config.seed, members[slot].env_steps)
+            stats.update(transition_cosines(pairs, dots, norms_sq))
+            out.append(stats)
+        return out
+
+    def _step_gradients(self, data: SeedBatch, steps: list[tuple[np.ndarray | None, int, int]],
+                        hyper: _Hyper) -> list[list[np.ndarray]]:
+        """Per member, the policy-loss gradient (float64, no entropy bonus) of each of its minibatches
+        ``steps`` of ``data``, at the current parameters."""
         S = self._actor_params.shape[0]
         grads: list[list[np.ndarray]] = [[] for _ in range(S)]
         for rows, start, size in steps:
@@ -836,12 +869,57 @@ class SeedBatchTrainer:
                                   np.zeros_like(hyper.ent[sel]))
             for j, slot in enumerate(range(S) if rows is None else rows.tolist()):
                 grads[slot].append(grad[j].astype(np.float64))
-        out = []
-        for slot in range(S):
-            g = np.stack(grads[slot])
-            sizes = np.array([size for _, size in schedules[slot]], dtype=np.float64)
-            out.append(gradient_noise_stats(g, sizes))
-        return out
+        return grads
+
+    def _transition_dots(self, slot: int, data: SeedBatch, m: int, hyper: _Hyper
+                         ) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], np.ndarray]:
+        """(dots(i, j), squared norms (m,)) of member ``slot``'s per-transition policy-loss gradients on
+        its first m rows of ``data``, without forming them: for a Linear layer with input x_t and output
+        gradient delta_t, row t's gradient is x_t outer delta_t plus delta_t for the bias, so g_t . g_s =
+        sum over layers of (x_t . x_s + 1)(delta_t . delta_s), plus the log-std term of a continuous
+        policy (its per-row gradient, (A,)). Every row's gradient carries the same factor -1/m of the
+        mean, which no cosine sees."""
+        params = self._actor_params[slot:slot + 1]
+        weights, biases, log_std = self._actor_layout.views(params)
+        rows = slice(0, m)
+        obs = data.obs[slot:slot + 1, rows]
+        out, cache = mlp_forward(weights, biases, obs, keep=True)
+        assert cache is not None
+        clip = hyper.clip[slot:slot + 1]
+        actions, old, adv = data.actions[slot:slot + 1, rows], data.old_log_prob[slot:slot + 1, rows], \
+            data.advantages[slot:slot + 1, rows]
+        extra = None
+        if self.continuous:
+            assert data.squash is not None and log_std is not None
+            squash = data.squash[slot:slot + 1, rows]
+            _, d_out, _ = TanhGaussianHead.loss_grad(out, log_std, actions, squash, self._log_half_range_sum, old,
+                                                     adv, clip, np.zeros((1, 1)))
+            gaussian, _, _, q = TanhGaussianHead._gaussian(out, log_std, actions)
+            d_log_prob = surrogate_grad(gaussian - squash - self._log_half_range_sum, old, adv, clip)[1]
+            inside = (log_std >= LOG_STD_MIN) & (log_std <= LOG_STD_MAX)
+            extra = (d_log_prob[..., None] * (q - 1.0) * inside[:, None, :])[0].astype(np.float64)
+        else:
+            _, d_out = CategoricalHead.loss_grad(out, actions, old, adv, clip, np.zeros((1, 1)))
+        factors = [(x[0].astype(np.float64), d[0].astype(np.float64))
+                   for x, d in zip(cache.inputs, mlp_deltas(weights, cache, d_out))]
+
+        def rows_of(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+            # A run of consecutive positions (every lag of a vanilla update) is a view, not a gathered copy.
+            if len(index) and int(index[-1]) - int(index[0]) == len(index) - 1:
+                return a[int(index[0]):int(index[-1]) + 1]
+            return a[index]
+
+        def dots(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+            total = np.zeros(len(i))
+            for x, d in factors:
+                total += (np.einsum("ij,ij->i", rows_of(x, i), rows_of(x, j)) + 1.0) * np.einsum(
+                    "ij,ij->i", rows_of(d, i), rows_of(d, j))
+            if extra is not None:
+                total += np.einsum("ij,ij->i", rows_of(extra, i), rows_of(extra, j))
+            return total
+
+        everyone = np.arange(m)
+        return dots, dots(everyone, everyone)
 
     def _kl_after(self, batch: SeedBatch, lengths: np.ndarray) -> np.ndarray:
         """k3 estimate mean((r - 1) - log r) of KL(old || new) over each member's N stored transitions
@@ -945,7 +1023,6 @@ class SeedBatchTrainer:
             row.update(rollout_stats[i])
             if not self.continuous:
                 row[M.ENTROPY_SQUASHED] = row[M.ENTROPY]  # the categorical policy is the one that acts
-            row[M.KEPT_TRANSITIONS] = float(len(indices[i]))
             divergence = _first_non_finite(row, bad_norms[i])
             if divergence is not None:
                 m.divergence = Divergence(m.updates, m.env_steps, *divergence)

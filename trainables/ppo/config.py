@@ -18,10 +18,10 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 import numpy as np
 
-METHODS: tuple[str, ...] = ("vanilla", "subsample", "steps_matched", "skip_k", "random_skip_k")
-P_METHODS: tuple[str, ...] = ("subsample", "steps_matched")
+METHODS: tuple[str, ...] = ("vanilla", "subsample", "steps_matched", "resampled", "skip_k", "random_skip_k")
+P_METHODS: tuple[str, ...] = ("subsample", "steps_matched", "resampled")
 """The methods whose ``subsample_fraction`` p is a setting (docs/metrics.md, "Config names")."""
-EVERY_STEP_METHODS: tuple[str, ...] = ("vanilla", "subsample", "steps_matched")
+EVERY_STEP_METHODS: tuple[str, ...] = ("vanilla", "subsample", "steps_matched", "resampled")
 """The methods that store every environment step of a rollout (Methods 1 and 2 skip steps)."""
 OPTIMIZERS: tuple[str, ...] = ("adam", "adamw")
 LOG_STD_RANGE: tuple[float, float] = (-2.0, 2.0)
@@ -57,14 +57,16 @@ class PPOConfig:
     env_id: str = "CartPole-v1"
     """Gymnasium environment id, e.g. ``CartPole-v1`` or ``Hopper-v5``."""
 
-    method: Literal["vanilla", "subsample", "steps_matched", "skip_k", "random_skip_k"] = "vanilla"
+    method: Literal["vanilla", "subsample", "steps_matched", "resampled", "skip_k", "random_skip_k"] = "vanilla"
     """Training variant: ``vanilla`` PPO, ``subsample`` (paper's Method 3), ``steps_matched`` (every
-    transition, as many optimizer steps as Method 3 at p), ``skip_k`` (Method 1) or ``random_skip_k``
-    (Method 2); see docs/metrics.md."""
+    transition, as many optimizer steps as Method 3 at p), ``resampled`` (Method 3's minibatches, a fresh
+    floor(p * T) draw from all T every epoch), ``skip_k`` (Method 1) or ``random_skip_k`` (Method 2); see
+    docs/metrics.md."""
 
     subsample_fraction: float = 1.0
     """p: fraction of each rollout's transitions that enter the gradient update (Method 3; for
-    ``steps_matched`` it sets the number of optimizer steps), in (0, 1]."""
+    ``steps_matched`` it sets the number of optimizer steps, for ``resampled`` the size of each epoch's
+    fresh draw), in (0, 1]."""
 
     skip_k: int = 3
     """K: store every K-th transition (Method 1) or gaps of K or K+1 (Method 2); at least 1. The
@@ -157,10 +159,11 @@ class PPOConfig:
     # Derived values are properties, not fields: nothing to fill in later, nothing to get out of step.
     @property
     def kept_per_update(self) -> int:
-        """Transitions that enter each update: floor(p * T) for ``subsample`` (Method 3), T for
-        ``vanilla`` and ``steps_matched``; for Methods 1/2 the stored count varies per rollout, and this
-        is its lower bound (T // K, or T // (K + 1) for random gaps)."""
-        if self.method == "subsample":
+        """Transitions of each epoch of an update: floor(p * T) for ``subsample`` (Method 3) and
+        ``resampled`` (a fresh draw each epoch, so over the epochs more of the T enter), T for ``vanilla``
+        and ``steps_matched``; for Methods 1/2 the stored count varies per rollout, and this is its lower
+        bound (T // K, or T // (K + 1) for random gaps)."""
+        if self.method in ("subsample", "resampled"):
             return kept_count(self.subsample_fraction, self.rollout_steps)
         if self.method == "skip_k":
             return self.rollout_steps // self.skip_k
@@ -170,8 +173,8 @@ class PPOConfig:
 
     @property
     def minibatches_per_epoch(self) -> int | None:
-        """Optimizer steps per epoch: ceil(floor(p * T) / minibatch_size) for ``subsample`` and
-        ``steps_matched`` (the control takes Method 3's step count on all T transitions), ceil(T /
+        """Optimizer steps per epoch: ceil(floor(p * T) / minibatch_size) for ``subsample``, ``resampled``
+        and ``steps_matched`` (the control takes Method 3's step count on all T transitions), ceil(T /
         minibatch_size) for ``vanilla``; None for Methods 1/2, whose stored count varies per rollout.
         The count of :func:`minibatch_bounds` of an update's kept transitions."""
         if self.method not in EVERY_STEP_METHODS:
@@ -283,7 +286,8 @@ def _validate(c: PPOConfig) -> None:
     _require(
         c.method in P_METHODS or c.method == "vanilla" or c.subsample_fraction == 1.0,
         f"subsample_fraction={c.subsample_fraction} only applies to method "
-        f"{' or '.join(repr(m) for m in P_METHODS)}; method={c.method!r} needs subsample_fraction=1.0",
+        f"{', '.join(repr(m) for m in P_METHODS[:-1])} or {P_METHODS[-1]!r}; method={c.method!r} needs "
+        "subsample_fraction=1.0",
     )
     _require(
         c.method != "vanilla" or c.subsample_fraction == 1.0,
@@ -358,16 +362,37 @@ def minibatch_bounds(config: PPOConfig, count: int) -> list[tuple[int, int]]:
 
 
 def update_indices(config: PPOConfig, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Sorted indices (int64) of the transitions of a rollout of ``n`` stored ones that enter this update.
+    """Sorted indices (int64) of the transitions of a rollout of ``n`` stored ones that may enter this
+    update.
 
     Method 3 (paper, Algorithm 1, line 6): after GAE on the full rollout, floor(p * n) indices drawn
     uniformly without replacement with ``rng`` (the update stream), once per update; every epoch reuses
-    this subset. Every other method keeps all n and draws nothing.
+    this subset. Every other method keeps all n and draws nothing here (``resampled`` draws its subset in
+    every epoch, :func:`epoch_order`).
     """
     if config.method == "subsample":
-        keep = kept_count(config.subsample_fraction, n)
-        return np.sort(rng.choice(n, size=keep, replace=False))
+        return _draw(config, np.arange(n), rng)
     return np.arange(n)
+
+
+def _draw(config: PPOConfig, indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """floor(p * len(indices)) of ``indices``, drawn uniformly without replacement, in their order."""
+    keep = kept_count(config.subsample_fraction, len(indices))
+    return indices[np.sort(rng.choice(len(indices), size=keep, replace=False))]
+
+
+def epoch_order(config: PPOConfig, indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The transitions of one epoch, in minibatch order: a permutation of ``indices`` (those of
+    :func:`update_indices`) drawn with ``rng`` (the update stream), split by :func:`minibatch_bounds`.
+
+    ``resampled`` (the control for data reuse across epochs): first a fresh floor(p * n) of the n indices,
+    drawn as Method 3 draws its subset (the same calls: ``rng.choice`` without replacement, sorted), then
+    the permutation of that draw; so with one epoch it makes exactly Method 3's draws, and with several
+    every epoch sees another subset of the same size.
+    """
+    if config.method == "resampled":
+        indices = _draw(config, indices, rng)
+    return rng.permutation(indices)
 
 
 def next_gap(config: PPOConfig, rng: np.random.Generator) -> int:

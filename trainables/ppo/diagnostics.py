@@ -1,10 +1,12 @@
-"""Gradient-noise diagnostics of one update: the noise scale B_simple and minibatch-gradient cosines.
+"""Gradient diagnostics of one update: noise scales, design effect and gradient cosines (docs/metrics.md).
 
 Pure numpy, shared by every learner. The learner computes, at the pre-update parameters, the actor's
-policy-loss gradient on each minibatch of the update's first epoch (a partition of the kept transitions);
-this module turns them into the metrics of docs/metrics.md. The gradient on all kept transitions
-together, G_B, follows from them (:func:`full_gradient`), so no learner needs another backward pass and
-both compute it the same way.
+policy-loss gradient on each minibatch of the update's first epoch (a partition of the used
+transitions), the same gradient on contiguous time blocks of those transitions (same sizes, in rollout
+order), and dot products between per-transition gradients; this module turns them into the metrics of
+docs/metrics.md. The gradient on all used transitions together, G_B, follows from the minibatch
+gradients (:func:`full_gradient`), so no learner needs another backward pass for it and both compute it
+the same way.
 
 The noise scale follows McCandlish et al., "An Empirical Model of Large-Batch Training" (2018):
 B_simple = tr(Sigma) / |G|^2, with Sigma the per-transition gradient covariance and G the true gradient.
@@ -19,11 +21,29 @@ the estimate uses the finite-population form instead:
 Both treat the kept transitions as independent draws; transitions of one rollout are correlated (the
 paper's premise), which makes the true noise of G_B larger than S^2 / B, so |G|^2 is overestimated, and
 the spread within one rollout smaller than across rollouts, so tr(Sigma) is underestimated: both make
-B_simple an underestimate when that correlation is strong. A single update's estimate is noisy (n is
-small); compare medians over updates.
+B_simple an underestimate when that correlation is strong (on AR(1) gradients with correlation 0.95
+between neighbours, tests/test_mechanism_diagnostics.py: 22 instead of 57, and 1,775 for contiguous
+minibatches).
+
+The contiguous-block estimate (:func:`block_noise_components`) measures what the random minibatches
+cannot: the noise of a minibatch of b consecutive transitions. Its trace estimate is b times the variance
+of a block gradient, tr(Sigma) x deff_b, with deff_b = 1 + 2 sum_k (1 - k / b) rho_k the design effect
+of b consecutive transitions; the ratio of the two trace estimates is that design effect
+(``grad_design_effect``). Neighbouring blocks share the correlation across their boundary, so that
+estimate also takes the covariance of adjacent blocks into account (method of moments, below);
+without it the |G|^2 estimate keeps a part of the correlated noise (at correlation 0.95 the block
+noise scale came out 27% low).
+
+A single update's estimate is noisy (n is small) and undefined when its |G|^2 estimate is <= 0; over
+updates, use :func:`pooled_noise_scale` (ratio of the mean trace to the mean signal) or
+:func:`median_noise_scale` (an undefined update counts as +inf), never the median of the defined ones
+alone: leaving them out biases it low.
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -31,7 +51,7 @@ import numpy as np
 # threads then spin, taking a second core from a learner meant to hold one (measured: +55 ms of CPU per
 # CartPole update on another thread). Elementwise products and reductions stay on the calling thread.
 
-from trainables.ppo.metrics import GRAD_COSINE_BATCH, GRAD_COSINE_SUCCESSIVE, GRAD_NOISE_SCALE
+from trainables.ppo import metrics as M
 
 
 def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -74,24 +94,175 @@ def noise_components(minibatch_grads: np.ndarray, sizes: np.ndarray) -> tuple[fl
     return trace_sigma, float(np.sum(full * full)) - trace_sigma / total
 
 
-def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray) -> dict[str, float]:
-    """The gradient diagnostics of one update (docs/metrics.md).
+def _small_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a (n, m) @ b (m, k) for the small matrices of the block estimate, without BLAS."""
+    return np.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
+def block_noise_components(block_grads: np.ndarray, sizes: np.ndarray) -> tuple[float, float]:
+    """(trace estimate v, |G|^2 estimate) from the gradients (n, P) of n >= 3 contiguous time blocks that
+    partition the used transitions in rollout order, and their sizes (n,).
+
+    Model: the block gradient g_j = G + u_j with Cov(u_j) = v / b_j (v = tr(Sigma) x deff_b, the noise of
+    b consecutive transitions per transition) and Cov(u_j, u_{j+1}) = kappa / (b_j b_{j+1}) for adjacent
+    blocks (the correlation across their shared boundary), none further apart. With d = g - G_B (G_B the
+    size-weighted mean), the means over blocks of |d_j|^2 and of d_j . d_{j+1} are linear in (v, kappa)
+    with coefficients from the sizes alone; solving those two equations gives unbiased v and kappa, and
+    |G|^2 ~ |G_B|^2 - Var(G_B), Var(G_B) = w^T Cov(u) w, w = sizes / B. Without correlation kappa is 0 in
+    expectation and v is the random-minibatch estimate's tr(Sigma).
+    """
+    g, b = _checked(block_grads, sizes)
+    n = g.shape[0]
+    if n < 3:
+        raise ValueError(f"the block noise estimate needs at least 3 blocks, got {n}")
+    w = b / b.sum()
+    full = np.sum(w[:, None] * g, axis=0)
+    d = g - full
+    observed = np.array([np.mean(np.sum(d * d, axis=1)), np.mean(np.sum(d[:-1] * d[1:], axis=1))])
+    centre = np.eye(n) - w[None, :]  # d = centre @ u
+    own = np.diag(1.0 / b)
+    adjacent = np.zeros((n, n))
+    link = 1.0 / (b[:-1] * b[1:])
+    adjacent[np.arange(n - 1), np.arange(1, n)] = link
+    adjacent[np.arange(1, n), np.arange(n - 1)] = link
+    coefficients = np.empty((2, 2))
+    for column, cov in enumerate((own, adjacent)):
+        expected = _small_matmul(_small_matmul(centre, cov), centre.T)
+        coefficients[:, column] = np.mean(np.diag(expected)), np.mean(np.diag(expected, 1))
+    v, kappa = np.linalg.solve(coefficients, observed)
+    var_full = float(np.sum(w * np.sum((v * own + kappa * adjacent) * w[None, :], axis=1)))
+    return float(v), float(np.sum(full * full)) - var_full
+
+
+def leave_one_out_cosine(minibatch_grads: np.ndarray, sizes: np.ndarray) -> float:
+    """Mean over i of cos(g_i, G_-i), G_-i the gradient of the other minibatches, (B G_B - b_i g_i) /
+    (B - b_i): a minibatch against data it is not part of, so pure noise gives about 0 (the cosine with
+    G_B itself has a floor of about 1 / sqrt(n)). Needs n >= 2."""
+    g, b = _checked(minibatch_grads, sizes)
+    if g.shape[0] < 2:
+        raise ValueError(f"the leave-one-out cosine needs at least 2 minibatches, got {g.shape[0]}")
+    total = b.sum()
+    summed = np.sum(b[:, None] * g, axis=0)
+    others = (summed[None, :] - b[:, None] * g) / (total - b)[:, None]
+    return float(np.mean(_cosine(g, others)))
+
+
+def gradient_noise_stats(minibatch_grads: np.ndarray, sizes: np.ndarray, block_grads: np.ndarray | None = None,
+                         block_sizes: np.ndarray | None = None) -> dict[str, float]:
+    """The minibatch-level gradient diagnostics of one update (docs/metrics.md).
 
     Args:
-        minibatch_grads: (n, P) flattened gradients g_i of the n minibatches, in the epoch's order.
-        sizes: (n,) transitions in each minibatch; they partition the B = sizes.sum() kept transitions,
-            whose gradient G_B is :func:`full_gradient` of both.
+        minibatch_grads: (n, P) flattened gradients g_i of the n minibatches of the first epoch.
+        sizes: (n,) transitions in each minibatch; they partition the B = sizes.sum() used transitions.
+        block_grads, block_sizes: the same gradient on contiguous blocks of those transitions in rollout
+            order (same sizes), or None.
 
-    Returns ``grad_cosine_batch`` always, ``grad_cosine_successive`` when n >= 2, and
-    ``grad_noise_scale`` when n >= 2 and the |G|^2 estimate is positive (with few minibatches and a
-    small signal it can come out <= 0, and a ratio with it means nothing).
+    Returns, with n >= 2: ``grad_noise_trace``, ``grad_noise_signal`` (the two estimates, the signal
+    possibly <= 0), ``grad_noise_scale`` when the signal estimate is positive, and
+    ``grad_cosine_leave_one_out``. With blocks (n >= 3): ``grad_noise_trace_blocks``,
+    ``grad_noise_signal_blocks``, ``grad_noise_scale_blocks`` (positive signal), ``grad_design_effect``
+    (trace of blocks / trace of random minibatches, when the latter is positive) and
+    ``grad_cosine_successive_blocks`` (mean cosine of time-neighbouring blocks). Nothing with n = 1.
     """
     g, b = _checked(minibatch_grads, sizes)
-    out = {GRAD_COSINE_BATCH: float(np.mean(_cosine(g, full_gradient(g, b))))}
+    out: dict[str, float] = {}
     if g.shape[0] < 2:
         return out
-    out[GRAD_COSINE_SUCCESSIVE] = float(np.mean(_cosine(g[:-1], g[1:])))
-    trace_sigma, signal = noise_components(g, b)
+    trace, signal = noise_components(g, b)
+    out[M.GRAD_NOISE_TRACE], out[M.GRAD_NOISE_SIGNAL] = trace, signal
     if signal > 0:
-        out[GRAD_NOISE_SCALE] = trace_sigma / signal
+        out[M.GRAD_NOISE_SCALE] = trace / signal
+    out[M.GRAD_COSINE_LEAVE_ONE_OUT] = leave_one_out_cosine(g, b)
+    if block_grads is not None and block_sizes is not None:
+        blocks, bs = _checked(block_grads, block_sizes)
+        if blocks.shape[0] >= 3:
+            trace_b, signal_b = block_noise_components(blocks, bs)
+            out[M.GRAD_NOISE_TRACE_BLOCKS], out[M.GRAD_NOISE_SIGNAL_BLOCKS] = trace_b, signal_b
+            if signal_b > 0:
+                out[M.GRAD_NOISE_SCALE_BLOCKS] = trace_b / signal_b
+            if trace > 0:
+                out[M.GRAD_DESIGN_EFFECT] = trace_b / trace
+        if blocks.shape[0] >= 2:
+            out[M.GRAD_COSINE_SUCCESSIVE_BLOCKS] = float(np.mean(_cosine(blocks[:-1], blocks[1:])))
     return out
+
+
+# ------------------------------------------------------------------ per-transition gradients
+def block_bounds(sizes: list[int] | np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of contiguous blocks of these sizes, in order."""
+    stops = np.cumsum(np.asarray(sizes, dtype=np.int64)).tolist()
+    return list(zip([0, *stops[:-1]], stops))
+
+
+def transition_pairs(times: np.ndarray, seed: int, env_steps: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The pairs of per-transition gradients the lag cosines compare, as positions into ``times``.
+
+    ``times`` (M,): the rollout positions of the update's used transitions, increasing. For lag k
+    (``metrics.TRANSITION_LAGS``): every pair (t, t + k) of rollout positions that are both used (pairs
+    may straddle an episode end, as the blocks do). ``grad_cosine_random_pairs``: M pairs of distinct used
+    transitions drawn uniformly, from a generator of its own seeded by (seed, env_steps), so both learners
+    draw the same pairs and no training stream moves. A lag without pairs is left out.
+    """
+    times = np.asarray(times, dtype=np.int64)
+    m = len(times)
+    position = np.full(int(times[-1]) + 1 if m else 0, -1, dtype=np.int64)
+    position[times] = np.arange(m)
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for k, name in zip(M.TRANSITION_LAGS, M.GRAD_COSINE_LAGS):
+        later = times + k
+        inside = later < len(position)
+        first = np.flatnonzero(inside)
+        second = position[later[inside]]
+        keep = second >= 0
+        if keep.any():
+            out[name] = (first[keep], second[keep])
+    if m >= 2:
+        rng = np.random.default_rng([int(seed), int(env_steps), 20])
+        first = rng.integers(m, size=m)
+        second = (first + rng.integers(1, m, size=m)) % m  # uniform over the other m - 1
+        out[M.GRAD_COSINE_RANDOM_PAIRS] = (first, second)
+    return out
+
+
+def transition_cosines(pairs: dict[str, tuple[np.ndarray, np.ndarray]], dots: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                       norms_sq: np.ndarray) -> dict[str, float]:
+    """Mean cosine per entry of ``pairs`` (:func:`transition_pairs`), given ``dots(i, j)`` -> (len,) the
+    dot products g_i . g_j of the per-transition gradients at positions i, j and their squared norms (M,);
+    a pair with a zero gradient (advantage 0) counts as cosine 0."""
+    out = {}
+    for name, (i, j) in pairs.items():
+        dot = np.asarray(dots(i, j), dtype=np.float64)
+        norm = np.sqrt(norms_sq[i] * norms_sq[j])
+        out[name] = float(np.mean(np.divide(dot, norm, out=np.zeros_like(dot), where=norm > 0)))
+    return out
+
+
+def per_transition_cosines(grads: np.ndarray, times: np.ndarray, seed: int, env_steps: int) -> dict[str, float]:
+    """:func:`transition_cosines` from the per-transition gradients themselves, (M, P) in rollout order
+    (the torch learner's and the tests' way; the seed-batched learner uses the factored form)."""
+    g = np.asarray(grads)
+    chunk = 256  # rows at a time: a float64 copy of all (M, P) would be hundreds of MB for MuJoCo
+
+    def dots(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.sum(g[i[s:s + chunk]].astype(np.float64) * g[j[s:s + chunk]], axis=1)
+                               for s in range(0, len(i), chunk)] or [np.zeros(0)])
+
+    everyone = np.arange(len(g))
+    norms_sq = dots(everyone, everyone)
+    return transition_cosines(transition_pairs(times, seed, env_steps), dots, norms_sq)
+
+
+# ------------------------------------------------------------------ over updates
+def pooled_noise_scale(traces: np.ndarray | list[float], signals: np.ndarray | list[float]) -> float:
+    """Ratio-of-means noise scale over updates: mean(trace) / mean(signal), every update counted (those
+    whose own signal estimate is <= 0 too); +inf when the mean signal is <= 0."""
+    trace, signal = float(np.mean(traces)), float(np.mean(signals))
+    return trace / signal if signal > 0 else math.inf
+
+
+def median_noise_scale(traces: np.ndarray | list[float], signals: np.ndarray | list[float]) -> float:
+    """Median over updates of trace / signal, an update with signal <= 0 counted as +inf (an undefined
+    estimate is a noise scale too large to measure, not a missing one)."""
+    t, s = np.asarray(traces, dtype=np.float64), np.asarray(signals, dtype=np.float64)
+    ratios = np.divide(t, s, out=np.full(t.shape, np.inf), where=s > 0)
+    return float(np.median(ratios))

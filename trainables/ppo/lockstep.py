@@ -123,13 +123,14 @@ def _wrapper_chain(env: gym.Env) -> list[type]:
 
 def cartpole_lockstep_applies(env: gym.Env) -> bool:
     """True when ``env`` is CartPole as ``gym.make("CartPole-v1")`` builds it: the plain ``CartPoleEnv``
-    with the default reward and Euler integration, a TimeLimit, and no wrapper that could change numbers."""
+    with the default reward and Euler integration, exactly one TimeLimit, and no wrapper that could change
+    numbers."""
     base = env.unwrapped
     chain = _wrapper_chain(env)
     return (type(base) is CartPoleEnv
             and getattr(base, "_sutton_barto_reward", True) is False
             and base.kinematics_integrator == "euler"
-            and TimeLimit in chain
+            and chain.count(TimeLimit) == 1  # a second one (a user's own limit) is left to gym stepping
             and all(kind in _BENIGN_WRAPPERS for kind in chain))
 
 
@@ -299,14 +300,14 @@ def _mujoco_classes() -> tuple[type, ...]:
 
 def mujoco_lockstep_applies(env: gym.Env) -> bool:
     """True when ``env`` is Hopper-v5 or HalfCheetah-v5 as ``gym.make`` builds them: the plain v5 class
-    (any keyword arguments), no rendering, a TimeLimit, and no wrapper that could change numbers."""
+    (any keyword arguments), no rendering, exactly one TimeLimit, and no wrapper that could change numbers."""
     base = env.unwrapped
     if not type(base).__module__.startswith("gymnasium.envs.mujoco."):
         return False  # decided without importing MuJoCo (about 20 MiB) for every other env
     chain = _wrapper_chain(env)
     return (type(base) in _mujoco_classes()
             and base.render_mode is None
-            and TimeLimit in chain
+            and chain.count(TimeLimit) == 1  # a second one (a user's own limit) is left to gym stepping
             and all(kind in _BENIGN_WRAPPERS for kind in chain))
 
 

@@ -27,18 +27,30 @@ CLIP_FRACTION = "clip_fraction"
 KEPT_TRANSITIONS = "kept_transitions"
 SPS = "sps"
 GRAD_NOISE_SCALE = "grad_noise_scale"
-GRAD_COSINE_SUCCESSIVE = "grad_cosine_successive"
-GRAD_COSINE_BATCH = "grad_cosine_batch"
+GRAD_NOISE_TRACE = "grad_noise_trace"
+GRAD_NOISE_SIGNAL = "grad_noise_signal"
+GRAD_NOISE_SCALE_BLOCKS = "grad_noise_scale_blocks"
+GRAD_NOISE_TRACE_BLOCKS = "grad_noise_trace_blocks"
+GRAD_NOISE_SIGNAL_BLOCKS = "grad_noise_signal_blocks"
+GRAD_DESIGN_EFFECT = "grad_design_effect"
+GRAD_COSINE_LEAVE_ONE_OUT = "grad_cosine_leave_one_out"
+GRAD_COSINE_SUCCESSIVE_BLOCKS = "grad_cosine_successive_blocks"
+TRANSITION_LAGS: tuple[int, ...] = (1, 2, 4, 8, 16, 64)
+"""The lags k (in rollout steps) of the per-transition gradient cosines ``grad_cosine_lag<k>``."""
+GRAD_COSINE_LAGS: tuple[str, ...] = tuple(f"grad_cosine_lag{k}" for k in TRANSITION_LAGS)
+GRAD_COSINE_RANDOM_PAIRS = "grad_cosine_random_pairs"
 
 METRIC_NAMES: tuple[str, ...] = (
     ENV_STEPS, EVAL_RETURN, TRAIN_RETURN, KL, ENTROPY, EXPLAINED_VARIANCE, VALUE_BIAS,
     CRITIC_LOSS, POLICY_LOSS, CLIP_FRACTION, KEPT_TRANSITIONS, SPS, KL_AFTER, ENTROPY_SQUASHED,
-    RETURN_MEAN, GRAD_NOISE_SCALE, GRAD_COSINE_SUCCESSIVE, GRAD_COSINE_BATCH,
+    RETURN_MEAN, GRAD_NOISE_SCALE, GRAD_NOISE_TRACE, GRAD_NOISE_SIGNAL, GRAD_NOISE_SCALE_BLOCKS,
+    GRAD_NOISE_TRACE_BLOCKS, GRAD_NOISE_SIGNAL_BLOCKS, GRAD_DESIGN_EFFECT, GRAD_COSINE_LEAVE_ONE_OUT,
+    GRAD_COSINE_SUCCESSIVE_BLOCKS, *GRAD_COSINE_LAGS, GRAD_COSINE_RANDOM_PAIRS,
 )
 """Every metric a row may hold, in docs/metrics.md's order."""
 
-GRADIENT_DIAGNOSTICS: tuple[str, ...] = (GRAD_NOISE_SCALE, GRAD_COSINE_SUCCESSIVE, GRAD_COSINE_BATCH)
-"""Present only with ``gradient_diagnostics`` on."""
+GRADIENT_DIAGNOSTICS: tuple[str, ...] = METRIC_NAMES[METRIC_NAMES.index(GRAD_NOISE_SCALE):]
+"""Present only with ``gradient_diagnostics`` on (each only when defined in that update, docs/metrics.md)."""
 
 SOMETIMES_ABSENT: tuple[str, ...] = (EVAL_RETURN, TRAIN_RETURN, EXPLAINED_VARIANCE, *GRADIENT_DIAGNOSTICS)
 """Metrics a row holds only when they were measured in that update (docs/metrics.md)."""

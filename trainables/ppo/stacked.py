@@ -209,6 +209,20 @@ def mlp_backward(weights: list[np.ndarray], cache: MLPCache, d_out: np.ndarray,
             np.multiply(d, cache.masks[i - 1], out=d)
 
 
+def mlp_deltas(weights: list[np.ndarray], cache: MLPCache, d_out: np.ndarray) -> list[np.ndarray]:
+    """d loss / d (pre-activation output) of every layer, first layer first, (S, B, out_i) each, from
+    d_out (S, B, out) as :func:`mlp_backward` propagates it. With a loss that is a sum over rows, row t's
+    gradient of layer i is the outer product cache.inputs[i][:, t] x delta_i[:, t] (weights) and
+    delta_i[:, t] (bias): the factored per-transition gradients of the gradient diagnostics."""
+    deltas = [d_out]
+    d = d_out
+    for i in range(len(weights) - 1, 0, -1):
+        d = np.matmul(d, weights[i].transpose(0, 2, 1))
+        d *= cache.masks[i - 1]
+        deltas.append(d)
+    return deltas[::-1]
+
+
 # ---------------------------------------------------------------------------------------- policy heads
 class SurrogateStats(NamedTuple):
     """Per-member minibatch statistics, each (S,): the clipped surrogate loss (entropy bonus not

@@ -24,9 +24,9 @@ from torch import nn
 from torch.func import functional_call, grad, vmap
 
 from trainables.ppo import metrics as M
-from trainables.ppo.config import (EVERY_STEP_METHODS, PPOConfig, evaluation_due, make_config, minibatch_bounds,
-                                   next_gap, update_indices)
-from trainables.ppo.diagnostics import gradient_noise_stats
+from trainables.ppo.config import (EVERY_STEP_METHODS, PPOConfig, epoch_order, evaluation_due, make_config,
+                                   minibatch_bounds, next_gap, update_indices)
+from trainables.ppo.diagnostics import block_bounds, gradient_noise_stats, per_transition_cosines
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.networks import NumpyActor, make_networks
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
@@ -332,8 +332,9 @@ class PPOTrainer:
         """PPO update on ``batch[indices]``: clipped surrogate plus entropy bonus for the actor, value MSE
         for the critic; separate optimizers, gradient clips and (on CUDA) fp16 gradient scalers.
 
-        Then ``kl_after`` over all N transitions of ``batch``; with ``gradient_diagnostics``, the
-        diagnostics at the pre-update parameters on the first epoch's minibatches.
+        Then ``kl_after`` over all N transitions of ``batch``, and ``kept_transitions``, the transitions
+        any epoch trained on; with ``gradient_diagnostics``, the diagnostics at the pre-update parameters
+        on the first epoch's transitions.
         """
         c = self.config
         ent_coef, lr_factor = self._coefficients()
@@ -344,23 +345,26 @@ class PPOTrainer:
                     if c.mixed_precision else nullcontext())
         actor, critic = self.actor, self.critic
         clip_low, clip_high = 1 - c.clip_coef, 1 + c.clip_coef
-        bounds = self.minibatch_bounds(len(indices))
         diagnostics: dict[str, float] = {}
         self._diagnostics_seconds = 0.0
+        used = np.zeros(len(batch.returns), dtype=bool)  # the transitions any epoch trained on
         # Per-minibatch statistics stay tensors until the end of the update: one host sync per update
         # instead of seven per minibatch (on CUDA each float(tensor) waits for the device).
         stats: list[torch.Tensor] = []
         for epoch in range(c.update_epochs):
-            order = self._tensor(self.rng_update.permutation(indices))
+            order_np = epoch_order(c, indices, self.rng_update)
+            used[order_np] = True
+            bounds = self.minibatch_bounds(len(order_np))
+            order = self._tensor(order_np)
+            if epoch == 0 and c.gradient_diagnostics:
+                start_time = time.perf_counter()
+                diagnostics = self.gradient_diagnostics(batch, order_np, bounds)
+                self._diagnostics_seconds = time.perf_counter() - start_time
             # One gather per epoch; every minibatch is then a contiguous slice (a view, no copy) of it,
             # holding exactly the rows batch[order[start:stop]] would give.
             obs_e = batch.obs[order]
             act_e, old_e = batch.actions[order], batch.old_log_prob[order]
             adv_e, ret_e = batch.advantages[order], batch.returns[order]
-            if epoch == 0 and c.gradient_diagnostics:
-                start_time = time.perf_counter()
-                diagnostics = self.gradient_diagnostics(Batch(obs_e, act_e, old_e, adv_e, ret_e), bounds)
-                self._diagnostics_seconds = time.perf_counter() - start_time
             for start, stop in bounds:
                 mb = slice(start, stop)
                 obs, adv = obs_e[mb], adv_e[mb]
@@ -397,6 +401,7 @@ class PPOTrainer:
         names = (M.KL, M.ENTROPY, M.CRITIC_LOSS, M.POLICY_LOSS, M.CLIP_FRACTION)
         metrics = {name: total / len(rows) for name, total in zip(names, sums)}
         metrics[M.KL_AFTER] = values[-1]
+        metrics[M.KEPT_TRANSITIONS] = float(used.sum())
         metrics.update(diagnostics)
         # Columns in STEP_QUANTITIES order: policy loss, actor grad norm, critic loss, critic grad norm.
         steps = np.array(rows, dtype=np.float64)[:, [3, 5, 2, 6]]
@@ -445,17 +450,26 @@ class PPOTrainer:
             batch.advantages[index_t], self._tensor(weight))
         return torch.cat([grads[name].reshape(len(bounds), -1) for name in params], dim=1)
 
-    def gradient_diagnostics(self, batch: Batch, bounds: list[tuple[int, int]]) -> dict[str, float]:
-        """docs/metrics.md's gradient diagnostics on the minibatches ``bounds`` of ``batch`` (the first
-        epoch's order), at the current (pre-update) actor parameters.
+    def gradient_diagnostics(self, batch: Batch, order: np.ndarray, bounds: list[tuple[int, int]]
+                             ) -> dict[str, float]:
+        """docs/metrics.md's gradient diagnostics of one epoch at the current (pre-update) actor
+        parameters: ``order`` (indices into ``batch``) is the epoch's transitions in minibatch order and
+        ``bounds`` its minibatches.
 
-        G, the gradient on all B kept transitions, follows from the minibatch gradients without another
-        backward pass (``diagnostics.full_gradient``).
+        G, the gradient on all B used transitions, follows from the minibatch gradients without another
+        backward pass (``diagnostics.full_gradient``). The blocks are the same transitions in rollout order
+        cut at the minibatches' sizes; the per-transition gradients are one ``vmap`` row each (M, P).
         """
-        with torch.no_grad():
-            g = self.policy_gradients(batch, bounds).double().cpu().numpy()
         sizes = np.array([stop - start for start, stop in bounds], dtype=np.float64)
-        return gradient_noise_stats(g, sizes)
+        times = np.sort(order)
+        in_time = Batch(*(t[self._tensor(times)] for t in batch))
+        with torch.no_grad():
+            g = self.policy_gradients(Batch(*(t[self._tensor(order)] for t in batch)), bounds)
+            blocks = self.policy_gradients(in_time, block_bounds(sizes))
+            singles = self.policy_gradients(in_time, [(t, t + 1) for t in range(len(times))])
+        out = gradient_noise_stats(g.double().cpu().numpy(), sizes, blocks.double().cpu().numpy(), sizes)
+        out.update(per_transition_cosines(singles.cpu().numpy(), times, self.config.seed, self.env_steps))
+        return out
 
     @staticmethod
     def _step(params: list[nn.Parameter], opt: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
@@ -528,7 +542,6 @@ class PPOTrainer:
         measured.update(rollout_stats)
         if not self.continuous:
             measured[M.ENTROPY_SQUASHED] = result.metrics[M.ENTROPY]  # a categorical policy is not squashed
-        measured[M.KEPT_TRANSITIONS] = float(len(indices))
         divergence = self.find_divergence(result.steps, measured)
         due = evaluation_due(c, self.updates, steps_before, self.env_steps)
         if divergence is None and due:
