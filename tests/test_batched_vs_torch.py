@@ -82,3 +82,25 @@ def test_subsample_steps_matched_and_random_skip_k_agree_with_the_torch_trainer(
         extra = dict(subsample_fraction=0.75) if method in ("subsample", "steps_matched") else dict(skip_k=2)
         params = paper_preset("CartPole-v1") | dict(method=method, seed=1, **extra)
         assert compare(PPOConfig(**params), updates=4, rtol=1e-4) >= 4 * 9
+
+
+@pytest.mark.parametrize("method", ["subsample", "resampled"])
+def test_multi_epoch_hopper_subsample_and_resampled_agree_with_the_torch_trainer(method: str) -> None:
+    # Paper preset at p = 0.75: 8 epochs over floor(0.75 T) transitions (Method 3: the subset drawn once
+    # per update, every epoch reshuffling it; resampled: a fresh draw every epoch). A learner that drew its
+    # subset at the wrong time (e.g. Method 3's subset redrawn every epoch) differs from update 1 on.
+    params = paper_preset("Hopper-v5", 0.75, method) | dict(rollout_steps=512, eval_interval=1024, total_steps=20_480,
+                                                            seed=2)
+    assert params["update_epochs"] == 8
+    assert compare(PPOConfig(**params), updates=4) >= 4 * 9
+
+
+def test_gradient_diagnostics_agree_with_the_torch_trainer() -> None:
+    # The torch trainer forms every per-transition gradient (vmap); the batched learner only their dot
+    # products from each layer's inputs and output gradients. The same numbers, metric by metric.
+    params = paper_preset("CartPole-v1", 0.75) | dict(rollout_steps=700, gradient_diagnostics=True, seed=1)
+    assert compare(PPOConfig(**params), updates=3, rtol=1e-4) >= 3 * 25
+    params = paper_preset("Hopper-v5", 0.75, "resampled") | dict(rollout_steps=512, eval_interval=1024,
+                                                                 total_steps=20_480, gradient_diagnostics=True,
+                                                                 seed=2)
+    assert compare(PPOConfig(**params), updates=2) >= 2 * 25

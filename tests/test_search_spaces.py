@@ -156,8 +156,19 @@ def test_the_steps_matched_arm_runs_beside_every_p_below_one(tmp_path: Path) -> 
         {"subsample_fraction": 1.0}, {"subsample_fraction": 0.75}, {"subsample_fraction": 0.5},
         {"subsample_fraction": 0.75, "method": "steps_matched"}, {"subsample_fraction": 0.5, "method": "steps_matched"}]
     assert spec.threshold.num_trials == 5 * 2  # five cells x two seeds
-    with pytest.raises(SpecError, match="arms=.*is not allowed: a list of subsample, steps_matched that includes subsample"):
+    with pytest.raises(SpecError, match="arms=.*is not allowed: a list of subsample, steps_matched, resampled that "
+                                        "includes subsample"):
         load_study(write(tmp_path, variant().replace('"threshold": {', '"threshold": {"arms": ["steps_matched"], ')))
+
+
+def test_the_resampled_arm_runs_beside_every_p_below_one(tmp_path: Path) -> None:
+    spec = load_study(write(tmp_path, variant(grid="[1.0, 0.75]").replace(
+        '"threshold": {', '"threshold": {"arms": ["subsample", "steps_matched", "resampled"], ')))
+    assert spec.threshold.cells(spec.threshold.p_grid) == [
+        {"subsample_fraction": 1.0}, {"subsample_fraction": 0.75},
+        {"subsample_fraction": 0.75, "method": "steps_matched"}, {"subsample_fraction": 0.75, "method": "resampled"}]
+    with pytest.raises(SpecError, match="arms=.*is not allowed"):
+        load_study(write(tmp_path, variant().replace('"threshold": {', '"threshold": {"arms": ["subsample", "resample"], ')))
 
 
 TUNE_ONLY = """
