@@ -47,7 +47,7 @@ from trainables.ppo import metrics as M
 from trainables.ppo.config import (EVERY_STEP_METHODS, ConfigError, PPOConfig, epoch_order, evaluation_due,
                                    make_config,
                                    minibatch_bounds, next_gap, update_indices)
-from trainables.ppo.diagnostics import gradient_noise_stats, transition_cosines, transition_pairs
+from trainables.ppo.diagnostics import factored_dots, gradient_noise_stats, transition_cosines, transition_pairs
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.lockstep import GymEnvs, member_envs
 from trainables.ppo.metrics import Divergence
@@ -874,11 +874,10 @@ class SeedBatchTrainer:
     def _transition_dots(self, slot: int, data: SeedBatch, m: int, hyper: _Hyper
                          ) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], np.ndarray]:
         """(dots(i, j), squared norms (m,)) of member ``slot``'s per-transition policy-loss gradients on
-        its first m rows of ``data``, without forming them: for a Linear layer with input x_t and output
-        gradient delta_t, row t's gradient is x_t outer delta_t plus delta_t for the bias, so g_t . g_s =
-        sum over layers of (x_t . x_s + 1)(delta_t . delta_s), plus the log-std term of a continuous
-        policy (its per-row gradient, (A,)). Every row's gradient carries the same factor -1/m of the
-        mean, which no cosine sees."""
+        its first m rows of ``data``, without forming them (``diagnostics.factored_dots``): each layer's
+        input and output gradient from one forward and one backward pass, and the continuous policy's
+        per-row log-std gradient. Every row's gradient carries the same factor -1/m of the mean, which no
+        cosine sees."""
         params = self._actor_params[slot:slot + 1]
         weights, biases, log_std = self._actor_layout.views(params)
         rows = slice(0, m)
@@ -897,29 +896,11 @@ class SeedBatchTrainer:
             gaussian, _, _, q = TanhGaussianHead._gaussian(out, log_std, actions)
             d_log_prob = surrogate_grad(gaussian - squash - self._log_half_range_sum, old, adv, clip)[1]
             inside = (log_std >= LOG_STD_MIN) & (log_std <= LOG_STD_MAX)
-            extra = (d_log_prob[..., None] * (q - 1.0) * inside[:, None, :])[0].astype(np.float64)
+            extra = (d_log_prob[..., None] * (q - 1.0) * inside[:, None, :])[0]
         else:
             _, d_out = CategoricalHead.loss_grad(out, actions, old, adv, clip, np.zeros((1, 1)))
-        factors = [(x[0].astype(np.float64), d[0].astype(np.float64))
-                   for x, d in zip(cache.inputs, mlp_deltas(weights, cache, d_out))]
-
-        def rows_of(a: np.ndarray, index: np.ndarray) -> np.ndarray:
-            # A run of consecutive positions (every lag of a vanilla update) is a view, not a gathered copy.
-            if len(index) and int(index[-1]) - int(index[0]) == len(index) - 1:
-                return a[int(index[0]):int(index[-1]) + 1]
-            return a[index]
-
-        def dots(i: np.ndarray, j: np.ndarray) -> np.ndarray:
-            total = np.zeros(len(i))
-            for x, d in factors:
-                total += (np.einsum("ij,ij->i", rows_of(x, i), rows_of(x, j)) + 1.0) * np.einsum(
-                    "ij,ij->i", rows_of(d, i), rows_of(d, j))
-            if extra is not None:
-                total += np.einsum("ij,ij->i", rows_of(extra, i), rows_of(extra, j))
-            return total
-
-        everyone = np.arange(m)
-        return dots, dots(everyone, everyone)
+        factors = [(x[0], d[0]) for x, d in zip(cache.inputs, mlp_deltas(weights, cache, d_out))]
+        return factored_dots(factors, extra)
 
     def _kl_after(self, batch: SeedBatch, lengths: np.ndarray) -> np.ndarray:
         """k3 estimate mean((r - 1) - log r) of KL(old || new) over each member's N stored transitions

@@ -237,9 +237,41 @@ def transition_cosines(pairs: dict[str, tuple[np.ndarray, np.ndarray]], dots: Ca
     return out
 
 
+def factored_dots(factors: list[tuple[np.ndarray, np.ndarray]], extra: np.ndarray | None = None
+                  ) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], np.ndarray]:
+    """(dots(i, j), squared norms (M,)) of per-transition gradients of an MLP given in factored form,
+    without forming them (Goodfellow, "Efficient per-example gradient computations", 2015).
+
+    ``factors``: per Linear layer (x (M, in), delta (M, out)), its input and the gradient of the summed
+    loss with respect to its output, row t being transition t. Row t's gradient of that layer is x_t outer
+    delta_t (weight) and delta_t (bias), so g_t . g_s = sum over layers of (x_t . x_s + 1)(delta_t .
+    delta_s); ``extra`` (M, E): per-row gradients of parameters outside the layers (the continuous
+    policy's log-std), added as they are. Computed in float64."""
+    layers = [(np.asarray(x, dtype=np.float64), np.asarray(d, dtype=np.float64)) for x, d in factors]
+    rest = None if extra is None else np.asarray(extra, dtype=np.float64)
+
+    def rows_of(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+        # A run of consecutive positions (every lag of a vanilla update) is a view, not a gathered copy.
+        if len(index) and int(index[-1]) - int(index[0]) == len(index) - 1:
+            return a[int(index[0]):int(index[-1]) + 1]
+        return a[index]
+
+    def dots(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        total = np.zeros(len(i))
+        for x, d in layers:
+            total += (np.einsum("ij,ij->i", rows_of(x, i), rows_of(x, j)) + 1.0) * np.einsum(
+                "ij,ij->i", rows_of(d, i), rows_of(d, j))
+        if rest is not None:
+            total += np.einsum("ij,ij->i", rows_of(rest, i), rows_of(rest, j))
+        return total
+
+    everyone = np.arange(len(layers[0][0]))
+    return dots, dots(everyone, everyone)
+
+
 def per_transition_cosines(grads: np.ndarray, times: np.ndarray, seed: int, env_steps: int) -> dict[str, float]:
     """:func:`transition_cosines` from the per-transition gradients themselves, (M, P) in rollout order
-    (the torch learner's and the tests' way; the seed-batched learner uses the factored form)."""
+    (the tests' independent way; the learners use the factored form, :func:`factored_dots`)."""
     g = np.asarray(grads)
     chunk = 256  # rows at a time: a float64 copy of all (M, P) would be hundreds of MB for MuJoCo
 

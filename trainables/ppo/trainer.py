@@ -26,7 +26,8 @@ from torch.func import functional_call, grad, vmap
 from trainables.ppo import metrics as M
 from trainables.ppo.config import (EVERY_STEP_METHODS, PPOConfig, epoch_order, evaluation_due, make_config,
                                    minibatch_bounds, next_gap, update_indices)
-from trainables.ppo.diagnostics import block_bounds, gradient_noise_stats, per_transition_cosines
+from trainables.ppo.diagnostics import (block_bounds, factored_dots, gradient_noise_stats, transition_cosines,
+                                        transition_pairs)
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.networks import NumpyActor, make_networks
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
@@ -458,7 +459,8 @@ class PPOTrainer:
 
         G, the gradient on all B used transitions, follows from the minibatch gradients without another
         backward pass (``diagnostics.full_gradient``). The blocks are the same transitions in rollout order
-        cut at the minibatches' sizes; the per-transition gradients are one ``vmap`` row each (M, P).
+        cut at the minibatches' sizes; the per-transition gradients' dot products come from their factored
+        form (:meth:`transition_factors`).
         """
         sizes = np.array([stop - start for start, stop in bounds], dtype=np.float64)
         times = np.sort(order)
@@ -466,10 +468,38 @@ class PPOTrainer:
         with torch.no_grad():
             g = self.policy_gradients(Batch(*(t[self._tensor(order)] for t in batch)), bounds)
             blocks = self.policy_gradients(in_time, block_bounds(sizes))
-            singles = self.policy_gradients(in_time, [(t, t + 1) for t in range(len(times))])
         out = gradient_noise_stats(g.double().cpu().numpy(), sizes, blocks.double().cpu().numpy(), sizes)
-        out.update(per_transition_cosines(singles.cpu().numpy(), times, self.config.seed, self.env_steps))
+        dots, norms_sq = factored_dots(*self.transition_factors(in_time))
+        out.update(transition_cosines(transition_pairs(times, self.config.seed, self.env_steps), dots, norms_sq))
         return out
+
+    def transition_factors(self, batch: Batch) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray | None]:
+        """The per-transition policy-loss gradients of ``batch``'s rows in factored form
+        (``diagnostics.factored_dots``), at the current actor parameters, from one forward and one backward
+        pass of the summed loss: each Linear layer's input (a forward hook) and the gradient with respect to
+        its output, and for a continuous actor the per-row log-std gradient (the log-std expanded to one row
+        per transition, so the sum's gradient keeps the rows apart)."""
+        c = self.config
+        linears = [m for m in self.actor.net if isinstance(m, nn.Linear)]
+        captured: list[tuple[torch.Tensor, torch.Tensor]] = []
+        hooks = [m.register_forward_hook(lambda _m, inputs, output: captured.append((inputs[0], output)))
+                 for m in linears]
+        replaced: dict[str, torch.Tensor] = {}
+        if self.continuous:
+            log_std = self.actor.log_std.detach()
+            replaced["log_std"] = log_std.expand(len(batch.returns), -1).clone().requires_grad_(True)
+        try:
+            with torch.enable_grad():
+                out = functional_call(self.actor, replaced, (batch.obs, batch.actions))
+                ratio = (out.log_prob.float() - batch.old_log_prob).exp()
+                loss = -clipped_surrogate(ratio, batch.advantages, 1 - c.clip_coef, 1 + c.clip_coef).sum()
+                grads = torch.autograd.grad(loss, [output for _, output in captured] + list(replaced.values()))
+        finally:
+            for hook in hooks:
+                hook.remove()
+        factors = [(x.detach().cpu().numpy(), d.cpu().numpy()) for (x, _), d in zip(captured, grads)]
+        extra = grads[-1].cpu().numpy() if self.continuous else None
+        return factors, extra
 
     @staticmethod
     def _step(params: list[nn.Parameter], opt: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
