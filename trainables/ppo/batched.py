@@ -45,8 +45,7 @@ import torch
 
 from trainables.ppo import metrics as M
 from trainables.ppo.config import (EVERY_STEP_METHODS, ConfigError, PPOConfig, epoch_order, evaluation_due,
-                                   make_config,
-                                   minibatch_bounds, next_gap, update_indices)
+                                   make_config, minibatch_bounds, next_gap, update_indices)
 from trainables.ppo.diagnostics import factored_dots, gradient_noise_stats, transition_cosines, transition_pairs
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.lockstep import GymEnvs, member_envs

@@ -69,7 +69,7 @@ class UpdateResult(NamedTuple):
     """What one update measured.
 
     metrics: the update's row metrics (``kl``, ``entropy``, ``critic_loss``, ``policy_loss``,
-    ``clip_fraction``, ``kl_after``, and the gradient diagnostics when on).
+    ``clip_fraction``, ``kl_after``, ``kept_transitions``, and the gradient diagnostics when on).
     steps: (S, 4) float64, one row per optimizer step in the order they ran, columns
     ``metrics.STEP_QUANTITIES`` (policy loss, actor grad norm, critic loss, critic grad norm; the norms
     are total 2-norms before clipping).
