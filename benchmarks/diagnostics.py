@@ -16,6 +16,9 @@ is a matched pair. Printed, measured in this run:
 - update ms without / with diagnostics (medians over updates) and their ratio (median of the per-update
   ratios); the diagnostics' own ms per update (``last_timings["diagnostics"]``);
 - whole iteration (acting, GAE, update, evaluation when due) ms without / with, and their ratio;
+- the whole iteration's CPU time of this process (``time.process_time``: one thread, so it is the work
+  done, and other processes on the machine inflate it far less than wall time) without / with, and the
+  median of the paired ratios;
 - the ``kl_after`` pass (one batched no-grad actor pass over the rollout, always on) in ms, as a fraction
   of the update without diagnostics.
 
@@ -86,6 +89,10 @@ class Paired:
     """Whole-iteration seconds, diagnostics on."""
     diagnostics: list[float]
     """The diagnostics' own seconds per update."""
+    cpu_off: list[float]
+    """Whole-iteration CPU seconds of this process (``time.process_time``), diagnostics off."""
+    cpu_on: list[float]
+    """The same, diagnostics on."""
 
 
 def build(learner: str, config: PPOConfig, seeds: int) -> PPOTrainer | SeedBatchTrainer:
@@ -100,14 +107,15 @@ def paired_run(case: Case, learner: str, updates: int, seed: int, seeds: int) ->
     params["total_steps"] = max(params["total_steps"], updates * params["rollout_steps"])
     trainers = {on: build(learner, PPOConfig(**params | {"gradient_diagnostics": on}), seeds) for on in (False, True)}
     out: dict[str, list[float]] = {k: [] for k in ("update_off", "update_on", "iteration_off", "iteration_on",
-                                                  "diagnostics")}
+                                                  "diagnostics", "cpu_off", "cpu_on")}
     for i in range(updates):
         for on in ((True, False) if i % 2 == 0 else (False, True)):
             trainer = trainers[on]
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             trainer.train_iteration()
             elapsed = time.perf_counter() - start
             suffix = "on" if on else "off"
+            out[f"cpu_{suffix}"].append(time.process_time() - cpu_start)
             out[f"update_{suffix}"].append(trainer.last_timings["update"])
             out[f"iteration_{suffix}"].append(elapsed)
             if on:
@@ -163,8 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         what = "PPOTrainer, 1 seed" if learner == "torch" else f"SeedBatchTrainer, {args.seeds} seeds together"
         print(f"\nlearner {learner} ({what})\n")
         print("| case | updates | update ms off / on | update on/off | diagnostics ms | iteration ms off / on "
-              "| iteration on/off | kl_after ms | kl_after / update |")
-        print("|---|---|---|---|---|---|---|---|---|")
+              "| iteration on/off | iteration CPU ms off / on | CPU on/off | kl_after ms | kl_after / update |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for case in (c for c in CASES if c.name in args.cases):
             n = args.updates or case.updates
             r = paired_run(case, learner, n, args.seed, args.seeds)
@@ -172,10 +180,11 @@ def main(argv: list[str] | None = None) -> int:
             ms = lambda xs: 1e3 * statistics.median(xs)  # noqa: E731
             update_ratio = statistics.median(np.array(r.update_on) / np.array(r.update_off))
             iteration_ratio = statistics.median(np.array(r.iteration_on) / np.array(r.iteration_off))
+            cpu_ratio = statistics.median(np.array(r.cpu_on) / np.array(r.cpu_off))
             print(f"| {case.env_id} p={case.p:g} | {n} | {ms(r.update_off):.1f} / {ms(r.update_on):.1f} | "
                   f"{update_ratio:.3f} | {ms(r.diagnostics):.1f} | {ms(r.iteration_off):.1f} / "
-                  f"{ms(r.iteration_on):.1f} | {iteration_ratio:.3f} | {kl_ms:.2f} | {kl_ms / ms(r.update_off):.3f} |",
-                  flush=True)
+                  f"{ms(r.iteration_on):.1f} | {iteration_ratio:.3f} | {ms(r.cpu_off):.1f} / {ms(r.cpu_on):.1f} | "
+                  f"{cpu_ratio:.3f} | {kl_ms:.2f} | {kl_ms / ms(r.update_off):.3f} |", flush=True)
     print("\nratios: medians of per-update ratios of the paired runs; ms: medians over updates")
     print(f"at end: {load_line()}")
     return 0

@@ -162,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--envs", nargs="+", default=list(ENVS))
     parser.add_argument("--ps", nargs="+", type=float, default=[1.0, 0.75, 0.5])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--steps", type=int, default=None, help="steps per seed (default: per env, "
+    parser.add_argument("--steps", nargs="+", default=[], metavar="N|ENV=N",
+                        help="steps per seed: N for every env, ENV=N for one (default: per env, "
                         + ", ".join(f"{k} {v}" for k, v in STEPS.items()) + ")")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "mechanism")
@@ -185,7 +186,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from trainables.ppo.presets import paper_preset
 
-    steps_of = {env_id: args.steps or STEPS.get(env_id, 100_000) for env_id in args.envs}
+    steps_of = {env_id: STEPS.get(env_id, 100_000) for env_id in args.envs}
+    for item in args.steps:
+        env_id, _, value = item.rpartition("=")
+        if not value.isdigit() or int(value) < 1 or (env_id and env_id not in steps_of):
+            parser.error(f"--steps {item!r}: expected a positive integer N or ENV=N with ENV one of "
+                         f"{', '.join(args.envs)}")
+        for key in ([env_id] if env_id else args.envs):
+            steps_of[key] = int(value)
     jobs = [(env_id, p, method, args.seeds, steps_of[env_id]) for env_id in args.envs for p, method in cells(args.ps)]
     todo = [j for j in jobs if args.fresh or not (args.out / run_name(*j)).exists()]
     print(f"{len(jobs)} runs of {len(args.seeds)} seeds ({len(todo)} to run), {args.jobs} at a time, into {args.out}",
