@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                         help="a config name and its JSON value, after the preset; repeatable")
     parser.add_argument("--gradient-diagnostics", action="store_true",
-                        help="log the gradient noise scale and minibatch-gradient cosines every update")
+                        help="log the gradient diagnostics every update: noise scales (random minibatches, time "
+                             "blocks), design effect, lag cosines of per-transition gradients")
     parser.add_argument("--no-truncation-bootstrap", action="store_true",
                         help="treat a time-limit truncation as a termination, as the author's notebooks do")
     parser.add_argument("--metrics-out", type=Path, metavar="FILE", help="write JSON lines here")

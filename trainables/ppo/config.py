@@ -150,8 +150,9 @@ class PPOConfig:
     truncation as a termination, as the author's notebooks do."""
 
     gradient_diagnostics: bool = False
-    """Log the gradient noise scale and minibatch-gradient cosines every update (docs/metrics.md); costs
-    extra backward passes, so off by default."""
+    """Log the gradient diagnostics every update (docs/metrics.md): noise scales from random minibatches
+    and from time blocks, the design effect, lag cosines of per-transition gradients; they cost three
+    extra backward passes (benchmarks/README.md), so off by default."""
 
     def __post_init__(self) -> None:
         _validate(self)
