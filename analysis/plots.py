@@ -17,9 +17,15 @@ from matplotlib.patches import Patch  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from analysis.criteria import union_grid  # noqa: E402
-from analysis.loader import MECHANISM_METRICS  # noqa: E402
 from analysis.model import BASELINE_P, PAPER_P_STAR, EnvResult, History, RunKey, SeedRun, Verdict  # noqa: E402
-from trainables.ppo.metrics import EVAL_RETURN, KL, RETURN_MEAN, STABILITY_METRICS  # noqa: E402
+from trainables.ppo.metrics import (  # noqa: E402
+    ENTROPY_SQUASHED, EVAL_RETURN, GRAD_COSINE_LAGS, GRAD_DESIGN_EFFECT, GRAD_NOISE_SCALE, GRAD_NOISE_SCALE_BLOCKS, KL,
+    KL_AFTER, RETURN_MEAN, STABILITY_METRICS,
+)
+
+CURVE_EXTRAS: tuple[str, ...] = (RETURN_MEAN, KL_AFTER, ENTROPY_SQUASHED, GRAD_NOISE_SCALE, GRAD_NOISE_SCALE_BLOCKS,
+                                 GRAD_DESIGN_EFFECT, GRAD_COSINE_LAGS[0])
+"""Panels beside the six stability metrics, each when logged (the rest of the diagnostics are in the tables)."""
 
 
 def mean_band(histories: Sequence[History], level: float = 0.9) -> tuple[np.ndarray, ...]:
@@ -54,7 +60,7 @@ def _p_colors(p_values: Sequence[float]) -> dict[float, tuple[float, ...] | str]
 def curve_metrics(runs: Mapping[RunKey, SeedRun]) -> tuple[str, ...]:
     """The metrics the curves plot shows: the six stability metrics, then each mechanism input present."""
     present = {m for run in runs.values() for m in run.histories}
-    shown = dict.fromkeys((*STABILITY_METRICS, *(m for m in (RETURN_MEAN, *MECHANISM_METRICS) if m in present)))
+    shown = dict.fromkeys((*STABILITY_METRICS, *(m for m in CURVE_EXTRAS if m in present)))
     return tuple(shown)
 
 

@@ -30,7 +30,7 @@ from mlflow.tracking import MlflowClient
 
 from analysis.criteria import final_return, window_values
 from analysis.loader import (
-    MECHANISM_METRICS,     LoadedRuns, ReportError, analysed_stage_run, analysis_runs, find_experiment, load_threshold_runs,
+    LoadedRuns, ReportError, analysed_stage_run, analysis_runs, find_experiment, load_threshold_runs,
     recorded_settings,
 )
 from analysis.margins import EnvFacts, MarginError, Margins, env_facts
@@ -43,7 +43,11 @@ from analysis.statistics import mean_ci
 from analysis.summary import above_max
 from analysis.walk import analyse, open_p
 from study import names, tracking
-from trainables.ppo.metrics import GRAD_NOISE_SCALE, KL, STABILITY_METRICS
+from trainables.ppo.metrics import (
+    ENTROPY_SQUASHED, GRAD_COSINE_LAGS, GRAD_COSINE_LEAVE_ONE_OUT, GRAD_COSINE_RANDOM_PAIRS, GRAD_DESIGN_EFFECT,
+    GRAD_NOISE_SCALE, GRAD_NOISE_SCALE_BLOCKS, GRAD_NOISE_SIGNAL, GRAD_NOISE_SIGNAL_BLOCKS, GRAD_NOISE_TRACE,
+    GRAD_NOISE_TRACE_BLOCKS, KL, STABILITY_METRICS,
+)
 
 
 def default_out_dir(experiment: str) -> Path:
@@ -232,60 +236,117 @@ def open_lines(env: EnvResult) -> list[str]:
     return lines
 
 
-def _tail_level(run: SeedRun, metric: str, env: EnvResult, median: bool = False) -> float:
+def _tail_level(run: SeedRun, metric: str, env: EnvResult) -> float:
+    """The seed's mean of ``metric`` over the tail window (NaN without values)."""
     history = run.histories.get(metric)
     tail = env.windows.get("tail")
     if history is None or tail is None:
         return math.nan
     values = window_values(history, tail)
-    if not values.size:
-        return math.nan
-    return float(np.median(values) if median else np.mean(values))
+    return float(np.mean(values)) if values.size else math.nan
+
+
+POOLED: dict[str, tuple[str, str]] = {
+    GRAD_NOISE_SCALE: (GRAD_NOISE_TRACE, GRAD_NOISE_SIGNAL),
+    GRAD_NOISE_SCALE_BLOCKS: (GRAD_NOISE_TRACE_BLOCKS, GRAD_NOISE_SIGNAL_BLOCKS),
+    GRAD_DESIGN_EFFECT: (GRAD_NOISE_TRACE_BLOCKS, GRAD_NOISE_TRACE),
+}
+"""Ratio quantities aggregated over a seed's tail updates as a ratio of means (numerator, denominator): an
+update whose own estimate is undefined (signal <= 0) still counts, where a mean or median of the logged
+ratio would drop it and bias the answer."""
+
+PER_P_MECHANISM: tuple[str, ...] = (KL, ENTROPY_SQUASHED, GRAD_NOISE_SCALE, GRAD_NOISE_SCALE_BLOCKS,
+                                    GRAD_DESIGN_EFFECT, GRAD_COSINE_LAGS[0], GRAD_COSINE_RANDOM_PAIRS,
+                                    GRAD_COSINE_LEAVE_ONE_OUT)
+"""The mechanism columns of the per-p table (those logged)."""
+
+
+def seed_mechanism(run: SeedRun, metric: str, env: EnvResult) -> float:
+    """One seed's tail value of a mechanism metric: the ratio of tail means for POOLED quantities (+inf
+    when the pooled signal is <= 0), else the tail mean."""
+    if metric in POOLED and all(m in run.histories for m in POOLED[metric]):
+        top, bottom = (_tail_level(run, m, env) for m in POOLED[metric])
+        if not (math.isfinite(top) and math.isfinite(bottom)):
+            return math.nan
+        return top / bottom if bottom > 0 else math.inf
+    return _tail_level(run, metric, env)
+
+
+def _cell(values: Sequence[float], level: float) -> str:
+    """'mean [low, high]' over seeds; a seed at +inf (noise scale too large to measure) is said so."""
+    infinite = sum(1 for v in values if v == math.inf)
+    mean, low, high = mean_ci([v for v in values if v != math.inf], level)
+    text = f"{_fmt(mean)} [{_fmt(low)}, {_fmt(high)}]"
+    return text + (f" ({infinite} seed(s) +inf)" if infinite else "")
+
+
+def mechanism_at_baseline(env: EnvResult, runs: Mapping[RunKey, SeedRun], rollout_steps: float | None,
+                          level: float) -> list[str]:
+    """The paper's mechanism at p = 1 beside the answer: the lag-k cosine curve of single-transition
+    policy gradients, the noise scale from random minibatches and from contiguous blocks, the design
+    effect and what a rollout is worth in independent transitions. Empty when not logged."""
+    base = [r for k, r in runs.items() if k.p == BASELINE_P]
+    lags = [m for m in (*GRAD_COSINE_LAGS, GRAD_COSINE_RANDOM_PAIRS) if any(m in r.histories for r in base)]
+    scales = [m for m in (GRAD_NOISE_SCALE, GRAD_NOISE_SCALE_BLOCKS, GRAD_DESIGN_EFFECT)
+              if any(m in r.histories or all(x in r.histories for x in POOLED[m]) for r in base)]
+    if not (lags or scales):
+        return []
+    lines = ["### Mechanism at p = 1 (not judged)", "",
+             f"Beside p* = {env.p_star:g} and each metric's own threshold ({per_metric_text(env)}). Tail window, "
+             f"seed mean [{level:.0%} t interval] over {len(base)} seed(s); noise scales and the design effect "
+             "as ratios of tail means (every update counted).", ""]
+    if lags:
+        lines += ["Mean cosine of single-transition policy gradients k rollout steps apart (the paper's "
+                  "temporal collinearity), and between random pairs:", "",
+                  "| " + " | ".join(m.replace("grad_cosine_", "") for m in lags) + " |", "|" + "---|" * len(lags),
+                  "| " + " | ".join(_cell([seed_mechanism(r, m, env) for r in base], level) for m in lags) + " |", ""]
+    if scales:
+        cells = {m: [seed_mechanism(r, m, env) for r in base] for m in scales}
+        lines += ["| " + " | ".join(scales) + (" | B_simple / T | T / design effect |" if rollout_steps else " |"),
+                  "|" + "---|" * (len(scales) + (2 if rollout_steps else 0))]
+        row = [_cell(cells[m], level) for m in scales]
+        if rollout_steps:
+            b = [v / rollout_steps for v in cells.get(GRAD_NOISE_SCALE, [])]
+            worth = [rollout_steps / v for v in cells.get(GRAD_DESIGN_EFFECT, []) if v > 0]
+            row += [_cell(b, level) if b else "-", _cell(worth, level) if worth else "-"]
+        lines += ["| " + " | ".join(row) + " |", ""]
+        if rollout_steps is None:
+            lines += ["(no rollout_steps param on the p = 1 runs: no B_simple / T)", ""]
+    return lines
 
 
 def mechanism_lines(
     env: EnvResult, runs: Mapping[RunKey, SeedRun], arms: Mapping[str, Mapping[RunKey, SeedRun]],
     rollout_steps: float | None, level: float,
 ) -> list[str]:
-    """Mechanism inputs (not judged): tail levels per p of every mechanism metric present (medians over
-    updates for the noise scales), B_simple / T at p = 1 beside p* and the per-metric thresholds, and each
-    control arm's final return beside subsample's. Empty when none is present."""
-    lines: list[str] = []
-    present = [m for m in MECHANISM_METRICS if m != env.kl_estimate and any(m in r.histories for r in runs.values())]
+    """Mechanism inputs (not judged): the mechanism at p = 1 (:func:`mechanism_at_baseline`), the tail
+    levels per p of the KL estimate not judged, entropy_squashed and the main gradient diagnostics, and
+    each control arm's final return beside subsample's. Empty when none is present."""
+    lines = mechanism_at_baseline(env, runs, rollout_steps, level)
+    present = [m for m in PER_P_MECHANISM if m != env.kl_estimate and any(
+        m in r.histories or (m in POOLED and all(x in r.histories for x in POOLED[m])) for r in runs.values())]
     ps = sorted({k.p for k in runs}, reverse=True)
-    medians = {m for m in present if "noise_scale" in m}
     if present:
-        lines += ["### Mechanism inputs (not judged)", "",
-                  f"Tail window, seed mean [{level:.0%} t interval]; noise scales: median over updates per seed. "
-                  f"Beside: p* = {env.p_star:g}; each metric's own threshold: {per_metric_text(env)}."
+        lines += ["### Mechanism inputs per p (not judged)", "",
+                  f"Tail window, seed mean [{level:.0%} t interval]; noise scales and the design effect as ratios "
+                  "of tail means."
                   + (f" `{KL}` is the paper's in-update estimate, which depends on the number of optimizer steps "
                      f"(the kl criteria judge `{env.kl_estimate}`)." if KL in present else ""), "",
                   "| p | " + " | ".join(present) + " |", "|---|" + "---|" * len(present)]
         for p in ps:
-            cells = []
-            for metric in present:
-                values = [_tail_level(r, metric, env, median=metric in medians) for k, r in runs.items() if k.p == p]
-                mean, low, high = mean_ci(values, level)
-                cells.append(f"{_fmt(mean)} [{_fmt(low)}, {_fmt(high)}]")
-            lines.append(f"| {p:g} | " + " | ".join(cells) + " |")
+            group = [r for k, r in runs.items() if k.p == p]
+            lines.append(f"| {p:g} | " + " | ".join(_cell([seed_mechanism(r, m, env) for r in group], level)
+                                                     for m in present) + " |")
         lines.append("")
-    if GRAD_NOISE_SCALE in present:
-        b = mean_ci([_tail_level(r, GRAD_NOISE_SCALE, env, median=True)
-                     for k, r in runs.items() if k.p == BASELINE_P], level)
-        if rollout_steps:
-            lines += [f"B_simple / T at p = 1: {_fmt(b[0] / rollout_steps)} [{_fmt(b[1] / rollout_steps)}, "
-                      f"{_fmt(b[2] / rollout_steps)}] (B_simple {_fmt(b[0])}, T = rollout_steps "
-                      f"{rollout_steps:g}), beside p* = {env.p_star:g}", ""]
-        else:
-            lines += [f"B_simple at p = 1: {_fmt(b[0])} (no rollout_steps param on the p = 1 runs, so no "
-                      f"B_simple / T), beside p* = {env.p_star:g}", ""]
     if arms:
         final = env.windows["final"]
         assert final is not None
         arm_ps = sorted({k.p for group in arms.values() for k in group} | set(ps), reverse=True)
         names_ = list(arms)
         lines += ["### Control arms", "",
-                  f"Final return per seed (as in the analysis), seed mean [{level:.0%} t interval] (seeds).", "",
+                  f"Final return per seed (as in the analysis), seed mean [{level:.0%} t interval] (seeds). "
+                  "subsample vs resampled: data reuse across epochs; resampled vs steps_matched: minibatch size "
+                  "(docs/method.md).", "",
                   "| p | subsample | " + " | ".join(names_) + " |", "|---|---|" + "---|" * len(names_)]
         for p in arm_ps:
             cells = []

@@ -17,6 +17,7 @@ from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
 from study import names
+from trainables.ppo import metrics as M
 from analysis.margins import ENV_FACTS, EnvFacts
 from analysis.report import (
     ReportResult, analysis_runs, find_experiment, grid_metrics, main, write_report,
@@ -54,7 +55,16 @@ def _histories(rng: np.random.Generator, p: float, mechanism: bool = False) -> d
     if mechanism:
         out[KL_AFTER] = (STEPS, 0.01 + 0.001 * ramp)
         out[ENTROPY_SQUASHED] = (STEPS, 0.6 - 0.1 * ramp)
-        out[GRAD_NOISE_SCALE] = (STEPS, np.full(T, 250.0))
+        # Signals alternate 1.5 and 0.5 (mean 1) with traces 250 (blocks 500): the pooled noise scales are
+        # 250 and 500 and the design effect 2, while a mean of the per-update ratios would say 333 / 667.
+        signal = np.where(np.arange(T) % 2 == 0, 1.5, 0.5)
+        out[GRAD_NOISE_SCALE] = (STEPS, 250.0 / signal)
+        out[M.GRAD_NOISE_TRACE], out[M.GRAD_NOISE_SIGNAL] = (STEPS, np.full(T, 250.0)), (STEPS, signal)
+        out[M.GRAD_NOISE_TRACE_BLOCKS], out[M.GRAD_NOISE_SIGNAL_BLOCKS] = (STEPS, np.full(T, 500.0)), (STEPS, signal)
+        out[M.GRAD_DESIGN_EFFECT] = (STEPS, np.full(T, 2.0))
+        for k, name in zip(M.TRANSITION_LAGS, M.GRAD_COSINE_LAGS):
+            out[name] = (STEPS, np.full(T, 0.4 / k))
+        out[M.GRAD_COSINE_RANDOM_PAIRS] = (STEPS, np.full(T, 0.01))
     return out
 
 
@@ -210,9 +220,19 @@ def test_summary_json_is_the_analysis_summary(study_report: tuple[ReportResult, 
 
 def test_mechanism_inputs_and_the_steps_matched_arm_are_shown(study_report: tuple[ReportResult, list[str]]) -> None:
     text = study_report[0].report_path.read_text()
-    assert "### Mechanism inputs (not judged)" in text
-    assert "| p | kl | entropy_squashed | grad_noise_scale |" in text  # kl_after is judged: the in-update kl is shown
-    assert "B_simple / T at p = 1: 0.25 [0.25, 0.25] (B_simple 250, T = rollout_steps 1000), beside p* = 0.7" in text
+    assert "### Mechanism at p = 1 (not judged)" in text and "Beside p* = 0.7 and each metric's own threshold" in text
+    # The lag-k curve at p = 1, then the noise scales as ratios of means (every update counted).
+    assert "| lag1 | lag2 | lag4 | lag8 | lag16 | lag64 | random_pairs |" in text
+    assert "| 0.4 [0.4, 0.4] | 0.2 [0.2, 0.2] | 0.1 [0.1, 0.1] | 0.05 [0.05, 0.05] | 0.025 [0.025, 0.025] " in text
+    assert ("| grad_noise_scale | grad_noise_scale_blocks | grad_design_effect | B_simple / T | T / design effect |"
+            in text)
+    # The tail (31 updates) holds 15 signals of 1.5 and 16 of 0.5: 250 / 0.9839 = 254.1 (a mean of the
+    # per-update ratios would say 338.7).
+    assert "| 254.1 [254.1, 254.1] | 508.2 [508.2, 508.2] | 2 [2, 2] | 0.2541 [0.2541, 0.2541] | 500 [500, 500] |" in text
+    # kl_after is judged: the in-update kl is among the inputs per p, said to depend on the step count.
+    assert ("| p | kl | entropy_squashed | grad_noise_scale | grad_noise_scale_blocks | grad_design_effect "
+            "| grad_cosine_lag1 | grad_cosine_random_pairs |") in text
+    assert "`kl` is the paper's in-update estimate, which depends on the number of optimizer steps" in text
     assert "### Control arms" in text and "| p | subsample | steps_matched |" in text
     assert re.search(r"^\| 0\.7 \| [\d.]+ \[[\d.]+, [\d.]+\] \(5\) \| [\d.]+ \[[\d.]+, [\d.]+\] \(3\) \|$", text, re.M)
     assert re.search(r"^\| 0\.9 \| [\d.]+ \[[\d.]+, [\d.]+\] \(5\) \| - \|$", text, re.M)
@@ -234,8 +254,9 @@ def test_report_files_exist_and_pngs_are_valid_images(study_report: tuple[Report
     assert grid_metrics(env) == STABILITY_METRICS
     grid = mpimg.imread(out / "CartPole-v1_verdicts.png")
     assert grid.shape[1] == pytest.approx(100 * (1.9 * len(STABILITY_METRICS) + 2.5), abs=2)  # width from metrics
-    # The curves plot has a panel for each of the 6 stability metrics, return_mean and the 3 mechanism
-    # inputs: 10 panels in rows of 3 -> 4 rows (a fixed 2 x 3 grid would have dropped four).
+    # The curves plot has a panel for each of the 6 stability metrics, return_mean and the 5 mechanism
+    # inputs logged here that it shows (kl_after, entropy_squashed, grad_noise_scale, the design effect,
+    # the lag-1 cosine): 12 panels in rows of 3 -> 4 rows (a fixed 2 x 3 grid would have dropped six).
     curves = mpimg.imread(out / "CartPole-v1_curves.png")
     assert curves.shape[0] == pytest.approx(100 * 3.6 * 4, abs=2)
 
