@@ -1,5 +1,5 @@
 """The seed-batched learner's acting and environments: the lockstep CartPole is bit-identical to
-``gym.make("CartPole-v1")``, the lockstep Hopper and HalfCheetah to theirs, the batched policy samples exactly what ``NumpyActor`` samples, and a member's
+``gym.make("CartPole-v1")``, the lockstep Acrobot, Hopper and HalfCheetah to theirs, the batched policy samples exactly what ``NumpyActor`` samples, and a member's
 rollout is what a plain gymnasium env gives for its episode seeds and actions."""
 
 from __future__ import annotations
@@ -12,8 +12,11 @@ from gymnasium.wrappers import TransformReward
 
 from trainables.ppo.batched import SeedBatchTrainer, _Policy
 from trainables.ppo.config import PPOConfig
-from trainables.ppo.lockstep import (CartPoleLockstep, GymEnvs, MujocoLockstep, cartpole_lockstep_applies,
-                                     member_envs, mujoco_lockstep_applies)
+from gymnasium.envs.classic_control.acrobot import AcrobotEnv
+
+from trainables.ppo.lockstep import (AcrobotLockstep, CartPoleLockstep, GymEnvs, MujocoLockstep,
+                                     acrobot_lockstep_applies, cartpole_lockstep_applies, member_envs,
+                                     mujoco_lockstep_applies)
 from trainables.ppo.networks import DiscreteActor, NumpyActor, TanhGaussianActor
 from trainables.ppo.stacked import Layout
 
@@ -77,6 +80,102 @@ def test_lockstep_applies_only_to_plain_cartpole() -> None:
     assert isinstance(member_envs([gym.make("CartPole-v1") for _ in range(3)], lockstep=True), CartPoleLockstep)
     assert isinstance(member_envs([gym.make("CartPole-v1") for _ in range(3)], lockstep=False), GymEnvs)
     assert isinstance(member_envs([gym.make("CartPole-v1")], lockstep=True), GymEnvs)  # too few to gain
+
+
+def _acrobot_settings(env: gym.Env, settings: dict) -> gym.Env:
+    for name, value in settings.items():
+        setattr(env.unwrapped, name, value)
+    return env
+
+
+@pytest.mark.parametrize("settings, kwargs", [
+    ({}, {}),
+    ({"book_or_nips": "nips"}, {}),
+    ({"torque_noise_max": 0.4}, {}),
+    # other constants (unit masses skipped as factors in the default case are multiplied here) and a
+    # short time limit
+    ({"dt": 0.25, "LINK_MASS_2": 1.3, "LINK_COM_POS_1": 0.4, "LINK_MOI": 0.8}, {"max_episode_steps": 120}),
+])
+def test_lockstep_acrobot_is_bit_identical_to_the_gym_env(settings: dict, kwargs: dict) -> None:
+    S = 3
+    reference = [_acrobot_settings(gym.make("Acrobot-v1", **kwargs), settings) for _ in range(S)]
+    lockstep = member_envs([_acrobot_settings(gym.make("Acrobot-v1", **kwargs), settings) for _ in range(S)],
+                           lockstep=True)
+    assert isinstance(lockstep, AcrobotLockstep)
+    rng = np.random.default_rng(7)
+    for i, env in enumerate(reference):
+        seed = int(rng.integers(2**31 - 1))
+        np.testing.assert_array_equal(lockstep.reset(i, seed), env.reset(seed=seed)[0])
+    out = np.zeros((S, 6))
+    ends = {"terminated": 0, "truncated": 0}
+    for t in range(2500):
+        # torque with the second joint's velocity swings the tip up (terminations in ~90 steps); every
+        # third step random; members 1 and 2 pump only in the first half (time-limit truncations)
+        actions = np.where(out[:, 5] > 0, 2, 0)
+        if t % 3 == 0 or t > 1250:
+            actions[1:] = rng.integers(3, size=S - 1)
+        rewards, terminated, truncated = lockstep.step(actions, out)
+        for i, env in enumerate(reference):
+            obs, reward, term, trunc, _ = env.step(int(actions[i]))
+            assert np.array_equal(out[i], obs.astype(np.float64)), (t, i)
+            assert (rewards[i], terminated[i], truncated[i]) == (reward, term, trunc), (t, i)
+            if term or trunc:
+                ends["terminated"] += term
+                ends["truncated"] += trunc
+                seed = int(rng.integers(2**31 - 1))
+                np.testing.assert_array_equal(lockstep.reset(i, seed), env.reset(seed=seed)[0])
+    assert ends["terminated"] >= 10 and ends["truncated"] >= 2, ends
+
+
+def test_lockstep_acrobot_replay_and_keep() -> None:
+    def make() -> gym.Env:
+        return _acrobot_settings(gym.make("Acrobot-v1"), {"torque_noise_max": 0.2})
+
+    envs = AcrobotLockstep([make() for _ in range(3)])
+    for i in range(3):
+        envs.reset(i, 30 + i)
+    out = np.zeros((3, 6))
+    actions = np.random.default_rng(1).integers(3, size=(9, 3))
+    for step in actions:
+        envs.step(step, out)
+    other = AcrobotLockstep([make() for _ in range(3)])
+    np.testing.assert_array_equal(other.replay(1, 31, actions[:, 1].tolist()), out[1].astype(np.float32))
+    np.testing.assert_array_equal(other.state[:, 1], envs.state[:, 1])
+    assert other.elapsed[1] == 9
+    envs.keep([0, 2])
+    assert len(envs) == 2 and envs.elapsed.tolist() == [9, 9]
+    step_out = np.zeros((2, 6))
+    envs.step(np.array([0, 2]), step_out)
+    reference = make()
+    reference.reset(seed=32)
+    for a in actions[:, 2]:
+        obs = reference.step(int(a))[0]
+    np.testing.assert_array_equal(obs, out[2])
+    np.testing.assert_array_equal(reference.step(2)[0], step_out[1])
+
+
+class _OwnAcrobot(AcrobotEnv):
+    """An Acrobot subclass (it may change the dynamics): the lockstep does not apply."""
+
+
+def test_acrobot_lockstep_applies_only_to_plain_acrobot() -> None:
+    assert acrobot_lockstep_applies(gym.make("Acrobot-v1"))
+    assert not acrobot_lockstep_applies(gym.make("Acrobot-v1", render_mode="rgb_array"))
+    assert not acrobot_lockstep_applies(TransformReward(gym.make("Acrobot-v1"), lambda r: 2 * r))
+    assert not acrobot_lockstep_applies(gym.make("Acrobot-v1", max_episode_steps=None).unwrapped)
+    assert not acrobot_lockstep_applies(gym.wrappers.TimeLimit(_OwnAcrobot(), 500))
+    replaced = gym.make("Acrobot-v1")
+    replaced.unwrapped._dsdt = lambda s: (0.0,) * 5
+    assert not acrobot_lockstep_applies(replaced)
+    assert not acrobot_lockstep_applies(gym.make("CartPole-v1"))
+    assert isinstance(member_envs([gym.make("Acrobot-v1") for _ in range(2)], lockstep=True), AcrobotLockstep)
+    assert isinstance(member_envs([gym.make("Acrobot-v1") for _ in range(2)], lockstep=False), GymEnvs)
+    assert isinstance(member_envs([gym.make("Acrobot-v1")], lockstep=True), GymEnvs)  # too few to gain
+    # members whose settings differ are stepped one by one
+    mixed = [gym.make("Acrobot-v1"), _acrobot_settings(gym.make("Acrobot-v1"), {"book_or_nips": "nips"})]
+    assert isinstance(member_envs(mixed, lockstep=True), GymEnvs)
+    with pytest.raises(ValueError, match="same settings"):
+        AcrobotLockstep(mixed)
 
 
 @pytest.mark.parametrize("env_id, kwargs", [
@@ -230,11 +329,14 @@ class _Fixed:
         return np.asarray(self.value)
 
 
-@pytest.mark.parametrize("env_id, lockstep", [("CartPole-v1", True), ("Pendulum-v1", False), ("Hopper-v5", True)])
+@pytest.mark.parametrize("env_id, lockstep", [("CartPole-v1", True), ("Pendulum-v1", False), ("Hopper-v5", True),
+                                             ("Acrobot-v1", True)])
 def test_a_members_rollout_is_its_own_gym_episodes(env_id: str, lockstep: bool) -> None:
-    config = PPOConfig(env_id=env_id, rollout_steps=450, minibatch_size=64, d_model=32)
+    # Acrobot's untrained episodes run to the 500-step limit
+    config = PPOConfig(env_id=env_id, rollout_steps=1100 if env_id == "Acrobot-v1" else 450, minibatch_size=64,
+                       d_model=32)
     trainer = SeedBatchTrainer.from_seeds(config, [4, 9, 2], lockstep_envs=lockstep)
-    assert isinstance(trainer._envs, (CartPoleLockstep, MujocoLockstep)) == lockstep
+    assert isinstance(trainer._envs, (CartPoleLockstep, MujocoLockstep, AcrobotLockstep)) == lockstep
     rollouts, finished = trainer.collect_rollout()
     for slot, seed in enumerate((4, 9, 2)):
         env = gym.make(env_id)

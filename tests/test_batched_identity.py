@@ -28,6 +28,8 @@ CASES: dict[str, dict] = {
     "cartpole random_skip_k diagnostics": CARTPOLE | dict(method="random_skip_k", skip_k=2,
                                                           gradient_diagnostics=True),
     "cartpole diagnostics no-bootstrap": CARTPOLE | dict(gradient_diagnostics=True, truncation_bootstrap=False),
+    "acrobot vanilla": dict(env_id="Acrobot-v1", rollout_steps=300, minibatch_size=64, total_steps=1200,
+                            eval_interval=600, eval_episodes=2),
     "acrobot normalised annealed": dict(env_id="Acrobot-v1", rollout_steps=256, minibatch_size=64,
                                         total_steps=1024, eval_interval=512, eval_episodes=1,
                                         normalize_observations=True, normalize_rewards=True, anneal_lr=True),

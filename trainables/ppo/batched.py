@@ -301,7 +301,7 @@ class SeedBatchTrainer:
     ``configs``: the members' configs (PPOConfig or dicts of config names), in member order; they may
     differ only in :data:`PER_MEMBER_FIELDS`. ``env_factory(env_id)`` builds each member's training and
     evaluation environment (default: ``gym.make`` with the registered time limit). With
-    ``lockstep_envs`` (default) CartPole-v1 members are stepped as one vectorised environment, and
+    ``lockstep_envs`` (default) CartPole-v1 and Acrobot-v1 members are stepped as one vectorised environment, and
     Hopper-v5 / HalfCheetah-v5 members by MuJoCo's own calls without gymnasium's per-step Python, where
     that is bit-identical to their own envs (:mod:`trainables.ppo.lockstep`). ``threads``: the BLAS threads
     of every iteration (default 1: a learner is one CPU's work, as a Tune trial of one CPU; a trial

@@ -1,5 +1,5 @@
-"""The environments of S learners stepped together: one env per member, a vectorised CartPole, or MuJoCo
-Hopper / HalfCheetah stepped without gymnasium's per-step Python.
+"""The environments of S learners stepped together: one env per member, a vectorised CartPole or Acrobot,
+or MuJoCo Hopper / HalfCheetah stepped without gymnasium's per-step Python.
 
 The seed-batched learner steps every live member's environment once per time step. :class:`GymEnvs` does
 that with the members' own gymnasium environments (any env). :class:`CartPoleLockstep` computes the S
@@ -29,6 +29,11 @@ termination and truncation of all members as array operations: the same float64 
 order as ``HopperEnv.step`` / ``HalfCheetahEnv.step`` (the constants are read from each env, so its
 keyword arguments are honoured), checked bit for bit against the gym env in ``tests/test_batched_envs.py``.
 Resets are the member's own ``env.reset(seed=...)`` on the same ``data``.
+
+:class:`AcrobotLockstep` does for ``gym.make("Acrobot-v1")`` what CartPoleLockstep does for CartPole: its
+RK4 step (four evaluations of ``_dsdt``, a few dozen scalar operations each, in Python) as the same float64
+operations in the same order on (S,) rows; its settings (``book_or_nips``, torque noise, ``dt``, the link
+constants) are honoured, and a subclass or a replaced method falls back to one env per member.
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
+from numpy import pi
+from gymnasium.envs.classic_control.acrobot import AcrobotEnv
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
 
@@ -446,17 +453,297 @@ class MujocoLockstep:
             env.close()
 
 
-EnvLayer = GymEnvs | CartPoleLockstep | MujocoLockstep
+ACROBOT_LOCKSTEP_MIN_MEMBERS = 2
+"""From this many members on, the vectorised Acrobot is faster than S single envs (measured: one
+vectorised step of a few members ~60-90 us, one gym.make step ~35 us)."""
+
+_ACROBOT_SETTINGS = ("dt", "LINK_MASS_1", "LINK_MASS_2", "LINK_LENGTH_1", "LINK_COM_POS_1", "LINK_COM_POS_2",
+                     "LINK_MOI", "MAX_VEL_1", "MAX_VEL_2", "torque_noise_max", "book_or_nips")
+"""The AcrobotEnv attributes its step reads (class constants a user may override on the instance)."""
+
+_ACROBOT_GRAVITY = 9.8
+"""AcrobotEnv._dsdt's g, a literal in its code (not an attribute)."""
+
+
+def acrobot_lockstep_applies(env: gym.Env) -> bool:
+    """True when ``env`` is Acrobot as ``gym.make("Acrobot-v1")`` builds it: the plain ``AcrobotEnv``
+    (its step, dynamics, termination and observation not replaced on the instance), no rendering, a
+    TimeLimit, and no wrapper that could change numbers. Its settings (``book_or_nips``, the torque noise,
+    ``dt``, the link constants) may be changed: AcrobotLockstep honours them."""
+    base = env.unwrapped
+    chain = _wrapper_chain(env)
+    return (type(base) is AcrobotEnv
+            and base.render_mode is None
+            and not {"step", "_dsdt", "_terminal", "_get_ob", "reset"} & vars(base).keys()
+            and TimeLimit in chain
+            and all(kind in _BENIGN_WRAPPERS for kind in chain))
+
+
+def _acrobot_settings(env: gym.Env) -> tuple[Any, ...]:
+    base = env.unwrapped
+    return (*(getattr(base, name) for name in _ACROBOT_SETTINGS), tuple(base.AVAIL_TORQUE),
+            _max_episode_steps(env))
+
+
+class _AcrobotConstants(NamedTuple):
+    """AcrobotEnv's constant subexpressions, each computed as its step computes it (Python floats, left to
+    right), broadcast to k members as (k,) arrays; None for a factor that is exactly 1.0 (x * 1.0 is x,
+    so the multiplication is skipped). RK4's step coefficients as (4, k) arrays whose third row is negated
+    (the derivative of dtheta1 is kept negated, see AcrobotLockstep._derivs)."""
+
+    d1_cos: np.ndarray | None    # 2 * l1 * lc2
+    d1_sum: np.ndarray           # l1**2 + lc2**2
+    m2: np.ndarray | None
+    d1_first: np.ndarray         # m1 * lc1**2
+    inertia1: np.ndarray
+    inertia2: np.ndarray
+    d2_cos: np.ndarray | None    # l1 * lc2
+    d2_first: np.ndarray         # lc2**2
+    phi2: np.ndarray | None      # m2 * lc2 * g
+    half_pi: np.ndarray          # pi / 2.0
+    phi1_square: np.ndarray | None   # -m2 * l1 * lc2
+    phi1_product: np.ndarray | None  # 2 * m2 * l1 * lc2
+    phi1_cos: np.ndarray | None  # (m1 * lc1 + m2 * l1) * g
+    book: np.ndarray | None      # m2 * l1 * lc2
+    denominator: np.ndarray      # m2 * lc2**2 + I2
+    half_step: np.ndarray        # (4, k): dt / 2.0, the third row negated
+    full_step: np.ndarray        # (4, k): dt
+    sixth_step: np.ndarray       # (4, k): dt / 6.0
+    pi: np.ndarray               # (2, k)
+    low: np.ndarray              # (2, k): -MAX_VEL_1, -MAX_VEL_2
+    high: np.ndarray             # (2, k)
+    minus_one: np.ndarray        # (k,)
+    one: np.ndarray              # (k,) int64
+    time_limit: np.ndarray       # (k,) int64
+    obs32: np.ndarray            # (k, 6) float32 scratch
+
+
+class AcrobotLockstep:
+    """S Acrobot-v1 environments as one (4, S) float64 state, integrated with one set of numpy operations.
+
+    ``envs`` are the members' own ``gym.make("Acrobot-v1")`` environments (see
+    :func:`acrobot_lockstep_applies`); they are used for resets and, with torque noise, for its draws.
+    gymnasium's ``AcrobotEnv.step`` integrates one step of ``dt`` with a fourth-order Runge-Kutta step
+    (``rk4``) of ``_dsdt`` in Python on numpy scalars (~35 us per step here, most of it Python); the
+    lockstep does the same float64 operations in the same order on (S,) rows, so every member's numbers
+    are the single env's bit for bit (``tests/test_batched_envs.py``):
+
+    - ``x ** 2`` on a numpy scalar is C's ``pow(x, 2.0)``, which differs from ``x * x`` in the last bit
+      for some x; ``np.float_power(x, 2.0)`` calls the same ``pow`` elementwise (``np.power`` on arrays
+      squares instead), so it is used for every square;
+    - ``cos`` and ``sin`` are the same numpy ufunc loops on a scalar or an array;
+    - ``bound`` (``min(max(x, m), M)``) is ``np.minimum(np.maximum(x, m), M)`` and ``wrap``'s loops run
+      per element until no element is outside the range;
+    - the settings (``book_or_nips``, ``torque_noise_max``, ``dt``, link masses, lengths and inertia, the
+      velocity bounds and torques) are read from the env when the layer is built and must agree between
+      members; with torque noise each stepped member draws its noise from its own env's ``np_random``, as
+      the env does.
+    """
+
+    def __init__(self, envs: Sequence[gym.Env]) -> None:
+        if not envs or not all(acrobot_lockstep_applies(env) for env in envs):
+            raise ValueError("AcrobotLockstep needs gym.make('Acrobot-v1')-built environments")
+        if not self.same_settings(envs):
+            raise ValueError("AcrobotLockstep needs members whose environments have the same settings")
+        self.envs = list(envs)
+        base = self.envs[0].unwrapped
+        self._nips = base.book_or_nips == "nips"
+        self._noise = float(base.torque_noise_max)
+        self._torques = np.array(base.AVAIL_TORQUE, dtype=np.float64)
+        self.max_episode_steps = _max_episode_steps(self.envs[0])
+        self._constant_arrays: dict[int, _AcrobotConstants] = {}
+        self.state = np.zeros((4, len(self.envs)))
+        self.elapsed = np.zeros(len(self.envs), dtype=np.int64)
+
+    @staticmethod
+    def same_settings(envs: Sequence[gym.Env]) -> bool:
+        """Whether these envs' step settings and time limits all agree."""
+        settings = [_acrobot_settings(env) for env in envs]
+        return all(s == settings[0] for s in settings[1:])
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def reset(self, slot: int, seed: int) -> np.ndarray:
+        """Reset member ``slot`` through its own env (the single env's seeding); returns its observation."""
+        obs, _ = self.envs[slot].reset(seed=seed)
+        self.state[:, slot] = self.envs[slot].unwrapped.state  # float32, exactly representable
+        self.elapsed[slot] = 0
+        return obs
+
+    def _constants(self, k: int) -> _AcrobotConstants:
+        """The constants as arrays of k members' width (an operation between two arrays is cheaper than
+        one with a Python float operand)."""
+        constants = self._constant_arrays.get(k)
+        if constants is not None:
+            return constants
+        b = self.envs[0].unwrapped
+        m1, m2, l1 = b.LINK_MASS_1, b.LINK_MASS_2, b.LINK_LENGTH_1
+        lc1, lc2, i1, i2, g = b.LINK_COM_POS_1, b.LINK_COM_POS_2, b.LINK_MOI, b.LINK_MOI, _ACROBOT_GRAVITY
+
+        def row(value: float) -> np.ndarray:
+            return np.full(k, value)
+
+        def factor(value: float) -> np.ndarray | None:
+            return None if value == 1.0 else np.full(k, value)
+
+        def step(value: float) -> np.ndarray:
+            return np.repeat(np.array([[value], [value], [-value], [value]]), k, axis=1)
+
+        dt = b.dt - 0  # rk4's t[1] - t[0] with t = [0, dt]
+        constants = self._constant_arrays[k] = _AcrobotConstants(
+            d1_cos=factor(2 * l1 * lc2), d1_sum=row(l1**2 + lc2**2), m2=factor(m2), d1_first=row(m1 * lc1**2),
+            inertia1=row(i1), inertia2=row(i2), d2_cos=factor(l1 * lc2), d2_first=row(lc2**2),
+            phi2=factor(m2 * lc2 * g), half_pi=row(pi / 2.0), phi1_square=factor(-m2 * l1 * lc2),
+            phi1_product=factor(2 * m2 * l1 * lc2), phi1_cos=factor((m1 * lc1 + m2 * l1) * g),
+            book=factor(m2 * l1 * lc2), denominator=row(m2 * lc2**2 + i2),
+            half_step=step(dt / 2.0), full_step=step(dt), sixth_step=step(dt / 6.0),
+            pi=np.full((2, k), pi), low=np.repeat([[-b.MAX_VEL_1], [-b.MAX_VEL_2]], k, axis=1),
+            high=np.repeat([[b.MAX_VEL_1], [b.MAX_VEL_2]], k, axis=1), minus_one=row(-1.0),
+            one=np.ones(k, dtype=np.int64), time_limit=np.full(k, self.max_episode_steps, dtype=np.int64),
+            obs32=np.zeros((k, 6), dtype=np.float32))
+        return constants
+
+    def _derivs(self, y: np.ndarray, torque: np.ndarray, c: _AcrobotConstants) -> np.ndarray:
+        """AcrobotEnv._dsdt at the states y (4, k) under ``torque`` (k,): the derivatives (4, k), the third
+        (ddtheta1) negated. Each line is _dsdt's expression with its operations in Python's order; an
+        exactly-1.0 factor is skipped. ddtheta1 = -(d2 * ddtheta2 + phi1) / d1 is kept as
+        (d2 * ddtheta2 + phi1) / d1: IEEE rounding is symmetric, so it is the exact negation, and the
+        negated rows of the step coefficients give RK4's y0 + h * ddtheta1 bit for bit."""
+        theta1, theta2, dtheta1, dtheta2 = y
+        square = np.float_power
+        cos2, sin2 = np.cos(theta2), np.sin(theta2)
+        # d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * cos(theta2)) + I1 + I2
+        d1 = _times(_times(cos2, c.d1_cos) + c.d1_sum, c.m2) + c.d1_first
+        d1 += c.inertia1
+        d1 += c.inertia2
+        # d2 = m2 * (lc2**2 + l1 * lc2 * cos(theta2)) + I2
+        d2 = _times(_times(cos2, c.d2_cos) + c.d2_first, c.m2) + c.inertia2
+        # phi2 = m2 * lc2 * g * cos(theta1 + theta2 - pi / 2.0)
+        phi2 = _times(np.cos((theta1 + theta2) - c.half_pi), c.phi2)
+        # phi1 = -m2 * l1 * lc2 * dtheta2**2 * sin(theta2) - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * sin(theta2)
+        #        + (m1 * lc1 + m2 * l1) * g * cos(theta1 - pi / 2) + phi2
+        phi1 = _times(square(dtheta2, 2.0), c.phi1_square) * sin2
+        phi1 -= (_times(dtheta2, c.phi1_product) * dtheta1) * sin2
+        phi1 += _times(np.cos(theta1 - c.half_pi), c.phi1_cos)
+        phi1 += phi2
+        # book: (a + d2 / d1 * phi1 - m2 * l1 * lc2 * dtheta1**2 * sin(theta2) - phi2)
+        # nips: (a + d2 / d1 * phi1 - phi2); both over (m2 * lc2**2 + I2 - d2**2 / d1)
+        numerator = (d2 / d1) * phi1 + torque
+        if not self._nips:
+            numerator -= _times(square(dtheta1, 2.0), c.book) * sin2
+        numerator -= phi2
+        rates = np.empty_like(y)
+        rates[:2] = y[2:]
+        ddtheta2 = np.divide(numerator, c.denominator - square(d2, 2.0) / d1, out=rates[3])
+        np.divide(d2 * ddtheta2 + phi1, d1, out=rates[2])
+        return rates
+
+    def _advance(self, state: np.ndarray, actions: np.ndarray, c: _AcrobotConstants,
+                 noise_envs: Sequence[tuple[int, gym.Env]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One AcrobotEnv.step of the states (4, k) under ``actions`` (k,): (new state (4, k), its cos and
+        sin of theta1 and theta2 (2, k) each, for the observation)."""
+        torque = self._torques[actions]
+        for i, env in noise_envs:  # torque += np_random.uniform(-noise, noise), one draw per stepped env
+            torque[i] += env.unwrapped.np_random.uniform(-self._noise, self._noise)
+        # rk4(_dsdt, [s, torque], [0, dt]): one step; the torque's derivative is 0, so it stays torque.
+        k1 = self._derivs(state, torque, c)
+        k2 = self._derivs(state + c.half_step * k1, torque, c)
+        k3 = self._derivs(state + c.half_step * k2, torque, c)
+        k4 = self._derivs(state + c.full_step * k3, torque, c)
+        # y0 + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4); 2 * k is k + k exactly
+        total = k1 + (k2 + k2)
+        total += k3 + k3
+        total += k4
+        new = state + c.sixth_step * total
+        # wrap(ns[0], -pi, pi), wrap(ns[1], -pi, pi): while x > pi: x -= 2 pi; then while x < -pi: x += 2 pi
+        angles = new[:2]
+        for sign in (1.0, -1.0):
+            while True:
+                outside = angles > c.pi if sign > 0 else angles < -c.pi
+                if not outside.any():
+                    break
+                angles[outside] -= sign * (pi - -pi)
+        # bound(ns[2], -MAX_VEL_1, MAX_VEL_1), bound(ns[3], ...): min(max(x, m), M)
+        np.minimum(np.maximum(new[2:], c.low), c.high, out=new[2:])
+        return new, np.cos(new[:2]), np.sin(new[:2])
+
+    def _observe(self, new: np.ndarray, cos: np.ndarray, sin: np.ndarray, c: _AcrobotConstants,
+                 out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The observations of the states ``new`` into ``out`` (k, 6) (AcrobotEnv._get_ob: float32 of
+        [cos, sin of theta1, cos, sin of theta2, the velocities]); returns (rewards, terminated)."""
+        obs32 = c.obs32
+        obs32[:, 0:4:2] = cos.T
+        obs32[:, 1:4:2] = sin.T
+        obs32[:, 4:] = new[2:].T
+        out[...] = obs32
+        # terminal: -cos(s[0]) - cos(s[1] + s[0]) > 1.0, i.e. (cos(s[0]) + cos(s[1] + s[0])) < -1.0
+        # exactly (IEEE rounding is symmetric); reward -1.0, or 0.0 on the terminating step.
+        terminated = (cos[0] + np.cos(new[1] + new[0])) < c.minus_one
+        return terminated - 1.0, terminated
+
+    def step(self, actions: Sequence[Any] | np.ndarray, out: np.ndarray,
+             slots: Sequence[int] | None = None) -> StepResult:
+        """Step every member with ``actions`` (S,) in {0, 1, 2}; next raw observations into ``out`` (S, 6).
+
+        ``slots`` is accepted for the GymEnvs interface: all members are stepped anyway (it costs the
+        same; with torque noise only the members of ``slots`` draw it), and a caller that names slots
+        ignores the others' results."""
+        c = self._constants(len(self.envs))
+        noise_envs: list[tuple[int, gym.Env]] = []
+        if self._noise > 0:
+            noise_envs = [(i, self.envs[i]) for i in (range(len(self.envs)) if slots is None else slots)]
+        self.state, cos, sin = self._advance(self.state, np.asarray(actions), c, noise_envs)
+        rewards, terminated = self._observe(self.state, cos, sin, c, out)
+        self.elapsed += c.one
+        return rewards, terminated, self.elapsed >= c.time_limit
+
+    def replay(self, slot: int, seed: int, actions: Sequence[Any]) -> np.ndarray:
+        """Reset member ``slot`` with ``seed`` and take ``actions`` with the same dynamics."""
+        obs = self.reset(slot, seed)
+        state, one = self.state[:, slot:slot + 1], self._constants(1)
+        noise_envs = [(0, self.envs[slot])] if self._noise > 0 else []
+        for action in actions:
+            state, cos, sin = self._advance(state, np.asarray([action]), one, noise_envs)
+        self.state[:, slot] = state[:, 0]
+        self.elapsed[slot] = len(actions)
+        if not len(actions):
+            return obs
+        row = np.zeros((1, 6))
+        self._observe(state, cos, sin, one, row)
+        return row[0].astype(np.float32)
+
+    def keep(self, slots: Sequence[int]) -> None:
+        """Keep only the members ``slots``, in that order (the others' envs are closed)."""
+        self.envs = _keep_envs(self.envs, slots)
+        self.state = self.state[:, list(slots)]
+        self.elapsed = self.elapsed[list(slots)]
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _times(x: np.ndarray, factor: np.ndarray | None) -> np.ndarray:
+    """x * factor; x itself where the factor is exactly 1.0 (None)."""
+    return x if factor is None else x * factor
+
+
+EnvLayer = GymEnvs | CartPoleLockstep | MujocoLockstep | AcrobotLockstep
 
 
 def member_envs(envs: Sequence[gym.Env], lockstep: bool) -> EnvLayer:
     """The stepping layer for these members' envs: where ``lockstep`` is allowed, CartPoleLockstep for
-    gym.make's CartPole-v1 when there are enough members to gain from it, MujocoLockstep for gym.make's
+    gym.make's CartPole-v1 and AcrobotLockstep for its Acrobot-v1 when there are enough members to gain
+    from it, MujocoLockstep for gym.make's
     Hopper-v5 or HalfCheetah-v5 (any number: it saves gymnasium's per-step Python even for one); GymEnvs
     otherwise."""
     if lockstep and envs:
         if len(envs) >= CARTPOLE_LOCKSTEP_MIN_MEMBERS and all(cartpole_lockstep_applies(env) for env in envs):
             return CartPoleLockstep(envs)
+        if (len(envs) >= ACROBOT_LOCKSTEP_MIN_MEMBERS and all(acrobot_lockstep_applies(env) for env in envs)
+                and AcrobotLockstep.same_settings(envs)):
+            return AcrobotLockstep(envs)
         if (all(mujoco_lockstep_applies(env) for env in envs)
                 and len({type(env.unwrapped) for env in envs}) == 1 and MujocoLockstep.same_settings(envs)):
             return MujocoLockstep(envs)
