@@ -318,7 +318,9 @@ class SeedBatchTrainer:
         self.config = self.configs[0]
         c = self.config
         envs = [env_factory(c.env_id) for _ in self.configs]
-        eval_envs = [env_factory(c.env_id) for _ in self.configs]
+        # One evaluation env per member and evaluation episode (member s's episode k on env s * K + k), so
+        # that every episode of an evaluation runs at once (see evaluate).
+        eval_envs = [env_factory(c.env_id) for _ in range(len(self.configs) * c.eval_episodes)]
         check_spaces(c.env_id, envs + eval_envs)
         obs_space, act_space = envs[0].observation_space, envs[0].action_space
         self.obs_dim = int(obs_space.shape[0])
@@ -854,37 +856,43 @@ class SeedBatchTrainer:
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, slots: Sequence[int] | None = None) -> dict[int, float]:
         """Mean return of ``eval_episodes`` deterministic episodes (argmax, or tanh of the mean) of the
-        live members ``slots`` (all when None), each on its own evaluation env; returns {slot: mean}.
+        live members ``slots`` (all when None); returns {slot: mean}.
 
         Member s's episode k is reset with seed EVAL_SEED_OFFSET + 1000 * seed + k, as PPOTrainer's;
-        observation statistics are frozen. Members run their episodes one after another, all members at
-        once, each step one batched forward.
+        observation statistics are frozen. Every episode of every member runs at once, episode k of member
+        s on its own evaluation env s * K + k (K = eval_episodes; a lockstep layer steps them all as one),
+        each step one forward of all of them. The episodes are independent (each env is reset with its
+        episode's seed, the policy is fixed), so the returns are those of the members' episodes run one
+        after another, in episode order, and their means the same numbers.
         """
         c = self.config
         members = self._live_members()
-        S = len(members)
+        S, K = len(members), c.eval_episodes
         slots = list(range(S)) if slots is None else list(slots)
         policy = self._policy()
         envs = self._eval_envs
         lockstep = not isinstance(envs, GymEnvs)
         normalized = c.normalize_observations
-        raw, raw_next = np.zeros((S, self.obs_dim)), np.zeros((S, self.obs_dim))
-        episode = dict.fromkeys(slots, 0)
-        returns: dict[int, list[float]] = {i: [] for i in slots}
-        totals = np.zeros(S)  # only the running members' entries are read
+        n = S * K  # episode j = s * K + k
+        raw, raw_next = np.zeros((n, self.obs_dim)), np.zeros((n, self.obs_dim))
+        running = np.zeros(n, dtype=bool)
         for i in slots:
-            raw[i] = envs.reset(i, EVAL_SEED_OFFSET + 1000 * members[i].config.seed)
-        running = np.zeros(S, dtype=bool)
-        running[slots] = True
-        active = list(slots)
-        obs = np.zeros((S, self.obs_dim), dtype=np.float32)
+            for k in range(K):
+                raw[i * K + k] = envs.reset(i * K + k, EVAL_SEED_OFFSET + 1000 * members[i].config.seed + k)
+                running[i * K + k] = True
+        episode_returns = np.zeros(n)
+        totals = np.zeros(n)  # only the running episodes' entries are read
+        active = np.flatnonzero(running).tolist()
+        forward = self._episodes_forward(policy, S, K)
+        obs = np.zeros((S, K, 1, self.obs_dim), dtype=np.float32)
+        obs_rows = obs.reshape(n, self.obs_dim)
         while active:
             if normalized:
-                for i in active:
-                    obs[i] = members[i].normalize_obs(raw[i], update=False)
+                for j in active:
+                    obs_rows[j] = members[j // K].normalize_obs(raw[j], update=False)
             else:
-                obs[...] = raw
-            out = policy.forward(obs)
+                obs_rows[...] = raw
+            out = forward(obs)
             if self.continuous:
                 env_actions: Any = policy.to_env(out)
             else:
@@ -896,16 +904,29 @@ class SeedBatchTrainer:
             ended = np.logical_or(terminated, truncated)
             ended &= running
             if ended.any():
-                for i in np.flatnonzero(ended).tolist():
-                    returns[i].append(float(totals[i]))
-                    totals[i] = 0.0
-                    episode[i] += 1
-                    if episode[i] < c.eval_episodes:
-                        raw[i] = envs.reset(i, EVAL_SEED_OFFSET + 1000 * members[i].config.seed + episode[i])
-                    else:
-                        running[i] = False
+                for j in np.flatnonzero(ended).tolist():
+                    episode_returns[j] = totals[j]
+                    running[j] = False
                 active = np.flatnonzero(running).tolist()
-        return {i: float(np.mean(returns[i])) for i in slots}
+        return {i: float(np.mean([float(r) for r in episode_returns[i * K:(i + 1) * K]])) for i in slots}
+
+    @staticmethod
+    def _episodes_forward(policy: _Policy, S: int, K: int) -> Callable[[np.ndarray], np.ndarray]:
+        """The acting policy's forward for K observations per member, obs (S, K, 1, obs_dim) float32 ->
+        (S * K, out): each observation is one (1, obs_dim) row against its member's layers, as in
+        ``_Policy.forward`` (numpy computes a one-row product as a matrix-vector product, a several-row one
+        as a matrix product, whose sums may round differently; one row each keeps the numbers)."""
+        hidden = [(w[:, None], b[:, None], np.empty((S, K, 1, w.shape[2]), dtype=np.float32))
+                  for w, b, _ in policy._hidden]
+        out_w, out_b = policy._out_w[:, None], policy._out_b[:, None]
+        out = np.empty((S, K, 1, out_w.shape[3]), dtype=np.float32)
+        rows = out.reshape(S * K, out_w.shape[3])
+
+        def forward(obs: np.ndarray) -> np.ndarray:
+            np.add(np.matmul(relu_layers(obs, hidden), out_w, out=out), out_b, out=out)
+            return rows
+
+        return forward
 
     # ------------------------------------------------------------------ one iteration
     def train_iteration(self) -> list[dict[str, float] | None]:
@@ -994,7 +1015,8 @@ class SeedBatchTrainer:
         self._actor_opt.keep(np.array(keep, dtype=np.int64))
         self._critic_opt.keep(np.array(keep, dtype=np.int64))
         self._envs.keep(keep)
-        self._eval_envs.keep(keep)
+        K = self.config.eval_episodes
+        self._eval_envs.keep([s * K + k for s in keep for k in range(K)])
         self._raw = self._raw[keep]
         self._live = [self._live[s] for s in keep]
 
