@@ -510,6 +510,7 @@ class _AcrobotConstants(NamedTuple):
     full_step: np.ndarray        # (4, k): dt
     sixth_step: np.ndarray       # (4, k): dt / 6.0
     pi: np.ndarray               # (2, k)
+    minus_pi: np.ndarray         # (2, k)
     low: np.ndarray              # (2, k): -MAX_VEL_1, -MAX_VEL_2
     high: np.ndarray             # (2, k)
     minus_one: np.ndarray        # (k,)
@@ -598,7 +599,7 @@ class AcrobotLockstep:
             phi1_product=factor(2 * m2 * l1 * lc2), phi1_cos=factor((m1 * lc1 + m2 * l1) * g),
             book=factor(m2 * l1 * lc2), denominator=row(m2 * lc2**2 + i2),
             half_step=step(dt / 2.0), full_step=step(dt), sixth_step=step(dt / 6.0),
-            pi=np.full((2, k), pi), low=np.repeat([[-b.MAX_VEL_1], [-b.MAX_VEL_2]], k, axis=1),
+            pi=np.full((2, k), pi), minus_pi=np.full((2, k), -pi), low=np.repeat([[-b.MAX_VEL_1], [-b.MAX_VEL_2]], k, axis=1),
             high=np.repeat([[b.MAX_VEL_1], [b.MAX_VEL_2]], k, axis=1), minus_one=row(-1.0),
             one=np.ones(k, dtype=np.int64), time_limit=np.full(k, self.max_episode_steps, dtype=np.int64),
             obs32=np.zeros((k, 6), dtype=np.float32))
@@ -613,6 +614,7 @@ class AcrobotLockstep:
         theta1, theta2, dtheta1, dtheta2 = y
         square = np.float_power
         cos2, sin2 = np.cos(theta2), np.sin(theta2)
+        squares = square(y[2:], 2.0)  # dtheta1**2, dtheta2**2 in one call (float_power's set-up is ~1 us)
         # d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * cos(theta2)) + I1 + I2
         d1 = _times(_times(cos2, c.d1_cos) + c.d1_sum, c.m2) + c.d1_first
         d1 += c.inertia1
@@ -623,7 +625,7 @@ class AcrobotLockstep:
         phi2 = _times(np.cos((theta1 + theta2) - c.half_pi), c.phi2)
         # phi1 = -m2 * l1 * lc2 * dtheta2**2 * sin(theta2) - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * sin(theta2)
         #        + (m1 * lc1 + m2 * l1) * g * cos(theta1 - pi / 2) + phi2
-        phi1 = _times(square(dtheta2, 2.0), c.phi1_square) * sin2
+        phi1 = _times(squares[1], c.phi1_square) * sin2
         phi1 -= (_times(dtheta2, c.phi1_product) * dtheta1) * sin2
         phi1 += _times(np.cos(theta1 - c.half_pi), c.phi1_cos)
         phi1 += phi2
@@ -631,7 +633,7 @@ class AcrobotLockstep:
         # nips: (a + d2 / d1 * phi1 - phi2); both over (m2 * lc2**2 + I2 - d2**2 / d1)
         numerator = (d2 / d1) * phi1 + torque
         if not self._nips:
-            numerator -= _times(square(dtheta1, 2.0), c.book) * sin2
+            numerator -= _times(squares[0], c.book) * sin2
         numerator -= phi2
         rates = np.empty_like(y)
         rates[:2] = y[2:]
@@ -660,7 +662,7 @@ class AcrobotLockstep:
         angles = new[:2]
         for sign in (1.0, -1.0):
             while True:
-                outside = angles > c.pi if sign > 0 else angles < -c.pi
+                outside = angles > c.pi if sign > 0 else angles < c.minus_pi
                 if not outside.any():
                     break
                 angles[outside] -= sign * (pi - -pi)
