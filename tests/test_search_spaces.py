@@ -7,6 +7,7 @@ import pytest
 
 from study.run import plan
 from study.spec import SpecError, load_study, smoke_variant
+from study.stages import enumerates
 from tests.study_helpers import ROOT, run_study
 
 FILES = sorted(p for p in (ROOT / "search_spaces").glob("*.py") if p.name != "__init__.py")
@@ -26,6 +27,11 @@ def test_file_loads_and_plans(path: Path) -> None:
     assert spec.tune.scheduler == "asha" and spec.tune.search == "optuna"
     stages = {p.stage: p for p in plan(spec, spec.stages)}
     assert stages["tune"].trials == spec.tune.num_samples
+    # The default threshold settings use only the tune stage's best at p = 1: the tune stage tunes p = 1
+    # alone, as a grid (each configuration once), and costs at most the threshold stage's first wave.
+    assert spec.tune.space["subsample_fraction"].values == (1.0,) and enumerates(spec.tune)
+    first_wave = stages["threshold"].seed_runs * stages["threshold"].budget_steps
+    assert stages["tune"].max_env_steps <= first_wave
     # The defaults: the grid of 8 p, 5 seeds each in one seed-batched trial, waves of 5 up to 20.
     assert stages["threshold"].trials == 8 and stages["threshold"].seed_runs == 8 * 5
     assert spec.threshold.p_grid == (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
@@ -107,7 +113,7 @@ def test_cli_reports_file_errors_before_ray_starts(tmp_path: Path) -> None:
 def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> None:
     result = run_study(str(ROOT / "search_spaces" / "hopper.py"), "--dry-run", cwd=tmp_path, timeout=120)
     assert result.returncode == 0, result.stderr
-    assert "stage tune: 32 trials (160 seed runs) x up to 600k env steps" in result.stdout
+    assert "stage tune: 12 trials (60 seed runs) x up to 600k env steps = at most 36M env steps" in result.stdout
     assert "stage threshold: 8 trials (40 seed runs) x up to 1.2M env steps = at most 192M env steps" in result.stdout
     assert "rough estimate: one trial of 5 seed(s) trains Hopper-v5 at" in result.stdout
     assert "whole study: about" in result.stdout
