@@ -17,7 +17,7 @@ For every environment (paper preset at the given p), measured in this run on thi
   members (n x T per iteration over the iteration's wall time);
 - x raw: that rate over the raw rate; x torch: over the torch trainer's rate;
 - env layer: the random-action rate of the batched learner's own environment layer for its S members
-  (``lockstep.member_envs``: the vectorised CartPole, the MuJoCo lockstep or one gym env per member;
+  (``lockstep.member_envs``: the vectorised CartPole or Acrobot, the MuJoCo lockstep or one gym env per member;
   seeded resets as in training, no policy), summed over the members, over the raw rate. Where the layer
   steps faster than ``gym.make``'s env (the lockstep layers skip gymnasium's per-step Python), the
   learner can exceed 1.0 x raw; x raw over this column is the learner's share of its own env's speed;

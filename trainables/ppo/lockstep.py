@@ -517,6 +517,7 @@ class _AcrobotConstants(NamedTuple):
     one: np.ndarray              # (k,) int64
     time_limit: np.ndarray       # (k,) int64
     obs32: np.ndarray            # (k, 6) float32 scratch
+    rates: tuple[np.ndarray, ...]  # four (4, k) buffers for RK4's k1..k4
 
 
 class AcrobotLockstep:
@@ -551,6 +552,7 @@ class AcrobotLockstep:
         self._nips = base.book_or_nips == "nips"
         self._noise = float(base.torque_noise_max)
         self._torques = np.array(base.AVAIL_TORQUE, dtype=np.float64)
+        self._unit_torques = self._torques.tolist() == [-1.0, 0.0, 1.0]
         self.max_episode_steps = _max_episode_steps(self.envs[0])
         self._constant_arrays: dict[int, _AcrobotConstants] = {}
         self.state = np.zeros((4, len(self.envs)))
@@ -599,18 +601,20 @@ class AcrobotLockstep:
             phi1_product=factor(2 * m2 * l1 * lc2), phi1_cos=factor((m1 * lc1 + m2 * l1) * g),
             book=factor(m2 * l1 * lc2), denominator=row(m2 * lc2**2 + i2),
             half_step=step(dt / 2.0), full_step=step(dt), sixth_step=step(dt / 6.0),
-            pi=np.full((2, k), pi), minus_pi=np.full((2, k), -pi), low=np.repeat([[-b.MAX_VEL_1], [-b.MAX_VEL_2]], k, axis=1),
+            pi=np.full((2, k), pi), minus_pi=np.full((2, k), -pi),
+            low=np.repeat([[-b.MAX_VEL_1], [-b.MAX_VEL_2]], k, axis=1),
             high=np.repeat([[b.MAX_VEL_1], [b.MAX_VEL_2]], k, axis=1), minus_one=row(-1.0),
             one=np.ones(k, dtype=np.int64), time_limit=np.full(k, self.max_episode_steps, dtype=np.int64),
-            obs32=np.zeros((k, 6), dtype=np.float32))
+            obs32=np.zeros((k, 6), dtype=np.float32), rates=tuple(np.zeros((4, k)) for _ in range(4)))
         return constants
 
-    def _derivs(self, y: np.ndarray, torque: np.ndarray, c: _AcrobotConstants) -> np.ndarray:
+    def _derivs(self, y: np.ndarray, torque: np.ndarray, c: _AcrobotConstants, rates: np.ndarray) -> np.ndarray:
         """AcrobotEnv._dsdt at the states y (4, k) under ``torque`` (k,): the derivatives (4, k), the third
         (ddtheta1) negated. Each line is _dsdt's expression with its operations in Python's order; an
         exactly-1.0 factor is skipped. ddtheta1 = -(d2 * ddtheta2 + phi1) / d1 is kept as
         (d2 * ddtheta2 + phi1) / d1: IEEE rounding is symmetric, so it is the exact negation, and the
-        negated rows of the step coefficients give RK4's y0 + h * ddtheta1 bit for bit."""
+        negated rows of the step coefficients give RK4's y0 + h * ddtheta1 bit for bit. The derivatives go
+        into ``rates`` (4, k), which is returned."""
         theta1, theta2, dtheta1, dtheta2 = y
         square = np.float_power
         cos2, sin2 = np.cos(theta2), np.sin(theta2)
@@ -635,7 +639,6 @@ class AcrobotLockstep:
         if not self._nips:
             numerator -= _times(squares[0], c.book) * sin2
         numerator -= phi2
-        rates = np.empty_like(y)
         rates[:2] = y[2:]
         ddtheta2 = np.divide(numerator, c.denominator - square(d2, 2.0) / d1, out=rates[3])
         np.divide(d2 * ddtheta2 + phi1, d1, out=rates[2])
@@ -645,14 +648,17 @@ class AcrobotLockstep:
                  noise_envs: Sequence[tuple[int, gym.Env]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One AcrobotEnv.step of the states (4, k) under ``actions`` (k,): (new state (4, k), its cos and
         sin of theta1 and theta2 (2, k) each, for the observation)."""
-        torque = self._torques[actions]
+        # AVAIL_TORQUE[a]; for the default [-1.0, 0.0, +1] that is a - 1.0 exactly (one ufunc call is
+        # cheaper than an indexed read)
+        torque = actions - 1.0 if self._unit_torques else self._torques[actions]
         for i, env in noise_envs:  # torque += np_random.uniform(-noise, noise), one draw per stepped env
             torque[i] += env.unwrapped.np_random.uniform(-self._noise, self._noise)
         # rk4(_dsdt, [s, torque], [0, dt]): one step; the torque's derivative is 0, so it stays torque.
-        k1 = self._derivs(state, torque, c)
-        k2 = self._derivs(state + c.half_step * k1, torque, c)
-        k3 = self._derivs(state + c.half_step * k2, torque, c)
-        k4 = self._derivs(state + c.full_step * k3, torque, c)
+        r1, r2, r3, r4 = c.rates
+        k1 = self._derivs(state, torque, c, r1)
+        k2 = self._derivs(state + c.half_step * k1, torque, c, r2)
+        k3 = self._derivs(state + c.half_step * k2, torque, c, r3)
+        k4 = self._derivs(state + c.full_step * k3, torque, c, r4)
         # y0 + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4); 2 * k is k + k exactly
         total = k1 + (k2 + k2)
         total += k3 + k3
