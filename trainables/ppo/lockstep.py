@@ -497,14 +497,12 @@ class _AcrobotConstants(NamedTuple):
     d1_first: np.ndarray         # m1 * lc1**2
     inertia1: np.ndarray
     inertia2: np.ndarray
-    d2_cos: np.ndarray | None    # l1 * lc2
     d2_first: np.ndarray         # lc2**2
-    phi2: np.ndarray | None      # m2 * lc2 * g
-    half_pi: np.ndarray          # pi / 2.0
-    phi1_square: np.ndarray | None   # -m2 * l1 * lc2
+    shifts: np.ndarray           # (3, k): 0.0, pi / 2.0, pi / 2
+    arguments: np.ndarray        # (3, k) scratch for the cosines' arguments
+    cos_factors: np.ndarray      # (3, k): l1 * lc2, m2 * lc2 * g, (m1 * lc1 + m2 * l1) * g
+    square_factors: np.ndarray   # (2, k): m2 * l1 * lc2, -m2 * l1 * lc2
     phi1_product: np.ndarray | None  # 2 * m2 * l1 * lc2
-    phi1_cos: np.ndarray | None  # (m1 * lc1 + m2 * l1) * g
-    book: np.ndarray | None      # m2 * l1 * lc2
     denominator: np.ndarray      # m2 * lc2**2 + I2
     half_step: np.ndarray        # (4, k): dt / 2.0, the third row negated
     full_step: np.ndarray        # (4, k): dt
@@ -587,6 +585,9 @@ class AcrobotLockstep:
         def row(value: float) -> np.ndarray:
             return np.full(k, value)
 
+        def rows(*values: float) -> np.ndarray:
+            return np.repeat(np.array(values)[:, None], k, axis=1)
+
         def factor(value: float) -> np.ndarray | None:
             return None if value == 1.0 else np.full(k, value)
 
@@ -596,10 +597,11 @@ class AcrobotLockstep:
         dt = b.dt - 0  # rk4's t[1] - t[0] with t = [0, dt]
         constants = self._constant_arrays[k] = _AcrobotConstants(
             d1_cos=factor(2 * l1 * lc2), d1_sum=row(l1**2 + lc2**2), m2=factor(m2), d1_first=row(m1 * lc1**2),
-            inertia1=row(i1), inertia2=row(i2), d2_cos=factor(l1 * lc2), d2_first=row(lc2**2),
-            phi2=factor(m2 * lc2 * g), half_pi=row(pi / 2.0), phi1_square=factor(-m2 * l1 * lc2),
-            phi1_product=factor(2 * m2 * l1 * lc2), phi1_cos=factor((m1 * lc1 + m2 * l1) * g),
-            book=factor(m2 * l1 * lc2), denominator=row(m2 * lc2**2 + i2),
+            inertia1=row(i1), inertia2=row(i2), d2_first=row(lc2**2),
+            shifts=rows(0.0, pi / 2.0, pi / 2), arguments=np.zeros((3, k)),
+            cos_factors=rows(l1 * lc2, m2 * lc2 * g, (m1 * lc1 + m2 * l1) * g),
+            square_factors=rows(m2 * l1 * lc2, -m2 * l1 * lc2),
+            phi1_product=factor(2 * m2 * l1 * lc2), denominator=row(m2 * lc2**2 + i2),
             half_step=step(dt / 2.0), full_step=step(dt), sixth_step=step(dt / 6.0),
             pi=np.full((2, k), pi), minus_pi=np.full((2, k), -pi),
             low=np.repeat([[-b.MAX_VEL_1], [-b.MAX_VEL_2]], k, axis=1),
@@ -617,27 +619,40 @@ class AcrobotLockstep:
         into ``rates`` (4, k), which is returned."""
         theta1, theta2, dtheta1, dtheta2 = y
         square = np.float_power
-        cos2, sin2 = np.cos(theta2), np.sin(theta2)
-        squares = square(y[2:], 2.0)  # dtheta1**2, dtheta2**2 in one call (float_power's set-up is ~1 us)
+        # The three cosines in one call on (3, k) arguments: theta2 (- 0.0, exact), theta1 + theta2 -
+        # pi / 2.0 and theta1 - pi / 2; then the three constant factors of l1 * lc2 * cos(theta2) (d2),
+        # m2 * lc2 * g * cos(...) (phi2) and (m1 * lc1 + m2 * l1) * g * cos(...) (phi1) in one product
+        # (a factor 1.0 multiplies exactly).
+        arguments = c.arguments
+        arguments[0] = theta2
+        arguments[1] = theta1 + theta2
+        arguments[2] = theta1
+        arguments -= c.shifts
+        cosines = np.cos(arguments)
+        cos2, sin2 = cosines[0], np.sin(theta2)
+        d2_cos, phi2, phi1_cos = cosines * c.cos_factors
+        # dtheta1**2, dtheta2**2 in one call (float_power's set-up is ~1 us), times m2 * l1 * lc2 (the book
+        # term) and -m2 * l1 * lc2 (phi1)
+        book, phi1 = square(y[2:], 2.0) * c.square_factors
         # d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * cos(theta2)) + I1 + I2
         d1 = _times(_times(cos2, c.d1_cos) + c.d1_sum, c.m2) + c.d1_first
         d1 += c.inertia1
         d1 += c.inertia2
         # d2 = m2 * (lc2**2 + l1 * lc2 * cos(theta2)) + I2
-        d2 = _times(_times(cos2, c.d2_cos) + c.d2_first, c.m2) + c.inertia2
+        d2 = _times(d2_cos + c.d2_first, c.m2) + c.inertia2
         # phi2 = m2 * lc2 * g * cos(theta1 + theta2 - pi / 2.0)
-        phi2 = _times(np.cos((theta1 + theta2) - c.half_pi), c.phi2)
         # phi1 = -m2 * l1 * lc2 * dtheta2**2 * sin(theta2) - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * sin(theta2)
         #        + (m1 * lc1 + m2 * l1) * g * cos(theta1 - pi / 2) + phi2
-        phi1 = _times(squares[1], c.phi1_square) * sin2
+        phi1 *= sin2
         phi1 -= (_times(dtheta2, c.phi1_product) * dtheta1) * sin2
-        phi1 += _times(np.cos(theta1 - c.half_pi), c.phi1_cos)
+        phi1 += phi1_cos
         phi1 += phi2
         # book: (a + d2 / d1 * phi1 - m2 * l1 * lc2 * dtheta1**2 * sin(theta2) - phi2)
         # nips: (a + d2 / d1 * phi1 - phi2); both over (m2 * lc2**2 + I2 - d2**2 / d1)
         numerator = (d2 / d1) * phi1 + torque
         if not self._nips:
-            numerator -= _times(squares[0], c.book) * sin2
+            book *= sin2
+            numerator -= book
         numerator -= phi2
         rates[:2] = y[2:]
         ddtheta2 = np.divide(numerator, c.denominator - square(d2, 2.0) / d1, out=rates[3])
