@@ -192,9 +192,11 @@ def _trial_ended(result: Any) -> bool:
 
 
 def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dict[str, Any], tune_config: Any,
-         budget: int, trials: int, seed_runs: int, name_keys: Sequence[str], describe: Callable[[Any], str]) -> Any:
+         budget: int, trials: int, seed_runs: int, name_keys: Sequence[str], describe: Callable[[Any], str],
+         before_restore: Callable[[], Sequence[str]] | None = None) -> Any:
     """Run (or continue) one Tune run of a stage (``trials`` trials of ``seed_runs`` seeds in all);
-    returns its ResultGrid.
+    returns its ResultGrid. ``before_restore``: run before Tune restores a killed run (the tune stage
+    reconciles its Optuna study with Tune's saved state there); its lines are printed.
 
     Raises StudyInterrupted when it stopped before all its trials ended.
     """
@@ -216,6 +218,8 @@ def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dic
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", str(slots))
     if ctx.resume and tune.Tuner.can_restore(wave.path):
         print(f"[{stage}] resuming from {wave.path}")
+        for note in (before_restore() if before_restore is not None else ()):
+            print(f"[{stage}] {note}")
         tuner = tune.Tuner.restore(wave.path, trainable=trainable, resume_unfinished=True,
                                    resume_errored=True)
     else:
@@ -435,8 +439,15 @@ def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
     def describe(trial: Any) -> str:
         return ", ".join(f"{k}={trial.config.get(k)}" for k in keys)
 
+    def before_restore() -> list[str]:
+        from study.search import reconcile_with_tune
+
+        if enumerate_space or t.search != "optuna":
+            return []
+        return reconcile_with_tune(wave.path, _optuna_storage(ctx), run.result["optuna_study"], "score")
+
     results = _fit(ctx, N.STAGE_TUNE, run, wave, param_space, tune_config, t.budget_steps, trials,
-                   trials * spec.seeds_per_trial, keys, describe)
+                   trials * spec.seeds_per_trial, keys, describe, before_restore)
     failed = failed_trials(results)
     wave.status = FAILED if failed else FINISHED
     if t.scheduler == "asha":

@@ -408,33 +408,53 @@ def trial_error(trial: Any) -> str:
     return "the trial failed (no error file)"
 
 
+def newest_checkpoint_rows(trial_dir: Path) -> list[list[Mapping[str, float]]] | None:
+    """The rows of the newest checkpoint in a trial's folder that can be read (a checkpoint cut short
+    by a kill is passed over), or None."""
+    for folder in sorted(trial_dir.glob("checkpoint_*"), reverse=True):
+        try:
+            with open(folder / HISTORY_FILE, "rb") as handle:
+                return pickle.load(handle)
+        except (OSError, EOFError, pickle.UnpicklingError):
+            continue
+    return None
+
+
 def reconcile(tracking_uri: str, experiment_id: str, parent_run_id: str, results: Any) -> list[str]:
-    """Fill every seed run's MLflow history from its trial's latest checkpoint on the Tune storage.
+    """Fill every seed run's MLflow history from its trial's newest checkpoint on the Tune storage, and
+    end the seed runs of ended trials that a killed driver left RUNNING.
 
     The checkpoint holds every row the trial trained up to it; a row whose env_steps the run lacks is
-    written, none twice. Returns a line per run that was missing rows (what was written).
+    written, none twice. The newest checkpoint in the trial's folder is read, which can be newer than
+    the one Tune's saved state names (a trial Optuna held as finished when the driver died,
+    ``study.search.reconcile_with_tune``). Returns a line per run that was changed.
     """
     client = MlflowClient(tracking_uri)
     notes = []
     for result in results:
-        checkpoint = getattr(result, "checkpoint", None)
-        if checkpoint is None or result.config is None:
+        if result.config is None:
             continue
-        with checkpoint.as_directory() as folder:
-            path = Path(folder) / HISTORY_FILE
-            if not path.exists():
-                continue
-            with open(path, "rb") as handle:
-                rows_per_seed = pickle.load(handle)
         trial_id = result.metrics.get("trial_id") if result.metrics else None
         if trial_id is None:
             continue
-        for config, rows in zip(trial_configs(result.config), rows_per_seed):
+        rows_per_seed = None
+        if getattr(result, "path", None) and not _is_uri(result.path):
+            rows_per_seed = newest_checkpoint_rows(Path(result.path))
+        checkpoint = getattr(result, "checkpoint", None)
+        if rows_per_seed is None and checkpoint is not None:
+            with checkpoint.as_directory() as folder:
+                path = Path(folder) / HISTORY_FILE
+                if path.exists():
+                    with open(path, "rb") as handle:
+                        rows_per_seed = pickle.load(handle)
+        ended = bool(result.metrics.get("done")) and result.error is None
+        for index, config in enumerate(trial_configs(result.config)):
             found = client.search_runs([experiment_id], filter_string=seed_run_filter(
                 parent_run_id, trial_id, config.seed), max_results=1)
             if not found:
                 continue
             run_id = found[0].info.run_id
+            rows = rows_per_seed[index] if rows_per_seed is not None and index < len(rows_per_seed) else []
             logged = {int(m.step) for m in client.get_metric_history(run_id, ENV_STEPS)}
             missing = [row for row in rows if int(row[ENV_STEPS]) not in logged]
             if missing:
@@ -442,4 +462,15 @@ def reconcile(tracking_uri: str, experiment_id: str, parent_run_id: str, results
                     client.log_batch(run_id, metrics=batch)
                 notes.append(f"trial {trial_id} seed {config.seed}: {len(missing)} update(s) written from "
                              "its checkpoint")
+            if ended and found[0].info.status == "RUNNING" and N.TAG_TRIAL_STATUS not in found[0].data.tags:
+                reached = max([int(r[ENV_STEPS]) for r in rows] + list(logged) + [0])
+                status = N.STATUS_COMPLETED if reached >= config.total_steps else N.STATUS_STOPPED
+                client.set_tag(run_id, N.TAG_TRIAL_STATUS, status)
+                client.set_terminated(run_id, "FINISHED")
+                notes.append(f"trial {trial_id} seed {config.seed}: its run ended ({status}); the driver "
+                             "had died before it could say so")
     return notes
+
+
+def _is_uri(path: str) -> bool:
+    return "://" in str(path)

@@ -57,3 +57,57 @@ def study_context(spec, tmp_path: Path, resume: bool):
     experiment_id = get_or_create_experiment(MlflowClient(uri), spec.name)
     return stages.Context(spec, storage, uri, experiment_id, StudyState.load(storage, spec.name), resume,
                           report_dir=tmp_path / "reports")
+
+
+# -- events a kill can be triggered by (read-only sqlite queries; also used by benchmarks/kill_sweep.py) --
+
+def _count(db: Path, query: str) -> int:
+    import sqlite3
+
+    if not db.exists():
+        return 0
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1.0) as connection:
+            return int(connection.execute(query).fetchone()[0])
+    except sqlite3.Error:  # not created yet, or locked for a moment by a writer
+        return 0
+
+
+def optuna_finished(cwd: Path, study: str) -> int:
+    """Optuna trials the tune stage's persisted study holds as finished (told)."""
+    return _count(cwd / "ray_results" / study / "optuna.db",
+                  "select count(*) from trials where state in ('COMPLETE', 'PRUNED')")
+
+
+def mlflow_ended(cwd: Path, stage: str) -> int:
+    """Seed runs of the stage that MLflow shows as ended (tag trial_status set)."""
+    return _count(cwd / "mlflow.db",
+                  "select count(*) from tags s join tags t on s.run_uuid = t.run_uuid "
+                  f"where s.key = 'stage' and s.value = '{stage}' and t.key = 'trial_status'")
+
+
+EVENTS = {
+    "tune-trial-end": lambda cwd, study: optuna_finished(cwd, study),
+    "tune-seed-run-end": lambda cwd, study: mlflow_ended(cwd, "tune"),
+    "threshold-trial-end": lambda cwd, study: mlflow_ended(cwd, "threshold"),
+}
+"""Kill points by event: the first time the count goes above what it was when watching began."""
+
+
+def kill_at_event(proc, cwd: Path, study: str, event: str, timeout: float = 300.0, poll: float = 0.05) -> bool:
+    """SIGKILL the process group of ``proc`` (started with ``start_new_session``) as soon as ``event``
+    happens; False when the process ended (or the timeout passed) first."""
+    import signal
+    import time
+
+    count = EVENTS[event]
+    before = count(cwd, study)
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < deadline:
+        if count(cwd, study) > before:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            time.sleep(2)  # the killed Ray's processes exit
+            return True
+        time.sleep(poll)
+    return False
