@@ -701,7 +701,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tracking-uri", default=None,
                         help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {names.DEFAULT_TRACKING_URI})")
     parser.add_argument("--out", type=Path, help="output folder (default reports/<experiment>)")
+    parser.add_argument("--archive", type=Path, help="report from a study archive (python -m study.archive) instead")
     args = parser.parse_args(argv)
+    if args.archive is not None:  # imported into a temporary store, then this same command on it
+        from study.archive import report_main
+
+        return report_main(args.archive, args.experiment, args.out, main)
     args.tracking_uri = tracking.resolve_tracking_uri(args.tracking_uri)
     try:
         experiment = args.experiment

@@ -311,6 +311,10 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     state = StudyState.load(storage, spec.name)
     ctx = S.Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
                     standalone_command)
+    if args.resume and not state.stages:
+        # No study state on the storage (a new machine, a wiped ray_results): continue from MLflow's record.
+        for note in S.recover_state(ctx):
+            print(f"[resume] {note}")
     # A changed study is never resumed silently: compare the plans before Ray starts. The threshold plan
     # depends on the tune stage's choice, so it is compared here only when the tune stage will not run
     # again; otherwise run_threshold compares it once the tune stage has chosen.

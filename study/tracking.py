@@ -157,6 +157,36 @@ def end_stage_run(client: MlflowClient, run_id: str, status: str, metrics: Mappi
     client.set_terminated(run_id, status)
 
 
+STATE_ARTIFACT = "study_state/{stage}.json"
+"""A stage run's copy of its stage's part of the study state file (plan, fingerprint, waves, choices)."""
+
+
+def mirror_stage_state(tracking_uri: str, stage: str, stage_state: Any, written: dict[str, str]) -> None:
+    """Log the stage's state to its stage run when it changed since the last call (``written``: the text
+    last logged per stage)."""
+    import dataclasses
+    import json
+
+    text = json.dumps(dataclasses.asdict(stage_state), indent=1, sort_keys=True, default=str)
+    if written.get(stage) == text or not stage_state.mlflow_run_id:
+        return
+    MlflowClient(tracking_uri).log_text(stage_state.mlflow_run_id, text, STATE_ARTIFACT.format(stage=stage))
+    written[stage] = text
+
+
+def read_stage_state(client: MlflowClient, run_id: str, stage: str) -> dict[str, Any] | None:
+    """The stage state a stage run holds (``mirror_stage_state``), or None."""
+    import json
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        try:
+            path = client.download_artifacts(run_id, STATE_ARTIFACT.format(stage=stage), folder)
+        except Exception:  # noqa: BLE001 - no such artifact (a run written before the mirror existed)
+            return None
+        return json.loads(Path(path).read_text())
+
+
 def reopen_run(client: MlflowClient, run_id: str) -> None:
     """Mark a run RUNNING again (a resumed stage)."""
     client.update_run(run_id, status="RUNNING")
