@@ -89,11 +89,21 @@ def sweep_point(repo: Path, study: Path, point: float | str, timeout: float) -> 
             label = f"{point:g} s" + ("" if killed else " (ended before)")
         if proc.poll() is None:
             proc.wait()
-        resumed = subprocess.run(command + ["--resume"], cwd=cwd, env=env, capture_output=True, text=True,
-                                 timeout=timeout)
-        row: dict[str, int | str] = {"kill at": label, "resume exit": resumed.returncode}
-        if resumed.returncode != 0:
-            row["resume error"] = (resumed.stderr.strip().splitlines() or [""])[-1][:80]
+        resume = subprocess.Popen(command + ["--resume"], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True, start_new_session=True)
+        try:
+            out, err = resume.communicate(timeout=timeout)
+            code: int | str = resume.returncode
+        except subprocess.TimeoutExpired:
+            os.killpg(resume.pid, signal.SIGKILL)  # its Ray too
+            out, err = resume.communicate()
+            code = f"timeout ({timeout:g} s)"
+        row: dict[str, int | str] = {"kill at": label, "resume exit": code}
+        if code != 0:
+            row["resume error"] = (err.strip().splitlines() or [""])[-1][:80]
+            log = Path(tempfile.gettempdir()) / f"kill-sweep-{label.split()[0]}.log"
+            log.write_text(out + "\n----- stderr -----\n" + err)
+            row["log"] = str(log)
         try:
             row.update(count(cwd / "mlflow.db"))
         except Exception as exc:  # noqa: BLE001 - a broken store is a result of the sweep, not a crash of it
@@ -114,7 +124,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     repo = args.repo.resolve()
     study = (args.study or repo / "search_spaces" / "demo" / "cartpole_quick.py").resolve()
-    rows = [sweep_point(repo, study, point, args.timeout) for point in [*args.kill_at, *args.kill_on]]
+    rows = []
+    for point in [*args.kill_at, *args.kill_on]:
+        rows.append(sweep_point(repo, study, point, args.timeout))
+        print(rows[-1], flush=True)  # as it comes: a sweep takes long
     keys = list(dict.fromkeys(k for row in rows for k in row))
     for row in rows:
         for key in keys:

@@ -74,9 +74,15 @@ def _count(db: Path, query: str) -> int:
 
 
 def optuna_finished(cwd: Path, study: str) -> int:
-    """Optuna trials the tune stage's persisted study holds as finished (told)."""
-    return _count(cwd / "ray_results" / study / "optuna.db",
-                  "select count(*) from trials where state in ('COMPLETE', 'PRUNED')")
+    """Tune trials the tune stage's persisted Optuna study holds as finished (told); a repeated proposal
+    that the searcher answers at once is no trial's end and is not counted (a version of the study that
+    names no Tune trial ids in Optuna: every finished Optuna trial)."""
+    db = cwd / "ray_results" / study / "optuna.db"
+    finished = "t.state in ('COMPLETE', 'PRUNED')"
+    if _count(db, "select count(*) from trial_user_attributes where key = 'tune_trial_id'"):
+        return _count(db, "select count(*) from trials t join trial_user_attributes a on a.trial_id = t.trial_id "
+                          f"where a.key = 'tune_trial_id' and {finished}")
+    return _count(db, f"select count(*) from trials t where {finished}")
 
 
 def mlflow_ended(cwd: Path, stage: str) -> int:

@@ -55,7 +55,7 @@ def test_kill_at_trial_ends_then_resume_to_a_complete_study(tmp_path: Path) -> N
     storage = f"sqlite:///{folder / 'optuna.db'}"
     (name,) = optuna.get_all_study_names(storage)
     told = {t.user_attrs[TUNE_TRIAL_ID]: t.value for t in optuna.load_study(study_name=name, storage=storage).trials
-            if t.state.is_finished()}
+            if t.state.is_finished() and TUNE_TRIAL_ID in t.user_attrs}
     assert told
     saved_at_kill = checkpoints(folder)
 
@@ -67,7 +67,7 @@ def test_kill_at_trial_ends_then_resume_to_a_complete_study(tmp_path: Path) -> N
     assert "UpdateFinishedTrialError" not in result.stdout + result.stderr
 
     study = optuna.load_study(study_name=name, storage=storage)
-    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and TUNE_TRIAL_ID in t.user_attrs]
     assert len(complete) == 3 and not [t for t in study.trials if t.state == optuna.trial.TrialState.RUNNING]
     assert len({t.user_attrs[TUNE_TRIAL_ID] for t in complete}) == 3
     for trial_id, value in told.items():  # neither told again (same value) nor run again (no new checkpoint)
