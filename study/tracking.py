@@ -303,8 +303,10 @@ class SeedRunLogger:
         if found:
             run_id = found[0].info.run_id
             self._logged[run_id] = {int(m.step) for m in self.client.get_metric_history(run_id, ENV_STEPS)}
-            if found[0].info.status != "RUNNING" and found[0].data.tags.get(N.TAG_TRIAL_STATUS) in (
-                    N.STATUS_DIVERGED, N.STATUS_COMPLETED):
+            if found[0].data.tags.get(N.TAG_TRIAL_STATUS) in (N.STATUS_DIVERGED, N.STATUS_COMPLETED):
+                if found[0].info.status == "RUNNING":  # the driver died between the tag and the end
+                    self.client.set_terminated(run_id, "FAILED" if found[0].data.tags[N.TAG_TRIAL_STATUS]
+                                               == N.STATUS_DIVERGED else "FINISHED")
                 self._ended.add(run_id)
             else:
                 self.client.update_run(run_id, status="RUNNING")
@@ -492,11 +494,13 @@ def reconcile(tracking_uri: str, experiment_id: str, parent_run_id: str, results
                     client.log_batch(run_id, metrics=batch)
                 notes.append(f"trial {trial_id} seed {config.seed}: {len(missing)} update(s) written from "
                              "its checkpoint")
-            if ended and found[0].info.status == "RUNNING" and N.TAG_TRIAL_STATUS not in found[0].data.tags:
-                reached = max([int(r[ENV_STEPS]) for r in rows] + list(logged) + [0])
-                status = N.STATUS_COMPLETED if reached >= config.total_steps else N.STATUS_STOPPED
-                client.set_tag(run_id, N.TAG_TRIAL_STATUS, status)
-                client.set_terminated(run_id, "FINISHED")
+            if ended and found[0].info.status == "RUNNING":
+                status = found[0].data.tags.get(N.TAG_TRIAL_STATUS)  # set, when the driver died before the end
+                if status is None:
+                    reached = max([int(r[ENV_STEPS]) for r in rows] + list(logged) + [0])
+                    status = N.STATUS_COMPLETED if reached >= config.total_steps else N.STATUS_STOPPED
+                    client.set_tag(run_id, N.TAG_TRIAL_STATUS, status)
+                client.set_terminated(run_id, "FAILED" if status in (N.STATUS_DIVERGED, N.STATUS_FAILED) else "FINISHED")
                 notes.append(f"trial {trial_id} seed {config.seed}: its run ended ({status}); the driver "
                              "had died before it could say so")
     return notes
