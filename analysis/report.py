@@ -1,6 +1,7 @@
 """Threshold report: read a study's threshold-stage runs from MLflow, find p* per environment, write it down.
 
     python -m study.report [--experiment NAME] [--tracking-uri URI] [--out DIR]
+    python -m study.report --archive DIR [--experiment NAME] [--out DIR]
 
 Reads the threshold trial runs (analysis.loader), analyses them (analysis.walk.analyse) and writes into DIR
 (default ``reports/<experiment>``) ``report.md``, ``summary.json`` and per environment a curves PNG and a
@@ -496,7 +497,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tracking-uri", default=None,
                         help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {names.DEFAULT_TRACKING_URI})")
     parser.add_argument("--out", type=Path, help="output folder (default reports/<experiment>)")
+    parser.add_argument("--archive", type=Path, help="report from a study archive (python -m study.archive) instead")
     args = parser.parse_args(argv)
+    if args.archive is not None:  # imported into a temporary store, then this same command on it
+        from study.archive import report_main
+
+        return report_main(args.archive, args.experiment, args.out, main)
     args.tracking_uri = tracking.resolve_tracking_uri(args.tracking_uri)
     try:
         experiment = args.experiment

@@ -157,6 +157,36 @@ def end_stage_run(client: MlflowClient, run_id: str, status: str, metrics: Mappi
     client.set_terminated(run_id, status)
 
 
+STATE_ARTIFACT = "study_state/{stage}.json"
+"""A stage run's copy of its stage's part of the study state file (plan, fingerprint, waves, choices)."""
+
+
+def mirror_stage_state(tracking_uri: str, stage: str, stage_state: Any, written: dict[str, str]) -> None:
+    """Log the stage's state to its stage run when it changed since the last call (``written``: the text
+    last logged per stage)."""
+    import dataclasses
+    import json
+
+    text = json.dumps(dataclasses.asdict(stage_state), indent=1, sort_keys=True, default=str)
+    if written.get(stage) == text or not stage_state.mlflow_run_id:
+        return
+    MlflowClient(tracking_uri).log_text(stage_state.mlflow_run_id, text, STATE_ARTIFACT.format(stage=stage))
+    written[stage] = text
+
+
+def read_stage_state(client: MlflowClient, run_id: str, stage: str) -> dict[str, Any] | None:
+    """The stage state a stage run holds (``mirror_stage_state``), or None."""
+    import json
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        try:
+            path = client.download_artifacts(run_id, STATE_ARTIFACT.format(stage=stage), folder)
+        except Exception:  # noqa: BLE001 - no such artifact (a run written before the mirror existed)
+            return None
+        return json.loads(Path(path).read_text())
+
+
 def reopen_run(client: MlflowClient, run_id: str) -> None:
     """Mark a run RUNNING again (a resumed stage)."""
     client.update_run(run_id, status="RUNNING")
@@ -273,8 +303,10 @@ class SeedRunLogger:
         if found:
             run_id = found[0].info.run_id
             self._logged[run_id] = {int(m.step) for m in self.client.get_metric_history(run_id, ENV_STEPS)}
-            if found[0].info.status != "RUNNING" and found[0].data.tags.get(N.TAG_TRIAL_STATUS) in (
-                    N.STATUS_DIVERGED, N.STATUS_COMPLETED):
+            if found[0].data.tags.get(N.TAG_TRIAL_STATUS) in (N.STATUS_DIVERGED, N.STATUS_COMPLETED):
+                if found[0].info.status == "RUNNING":  # the driver died between the tag and the end
+                    self.client.set_terminated(run_id, "FAILED" if found[0].data.tags[N.TAG_TRIAL_STATUS]
+                                               == N.STATUS_DIVERGED else "FINISHED")
                 self._ended.add(run_id)
             else:
                 self.client.update_run(run_id, status="RUNNING")
@@ -408,33 +440,53 @@ def trial_error(trial: Any) -> str:
     return "the trial failed (no error file)"
 
 
+def newest_checkpoint_rows(trial_dir: Path) -> list[list[Mapping[str, float]]] | None:
+    """The rows of the newest checkpoint in a trial's folder that can be read (a checkpoint cut short
+    by a kill is passed over), or None."""
+    for folder in sorted(trial_dir.glob("checkpoint_*"), reverse=True):
+        try:
+            with open(folder / HISTORY_FILE, "rb") as handle:
+                return pickle.load(handle)
+        except (OSError, EOFError, pickle.UnpicklingError):
+            continue
+    return None
+
+
 def reconcile(tracking_uri: str, experiment_id: str, parent_run_id: str, results: Any) -> list[str]:
-    """Fill every seed run's MLflow history from its trial's latest checkpoint on the Tune storage.
+    """Fill every seed run's MLflow history from its trial's newest checkpoint on the Tune storage, and
+    end the seed runs of ended trials that a killed driver left RUNNING.
 
     The checkpoint holds every row the trial trained up to it; a row whose env_steps the run lacks is
-    written, none twice. Returns a line per run that was missing rows (what was written).
+    written, none twice. The newest checkpoint in the trial's folder is read, which can be newer than
+    the one Tune's saved state names (a trial Optuna held as finished when the driver died,
+    ``study.search.reconcile_with_tune``). Returns a line per run that was changed.
     """
     client = MlflowClient(tracking_uri)
     notes = []
     for result in results:
-        checkpoint = getattr(result, "checkpoint", None)
-        if checkpoint is None or result.config is None:
+        if result.config is None:
             continue
-        with checkpoint.as_directory() as folder:
-            path = Path(folder) / HISTORY_FILE
-            if not path.exists():
-                continue
-            with open(path, "rb") as handle:
-                rows_per_seed = pickle.load(handle)
         trial_id = result.metrics.get("trial_id") if result.metrics else None
         if trial_id is None:
             continue
-        for config, rows in zip(trial_configs(result.config), rows_per_seed):
+        rows_per_seed = None
+        if getattr(result, "path", None) and not _is_uri(result.path):
+            rows_per_seed = newest_checkpoint_rows(Path(result.path))
+        checkpoint = getattr(result, "checkpoint", None)
+        if rows_per_seed is None and checkpoint is not None:
+            with checkpoint.as_directory() as folder:
+                path = Path(folder) / HISTORY_FILE
+                if path.exists():
+                    with open(path, "rb") as handle:
+                        rows_per_seed = pickle.load(handle)
+        ended = bool(result.metrics.get("done")) and result.error is None
+        for index, config in enumerate(trial_configs(result.config)):
             found = client.search_runs([experiment_id], filter_string=seed_run_filter(
                 parent_run_id, trial_id, config.seed), max_results=1)
             if not found:
                 continue
             run_id = found[0].info.run_id
+            rows = rows_per_seed[index] if rows_per_seed is not None and index < len(rows_per_seed) else []
             logged = {int(m.step) for m in client.get_metric_history(run_id, ENV_STEPS)}
             missing = [row for row in rows if int(row[ENV_STEPS]) not in logged]
             if missing:
@@ -442,4 +494,17 @@ def reconcile(tracking_uri: str, experiment_id: str, parent_run_id: str, results
                     client.log_batch(run_id, metrics=batch)
                 notes.append(f"trial {trial_id} seed {config.seed}: {len(missing)} update(s) written from "
                              "its checkpoint")
+            if ended and found[0].info.status == "RUNNING":
+                status = found[0].data.tags.get(N.TAG_TRIAL_STATUS)  # set, when the driver died before the end
+                if status is None:
+                    reached = max([int(r[ENV_STEPS]) for r in rows] + list(logged) + [0])
+                    status = N.STATUS_COMPLETED if reached >= config.total_steps else N.STATUS_STOPPED
+                    client.set_tag(run_id, N.TAG_TRIAL_STATUS, status)
+                client.set_terminated(run_id, "FAILED" if status in (N.STATUS_DIVERGED, N.STATUS_FAILED) else "FINISHED")
+                notes.append(f"trial {trial_id} seed {config.seed}: its run ended ({status}); the driver "
+                             "had died before it could say so")
     return notes
+
+
+def _is_uri(path: str) -> bool:
+    return "://" in str(path)
