@@ -204,8 +204,8 @@ def run_name(stage: str, trial_id: str, config: Any, keys: Sequence[str], severa
     """``threshold p=0.75 seed=3`` / ``tune p=0.75 epochs=8 d_model=96 #a1b2c seed=0``: the varied
     settings (``keys``), then for the tune stage the trial's short id, then the seed."""
     parts = [stage] + [f"{_short(k)}={_text(getattr(config, k))}" for k in keys if k != "method"]
-    if "method" in keys and config.method == "steps_matched":
-        parts.append(config.method)  # the threshold stage's control arm
+    if "method" in keys and config.method in ("steps_matched", "resampled"):
+        parts.append(config.method)  # the threshold stage's control arms
     if stage == N.STAGE_TUNE:
         parts.append(f"#{trial_id.split('_')[-1]}")
     if stage != N.STAGE_TUNE or several_seeds:
