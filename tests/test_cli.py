@@ -180,4 +180,7 @@ def test_a_refused_environment_is_closed(learner: str) -> None:
             SeedBatchTrainer([config, dataclasses.replace(config, seed=1)], factory)
         else:
             PPOTrainer(config, factory)
-    assert len(ClosingRecorder.closed) == (4 if learner == "batched" else 2)  # training and evaluation envs
+    # Training and evaluation envs; the seed-batched learner evaluates every episode of every member at
+    # once, one env per (member, episode).
+    expected = 2 + 2 * config.eval_episodes if learner == "batched" else 2
+    assert len(ClosingRecorder.closed) == expected
