@@ -95,12 +95,15 @@ def test_driver_killed_twice_then_resumed_gives_complete_histories(tmp_path: Pat
     assert_complete(tmp_path, "killed", seed_runs=4)
 
 
-def worker_pids(timeout: float = 10.0) -> list[int]:
+def worker_pids(session: int, timeout: float = 10.0) -> list[int]:
     # Ray titles a trial worker after the class Tune wraps the trainable in and the task it runs, e.g.
     # ray::ResourceTrainable.train, ray::ResourceTrainable.save; between tasks, ray::ResourceTrainable.
+    # Only this study's workers: they share its driver's session (a worker another test's killed driver
+    # left behind, still exiting, must not be the one killed here).
     deadline = time.monotonic() + timeout
     while True:
-        out = subprocess.run(["pgrep", "-f", r"ray::\w*Trainable"], capture_output=True, text=True).stdout
+        out = subprocess.run(["pgrep", "-s", str(session), "-f", r"ray::\w*Trainable"], capture_output=True,
+                             text=True).stdout
         if out.split() or time.monotonic() > deadline:
             return [int(pid) for pid in out.split()]
         time.sleep(0.1)
@@ -111,7 +114,7 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
     db = tmp_path / "mlflow.db"
     proc = start(path, tmp_path)
     wait_for(proc, db, "worker", 4 * 10 * 1400)  # each seed about 10 updates in
-    pids = worker_pids()
+    pids = worker_pids(proc.pid)  # start_new_session: the driver leads its own session
     assert pids, "no trial worker found"
     for pid in pids:
         os.kill(pid, signal.SIGKILL)
