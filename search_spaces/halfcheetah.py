@@ -4,7 +4,7 @@ The threshold stage's default settings are ``baseline``: every p runs the p = 1 
 and the tune stage's only result it uses is its best at p = 1. The tune stage therefore tunes p = 1 alone:
 its 12 configurations (update epochs x d_model) each run once, as a grid, with ASHA stopping the weak ones.
 At most 12 trials x 5 seeds x half the budget = 0.75 x the env steps of the threshold stage's first
-wave (8 p x 5 seeds x the budget), where a search over p as well (24-32 trials over 8 p) cost 1.5-2 x it
+wave's 8 p (8 x 5 seeds x the budget), where a search over p as well (24-32 trials over 8 p) cost 1.5-2 x it
 and gave p = 1 only the few trials that happened to draw it. For ``"settings": "per_p"`` (each p with its
 own tuned settings), sweep p as well: ``"subsample_fraction": {"choice": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7,
 0.65, 0.5]}`` and ``"num_samples"`` of a few trials per p.
@@ -12,15 +12,24 @@ own tuned settings), sweep p as well: ``"subsample_fraction": {"choice": [1.0, 0
 Everything else is the default of study/spec.py: the preset's budget for the threshold stage (half of it
 per tune trial), the default p grid (1.0 ... 0.5), 5 seeds per trial, and threshold seeds in waves of 5 up
 to 20 where the answer is still open.
+
+The mechanism controls run beside subsample at p = 0.75 (the paper's claim) and 0.5: ``steps_matched``
+(every transition, the optimizer steps of subsample at that p) and ``resampled`` (subsample's minibatches,
+drawn afresh from all transitions every epoch). They tell a drop that comes from fewer gradient steps from
+one that comes from the dropped data; they are read beside the compared arm, never judged, and add 4 cells
+to the first wave's 8 (1.5 x its env steps), and again in a later wave that reopens 0.75 or 0.5.
+The gradient diagnostics (lag cosines, noise scales, design effect: the mechanism beside p*) are on, every
+4th update, which keeps their cost to about a quarter of what diagnosing every update costs.
 """
 
 STUDY = {
     "name": "halfcheetah",
     "env_id": "HalfCheetah-v5",
+    "base": {"gradient_diagnostics": True, "gradient_diagnostics_every": 4},
     "tune": {
         "space": {"subsample_fraction": {"choice": [1.0]}, "update_epochs": {"choice": [4, 6, 8, 10]},
                   "d_model": {"choice": [64, 96, 128]}},
         "num_samples": 12,
     },
-    "threshold": {},
+    "threshold": {"arms": ["subsample", "steps_matched", "resampled"], "arm_p_grid": [0.75, 0.5]},
 }

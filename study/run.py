@@ -113,7 +113,8 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
         first = th.num_trials
         trials = len(th.cells(th.p_grid)) * -(-len(th.seeds.wave(0)) // spec.seeds_per_trial)
         notes = [f"p grid {list(th.p_grid)} x {th.seeds.describe()}, no early stopping"
-                 + (", with the steps_matched control at every p < 1" if "steps_matched" in th.arms else ""),
+                 + (f", with the {' and '.join(a for a in th.arms if a != 'subsample')} control(s) at p = "
+                    + ", ".join(f"{p:g}" for p in th.control_ps) if th.control_ps else ""),
                  f"settings: {th.settings}; {spec.seeds_per_trial} seed(s) per trial",
                  report_note(th.budget_steps)]
         if th.seeds.looks > 1:

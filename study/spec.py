@@ -27,7 +27,8 @@ preset and the defaults below. Every key::
             "p_grid": [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5],     # the default
             "seeds": {"initial": 5, "step": 5, "max": 20},              # the default; or a list [0, 1, 2]
             "settings": "baseline",            # baseline (default) | paper_table | per_p
-            "arms": ["subsample", "steps_matched"],  # default ["subsample"]; controls (steps_matched, resampled) at every p < 1
+            "arms": ["subsample", "steps_matched"],  # default ["subsample"]; controls (steps_matched, resampled)
+            "arm_p_grid": [0.75, 0.5],         # the p < 1 of p_grid where the controls run (default: every one)
             "margins": {"eval_return": 0.1},   # overrides of the declared margins (analysis.margins)
             "kl_estimate": "kl_after",         # the KL the kl criteria judge: kl_after (default) | kl
         },
@@ -208,16 +209,26 @@ class ThresholdStageSpec:
     margins: Margins = field(default_factory=Margins)
     """The declared margins (``analysis.margins`` defaults, with the file's overrides)."""
     arms: tuple[str, ...] = ("subsample",)
-    """``subsample`` and optionally ``steps_matched`` and ``resampled`` (run at every p < 1 beside it)."""
+    """``subsample`` and optionally ``steps_matched`` and ``resampled`` (run beside it at arm_p_grid)."""
     kl_estimate: str = DEFAULT_KL_ESTIMATE
     """The logged KL the kl criteria judge (analysis.model.KL_ESTIMATES)."""
+    arm_p_grid: tuple[float, ...] | None = None
+    """The p < 1 where the controls run; None: every p < 1 of p_grid."""
+
+    @property
+    def control_ps(self) -> tuple[float, ...]:
+        """The p values the control arms run at (empty without a control arm)."""
+        if self.arms == ("subsample",):
+            return ()
+        return tuple(p for p in self.p_grid if p < 1.0 and (self.arm_p_grid is None or p in self.arm_p_grid))
 
     def cells(self, ps: tuple[float, ...] | list[float]) -> list[dict[str, Any]]:
-        """The grid cells (config names) of these p values: every p, and the control at every p < 1."""
+        """The grid cells (config names) of these p values: every p, and the controls at those of them
+        in control_ps."""
         out: list[dict[str, Any]] = [{"subsample_fraction": p} for p in ps]
         for arm in ("steps_matched", "resampled"):
             if arm in self.arms:
-                out += [{"subsample_fraction": p, "method": arm} for p in ps if p < 1.0]
+                out += [{"subsample_fraction": p, "method": arm} for p in ps if p in self.control_ps]
         return out
 
     @property
@@ -477,7 +488,7 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
     threshold_spec = None
     if "threshold" in data:
         th = _Reader(path, "threshold", data["threshold"], ("p_grid", "seeds", "budget_steps", "settings",
-                                                             "margins", "arms", "kl_estimate"), sources)
+                                                             "margins", "arms", "arm_p_grid", "kl_estimate"), sources)
         grid = th.get("p_grid", (list, tuple), list(DEFAULT_P_GRID), check=lambda v: len(v) > 0,
                       rule="a non-empty list of p")
         for p in grid:
@@ -502,7 +513,15 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
         arms = th.get("arms", (list, tuple), ["subsample"], check=lambda v: "subsample" in v and all(
             a in THRESHOLD_ARMS for a in v) and len(set(v)) == len(v),
             rule=f"a list of {', '.join(THRESHOLD_ARMS)} that includes subsample")
-        for cell in ThresholdStageSpec(grid, seeds, threshold_budget, arms=tuple(arms)).cells(grid):
+        arm_grid = th.get("arm_p_grid", (list, tuple), None,
+                          check=lambda v: len(v) > 0 and all(p in grid and p < 1.0 for p in v),
+                          rule=f"a non-empty list of the p < 1 in p_grid ({[p for p in grid if p < 1.0]})")
+        if arm_grid is not None:
+            if tuple(arms) == ("subsample",):
+                th.fail("arm_p_grid needs a control arm (steps_matched or resampled) in arms", "arm_p_grid")
+            arm_grid = tuple(sorted({float(p) for p in arm_grid}, reverse=True))
+        for cell in ThresholdStageSpec(grid, seeds, threshold_budget, arms=tuple(arms),
+                                       arm_p_grid=arm_grid).cells(grid):
             _check_params(path, "threshold: " + ", ".join(f"{k}={v}" for k, v in cell.items()), {**common, **cell})
         missing = [p for p in DEFAULT_P_GRID if p not in grid]
         if missing:
@@ -513,7 +532,7 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
         kl_estimate = th.get("kl_estimate", str, DEFAULT_KL_ESTIMATE, check=lambda v: v in KL_ESTIMATES,
                              rule=f"one of {', '.join(KL_ESTIMATES)}")
         threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, margins, tuple(arms),
-                                            kl_estimate)
+                                            kl_estimate, arm_grid)
 
     tune_spec = None
     if "tune" in data:

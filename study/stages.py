@@ -645,7 +645,8 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
              "per_p": f"(each p with the tune stage's best: {used or 'none: the preset'})"}[th.settings])
     run = _stage_run(ctx, N.STAGE_THRESHOLD, plan, {
         "p_grid": list(th.p_grid), "seeds": th.seeds.describe(), "budget_steps": th.budget_steps,
-        "settings": th.settings, "arms": list(th.arms), "seeds_per_trial": spec.seeds_per_trial,
+        "settings": th.settings, "arms": list(th.arms), "arm_p_grid": list(th.control_ps),
+        "seeds_per_trial": spec.seeds_per_trial,
         **AnalysisSettings(th.margins, looks=th.seeds.looks, kl_estimate=th.kl_estimate,
                            max_seeds=th.seeds.max).to_params()})
     started = time.monotonic()

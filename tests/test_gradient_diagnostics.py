@@ -220,3 +220,27 @@ def test_an_end_to_end_run_reports_consistent_finite_diagnostics_and_changes_not
         # run is otherwise the same.
         rest = {k: v for k, v in with_diag.items() if k not in M.GRADIENT_DIAGNOSTICS and k != M.SPS}
         assert rest == {k: v for k, v in without.items() if k != M.SPS}
+
+
+def test_diagnosing_every_kth_update_diagnoses_updates_1_k_plus_1_and_changes_nothing_else() -> None:
+    """Both learners diagnose the same updates (1, 4, 7 with k = 3); the other updates log none, and the
+    run, diagnostics included where logged, is the same as diagnosing every update."""
+    from trainables.ppo.batched import SeedBatchTrainer
+
+    params = dict(env_id="CartPole-v1", total_steps=8 * 256, rollout_steps=256, minibatch_size=64,
+                  eval_interval=10**6, gradient_diagnostics=True, seed=3)
+    rows = {}
+    for every in (1, 3):
+        trainer = PPOTrainer(PPOConfig(**params | dict(gradient_diagnostics_every=every)))
+        rows[every] = [trainer.train_iteration() for _ in range(trainer.config.num_updates)]
+        trainer.close()
+    diagnosed = [i + 1 for i, row in enumerate(rows[3]) if M.GRAD_DESIGN_EFFECT in row]
+    assert diagnosed == [1, 4, 7]
+    for i, (every_1, every_3) in enumerate(zip(rows[1], rows[3], strict=True)):
+        keep = set(every_3) - {M.SPS}
+        assert {k: every_1[k] for k in keep} == {k: every_3[k] for k in keep}, i
+        assert (set(every_1) - set(every_3)) <= set(M.GRADIENT_DIAGNOSTICS)
+    batched = SeedBatchTrainer([PPOConfig(**params | dict(gradient_diagnostics_every=3))])
+    batched_rows = [batched.train_iteration()[0] for _ in range(8)]
+    batched.close()
+    assert [i + 1 for i, row in enumerate(batched_rows) if M.GRAD_DESIGN_EFFECT in row] == [1, 4, 7]

@@ -32,8 +32,13 @@ def test_file_loads_and_plans(path: Path) -> None:
     assert spec.tune.space["subsample_fraction"].values == (1.0,) and enumerates(spec.tune)
     first_wave = stages["threshold"].seed_runs * stages["threshold"].budget_steps
     assert stages["tune"].max_env_steps <= first_wave
-    # The defaults: the grid of 8 p, 5 seeds each in one seed-batched trial, waves of 5 up to 20.
-    assert stages["threshold"].trials == 8 and stages["threshold"].seed_runs == 8 * 5
+    # The defaults: the grid of 8 p, 5 seeds each in one seed-batched trial, waves of 5 up to 20, and the
+    # two mechanism controls at p = 0.75 and 0.5 (4 more cells); the diagnostics every 4th update.
+    assert stages["threshold"].trials == 12 and stages["threshold"].seed_runs == 12 * 5
+    assert spec.threshold.arms == ("subsample", "steps_matched", "resampled")
+    assert spec.threshold.control_ps == (0.75, 0.5)
+    config = spec.base_config()
+    assert config.gradient_diagnostics and config.gradient_diagnostics_every == 4
     assert spec.threshold.p_grid == (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
     assert spec.threshold.seeds.looks == 4 and spec.threshold.settings == "baseline"
     # Budgets come from the preset: the threshold stage its whole budget, a tune trial half of it.
@@ -114,7 +119,8 @@ def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> No
     result = run_study(str(ROOT / "search_spaces" / "hopper.py"), "--dry-run", cwd=tmp_path, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "stage tune: 12 trials (60 seed runs) x up to 600k env steps = at most 36M env steps" in result.stdout
-    assert "stage threshold: 8 trials (40 seed runs) x up to 1.2M env steps = at most 192M env steps" in result.stdout
+    assert "stage threshold: 12 trials (60 seed runs) x up to 1.2M env steps = at most 288M env steps" in result.stdout
+    assert "with the steps_matched and resampled control(s) at p = 0.75, 0.5" in result.stdout
     assert "rough estimate: one trial of 5 seed(s) trains Hopper-v5 at" in result.stdout
     assert "whole study: about" in result.stdout
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
@@ -175,6 +181,27 @@ def test_the_resampled_arm_runs_beside_every_p_below_one(tmp_path: Path) -> None
         {"subsample_fraction": 0.75, "method": "steps_matched"}, {"subsample_fraction": 0.75, "method": "resampled"}]
     with pytest.raises(SpecError, match="arms=.*is not allowed"):
         load_study(write(tmp_path, variant().replace('"threshold": {', '"threshold": {"arms": ["subsample", "resample"], ')))
+
+
+def test_the_controls_run_only_at_arm_p_grid_when_given(tmp_path: Path) -> None:
+    arms = '"threshold": {"arms": ["subsample", "steps_matched", "resampled"], "arm_p_grid": [0.5], '
+    spec = load_study(write(tmp_path, variant(grid="[1.0, 0.75, 0.5]").replace('"threshold": {', arms)))
+    assert spec.threshold.control_ps == (0.5,)
+    assert spec.threshold.cells(spec.threshold.p_grid) == [
+        {"subsample_fraction": 1.0}, {"subsample_fraction": 0.75}, {"subsample_fraction": 0.5},
+        {"subsample_fraction": 0.5, "method": "steps_matched"}, {"subsample_fraction": 0.5, "method": "resampled"}]
+    # A later wave that reopens only p = 0.75 runs no control; one that reopens 0.5 runs both.
+    assert spec.threshold.cells([0.75]) == [{"subsample_fraction": 0.75}]
+    assert len(spec.threshold.cells([0.5])) == 3
+    for bad, message in [("[0.6]", r"arm_p_grid=\[0.6\] is not allowed: a non-empty list of the p < 1 in p_grid "
+                                    r"\(\[0.75, 0.5\]\)"),
+                         ("[1.0]", "arm_p_grid=.*is not allowed"), ("[]", "arm_p_grid=.*is not allowed")]:
+        with pytest.raises(SpecError, match=message):
+            load_study(write(tmp_path, variant(grid="[1.0, 0.75, 0.5]").replace(
+                '"threshold": {', f'"threshold": {{"arms": ["subsample", "resampled"], "arm_p_grid": {bad}, ')))
+    with pytest.raises(SpecError, match="arm_p_grid needs a control arm"):
+        load_study(write(tmp_path, variant(grid="[1.0, 0.75, 0.5]").replace(
+            '"threshold": {', '"threshold": {"arm_p_grid": [0.5], ')))
 
 
 TUNE_ONLY = """

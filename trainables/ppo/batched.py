@@ -758,7 +758,7 @@ class SeedBatchTrainer:
             data = SeedBatch(*(None if a is None else a[row_index, order] for a in batch))
             schedules = [self._schedule(len(o)) for o in orders]
             steps = _group_steps(schedules)
-            if epoch == 0 and c.gradient_diagnostics:
+            if epoch == 0 and c.gradient_diagnostics and members[0].updates % c.gradient_diagnostics_every == 0:
                 start_time = time.perf_counter()
                 diagnostics = self._gradient_diagnostics(batch, orders, data, steps, schedules, hyper)
                 self._diagnostics_seconds = time.perf_counter() - start_time

@@ -154,6 +154,10 @@ class PPOConfig:
     and from time blocks, the design effect, lag cosines of per-transition gradients; they cost three
     extra backward passes (benchmarks/README.md), so off by default."""
 
+    gradient_diagnostics_every: int = 1
+    """With ``gradient_diagnostics`` on, diagnose every k-th update only (updates 1, k + 1, 2k + 1, ...;
+    the others log no diagnostics), which divides their cost by k; 1: every update."""
+
     def __post_init__(self) -> None:
         _validate(self)
 
@@ -296,7 +300,7 @@ def _validate(c: PPOConfig) -> None:
         "use method='subsample'",
     )
     for name in ("skip_k", "rollout_steps", "minibatch_size", "update_epochs", "d_model",
-                 "total_steps", "eval_interval", "eval_episodes"):
+                 "total_steps", "eval_interval", "eval_episodes", "gradient_diagnostics_every"):
         value = getattr(c, name)
         _require(value >= 1, f"{name}={value!r} must be an integer >= 1")
     for name in ("actor_lr", "critic_lr", "clip_coef", "ent_coef", "actor_max_grad_norm",

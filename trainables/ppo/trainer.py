@@ -357,7 +357,7 @@ class PPOTrainer:
             used[order_np] = True
             bounds = self.minibatch_bounds(len(order_np))
             order = self._tensor(order_np)
-            if epoch == 0 and c.gradient_diagnostics:
+            if epoch == 0 and c.gradient_diagnostics and (self.updates - 1) % c.gradient_diagnostics_every == 0:
                 start_time = time.perf_counter()
                 diagnostics = self.gradient_diagnostics(batch, order_np, bounds)
                 self._diagnostics_seconds = time.perf_counter() - start_time
