@@ -25,30 +25,26 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
-from analysis.criteria import final_return, window_values
 from analysis.loader import (
     LoadedRuns, ReportError, analysed_stage_run, analysis_runs, find_experiment, load_threshold_runs,
     recorded_settings,
 )
 from analysis.margins import EnvFacts, MarginError, Margins, env_facts
+from analysis.mechanism import (
+    B_OVER_T, LAG_METRICS, PER_P_METRICS, SCALE_METRICS, T_OVER_DEFF, Mechanism, Stat, mechanism,
+)
 from analysis.model import (
-    BASELINE_P, DEFAULT_ALPHA, DEFAULT_KL_ESTIMATE, MIN_SEEDS, POWER, EnvResult, RunKey, SeedRun,
+    BASELINE_P, DEFAULT_ALPHA, DEFAULT_KL_ESTIMATE, MIN_SEEDS, POWER, EnvResult,
     ThresholdAnalysis, ThresholdError, ThresholdWarning, Verdict,
 )
 from analysis.plots import grid_metrics, plot_curves, plot_grid
-from analysis.statistics import mean_ci
 from analysis.summary import above_max
 from analysis.walk import analyse, open_p
 from study import names, tracking
-from trainables.ppo.metrics import (
-    ENTROPY_SQUASHED, GRAD_COSINE_LAGS, GRAD_COSINE_LEAVE_ONE_OUT, GRAD_COSINE_RANDOM_PAIRS, GRAD_DESIGN_EFFECT,
-    GRAD_NOISE_SCALE, GRAD_NOISE_SCALE_BLOCKS, GRAD_NOISE_SIGNAL, GRAD_NOISE_SIGNAL_BLOCKS, GRAD_NOISE_TRACE,
-    GRAD_NOISE_TRACE_BLOCKS, KL, STABILITY_METRICS,
-)
+from trainables.ppo.metrics import KL, STABILITY_METRICS
 
 
 def default_out_dir(experiment: str) -> Path:
@@ -237,96 +233,50 @@ def open_lines(env: EnvResult) -> list[str]:
     return lines
 
 
-def _tail_level(run: SeedRun, metric: str, env: EnvResult) -> float:
-    """The seed's mean of ``metric`` over the tail window (NaN without values)."""
-    history = run.histories.get(metric)
-    tail = env.windows.get("tail")
-    if history is None or tail is None:
-        return math.nan
-    values = window_values(history, tail)
-    return float(np.mean(values)) if values.size else math.nan
+def _cell(stat: Stat) -> str:
+    """'mean [low, high]' over seeds; seeds at +inf (noise scale too large to measure) are said so."""
+    text = f"{_fmt(stat.mean)} [{_fmt(stat.low)}, {_fmt(stat.high)}]"
+    return text + (f" ({stat.infinite} seed(s) +inf)" if stat.infinite else "")
 
 
-POOLED: dict[str, tuple[str, str]] = {
-    GRAD_NOISE_SCALE: (GRAD_NOISE_TRACE, GRAD_NOISE_SIGNAL),
-    GRAD_NOISE_SCALE_BLOCKS: (GRAD_NOISE_TRACE_BLOCKS, GRAD_NOISE_SIGNAL_BLOCKS),
-    GRAD_DESIGN_EFFECT: (GRAD_NOISE_TRACE_BLOCKS, GRAD_NOISE_TRACE),
-}
-"""Ratio quantities aggregated over a seed's tail updates as a ratio of means (numerator, denominator): an
-update whose own estimate is undefined (signal <= 0) still counts, where a mean or median of the logged
-ratio would drop it and bias the answer."""
-
-PER_P_MECHANISM: tuple[str, ...] = (KL, ENTROPY_SQUASHED, GRAD_NOISE_SCALE, GRAD_NOISE_SCALE_BLOCKS,
-                                    GRAD_DESIGN_EFFECT, GRAD_COSINE_LAGS[0], GRAD_COSINE_RANDOM_PAIRS,
-                                    GRAD_COSINE_LEAVE_ONE_OUT)
-"""The mechanism columns of the per-p table (those logged)."""
-
-
-def seed_mechanism(run: SeedRun, metric: str, env: EnvResult) -> float:
-    """One seed's tail value of a mechanism metric: the ratio of tail means for POOLED quantities (+inf
-    when the pooled signal is <= 0), else the tail mean."""
-    if metric in POOLED and all(m in run.histories for m in POOLED[metric]):
-        top, bottom = (_tail_level(run, m, env) for m in POOLED[metric])
-        if not (math.isfinite(top) and math.isfinite(bottom)):
-            return math.nan
-        return top / bottom if bottom > 0 else math.inf
-    return _tail_level(run, metric, env)
-
-
-def _cell(values: Sequence[float], level: float) -> str:
-    """'mean [low, high]' over seeds; a seed at +inf (noise scale too large to measure) is said so."""
-    infinite = sum(1 for v in values if v == math.inf)
-    mean, low, high = mean_ci([v for v in values if v != math.inf], level)
-    text = f"{_fmt(mean)} [{_fmt(low)}, {_fmt(high)}]"
-    return text + (f" ({infinite} seed(s) +inf)" if infinite else "")
-
-
-def mechanism_at_baseline(env: EnvResult, runs: Mapping[RunKey, SeedRun], rollout_steps: float | None,
-                          level: float) -> list[str]:
+def mechanism_at_baseline(env: EnvResult, mech: Mechanism, level: float) -> list[str]:
     """The paper's mechanism at p = 1 beside the answer: the lag-k cosine curve of single-transition
     policy gradients, the noise scale from random minibatches and from contiguous blocks, the design
     effect and what a rollout is worth in independent transitions. Empty when not logged."""
-    base = [r for k, r in runs.items() if k.p == BASELINE_P]
-    lags = [m for m in (*GRAD_COSINE_LAGS, GRAD_COSINE_RANDOM_PAIRS) if any(m in r.histories for r in base)]
-    scales = [m for m in (GRAD_NOISE_SCALE, GRAD_NOISE_SCALE_BLOCKS, GRAD_DESIGN_EFFECT)
-              if any(m in r.histories or all(x in r.histories for x in POOLED[m]) for r in base)]
+    at = mech.at_baseline
+    lags = [m for m in LAG_METRICS if m in at]
+    scales = [m for m in SCALE_METRICS if m in at]
     if not (lags or scales):
         return []
+    seeds = max(s.seeds for s in at.values())
     lines = ["### Mechanism at p = 1 (not judged)", "",
              f"Beside p* = {env.p_star:g} and each metric's own threshold ({per_metric_text(env)}). Tail window, "
-             f"seed mean [{level:.0%} t interval] over {len(base)} seed(s); noise scales and the design effect "
+             f"seed mean [{level:.0%} t interval] over {seeds} seed(s); noise scales and the design effect "
              "as ratios of tail means (every update counted).", ""]
     if lags:
         lines += ["Mean cosine of single-transition policy gradients k rollout steps apart (the paper's "
                   "temporal collinearity), and between random pairs:", "",
                   "| " + " | ".join(m.replace("grad_cosine_", "") for m in lags) + " |", "|" + "---|" * len(lags),
-                  "| " + " | ".join(_cell([seed_mechanism(r, m, env) for r in base], level) for m in lags) + " |", ""]
+                  "| " + " | ".join(_cell(at[m]) for m in lags) + " |", ""]
     if scales:
-        cells = {m: [seed_mechanism(r, m, env) for r in base] for m in scales}
-        lines += ["| " + " | ".join(scales) + (" | B_simple / T | T / design effect |" if rollout_steps else " |"),
-                  "|" + "---|" * (len(scales) + (2 if rollout_steps else 0))]
-        row = [_cell(cells[m], level) for m in scales]
-        if rollout_steps:
-            b = [v / rollout_steps for v in cells.get(GRAD_NOISE_SCALE, [])]
-            worth = [rollout_steps / v for v in cells.get(GRAD_DESIGN_EFFECT, []) if v > 0]
-            row += [_cell(b, level) if b else "-", _cell(worth, level) if worth else "-"]
+        ratios = mech.rollout_steps is not None
+        lines += ["| " + " | ".join(scales) + (" | B_simple / T | T / design effect |" if ratios else " |"),
+                  "|" + "---|" * (len(scales) + (2 if ratios else 0))]
+        row = [_cell(at[m]) for m in scales]
+        if ratios:
+            row += [_cell(at[m]) if m in at else "-" for m in (B_OVER_T, T_OVER_DEFF)]
         lines += ["| " + " | ".join(row) + " |", ""]
-        if rollout_steps is None:
+        if not ratios:
             lines += ["(no rollout_steps param on the p = 1 runs: no B_simple / T)", ""]
     return lines
 
 
-def mechanism_lines(
-    env: EnvResult, runs: Mapping[RunKey, SeedRun], arms: Mapping[str, Mapping[RunKey, SeedRun]],
-    rollout_steps: float | None, level: float,
-) -> list[str]:
+def mechanism_lines(env: EnvResult, mech: Mechanism, level: float) -> list[str]:
     """Mechanism inputs (not judged): the mechanism at p = 1 (:func:`mechanism_at_baseline`), the tail
     levels per p of the KL estimate not judged, entropy_squashed and the main gradient diagnostics, and
     each control arm's final return beside subsample's. Empty when none is present."""
-    lines = mechanism_at_baseline(env, runs, rollout_steps, level)
-    present = [m for m in PER_P_MECHANISM if m != env.kl_estimate and any(
-        m in r.histories or (m in POOLED and all(x in r.histories for x in POOLED[m])) for r in runs.values())]
-    ps = sorted({k.p for k in runs}, reverse=True)
+    lines = mechanism_at_baseline(env, mech, level)
+    present = [m for m in PER_P_METRICS if any(m in row for row in mech.per_p.values())]
     if present:
         lines += ["### Mechanism inputs per p (not judged)", "",
                   f"Tail window, seed mean [{level:.0%} t interval]; noise scales and the design effect as ratios "
@@ -334,38 +284,42 @@ def mechanism_lines(
                   + (f" `{KL}` is the paper's in-update estimate, which depends on the number of optimizer steps "
                      f"(the kl criteria judge `{env.kl_estimate}`)." if KL in present else ""), "",
                   "| p | " + " | ".join(present) + " |", "|---|" + "---|" * len(present)]
-        for p in ps:
-            group = [r for k, r in runs.items() if k.p == p]
-            lines.append(f"| {p:g} | " + " | ".join(_cell([seed_mechanism(r, m, env) for r in group], level)
-                                                     for m in present) + " |")
+        for p, row in mech.per_p.items():
+            lines.append(f"| {p:g} | " + " | ".join(_cell(row[m]) for m in present) + " |")
         lines.append("")
-    if arms:
-        final = env.windows["final"]
-        assert final is not None
-        arm_ps = sorted({k.p for group in arms.values() for k in group} | set(ps), reverse=True)
-        names_ = list(arms)
+    if mech.arms:
+        names_ = sorted({n for row in mech.arms.values() for n in row} - {"subsample"})
         lines += ["### Control arms", "",
                   f"Final return per seed (as in the analysis), seed mean [{level:.0%} t interval] (seeds). "
                   "subsample vs resampled: data reuse across epochs; resampled vs steps_matched: minibatch size "
                   "(docs/method.md).", "",
                   "| p | subsample | " + " | ".join(names_) + " |", "|---|---|" + "---|" * len(names_)]
-        for p in arm_ps:
-            cells = []
-            for group in (runs, *(arms[n] for n in names_)):
-                values = [final_return(r, final, env.facts.random_return)[0] for k, r in group.items() if k.p == p]
-                mean, low, high = mean_ci(values, level)
-                cells.append("-" if not values else
-                             f"{_fmt(mean)} [{_fmt(low)}, {_fmt(high)}] ({len(values)})")
+        for p, row in mech.arms.items():
+            cells = [f"{_cell(row[n])} ({row[n].seeds})" if n in row else "-" for n in ("subsample", *names_)]
             lines.append(f"| {p:g} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
 
 
+def env_mechanisms(analysis: ThresholdAnalysis, loaded: LoadedRuns) -> dict[str, Mechanism]:
+    """Each environment's mechanism numbers (analysis.mechanism), from its compared and control runs."""
+    out = {}
+    for env in analysis.envs.values():
+        env_runs = {k: r for k, r in loaded.runs.items() if k.env_id == env.env_id}
+        env_arms = {name: {k: r for k, r in group.items() if k.env_id == env.env_id}
+                    for name, group in loaded.arms.items()}
+        env_arms = {name: group for name, group in env_arms.items() if group}
+        out[env.env_id] = mechanism(env, env_runs, env_arms, loaded.rollout_steps.get(env.env_id), analysis.ci_level)
+    return out
+
+
 def render_markdown(
     experiment: str, analysis: ThresholdAnalysis, figures: Mapping[str, tuple[Path, Path]], out_dir: Path,
-    loaded: LoadedRuns,
+    loaded: LoadedRuns, mechanisms: Mapping[str, Mechanism] | None = None,
 ) -> str:
     """report.md text; figures: env_id -> (curves PNG, grid PNG), embedded relative to out_dir."""
+    if mechanisms is None:
+        mechanisms = env_mechanisms(analysis, loaded)
     lines = [f"# Threshold report: {experiment}", "",
              "p* is the lowest subsampling fraction p such that it and every larger tested p are shown "
              "equivalent to p = 1 on all six stability metrics; each metric's own threshold is the same "
@@ -379,10 +333,6 @@ def render_markdown(
     lines += method_lines(analysis)
     for env in analysis.envs.values():
         curves, grid = figures[env.env_id]
-        env_runs = {k: r for k, r in loaded.runs.items() if k.env_id == env.env_id}
-        env_arms = {name: {k: r for k, r in group.items() if k.env_id == env.env_id}
-                    for name, group in loaded.arms.items()}
-        env_arms = {name: group for name, group in env_arms.items() if group}
         seeds = ", ".join(f"p={p:g}: {n}" for p, n in sorted(env.n_seeds.items(), reverse=True))
         spans = []
         for name in ("final", "tail", "learning"):
@@ -412,7 +362,7 @@ def render_markdown(
                                                     for d in env.diverged) or "none"),
                   "", f"![curves]({curves.relative_to(out_dir).as_posix()})", "",
                   f"![verdicts]({grid.relative_to(out_dir).as_posix()})", ""]
-        lines += mechanism_lines(env, env_runs, env_arms, loaded.rollout_steps.get(env.env_id), analysis.ci_level)
+        lines += mechanism_lines(env, mechanisms[env.env_id], analysis.ci_level)
         lines += ["### Criteria", ""] + _criteria_table(env) + [""]
     if loaded.left_out:
         lines += ["## Runs left out by status", ""] + [f"- {w}" for w in loaded.left_out] + [""]
@@ -453,8 +403,11 @@ def write_report(
         figures[env_id] = (plot_curves(env, env_runs, out_dir / f"{stem}_curves.png", analysis.ci_level),
                            plot_grid(env, out_dir / f"{stem}_verdicts.png"))
     report_path = out_dir / "report.md"
-    report_path.write_text(render_markdown(experiment.name, analysis, figures, out_dir, loaded))
+    mechanisms = env_mechanisms(analysis, loaded)
+    report_path.write_text(render_markdown(experiment.name, analysis, figures, out_dir, loaded, mechanisms))
     summary = analysis.to_summary(experiment.name)
+    for env_id, mech in mechanisms.items():
+        summary["envs"][env_id]["mechanism"] = mech.to_dict()
     summary["left_out_runs"] = list(loaded.left_out)
     summary_path = out_dir / "summary.json"
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")

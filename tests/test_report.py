@@ -211,7 +211,10 @@ def test_summary_json_is_the_analysis_summary(study_report: tuple[ReportResult, 
     result, _ = study_report
     summary = json.loads(result.summary_path.read_text())
     expected = json.loads(json.dumps(result.analysis.to_summary("study")))
+    # Beside the analysis: each environment's mechanism numbers, those report.md's mechanism tables show.
+    mechanisms = {env_id: env.pop("mechanism") for env_id, env in summary["envs"].items()}
     assert {k: v for k, v in summary.items() if k != "left_out_runs"} == expected
+    assert set(mechanisms[ENV]) == {"rollout_steps", "at_p1", "per_p", "arms"}
     env = summary["envs"][ENV]
     assert (env["p_star"], env["p_different"]) == (0.7, 0.65)
     assert env["verdicts"]["0.65"]["entropy"]["verdict"] == "different"
@@ -235,7 +238,9 @@ def test_mechanism_inputs_and_the_steps_matched_arm_are_shown(study_report: tupl
     assert "`kl` is the paper's in-update estimate, which depends on the number of optimizer steps" in text
     assert "### Control arms" in text and "| p | subsample | steps_matched |" in text
     assert re.search(r"^\| 0\.7 \| [\d.]+ \[[\d.]+, [\d.]+\] \(5\) \| [\d.]+ \[[\d.]+, [\d.]+\] \(3\) \|$", text, re.M)
-    assert re.search(r"^\| 0\.9 \| [\d.]+ \[[\d.]+, [\d.]+\] \(5\) \| - \|$", text, re.M)
+    # The table has p = 1 (vanilla, for reference) and the p where a control ran; no row of p = 0.9.
+    arms = text.split("### Control arms")[1].split("###")[0]
+    assert [line.split(" | ")[0] for line in arms.splitlines() if re.match(r"\| [\d.]+ \|", line)] == ["| 1", "| 0.7"]
 
 
 def test_report_files_exist_and_pngs_are_valid_images(study_report: tuple[ReportResult, list[str]]) -> None:
