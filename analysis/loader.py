@@ -1,4 +1,5 @@
-"""Reading a study's threshold-stage runs and analysis settings from MLflow (the analysis' only MLflow input).
+"""Reading a study's threshold-stage runs and analysis settings (the analysis' only input), from MLflow or
+from any other :class:`RunSource` (study.archive reads an archive's tables directly, no store needed).
 
 Threshold trial runs are tagged role=trial, stage=threshold (study.names), one per (env_id,
 subsample_fraction, seed); runs of method vanilla/subsample form the compared arm, the control arms
@@ -12,6 +13,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+import numpy as np
 from mlflow.entities import Experiment, Run
 from mlflow.tracking import MlflowClient
 
@@ -62,7 +64,39 @@ class LoadedRuns:
     """env_id -> rollout_steps param of its p = 1 runs (when recorded)."""
 
 
-# -- reading MLflow ------------------------------------------------------------------------------------
+# -- where the runs come from --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RunRecord:
+    """One run as the loader needs it, whatever holds it."""
+
+    run_id: str
+    start_time: int
+    """Milliseconds since the epoch (0: unknown)."""
+    tags: Mapping[str, str]
+    params: Mapping[str, str]
+    metrics: frozenset[str]
+    """The metric keys the run logged."""
+
+
+class RunSource:
+    """A study's runs: its threshold stage runs, their trial runs and metric histories."""
+
+    name: str
+    """The experiment's name."""
+
+    def stage_runs(self) -> list[RunRecord]:
+        """The threshold stage runs (tags role=stage, stage=threshold)."""
+        raise NotImplementedError
+
+    def trial_runs(self, stage_run_id: str | None, limit: int | None = None) -> list[RunRecord]:
+        """The threshold trial runs (role=trial, stage=threshold) nested under that stage run (None: all)."""
+        raise NotImplementedError
+
+    def history(self, run_id: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+        """(steps, values) of one metric of a run, as logged (float arrays)."""
+        raise NotImplementedError
+
 
 def find_experiment(client: MlflowClient, name: str | None) -> Experiment:
     """The named experiment, or the only one holding threshold runs when no name is given."""
@@ -83,22 +117,53 @@ def find_experiment(client: MlflowClient, name: str | None) -> Experiment:
     raise ReportError(f"several experiments have threshold-stage runs ({listed}); pick one with --experiment")
 
 
-def _histories(client: MlflowClient, run: Run) -> dict[str, History]:
+def _record(run: Run) -> RunRecord:
+    return RunRecord(run.info.run_id, run.info.start_time or 0, run.data.tags, run.data.params,
+                     frozenset(run.data.metrics))
+
+
+class MlflowRunSource(RunSource):
+    """The runs of one experiment of an MLflow store."""
+
+    def __init__(self, client: MlflowClient, experiment: Experiment) -> None:
+        self.client, self.experiment, self.name = client, experiment, experiment.name
+
+    def stage_runs(self) -> list[RunRecord]:
+        return [_record(r) for r in tracking.search_all(
+            self.client, self.experiment.experiment_id,
+            f"tags.{names.TAG_ROLE} = '{names.ROLE_STAGE}' and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")]
+
+    def trial_runs(self, stage_run_id: str | None, limit: int | None = None) -> list[RunRecord]:
+        found = tracking.search_all(self.client, self.experiment.experiment_id,
+                                    tracking.trial_filter(names.STAGE_THRESHOLD, stage_run_id),
+                                    **({"max_results": limit} if limit else {}))
+        return [_record(r) for r in found]
+
+    def history(self, run_id: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+        return tracking.metric_history(self.client, run_id, metric)
+
+
+def _histories(source: RunSource, run: RunRecord) -> dict[str, History]:
     out: dict[str, History] = {}
     for metric in READ_METRICS:
-        if metric not in run.data.metrics:  # never logged: skip the round trip
+        if metric not in run.metrics:  # never logged: skip the round trip
             continue
-        steps, values = tracking.metric_history(client, run.info.run_id, metric)
+        steps, values = source.history(run.run_id, metric)
         if steps.size:
             out[metric] = History(steps, values)
     return out
 
 
 def load_threshold_runs(client: MlflowClient, experiment: Experiment, stage_run_id: str | None = None) -> LoadedRuns:
-    """Every usable threshold-stage trial run of the experiment, by arm, with what was left out and why.
+    """:func:`load_runs` of an MLflow experiment."""
+    return load_runs(MlflowRunSource(client, experiment), stage_run_id)
+
+
+def load_runs(source: RunSource, stage_run_id: str | None = None) -> LoadedRuns:
+    """Every usable threshold-stage trial run of the source, by arm, with what was left out and why.
 
     ``stage_run_id``: only the runs nested under that threshold stage run; None: those of
-    :func:`analysed_stage_run` (so that a stage run afresh is not mixed with an earlier one), else every
+    :func:`analysed_stage` (so that a stage run afresh is not mixed with an earlier one), else every
     threshold trial run (stores written before stage runs). A missing
     ``trial_status`` tag counts as completed (stores written before the tag). If one (env, p, seed) of an
     arm appears twice, the later run is kept.
@@ -106,17 +171,16 @@ def load_threshold_runs(client: MlflowClient, experiment: Experiment, stage_run_
     notes: list[str] = []
     left_out: list[str] = []
     if stage_run_id is None:
-        stage = analysed_stage_run(client, experiment)
-        stage_run_id = stage.info.run_id if stage is not None else None
-    found = tracking.search_all(client, experiment.experiment_id,
-                                tracking.trial_filter(names.STAGE_THRESHOLD, stage_run_id))
+        stage = analysed_stage(source)
+        stage_run_id = stage.run_id if stage is not None else None
+    found = source.trial_runs(stage_run_id)
     if not found:
-        raise ReportError(f"experiment {experiment.name!r} has no threshold-stage runs "
+        raise ReportError(f"experiment {source.name!r} has no threshold-stage runs "
                           f"(tags {names.TAG_ROLE}={names.ROLE_TRIAL}, "
                           f"{names.TAG_STAGE}={names.STAGE_THRESHOLD})")
-    chosen: dict[tuple[str, RunKey], Run] = {}
-    for run in sorted(found, key=lambda r: r.info.start_time or 0):
-        tags, run_id = run.data.tags, run.info.run_id
+    chosen: dict[tuple[str, RunKey], RunRecord] = {}
+    for run in sorted(found, key=lambda r: r.start_time):
+        tags, run_id = run.tags, run.run_id
         missing = [t for t in (names.TAG_ENV, names.TAG_P, names.TAG_SEED) if t not in tags]
         if missing:
             notes.append(f"run {run_id}: skipped, tag(s) {', '.join(missing)} missing")
@@ -144,38 +208,41 @@ def load_threshold_runs(client: MlflowClient, experiment: Experiment, stage_run_
             continue
         if (arm, key) in chosen:
             notes.append(f"env {key.env_id!r} {arm} p={key.p:g} seed={key.seed}: two runs "
-                         f"({chosen[(arm, key)].info.run_id}, {run_id}); using the later one")
+                         f"({chosen[(arm, key)].run_id}, {run_id}); using the later one")
         chosen[(arm, key)] = run
     if not any(arm == "subsample" for arm, _ in chosen):
-        raise ReportError(f"experiment {experiment.name!r}: no usable threshold-stage runs of method "
+        raise ReportError(f"experiment {source.name!r}: no usable threshold-stage runs of method "
                           f"{' or '.join(THRESHOLD_METHODS)} ({len(left_out)} left out by status, "
                           f"{len(notes)} skipped: " + "; ".join([*left_out, *notes][:3]) + ")")
     runs: dict[RunKey, SeedRun] = {}
     arm_runs: dict[str, dict[RunKey, SeedRun]] = {}
     rollout: dict[str, float] = {}
     for (arm, key), run in chosen.items():
-        seed_run = SeedRun(_histories(client, run), run.data.tags.get(names.TAG_TRIAL_STATUS, names.STATUS_COMPLETED))
+        seed_run = SeedRun(_histories(source, run), run.tags.get(names.TAG_TRIAL_STATUS, names.STATUS_COMPLETED))
         if arm == "subsample":
             runs[key] = seed_run
         else:
             arm_runs.setdefault(arm, {})[key] = seed_run
-        if arm == "subsample" and key.p == BASELINE_P and PARAM_ROLLOUT in run.data.params:
+        if arm == "subsample" and key.p == BASELINE_P and PARAM_ROLLOUT in run.params:
             try:
-                rollout[key.env_id] = float(run.data.params[PARAM_ROLLOUT])
+                rollout[key.env_id] = float(run.params[PARAM_ROLLOUT])
             except ValueError:
                 pass
     return LoadedRuns(runs, arm_runs, left_out, notes, rollout)
 
 
-def analysed_stage_run(client: MlflowClient, experiment: Experiment) -> Run | None:
+def analysed_stage(source: RunSource) -> RunRecord | None:
     """The latest threshold stage run that holds threshold trial runs (None: no stage run has any)."""
-    stages = tracking.search_all(client, experiment.experiment_id, f"tags.{names.TAG_ROLE} = '{names.ROLE_STAGE}' "
-                                 f"and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")
-    for stage in sorted(stages, key=lambda r: r.info.start_time or 0, reverse=True):
-        if tracking.search_all(client, experiment.experiment_id,
-                               tracking.trial_filter(names.STAGE_THRESHOLD, stage.info.run_id), max_results=1):
+    for stage in sorted(source.stage_runs(), key=lambda r: r.start_time, reverse=True):
+        if source.trial_runs(stage.run_id, limit=1):
             return stage
     return None
+
+
+def analysed_stage_run(client: MlflowClient, experiment: Experiment) -> Run | None:
+    """:func:`analysed_stage` of an MLflow experiment, as its MLflow run."""
+    stage = analysed_stage(MlflowRunSource(client, experiment))
+    return client.get_run(stage.run_id) if stage is not None else None
 
 
 def analysis_runs(client: MlflowClient, experiment: Experiment, stage_run_id: str | None) -> list[Run]:
@@ -235,14 +302,18 @@ class AnalysisSettings:
 
 
 def recorded_settings(client: MlflowClient, experiment_name: str) -> AnalysisSettings:
+    """:func:`source_settings` of an MLflow experiment."""
+    return source_settings(MlflowRunSource(client, find_experiment(client, experiment_name)))
+
+
+def source_settings(source: RunSource) -> AnalysisSettings:
     """The analysis settings the analysed threshold stage run recorded; else the defaults, with a printed
     note (a store written before the settings were recorded, or runs under no stage run)."""
-    experiment = find_experiment(client, experiment_name)
-    stage = analysed_stage_run(client, experiment)
-    settings = AnalysisSettings.from_params(stage.data.params) if stage is not None else None
+    stage = analysed_stage(source)
+    settings = AnalysisSettings.from_params(stage.params) if stage is not None else None
     if settings is not None:
         return settings
-    where = f"stage run {stage.info.run_id}" if stage is not None else "no threshold stage run"
+    where = f"stage run {stage.run_id}" if stage is not None else "no threshold stage run"
     print(f"note: {where} records no analysis settings; using the default margins, alpha {DEFAULT_ALPHA:g}, "
           f"1 look and {DEFAULT_KL_ESTIMATE} (a study's margins overrides and seed waves are not known here)")
     return AnalysisSettings(Margins())

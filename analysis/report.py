@@ -8,7 +8,9 @@ Reads the threshold trial runs (analysis.loader), analyses them (analysis.walk.a
 verdict-grid PNG, and logs them to an analysis MLflow run (tag role=analysis, stage=threshold) nested
 under the latest threshold stage run, with p* as metric and tag and the summary table as its
 description. A rerun deletes that stage run's previous analysis run(s) once the new one is complete
-(those of other stage runs stay). The study runner calls ``write_report`` at the end of a threshold
+(those of other stage runs stay). With ``--archive`` the runs are read from a study archive's tables
+(study.archive.ArchiveRunSource, any :class:`analysis.loader.RunSource` works) and only the files are
+written. The study runner calls ``write_report`` at the end of a threshold
 stage; by hand, the margins, alpha, looks, KL estimate and seed maximum are those the stage run recorded
 (``AnalysisSettings``). docs/analysis.md has the method.
 """
@@ -29,8 +31,8 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from analysis.loader import (
-    LoadedRuns, ReportError, analysed_stage_run, analysis_runs, find_experiment, load_threshold_runs,
-    recorded_settings,
+    LoadedRuns, MlflowRunSource, ReportError, RunSource, analysed_stage, analysis_runs, find_experiment, load_runs,
+    recorded_settings, source_settings,
 )
 from analysis.margins import EnvFacts, MarginError, Margins, env_facts
 from analysis.mechanism import (
@@ -373,23 +375,18 @@ def render_markdown(
 
 # -- the report ----------------------------------------------------------------------------------------
 
-def write_report(
-    experiment_name: str, tracking_uri: str, out_dir: Path, margins: Margins | None = None, alpha: float = DEFAULT_ALPHA,
-    looks: int = 1, facts: Mapping[str, EnvFacts] | None = None, kl_estimate: str = DEFAULT_KL_ESTIMATE,
+def write_files(
+    source: RunSource, out_dir: Path, margins: Margins | None = None, alpha: float = DEFAULT_ALPHA, looks: int = 1,
+    facts: Mapping[str, EnvFacts] | None = None, kl_estimate: str = DEFAULT_KL_ESTIMATE,
     max_seeds: int | None = None,
-) -> ReportResult:
-    """Analyse the experiment's threshold-stage runs, write the files, log them to a new analysis run.
-
-    ``facts``: EnvFacts per env_id to use instead of analysis.margins.env_facts (which uses its table or
-    measures the random policy now). Raises ReportError (unknown experiment, no threshold runs) or
-    ThresholdError (e.g. no p = 1 runs). Loader notes are issued as ThresholdWarnings too.
-    """
-    client = MlflowClient(tracking_uri=tracking_uri)
-    experiment = find_experiment(client, experiment_name)
-    stage = analysed_stage_run(client, experiment)
-    loaded = load_threshold_runs(client, experiment, stage.info.run_id if stage is not None else None)
+) -> tuple[ThresholdAnalysis, Path, Path, tuple[Path, ...]]:
+    """Analyse the source's threshold-stage runs and write report.md, summary.json and the figures into
+    ``out_dir``: (analysis, report path, summary path, figure paths). Loader notes are issued as
+    ThresholdWarnings."""
+    stage = analysed_stage(source)
+    loaded = load_runs(source, stage.run_id if stage is not None else None)
     for text in (*loaded.left_out, *loaded.notes):
-        warnings.warn(text, ThresholdWarning, stacklevel=2)
+        warnings.warn(text, ThresholdWarning, stacklevel=3)
     env_ids = sorted({k.env_id for k in loaded.runs})
     given = dict(facts or {})
     used_facts = {e: given[e] if e in given else env_facts(e) for e in env_ids}
@@ -404,20 +401,40 @@ def write_report(
                            plot_grid(env, out_dir / f"{stem}_verdicts.png"))
     report_path = out_dir / "report.md"
     mechanisms = env_mechanisms(analysis, loaded)
-    report_path.write_text(render_markdown(experiment.name, analysis, figures, out_dir, loaded, mechanisms))
-    summary = analysis.to_summary(experiment.name)
+    report_path.write_text(render_markdown(source.name, analysis, figures, out_dir, loaded, mechanisms))
+    summary = analysis.to_summary(source.name)
     for env_id, mech in mechanisms.items():
         summary["envs"][env_id]["mechanism"] = mech.to_dict()
     summary["left_out_runs"] = list(loaded.left_out)
     summary_path = out_dir / "summary.json"
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    figure_paths = tuple(p for pair in figures.values() for p in pair)
+    return analysis, report_path, summary_path, tuple(p for pair in figures.values() for p in pair)
 
-    previous = [r.info.run_id for r in analysis_runs(client, experiment, stage.info.run_id if stage else None)]
+
+def write_report(
+    experiment_name: str, tracking_uri: str, out_dir: Path, margins: Margins | None = None, alpha: float = DEFAULT_ALPHA,
+    looks: int = 1, facts: Mapping[str, EnvFacts] | None = None, kl_estimate: str = DEFAULT_KL_ESTIMATE,
+    max_seeds: int | None = None,
+) -> ReportResult:
+    """Analyse the experiment's threshold-stage runs, write the files (:func:`write_files`), log them to a
+    new analysis run.
+
+    ``facts``: EnvFacts per env_id to use instead of analysis.margins.env_facts (which uses its table or
+    measures the random policy now). Raises ReportError (unknown experiment, no threshold runs) or
+    ThresholdError (e.g. no p = 1 runs). Loader notes are issued as ThresholdWarnings too.
+    """
+    client = MlflowClient(tracking_uri=tracking_uri)
+    experiment = find_experiment(client, experiment_name)
+    source = MlflowRunSource(client, experiment)
+    stage = analysed_stage(source)
+    analysis, report_path, summary_path, figure_paths = write_files(
+        source, out_dir, margins, alpha, looks, facts, kl_estimate, max_seeds)
+    stage_id = stage.run_id if stage is not None else None
+    previous = [r.info.run_id for r in analysis_runs(client, experiment, stage_id)]
     tags = {names.TAG_ROLE: names.ROLE_ANALYSIS, names.TAG_STAGE: names.STAGE_THRESHOLD,
             names.TAG_NOTE: "\n".join([f"Threshold analysis of {experiment.name!r}", "", *summary_table(analysis)])}
-    if stage is not None:
-        tags[names.TAG_PARENT] = stage.info.run_id
+    if stage_id is not None:
+        tags[names.TAG_PARENT] = stage_id
     single = len(analysis.envs) == 1
     p_stars = {names.TAG_P_STAR if single else f"{names.TAG_P_STAR}_{file_stem(env_id)}": env.p_star
                for env_id, env in analysis.envs.items()}
@@ -432,15 +449,45 @@ def write_report(
                         figure_paths, run_id, analysis, summary_path, tuple(previous))
 
 
-def _print_summary(result: ReportResult) -> None:
-    rows = [SUMMARY_HEADER] + summary_rows(result.analysis)
+def _print_summary(analysis: ThresholdAnalysis, report_path: Path, summary_path: Path, last: str) -> None:
+    rows = [SUMMARY_HEADER] + summary_rows(analysis)
     widths = [max(len(r[i]) for r in rows) for i in range(len(SUMMARY_HEADER))]
     for row in rows:
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())
-    print(f"report: {result.report_path}")
-    print(f"summary: {result.summary_path}")
-    print(f"analysis run: {result.analysis_run_id} (experiment {result.experiment!r})"
-          + (f", replaces {', '.join(result.replaced_runs)}" if result.replaced_runs else ""))
+    print(f"report: {report_path}")
+    print(f"summary: {summary_path}")
+    print(last)
+
+
+def _show(caught: Sequence[warnings.WarningMessage]) -> None:
+    for w in caught:
+        if issubclass(w.category, ThresholdWarning):
+            print(f"warning: {w.message}", file=sys.stderr)
+        else:  # not ours (MLflow, matplotlib): show as Python would have
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+
+
+def _archive_main(archive: Path, experiment: str | None, out: Path | None) -> int:
+    """``--archive``: the analysis of an archive's tables, written to ``out``; nothing is logged anywhere."""
+    from study.archive import ArchiveError, ArchiveRunSource
+
+    try:
+        source = ArchiveRunSource(archive)
+        if experiment not in (None, source.name):
+            raise ReportError(f"{archive} holds experiment '{source.name}', not '{experiment}'")
+        settings = source_settings(source)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            analysis, report_path, summary_path, _ = write_files(
+                source, out or default_out_dir(source.name), settings.margins, settings.alpha, settings.looks,
+                kl_estimate=settings.kl_estimate, max_seeds=settings.max_seeds)
+    except (ArchiveError, ReportError, ThresholdError, MarginError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    _show(caught)
+    _print_summary(analysis, report_path, summary_path,
+                   f"from the archive {archive} (experiment {source.name!r}); no analysis run logged")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -450,12 +497,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tracking-uri", default=None,
                         help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {names.DEFAULT_TRACKING_URI})")
     parser.add_argument("--out", type=Path, help="output folder (default reports/<experiment>)")
-    parser.add_argument("--archive", type=Path, help="report from a study archive (python -m study.archive) instead")
+    parser.add_argument("--archive", type=Path, help="report from a study archive (python -m study.archive) "
+                                                     "instead, read directly; no analysis run is logged")
     args = parser.parse_args(argv)
-    if args.archive is not None:  # imported into a temporary store, then this same command on it
-        from study.archive import report_main
-
-        return report_main(args.archive, args.experiment, args.out, main)
+    if args.archive is not None:
+        return _archive_main(args.archive, args.experiment, args.out)
     args.tracking_uri = tracking.resolve_tracking_uri(args.tracking_uri)
     try:
         experiment = args.experiment
@@ -473,12 +519,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MlflowException as err:  # an unreachable server or a URI MLflow does not know
         print(f"error: MLflow at {args.tracking_uri}: {err.message}", file=sys.stderr)
         return 2
-    for w in caught:
-        if issubclass(w.category, ThresholdWarning):
-            print(f"warning: {w.message}", file=sys.stderr)
-        else:  # not ours (MLflow, matplotlib): show as Python would have
-            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-    _print_summary(result)
+    _show(caught)
+    _print_summary(result.analysis, result.report_path, result.summary_path,
+                   f"analysis run: {result.analysis_run_id} (experiment {result.experiment!r})"
+                   + (f", replaces {', '.join(result.replaced_runs)}" if result.replaced_runs else ""))
     return 0
 
 

@@ -22,23 +22,27 @@ refused with one ``error:`` line and the store is left as it was. An import is i
 imported run carries its source run id (tag ``archive.source_run_id``) and is marked complete
 (``archive.complete``) last, so a second import adds nothing and an interrupted one is completed.
 
-``study.report --archive DIR`` imports an archive into a temporary sqlite store and reports from it.
+``study.report --archive DIR`` reports from an archive's tables directly (:class:`ArchiveRunSource`, no
+store: a whole study's archive in seconds, where an import writes about 8k metric points a second).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import hashlib
 import json
 import os
 import re
 import sys
-import tempfile
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+
+from analysis.loader import RunRecord, RunSource
+from study import names as N
 
 FORMAT = "ppo-subsample-study-archive"
 SCHEMA_VERSION = 1
@@ -460,28 +464,53 @@ def import_archive(archive: Path, tracking_uri: str) -> dict[str, int]:
     return {"imported": imported, "skipped": skipped}
 
 
-@contextlib.contextmanager
-def temporary_store(archive: Path) -> Iterator[tuple[str, str]]:
-    """(tracking URI, experiment name) of a temporary sqlite store holding the archive; removed after."""
-    with tempfile.TemporaryDirectory(prefix="study-archive-") as folder:
-        uri = f"sqlite:///{Path(folder) / 'mlflow.db'}"
-        import_archive(archive, uri)
-        manifest = json.loads((Path(archive) / MANIFEST).read_text())
-        yield uri, manifest["experiment"]["name"]
+class ArchiveRunSource(RunSource):
+    """An archive's runs read straight from its tables (no MLflow store): what ``study.report --archive``
+    analyses. The same runs, tags, params and metric points, in the order they were exported, as the
+    store the archive came from holds them."""
 
+    def __init__(self, archive: Path) -> None:
+        manifest, tables = read_archive(Path(archive))
+        self.name = manifest["experiment"]["name"]
+        tags: dict[str, dict[str, str]] = {}
+        params: dict[str, dict[str, str]] = {}
+        for table, into in (("tags", tags), ("params", params)):
+            for row in tables[table]:
+                into.setdefault(row["run_id"], {})[row["key"]] = row["value"]
+        metrics = tables["metrics"]
+        run_ids = np.asarray(metrics["run_id"].to_pylist(), dtype=object)
+        keys = np.asarray(metrics["key"].to_pylist(), dtype=object)
+        steps = metrics["step"].to_numpy().astype(float)
+        values = metrics["value"].to_numpy(zero_copy_only=False).astype(float)
+        self._points: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+        if len(run_ids):
+            pairs = np.char.add(np.char.add(run_ids.astype(str), "\0"), keys.astype(str))
+            order = np.argsort(pairs, kind="stable")  # keeps the exported order within a (run, key)
+            sorted_pairs = pairs[order]
+            starts = np.flatnonzero(np.r_[True, sorted_pairs[1:] != sorted_pairs[:-1]])
+            for a, b in zip(starts, np.r_[starts[1:], len(order)]):
+                idx = order[a:b]
+                self._points[(run_ids[idx[0]], keys[idx[0]])] = (steps[idx], values[idx])
+        logged: dict[str, set[str]] = {}
+        for run_id, key in self._points:
+            logged.setdefault(run_id, set()).add(key)
+        self._runs = [RunRecord(r["run_id"], int(r["start_time"] or 0), tags.get(r["run_id"], {}),
+                                params.get(r["run_id"], {}), frozenset(logged.get(r["run_id"], ())))
+                      for r in tables["runs"]]
 
-def report_main(archive: Path, experiment: str | None, out: Path | None, report: Any) -> int:
-    """``study.report --archive``: the report's own command line, run on a temporary store holding the
-    archive (its analysis run is logged there and removed with it; the files go to ``out``)."""
-    try:
-        with temporary_store(archive) as (uri, name):
-            if experiment not in (None, name):
-                raise ArchiveError(f"{archive} holds experiment '{name}', not '{experiment}'")
-            return report(["--tracking-uri", uri, "--experiment", name]
-                          + (["--out", str(out)] if out is not None else []))
-    except ArchiveError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    def _with(self, role: str, parent: str | None = None) -> list[RunRecord]:
+        return [r for r in self._runs if r.tags.get(N.TAG_ROLE) == role
+                and r.tags.get(N.TAG_STAGE) == N.STAGE_THRESHOLD and (parent is None or r.tags.get(PARENT) == parent)]
+
+    def stage_runs(self) -> list[RunRecord]:
+        return self._with(N.ROLE_STAGE)
+
+    def trial_runs(self, stage_run_id: str | None, limit: int | None = None) -> list[RunRecord]:
+        found = self._with(N.ROLE_TRIAL, stage_run_id)
+        return found[:limit] if limit else found
+
+    def history(self, run_id: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+        return self._points.get((run_id, metric), (np.zeros(0), np.zeros(0)))
 
 
 # -- command line -------------------------------------------------------------------------------------
