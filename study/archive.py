@@ -494,12 +494,15 @@ class ArchiveRunSource(RunSource):
         logged: dict[str, set[str]] = {}
         for run_id, key in self._points:
             logged.setdefault(run_id, set()).add(key)
-        self._runs = [RunRecord(r["run_id"], int(r["start_time"] or 0), tags.get(r["run_id"], {}),
+        self.runs = [RunRecord(r["run_id"], int(r["start_time"] or 0), tags.get(r["run_id"], {}),
                                 params.get(r["run_id"], {}), frozenset(logged.get(r["run_id"], ())))
                       for r in tables["runs"]]
 
+    runs: list[RunRecord]
+    """Every run of the archive."""
+
     def _with(self, role: str, parent: str | None = None) -> list[RunRecord]:
-        return [r for r in self._runs if r.tags.get(N.TAG_ROLE) == role
+        return [r for r in self.runs if r.tags.get(N.TAG_ROLE) == role
                 and r.tags.get(N.TAG_STAGE) == N.STAGE_THRESHOLD and (parent is None or r.tags.get(PARENT) == parent)]
 
     def stage_runs(self) -> list[RunRecord]:

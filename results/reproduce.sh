@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Runs the five default studies one after another, each in its own MLflow store and Tune folder under
+# $WORK (default ./results-work), resuming any that an earlier run left unfinished, and logs every line
+# with a UTC time stamp (the record's wave times come from these lines) plus the load average each minute.
+#
+#   nice -n 19 results/reproduce.sh [ENV ...]          # default: all five, cheapest first
+#   python -m study.results collect ENV                 # then: archive, report and record into results/ENV
+#
+# A study that finished writes $WORK/ENV/DONE and is skipped next time. Nothing here runs in CI.
+set -u
+cd "$(dirname "$0")/.."
+WORK=${WORK:-results-work}
+PY=${PY:-.venv/bin/python}
+ENVS=("$@")
+[ ${#ENVS[@]} -eq 0 ] && ENVS=(cartpole acrobot lunarlander halfcheetah hopper)
+stamp() { perl -MPOSIX -ne 'BEGIN { $| = 1 } print strftime("%Y-%m-%dT%H:%M:%SZ ", gmtime), $_'; }
+for env in "${ENVS[@]}"; do
+  dir="$WORK/$env"
+  mkdir -p "$dir"
+  [ -e "$dir/DONE" ] && { echo "$env: done already ($dir/DONE)"; continue; }
+  resume=()
+  [ -d "$dir/ray_results/$env" ] && resume=(--resume)
+  (while sleep 60; do echo "load $(cut -d' ' -f1-3 /proc/loadavg)"; done) | stamp >> "$dir/load.log" &
+  watcher=$!
+  echo "command: $PY -m study.run search_spaces/$env.py --tracking-uri sqlite:///$dir/mlflow.db --storage-path $dir/ray_results ${resume[*]}" | stamp >> "$dir/log.txt"
+  echo "git: $(git rev-parse HEAD)" | stamp >> "$dir/log.txt"
+  RAY_AUTH_MODE=disabled "$PY" -u -m study.run "search_spaces/$env.py" --tracking-uri "sqlite:///$dir/mlflow.db" \
+    --storage-path "$(realpath "$dir")/ray_results" "${resume[@]}" 2>&1 | stamp >> "$dir/log.txt"
+  rc=${PIPESTATUS[0]}
+  kill "$watcher" 2>/dev/null
+  echo "exit: $rc" | stamp >> "$dir/log.txt"
+  [ "$rc" -eq 0 ] && touch "$dir/DONE"
+done

@@ -1,0 +1,427 @@
+"""The committed results of the default studies: what ``results/<env>/`` holds and the tables that sum them up.
+
+    python -m study.results collect ENV [--work results-work] [--results results]
+    python -m study.results table [--results results]
+
+``collect`` turns the study that ``results/reproduce.sh`` ran for ENV (its MLflow store and log under
+``WORK/ENV``) into ``results/ENV/``: the archive (``python -m study.archive``), the report made from that
+archive alone (``python -m study.report --archive``: report.md, summary.json, the plots), the tune stage's
+best_config.json, and record.json / record.md: the commands and git commits, the machine, each stage's and
+wave's wall time, env steps and seed runs, the seeds per p, the load average while it ran and the dry
+run's estimate beside the real times. A study still running or cut short is collected as far as it got
+(its record says so). Run it after each stage or wave, then commit.
+
+``table`` writes the results table from every ``results/*/summary.json`` and ``record.json`` into
+``results/README.md`` and its short form into the top of ``README.md``, between the markers
+``<!-- results:begin -->`` and ``<!-- results:end -->``. tests/test_results.py checks that each committed
+summary.json is what its archive gives and that both tables are what ``table`` writes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import re
+import shutil
+import sys
+from collections.abc import Mapping, Sequence
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+ENVS: dict[str, str] = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1", "lunarlander": "LunarLander-v3",
+                        "halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5"}
+"""The default studies (search_spaces/<name>.py), cheapest first."""
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+METRICS = ("kl", "entropy", "explained_variance", "value_bias", "critic_loss", "eval_return")
+SHORT = {"kl": "kl", "entropy": "ent", "explained_variance": "ev", "value_bias": "vb", "critic_loss": "cl",
+         "eval_return": "ret"}
+PAPER_P = "0.75"
+STAMP = re.compile(r"^(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ) (.*)$")
+
+
+class ResultsError(ValueError):
+    """Bad input to collect or table; the message says what to fix."""
+
+
+# -- collect --------------------------------------------------------------------------------------------
+
+def _time(text: str) -> float:
+    return datetime.strptime(text, "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=timezone.utc).timestamp()
+
+
+def read_log(path: Path) -> dict[str, Any]:
+    """The sessions of a study in results/reproduce.sh's log: each one's command, git commit, start, end
+    and exit status (None: it was still running or was killed)."""
+    sessions: list[dict[str, Any]] = []
+    if not path.is_file():
+        return {"sessions": sessions}
+    for line in path.read_text().splitlines():
+        m = STAMP.match(line)
+        if not m:
+            continue
+        stamp, text = m.groups()
+        if text.startswith("command: "):
+            sessions.append({"command": text[len("command: "):].strip(), "start": stamp, "end": stamp, "exit": None})
+        elif sessions:
+            sessions[-1]["end"] = stamp
+            if text.startswith("git: "):
+                sessions[-1]["git"] = text[len("git: "):].strip()
+            elif text.startswith("exit: "):
+                sessions[-1]["exit"] = int(text[len("exit: "):])
+    for s in sessions:
+        s["wall_time_s"] = _time(s["end"]) - _time(s["start"])
+    return {"sessions": sessions}
+
+
+def read_load(path: Path) -> dict[str, float] | None:
+    """Mean and largest one-minute load average logged while the study ran (None: none logged)."""
+    if not path.is_file():
+        return None
+    loads = [float(m.group(2).split()[1]) for m in map(STAMP.match, path.read_text().splitlines())
+             if m and m.group(2).startswith("load ")]
+    return {"mean": round(sum(loads) / len(loads), 2), "max": max(loads), "samples": len(loads)} if loads else None
+
+
+DURATION = re.compile(r"about ([\d.]+) (s|min|h)\b")
+
+
+def _seconds(text: str) -> float | None:
+    m = DURATION.search(text)
+    return None if m is None else float(m.group(1)) * {"s": 1, "min": 60, "h": 3600}[m.group(2)]
+
+
+def read_dry_run(path: Path) -> dict[str, Any] | None:
+    """The dry run's estimate saved before the study ran (``study.run --dry-run`` output)."""
+    if not path.is_file():
+        return None
+    lines = path.read_text().splitlines()
+    out: dict[str, Any] = {"text": [ln.strip() for ln in lines if "estimate" in ln or "about" in ln or
+                                    ln.startswith("measured")]}
+    for ln in lines:
+        ln = ln.strip()
+        if ln.startswith("stage tune:"):
+            out["tune_s"] = _seconds(ln)
+        elif ln.startswith("stage threshold:"):
+            out["first_wave_s"] = _seconds(ln)
+    return out
+
+
+def _machine() -> dict[str, Any]:
+    cpu = "unknown"
+    info = Path("/proc/cpuinfo")
+    if info.is_file():
+        for line in info.read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    memory = None
+    meminfo = Path("/proc/meminfo")
+    if meminfo.is_file():
+        for line in meminfo.read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                memory = round(int(line.split()[1]) / 2**20, 1)
+    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gib": memory, "python": platform.python_version(),
+            "system": f"{platform.system()} {platform.release()}"}
+
+
+def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, load: Path | None,
+                 dry_run: Path | None) -> dict[str, Any]:
+    """record.json's content (module docstring) from the archive, the report's summary and the run's files."""
+    from study import names as N
+    from study.archive import PARENT, ArchiveRunSource, read_archive
+
+    manifest, tables = read_archive(archive)
+    source = ArchiveRunSource(archive)
+    runs = {r["run_id"]: r for r in tables["runs"]}
+    trials = [r for r in source.runs if r.tags.get(N.TAG_ROLE) == N.ROLE_TRIAL]
+    by_id = {r.run_id: r for r in trials}
+
+    def steps_of(run_id: str) -> float:
+        steps, values = source.history(run_id, "env_steps")
+        return float(values.max()) if values.size else 0.0
+
+    def span(ids: Sequence[str]) -> dict[str, Any]:
+        starts = [runs[i]["start_time"] for i in ids if runs[i]["start_time"]]
+        ends = [runs[i]["end_time"] for i in ids if runs[i]["end_time"] and not math.isnan(runs[i]["end_time"])]
+        finished = sum(1 for i in ids if runs[i]["status"] != "RUNNING")
+        return {"seed_runs": len(ids), "finished_seed_runs": finished,
+                "wall_time_s": round((max(ends) - min(starts)) / 1000, 1) if starts and ends else None,
+                "env_steps": sum(steps_of(i) for i in ids)}
+
+    stages = []
+    for stage in manifest["study"]["stages"]:
+        ids = [r.run_id for r in trials if r.tags.get(PARENT) == stage["run_id"]]
+        entry = {"stage": stage["stage"], "status": stage["state_status"], **span(ids)}
+        if stage["stage"] == N.STAGE_THRESHOLD:
+            waves = []
+            for k, wave in enumerate(stage["waves"]):
+                cells = {(float(t["p"]), int(s)) for t in wave["trials"] for s in t["seeds"]}
+                wave_ids = [i for i in ids if (float(by_id[i].tags.get(N.TAG_P, "nan")),
+                                               int(float(by_id[i].tags.get(N.TAG_SEED, "-1")))) in cells]
+                seeds = sorted({s for _, s in cells})
+                waves.append({"wave": k + 1, "status": wave["status"], "p": sorted({p for p, _ in cells}, reverse=True),
+                              "seeds": [seeds[0], seeds[-1]] if seeds else [], **span(wave_ids)})
+            entry["waves"] = waves
+        stages.append(entry)
+    env = next(iter(summary["envs"].values()), {})
+    record = {
+        "experiment": manifest["experiment"]["name"],
+        "env_id": next(iter(summary["envs"]), None),
+        "study_file": f"search_spaces/{manifest['experiment']['name']}.py",
+        **(read_log(log) if log is not None else {"sessions": []}),
+        "machine": _machine(),
+        "packages": manifest.get("package_versions", {}),
+        "stages": stages,
+        "env_steps": sum(s["env_steps"] for s in stages),
+        "seeds_per_p": env.get("seeds", {}),
+        "load_average": read_load(load) if load is not None else None,
+        "dry_run": read_dry_run(dry_run) if dry_run is not None else None,
+        "archive": {"bytes": sum(p.stat().st_size for p in archive.rglob("*") if p.is_file()),
+                    "metric_points": manifest["tables"]["metrics"]["rows"], "runs": manifest["tables"]["runs"]["rows"]},
+    }
+    sessions = record["sessions"]
+    record["wall_time_s"] = sum(s["wall_time_s"] for s in sessions) if sessions else None
+    record["complete"] = bool(sessions) and sessions[-1]["exit"] == 0 and all(
+        s["status"] == "finished" for s in stages)
+    return record
+
+
+def _hms(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _steps(n: float) -> str:
+    return f"{n / 1e6:.1f}M" if n >= 1e6 else f"{n / 1e3:.0f}k"
+
+
+def record_markdown(record: Mapping[str, Any]) -> str:
+    lines = [f"# Record: {record['experiment']} ({record['env_id']})", "",
+             f"- study file: `{record['study_file']}`; complete: {'yes' if record['complete'] else 'no'}",
+             f"- wall time: {_hms(record['wall_time_s'])} over {len(record['sessions'])} session(s); "
+             f"env steps {_steps(record['env_steps'])}",
+             f"- machine: {record['machine']['cpu']}, {record['machine']['cores']} cores, "
+             f"{record['machine']['memory_gib']} GiB, Python {record['machine']['python']}"]
+    if record.get("load_average"):
+        la = record["load_average"]
+        lines.append(f"- load average while it ran: mean {la['mean']:g}, max {la['max']:g} ({la['samples']} samples)")
+    lines.append(f"- archive: {record['archive']['bytes'] / 2**20:.1f} MiB, {record['archive']['runs']} runs, "
+                 f"{record['archive']['metric_points']} metric points")
+    lines += ["", "## Sessions", "", "| start | end | wall | exit | git | command |", "|---|---|---|---|---|---|"]
+    for s in record["sessions"]:
+        lines.append(f"| {s['start']} | {s['end']} | {_hms(s['wall_time_s'])} | "
+                     f"{'running or killed' if s['exit'] is None else s['exit']} | {s.get('git', '-')[:10]} | "
+                     f"`{s['command']}` |")
+    lines += ["", "## Stages and waves", "", "| stage | wave | status | p | seeds | seed runs (finished) | wall | env steps |",
+              "|---|---|---|---|---|---|---|---|"]
+    for st in record["stages"]:
+        lines.append(f"| {st['stage']} | all | {st['status']} | | | {st['seed_runs']} ({st['finished_seed_runs']}) "
+                     f"| {_hms(st['wall_time_s'])} | {_steps(st['env_steps'])} |")
+        for w in st.get("waves", []):
+            lines.append(f"| | {w['wave']} | {w['status']} | {', '.join(f'{p:g}' for p in w['p'])} | "
+                         f"{'-'.join(map(str, w['seeds']))} | {w['seed_runs']} ({w['finished_seed_runs']}) | "
+                         f"{_hms(w['wall_time_s'])} | {_steps(w['env_steps'])} |")
+    dry = record.get("dry_run")
+    if dry:
+        tune = next((s for s in record["stages"] if s["stage"] == "tune"), None)
+        th = next((s for s in record["stages"] if s["stage"] == "threshold"), None)
+        first = th["waves"][0] if th and th.get("waves") else None
+        lines += ["", "## The dry run's estimate against the real times", "",
+                  "| | estimate | real | real / estimate |", "|---|---|---|---|"]
+        for name, est, real in (("tune stage", dry.get("tune_s"), tune and tune["wall_time_s"]),
+                                ("first threshold wave", dry.get("first_wave_s"), first and first["wall_time_s"])):
+            ratio = f"{real / est:.2f}" if est and real else "-"
+            lines.append(f"| {name} | {_hms(est)} | {_hms(real)} | {ratio} |")
+        lines += ["", "```", *dry["text"], "```"]
+    lines += ["", "## Seeds per p", "", ", ".join(f"p={p}: {n}" for p, n in record["seeds_per_p"].items()), ""]
+    return "\n".join(lines)
+
+
+def collect(env: str, work: Path, results: Path) -> Path:
+    """results/ENV from WORK/ENV (module docstring); returns the folder."""
+    from analysis.report import main as report_main
+    from study.archive import main as archive_main
+
+    if env not in ENVS:
+        raise ResultsError(f"unknown study {env!r}; one of {', '.join(ENVS)}")
+    source = work / env
+    db = source / "mlflow.db"
+    if not db.is_file():
+        raise ResultsError(f"{db} does not exist: run results/reproduce.sh {env} first (WORK={work})")
+    out = results / env
+    out.mkdir(parents=True, exist_ok=True)
+    fresh = out / "archive.new"
+    shutil.rmtree(fresh, ignore_errors=True)
+    if archive_main(["export", "--experiment", env, "--out", str(fresh), "--tracking-uri", f"sqlite:///{db}"]) != 0:
+        raise ResultsError(f"the export of {env} failed (above)")
+    shutil.rmtree(out / "archive", ignore_errors=True)
+    fresh.rename(out / "archive")
+    for old in out.glob("*.png"):
+        old.unlink()
+    if report_main(["--archive", str(out / "archive"), "--out", str(out)]) != 0:
+        raise ResultsError(f"the report of {env} from its archive failed (above)")
+    manifest = json.loads((out / "archive" / "manifest.json").read_text())
+    for path in manifest["study"].get("best_config", []):
+        shutil.copyfile(out / "archive" / "files" / path, out / "best_config.json")
+    summary = json.loads((out / "summary.json").read_text())
+    record = study_record(out / "archive", summary, source / "log.txt", source / "load.log", source / "dry_run.txt")
+    (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
+    (out / "record.md").write_text(record_markdown(record))
+    return out
+
+
+# -- table ----------------------------------------------------------------------------------------------
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}g}"
+
+
+def _stat(stat: Mapping[str, Any] | None, digits: int = 2) -> str:
+    if not stat or stat.get("mean") is None:
+        return "-"
+    low, high = stat["ci"]
+    return f"{_fmt(stat['mean'], digits)} [{_fmt(low, digits)}, {_fmt(high, digits)}]"
+
+
+def _interval(env: Mapping[str, Any]) -> str:
+    low = env["p_different"]
+    return f"({_fmt(low)}, {_fmt(env['p_star'])}]" if low is not None else f"(-, {_fmt(env['p_star'])}]"
+
+
+def _at(env: Mapping[str, Any], p: str) -> str:
+    verdicts = env["verdicts"].get(p)
+    if not verdicts:
+        return "not run"
+    mark = {"equivalent": "=", "different": "≠", "inconclusive": "?", "insufficient": "…", "not decidable": "n/d"}
+    return " ".join(f"{SHORT[m]}{mark.get(verdicts[m]['verdict'], '?')}" for m in METRICS if m in verdicts)
+
+
+def _open(env: Mapping[str, Any]) -> str:
+    parts = []
+    for p in env["open_p"]:
+        needed = [v.get("seeds_needed_design") or v.get("seeds_needed")
+                  for v in env["verdicts"].get(f"{p:g}", {}).values() if v["verdict"] in ("inconclusive", "insufficient")]
+        needed = [n for n in needed if n]
+        parts.append(f"{p:g}" + (f" (up to {max(needed)} seeds per side)" if needed else ""))
+    return ", ".join(parts) or "none"
+
+
+def _arm(mech: Mapping[str, Any], p: str) -> str:
+    row = mech.get("arms", {}).get(p)
+    if not row:
+        return "-"
+    return " / ".join(_stat(row.get(a), 3) for a in ("subsample", "steps_matched", "resampled"))
+
+
+def tables(results: Path) -> tuple[str, str]:
+    """(results/README.md's generated block, README.md's short block)."""
+    rows, mech_rows, arm_rows, short, paragraphs = [], [], [], [], []
+    level = 0.95
+    for name, env_id in ENVS.items():
+        folder = results / name
+        if not (folder / "summary.json").is_file():
+            rows.append(f"| {env_id} | not run yet | | | | | | |")
+            short.append(f"| {env_id} | not run yet | | | |")
+            continue
+        summary = json.loads((folder / "summary.json").read_text())
+        record = json.loads((folder / "record.json").read_text())
+        env = summary["envs"][env_id]
+        level = summary.get("ci_level", level)
+        done = "" if record["complete"] else " (study unfinished)"
+        per = ", ".join(f"{SHORT[m]} {_fmt(env['per_metric'][m]['p_star'])}" for m in METRICS if m in env["per_metric"])
+        seeds = ", ".join(f"{p}: {n}" for p, n in env["seeds"].items())
+        cost = f"{_hms(record['wall_time_s'])}, {_steps(record['env_steps'])} steps"
+        rows.append(f"| [{env_id}]({name}/report.md) | {_fmt(env['p_star'])}{done} | {_interval(env)} | {per} | "
+                    f"{_at(env, PAPER_P)} | {seeds} | {_open(env)} | {cost} |")
+        short.append(f"| {env_id} | {_fmt(env['p_star'])}{done} | {_interval(env)} | {_at(env, PAPER_P)} | {cost} |")
+        mech = env.get("mechanism", {})
+        at = mech.get("at_p1", {})
+        mech_rows.append(f"| {env_id} | {_fmt(env['p_star'])} | " + " | ".join(_stat(at.get(k)) for k in (
+            "grad_cosine_lag1", "grad_cosine_lag4", "grad_cosine_lag64", "grad_cosine_random_pairs",
+            "grad_design_effect", "b_simple_over_T")) + " |")
+        arm_rows.append(f"| {env_id} | {_arm(mech, '0.75')} | {_arm(mech, '0.5')} |")
+        paragraphs.append(paragraph(env_id, env, record))
+    legend = ("Verdicts at p = 0.75: = equivalent, ≠ different (Holm), ? inconclusive, … insufficient, n/d not "
+              "decidable; kl (kl_after), ent entropy, ev explained_variance, vb value_bias, cl critic_loss, ret "
+              "eval_return. Intervals are (largest p shown different, p*]. Open p: verdicts more seeds can change, "
+              "with the most seeds per side that a criterion there needs (design figure).")
+    block = "\n".join([
+        "| env | p* (all metrics) | interval | each metric's own p* | at p = 0.75 | seeds per p | open p | cost |",
+        "|---|---|---|---|---|---|---|---|", *rows, "", legend, "",
+        f"The mechanism at p = 1 (tail window, seed mean [{level * 100:g}% t interval]; not judged):", "",
+        "| env | p* | cos lag 1 | cos lag 4 | cos lag 64 | cos random pairs | design effect | B_simple / T |",
+        "|---|---|---|---|---|---|---|---|", *mech_rows, "",
+        f"Final return of subsample / steps_matched / resampled (seed mean [{level * 100:g}% t interval]):", "",
+        "| env | p = 0.75 | p = 0.5 |", "|---|---|---|", *arm_rows, "", *paragraphs])
+    short_block = "\n".join(["| env | p* | interval | at p = 0.75 | cost |", "|---|---|---|---|---|", *short, "",
+                             "Verdicts at p = 0.75 per metric (= equivalent, ≠ different, ? inconclusive); the "
+                             "whole table, the mechanism and the control arms: [results/README.md](results/README.md)."])
+    return block, short_block
+
+
+def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) -> str:
+    """What the paper claimed and what the study found for one environment, in the verdicts' words only."""
+    at = env["verdicts"].get(PAPER_P, {})
+    groups: dict[str, list[str]] = {}
+    for m in METRICS:
+        if m in at:
+            groups.setdefault(at[m]["verdict"], []).append(m)
+    said = "; ".join(f"{v}: {', '.join(ms)}" for v, ms in groups.items()) or "p = 0.75 not run"
+    p_star = env["p_star"]
+    found = (f"p* = {p_star:g}, in {_interval(env)}" if p_star < 1 else
+             "no p < 1 is shown equivalent on every metric (p* = 1)")
+    unfinished = "" if record["complete"] else " The study is unfinished; these verdicts are of the seeds run so far."
+    return (f"**{env_id}.** The paper: p = 0.75 agrees with vanilla PPO on every stability metric. The study: "
+            f"{found}; at p = 0.75, {said}. Open p: {_open(env)}.{unfinished}")
+
+
+def _replace(text: str, block: str) -> str:
+    if BEGIN not in text or END not in text:
+        raise ResultsError(f"no {BEGIN} ... {END} markers")
+    head, rest = text.split(BEGIN, 1)
+    return head + BEGIN + "\n" + block + "\n" + END + rest.split(END, 1)[1]
+
+
+def write_tables(results: Path, readme: Path) -> None:
+    block, short = tables(results)
+    target = results / "README.md"
+    target.write_text(_replace(target.read_text(), block))
+    readme.write_text(_replace(readme.read_text(), short))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m study.results", description=__doc__.split("\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    c = commands.add_parser("collect", help="archive, report and record one study into results/ENV")
+    c.add_argument("env", help=f"one of {', '.join(ENVS)}")
+    c.add_argument("--work", type=Path, default=Path(os.environ.get("WORK", "results-work")),
+                   help="where results/reproduce.sh ran the studies (default $WORK, else results-work)")
+    c.add_argument("--results", type=Path, default=Path("results"))
+    t = commands.add_parser("table", help="write the results tables into results/README.md and README.md")
+    t.add_argument("--results", type=Path, default=Path("results"))
+    t.add_argument("--readme", type=Path, default=Path("README.md"))
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "collect":
+            out = collect(args.env, args.work, args.results)
+            print(f"collected {args.env} into {out}")
+        else:
+            write_tables(args.results, args.readme)
+            print(f"wrote the tables into {args.results / 'README.md'} and {args.readme}")
+    except ResultsError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""The committed answer is the data's: every results/<env>/summary.json is what `study.report --archive`
+makes of the archive beside it, its record agrees with that archive, and the two results tables are what
+`python -m study.results table` writes from the committed files. Reading an archive's tables directly
+takes seconds per study, so this runs in `make test`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from analysis.report import main as report_main
+from study import results as R
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results"
+COLLECTED = sorted(p.parent.parent.name for p in RESULTS.glob("*/archive/manifest.json"))
+
+
+def test_every_collected_study_is_a_default_study_with_all_its_files() -> None:
+    assert COLLECTED, "no study collected under results/"
+    for name in COLLECTED:
+        folder = RESULTS / name
+        assert name in R.ENVS
+        env_id = R.ENVS[name]
+        for file in ("report.md", "summary.json", "best_config.json", "record.json", "record.md",
+                     f"{env_id}_curves.png", f"{env_id}_verdicts.png"):
+            assert (folder / file).is_file(), folder / file
+        assert not list(folder.rglob("*.pkl")) and not list(folder.rglob("checkpoint*"))  # no checkpoints
+
+
+@pytest.mark.parametrize("name", COLLECTED)
+def test_the_committed_summary_is_rebuilt_from_its_archive(name: str, tmp_path: Path) -> None:
+    folder = RESULTS / name
+    assert report_main(["--archive", str(folder / "archive"), "--out", str(tmp_path)]) == 0
+    rebuilt = json.loads((tmp_path / "summary.json").read_text())
+    committed = json.loads((folder / "summary.json").read_text())
+    assert rebuilt == committed
+    assert (tmp_path / "report.md").read_text() == (folder / "report.md").read_text()
+    record = json.loads((folder / "record.json").read_text())
+    env = committed["envs"][R.ENVS[name]]
+    assert record["env_id"] == R.ENVS[name] and record["seeds_per_p"] == env["seeds"]
+    manifest = json.loads((folder / "archive" / "manifest.json").read_text())
+    assert record["archive"]["metric_points"] == manifest["tables"]["metrics"]["rows"]
+    threshold = next(s for s in record["stages"] if s["stage"] == "threshold")
+    # Every seed run of the threshold stage belongs to exactly one wave.
+    assert sum(w["seed_runs"] for w in threshold["waves"]) == threshold["seed_runs"]
+
+
+def test_the_tables_are_those_the_committed_files_give() -> None:
+    block, short = R.tables(RESULTS)
+    for path, expected in ((RESULTS / "README.md", block), (ROOT / "README.md", short)):
+        text = path.read_text()
+        assert text.split(R.BEGIN, 1)[1].split(R.END, 1)[0].strip() == expected.strip(), path
