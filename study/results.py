@@ -148,10 +148,20 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
         starts = [runs[i]["start_time"] for i in ids if runs[i]["start_time"]]
         ends = [runs[i]["end_time"] for i in ids if runs[i]["end_time"] and not math.isnan(runs[i]["end_time"])]
         finished = sum(1 for i in ids if runs[i]["status"] != "RUNNING")
+        wall = (max(ends) - min(starts)) / 1000 if starts and ends else None
+        # Core-seconds the trials used: a trial holds one core and trains seeds_per_trial seed runs together.
+        busy = sum((runs[i]["end_time"] - runs[i]["start_time"]) / 1000 for i in ids
+                   if runs[i]["start_time"] and runs[i]["end_time"] and not math.isnan(runs[i]["end_time"]))
+        idle = None if not wall else round(max(0.0, 1 - busy / per_trial / (wall * cores)), 3)
         return {"seed_runs": len(ids), "finished_seed_runs": finished,
-                "wall_time_s": round((max(ends) - min(starts)) / 1000, 1) if starts and ends else None,
+                "wall_time_s": round(wall, 1) if wall is not None else None, "core_idle_share": idle,
                 "env_steps": sum(steps_of(i) for i in ids)}
 
+    cores = os.cpu_count() or 1
+    per_trial = 1
+    for r in source.runs:
+        if r.tags.get(N.TAG_ROLE) == N.ROLE_STAGE and r.params.get("seeds_per_trial"):
+            per_trial = int(r.params["seeds_per_trial"])
     stages = []
     for stage in manifest["study"]["stages"]:
         ids = [r.run_id for r in trials if r.tags.get(PARENT) == stage["run_id"]]
@@ -170,7 +180,7 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
     env = next(iter(summary["envs"].values()), {})
     record = {
         "experiment": manifest["experiment"]["name"],
-        "env_id": next(iter(summary["envs"]), None),
+        "env_id": next(iter(summary["envs"]), None) or ENVS.get(manifest["experiment"]["name"]),
         "study_file": f"search_spaces/{manifest['experiment']['name']}.py",
         **(read_log(log) if log is not None else {"sessions": []}),
         "machine": _machine(),
@@ -185,6 +195,9 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
     }
     sessions = record["sessions"]
     record["wall_time_s"] = sum(s["wall_time_s"] for s in sessions) if sessions else None
+    busy = sum(st["wall_time_s"] * cores * (1 - st["core_idle_share"]) for st in stages
+               if st["wall_time_s"] and st["core_idle_share"] is not None)
+    record["core_idle_share"] = round(1 - busy / (record["wall_time_s"] * cores), 3) if record["wall_time_s"] else None
     record["complete"] = bool(sessions) and sessions[-1]["exit"] == 0 and all(
         s["status"] == "finished" for s in stages)
     return record
@@ -200,6 +213,10 @@ def _hms(seconds: float | None) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
+def _share(x: float | None) -> str:
+    return "-" if x is None else f"{x:.0%}"
+
+
 def _steps(n: float) -> str:
     return f"{n / 1e6:.1f}M" if n >= 1e6 else f"{n / 1e3:.0f}k"
 
@@ -208,7 +225,8 @@ def record_markdown(record: Mapping[str, Any]) -> str:
     lines = [f"# Record: {record['experiment']} ({record['env_id']})", "",
              f"- study file: `{record['study_file']}`; complete: {'yes' if record['complete'] else 'no'}",
              f"- wall time: {_hms(record['wall_time_s'])} over {len(record['sessions'])} session(s); "
-             f"env steps {_steps(record['env_steps'])}",
+             f"env steps {_steps(record['env_steps'])}; core idle {_share(record['core_idle_share'])} of the "
+             "machine's core-seconds (Ray start-up, stage ends, the analysis between waves, the report)",
              f"- machine: {record['machine']['cpu']}, {record['machine']['cores']} cores, "
              f"{record['machine']['memory_gib']} GiB, Python {record['machine']['python']}"]
     if record.get("load_average"):
@@ -221,15 +239,18 @@ def record_markdown(record: Mapping[str, Any]) -> str:
         lines.append(f"| {s['start']} | {s['end']} | {_hms(s['wall_time_s'])} | "
                      f"{'running or killed' if s['exit'] is None else s['exit']} | {s.get('git', '-')[:10]} | "
                      f"`{s['command']}` |")
-    lines += ["", "## Stages and waves", "", "| stage | wave | status | p | seeds | seed runs (finished) | wall | env steps |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += ["", "## Stages and waves", "",
+              "Core idle: the share of the machine's core-seconds in that span that no trial used (a trial holds "
+              "one core for its seeds).", "",
+              "| stage | wave | status | p | seeds | seed runs (finished) | wall | core idle | env steps |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for st in record["stages"]:
         lines.append(f"| {st['stage']} | all | {st['status']} | | | {st['seed_runs']} ({st['finished_seed_runs']}) "
-                     f"| {_hms(st['wall_time_s'])} | {_steps(st['env_steps'])} |")
+                     f"| {_hms(st['wall_time_s'])} | {_share(st['core_idle_share'])} | {_steps(st['env_steps'])} |")
         for w in st.get("waves", []):
             lines.append(f"| | {w['wave']} | {w['status']} | {', '.join(f'{p:g}' for p in w['p'])} | "
                          f"{'-'.join(map(str, w['seeds']))} | {w['seed_runs']} ({w['finished_seed_runs']}) | "
-                         f"{_hms(w['wall_time_s'])} | {_steps(w['env_steps'])} |")
+                         f"{_hms(w['wall_time_s'])} | {_share(w['core_idle_share'])} | {_steps(w['env_steps'])} |")
     dry = record.get("dry_run")
     if dry:
         tune = next((s for s in record["stages"] if s["stage"] == "tune"), None)
@@ -265,14 +286,17 @@ def collect(env: str, work: Path, results: Path) -> Path:
         raise ResultsError(f"the export of {env} failed (above)")
     shutil.rmtree(out / "archive", ignore_errors=True)
     fresh.rename(out / "archive")
-    for old in out.glob("*.png"):
-        old.unlink()
-    if report_main(["--archive", str(out / "archive"), "--out", str(out)]) != 0:
-        raise ResultsError(f"the report of {env} from its archive failed (above)")
+    for old in (*out.glob("*.png"), out / "report.md", out / "summary.json", out / "best_config.json"):
+        old.unlink(missing_ok=True)
     manifest = json.loads((out / "archive" / "manifest.json").read_text())
+    threshold_runs = sum(s.get("seed_runs") or 0 for s in manifest["study"]["stages"] if s["stage"] == "threshold")
+    summary: dict[str, Any] = {"envs": {}}
+    if threshold_runs:  # else the study is still in its tune stage: the archive and the record only
+        if report_main(["--archive", str(out / "archive"), "--out", str(out)]) != 0:
+            raise ResultsError(f"the report of {env} from its archive failed (above)")
+        summary = json.loads((out / "summary.json").read_text())
     for path in manifest["study"].get("best_config", []):
         shutil.copyfile(out / "archive" / "files" / path, out / "best_config.json")
-    summary = json.loads((out / "summary.json").read_text())
     record = study_record(out / "archive", summary, source / "log.txt", source / "load.log", source / "dry_run.txt")
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
     (out / "record.md").write_text(record_markdown(record))
@@ -329,8 +353,14 @@ def tables(results: Path) -> tuple[str, str]:
     for name, env_id in ENVS.items():
         folder = results / name
         if not (folder / "summary.json").is_file():
-            rows.append(f"| {env_id} | not run yet | | | | | | |")
-            short.append(f"| {env_id} | not run yet | | | |")
+            state = "not run yet"
+            if (folder / "record.json").is_file():
+                record = json.loads((folder / "record.json").read_text())
+                state = "running: " + ", ".join(f"{s['stage']} {s['status']} ({s['finished_seed_runs']} seed runs)"
+                                                for s in record["stages"])
+                state += f"; {_hms(record['wall_time_s'])} so far"
+            rows.append(f"| {env_id} | {state} | | | | | | |")
+            short.append(f"| {env_id} | {state} | | | |")
             continue
         summary = json.loads((folder / "summary.json").read_text())
         record = json.loads((folder / "record.json").read_text())

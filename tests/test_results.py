@@ -24,13 +24,18 @@ def test_every_collected_study_is_a_default_study_with_all_its_files() -> None:
         folder = RESULTS / name
         assert name in R.ENVS
         env_id = R.ENVS[name]
-        for file in ("report.md", "summary.json", "best_config.json", "record.json", "record.md",
-                     f"{env_id}_curves.png", f"{env_id}_verdicts.png"):
+        record = json.loads((folder / "record.json").read_text())
+        assert (folder / "record.md").is_file()
+        if not (folder / "summary.json").is_file():  # collected during its tune stage: no threshold run yet
+            assert not record["complete"] and all(
+                s["stage"] == "tune" or s["seed_runs"] == 0 for s in record["stages"])
+            continue
+        for file in ("report.md", "best_config.json", f"{env_id}_curves.png", f"{env_id}_verdicts.png"):
             assert (folder / file).is_file(), folder / file
         assert not list(folder.rglob("*.pkl")) and not list(folder.rglob("checkpoint*"))  # no checkpoints
 
 
-@pytest.mark.parametrize("name", COLLECTED)
+@pytest.mark.parametrize("name", [n for n in COLLECTED if (RESULTS / n / "summary.json").is_file()])
 def test_the_committed_summary_is_rebuilt_from_its_archive(name: str, tmp_path: Path) -> None:
     folder = RESULTS / name
     assert report_main(["--archive", str(folder / "archive"), "--out", str(tmp_path)]) == 0
