@@ -303,6 +303,26 @@ def collect(env: str, work: Path, results: Path) -> Path:
     return out
 
 
+# -- the dry run's correction ----------------------------------------------------------------------------
+
+def estimate_ratios(results: Path) -> dict[str, list[tuple[str, float]]]:
+    """Real wall time over the dry run's estimate, per stage ("tune", "first_wave"), of every committed
+    study whose record has both: [(study, ratio), ...]."""
+    out: dict[str, list[tuple[str, float]]] = {"tune": [], "first_wave": []}
+    for path in sorted(results.glob("*/record.json")):
+        record = json.loads(path.read_text())
+        dry = record.get("dry_run") or {}
+        stages = {s["stage"]: s for s in record.get("stages", [])}
+        tune = stages.get("tune") or {}
+        waves = (stages.get("threshold") or {}).get("waves") or []
+        real = {"tune": tune.get("wall_time_s") if tune.get("status") == "finished" else None,
+                "first_wave": waves[0]["wall_time_s"] if waves and waves[0]["status"] == "finished" else None}
+        for stage, key in (("tune", "tune_s"), ("first_wave", "first_wave_s")):
+            if dry.get(key) and real[stage]:
+                out[stage].append((record["experiment"], real[stage] / dry[key]))
+    return out
+
+
 # -- table ----------------------------------------------------------------------------------------------
 
 def _fmt(x: float | None, digits: int = 3) -> str:

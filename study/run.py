@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -185,6 +186,33 @@ def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> No
               "most, plus Ray start-up and Tune's overhead (a few %)")
     else:
         print(f"    whole study: about {duration_text(total)}, plus Ray start-up and Tune's overhead (a few %)")
+    print_correction(plans, rate, slots)
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+"""The committed studies whose records hold their dry run's estimate beside the real times."""
+
+
+def print_correction(plans: list[StagePlan], rate: float, slots: int, results: Path = RESULTS) -> None:
+    """The estimate corrected by the median real / estimate ratio of the committed default studies
+    (study.results.estimate_ratios): the short measurement leaves out what grows later in training
+    (longer evaluation episodes), trials slowing each other down, the tune space's larger settings and
+    Tune's own work, and they add up to more than the 25% a rough estimate may miss."""
+    from study.progress import duration_text
+    from study.results import estimate_ratios
+
+    ratios = estimate_ratios(results) if results.is_dir() else {}
+    if not any(ratios.values()):
+        return
+    factors = {k: statistics.median(r for _, r in v) for k, v in ratios.items() if v}
+    seen = "; ".join(f"{k.replace('_', ' ')} " + ", ".join(f"{n} {r:.2f}" for n, r in v) for k, v in ratios.items() if v)
+    corrected = 0.0
+    for p in plans:
+        factor = factors.get("tune" if p.stage == "tune" else "first_wave", max(factors.values()))
+        steps = p.max_env_steps if p.stage == "tune" else p.seed_runs * p.budget_steps
+        corrected += factor * steps / (rate * min(slots, p.trials))
+    print(f"    corrected by the real / estimate ratios of the committed studies ({seen}; results/*/record.md): "
+          f"the whole study with its first wave about {duration_text(corrected)}")
 
 
 def print_plan(spec: StudySpec, plans: list[StagePlan]) -> None:

@@ -58,3 +58,28 @@ def test_the_tables_are_those_the_committed_files_give() -> None:
     for path, expected in ((RESULTS / "README.md", block), (ROOT / "README.md", short)):
         text = path.read_text()
         assert text.split(R.BEGIN, 1)[1].split(R.END, 1)[0].strip() == expected.strip(), path
+
+
+def record(name: str, tune: float, first_wave: float, status: str = "finished") -> dict:
+    return {"experiment": name, "dry_run": {"tune_s": 100.0, "first_wave_s": 200.0},
+            "stages": [{"stage": "tune", "status": status, "wall_time_s": tune},
+                       {"stage": "threshold", "status": status,
+                        "waves": [{"wave": 1, "status": status, "wall_time_s": first_wave}]}]}
+
+
+def test_the_dry_run_is_corrected_by_the_committed_real_over_estimate_ratios(tmp_path: Path, capsys) -> None:
+    from study.run import StagePlan, print_correction
+
+    for name, rec in (("a", record("a", 150.0, 300.0)), ("b", record("b", 250.0, 500.0)),
+                      ("c", record("c", 900.0, 900.0, status="running"))):  # an unfinished stage does not count
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "record.json").write_text(json.dumps(rec))
+    ratios = R.estimate_ratios(tmp_path)
+    assert ratios == {"tune": [("a", 1.5), ("b", 2.5)], "first_wave": [("a", 1.5), ("b", 2.5)]}
+    plans = [StagePlan("tune", 4, 20, 1000, 20_000, []), StagePlan("threshold", 8, 40, 1000, 160_000, [])]
+    print_correction(plans, rate=100.0, slots=2, results=tmp_path)
+    # Median factor 2 on 20k and on the first wave's 40k env steps, at 100 steps/s on 2 slots: 600 s.
+    out = capsys.readouterr().out
+    assert "tune a 1.50, b 2.50" in out and "about 10 min" in out
+    print_correction(plans, rate=100.0, slots=2, results=tmp_path / "none")
+    assert capsys.readouterr().out == ""

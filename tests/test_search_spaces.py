@@ -123,6 +123,8 @@ def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> No
     assert "with the steps_matched and resampled control(s) at p = 0.75, 0.5" in result.stdout
     assert "rough estimate: one trial of 5 seed(s) trains Hopper-v5 at" in result.stdout
     assert "whole study: about" in result.stdout
+    # The committed studies' real / estimate ratios correct it (results/*/record.json).
+    assert "corrected by the real / estimate ratios of the committed studies (tune cartpole" in result.stdout
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
 
 
