@@ -36,7 +36,8 @@ CORE = sorted((ROOT / "trainables" / "ppo").glob("*.py"))
 @pytest.mark.parametrize(("paths", "forbidden"), [
     (CORE, ("ray", "mlflow", "optuna", "study", "trainables.tune_trainable", "trainables.trial_config")),
     ([ROOT / "trainables" / "trial_config.py"], ("ray", "mlflow", "optuna", "study", "trainables.tune_trainable")),
-    ([ROOT / "analysis" / f"{m}.py" for m in ("model", "margins", "statistics", "criteria", "walk", "summary")],
+    ([ROOT / "analysis" / f"{m}.py" for m in ("model", "margins", "statistics", "criteria", "walk", "summary",
+                                                   "mechanism")],
      ("ray", "mlflow", "optuna", "torch", "matplotlib", "trainables.tune_trainable", "study.tracking")),
     ([ROOT / "study" / "spec.py", ROOT / "study" / "state.py"], ("ray", "mlflow", "optuna")),
 ], ids=["core", "trial_config", "analysis-statistics", "spec-and-state"])
