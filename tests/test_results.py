@@ -83,3 +83,29 @@ def test_the_dry_run_is_corrected_by_the_committed_real_over_estimate_ratios(tmp
     assert "tune a 1.50, b 2.50" in out and "about 10 min" in out
     print_correction(plans, rate=100.0, slots=2, results=tmp_path / "none")
     assert capsys.readouterr().out == ""
+
+
+def test_a_study_over_two_sessions_is_recorded_with_both_and_its_dry_run(tmp_path: Path) -> None:
+    log = tmp_path / "log.txt"
+    log.write_text("\n".join([
+        "2026-12-20T10:00:00Z command: python -m study.run search_spaces/hopper.py --tracking-uri sqlite:///x",
+        "2026-12-20T10:00:00Z git: abc123",
+        "2026-12-20T10:30:00Z [tune] trials 3 done",  # then the machine went away: no exit line
+        "2026-12-21T09:00:00Z command: python -m study.run search_spaces/hopper.py --resume",
+        "2026-12-21T09:00:00Z git: def456",
+        "2026-12-21T10:00:00Z exit: 0", ""]))
+    sessions = R.read_log(log)["sessions"]
+    assert [(s["git"], s["exit"], s["wall_time_s"]) for s in sessions] == [("abc123", None, 1800.0),
+                                                                           ("def456", 0, 3600.0)]
+    load = tmp_path / "load.log"
+    load.write_text("2026-12-20T10:01:00Z load 2.10 1.50 1.00\n2026-12-20T10:02:00Z load 3.90 2.00 1.20\n")
+    assert R.read_load(load) == {"mean": 3.0, "max": 3.9, "samples": 2}
+    dry = tmp_path / "dry_run.txt"
+    dry.write_text("measured 2026-12-20T09:59:00Z, load 0.5 0.4 0.3\n"
+                   "    stage tune: about 44 min at most (ASHA stops weak trials earlier)\n"
+                   "    stage threshold: about 1.5 h for the first wave, 5.8 h at most (if every wave runs)\n")
+    parsed = R.read_dry_run(dry)
+    assert parsed["tune_s"] == 44 * 60 and parsed["first_wave_s"] == 1.5 * 3600
+    assert R.read_log(tmp_path / "none.txt") == {"sessions": []} and R.read_load(tmp_path / "none") is None
+    assert R.main(["collect", "pong", "--work", str(tmp_path)]) == 2
+    assert R.main(["collect", "hopper", "--work", str(tmp_path)]) == 2  # no store there: says how to run it
