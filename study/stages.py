@@ -357,16 +357,38 @@ def _seed_summary(results: Any) -> dict[str, float]:
 
 # -- the tune stage -------------------------------------------------------------------------------------
 
+COST_KEYS: tuple[str, ...] = ("d_model", "update_epochs")
+"""The swept keys that drive a trial's cost: the networks' width (acting and update, squared) and the
+update's epochs."""
+
+
+def config_cost(config: Mapping[str, Any]) -> float:
+    """A trial's relative cost per env step from its width and epochs: (update_epochs + 1) x d_model^2
+    (one forward pass to act, the update's epochs); 1 for a config that sets neither."""
+    width = float(config.get("d_model") or 1)
+    return (float(config.get("update_epochs") or 0) + 1) * width * width
+
+
+def costly_first(configs: Sequence[Mapping[str, Any]], base: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The configurations of an enumerated tune space in the order Tune should start them: costliest
+    first (:func:`config_cost`, a key the configuration does not sweep taken from ``base``), the file's
+    order among equals. The stage's last trials are then its cheapest, so the core whose trial ends first
+    idles least while the last one finishes (the longest-first rule)."""
+    return sorted((dict(c) for c in configs), key=lambda c: -config_cost({**base, **c}))
+
+
 def best_per_p(results: Any, keys: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """For each p tried, the trial that got furthest (env steps), then scored best (seed mean)."""
-    best: dict[str, tuple[tuple[float, float], dict[str, Any]]] = {}
+    """For each p tried, the trial that got furthest (env steps), then scored best (seed mean), then, at a
+    tie (several configurations at CartPole's cap of 500), the cheapest (:func:`config_cost`), whatever
+    order they ran in."""
+    best: dict[str, tuple[tuple[float, float, float], dict[str, Any]]] = {}
     for result in results:
         if result.metrics is None or result.config is None:
             continue
         p = p_key(result.config.get("subsample_fraction", 1.0))
         score = result.metrics.get("score")
         rank = (float(result.metrics.get("env_steps", 0)),
-                -math.inf if score is None or math.isnan(score) else float(score))
+                -math.inf if score is None or math.isnan(score) else float(score), -config_cost(result.config))
         if p not in best or rank > best[p][0]:
             best[p] = (rank, {"settings": {k: result.config[k] for k in keys if k in result.config},
                               "score": rank[1], "env_steps": rank[0],
@@ -430,18 +452,20 @@ def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
         print(f"[tune] recovered from MLflow: {len(prior)} complete trial(s) count; "
               f"{run.result['rerun_trials']} run now")
     prior_keys = {config_key(r.config, keys): r.metrics["score"] for r in prior}
-    if enumerate_space and not wave.recovered:
-        space = {k: tune.grid_search(list(d.values)) for k, d in t.space.items()}
-        search_alg, samples, trials = None, 1, tune_trials(t)
-        print(f"[tune] the space has {trials} configurations (<= num_samples={t.num_samples}): each runs once")
-    elif enumerate_space:
+    if enumerate_space:
         from ray.tune.search.basic_variant import BasicVariantGenerator
 
+        # Each configuration once (those MLflow already holds complete excepted), costliest first.
         space = {k: tune.choice(list(d.values)) for k, d in t.space.items()}
-        remaining = [dict(zip(t.space, values)) for values in itertools.product(*(d.values for d in t.space.values()))
-                     if config_key(dict(zip(t.space, values)), keys) not in prior_keys]
+        remaining = costly_first([dict(zip(t.space, values))
+                                  for values in itertools.product(*(d.values for d in t.space.values()))
+                                  if config_key(dict(zip(t.space, values)), keys) not in prior_keys],
+                                 spec.base_config().to_dict())
         search_alg = BasicVariantGenerator(points_to_evaluate=remaining, random_state=t.search_seed)
         samples = trials = len(remaining)
+        if not wave.recovered:
+            print(f"[tune] the space has {trials} configurations (<= num_samples={t.num_samples}): each runs "
+                  "once, the costliest first")
     else:
         space = {k: _tune_domain(d) for k, d in t.space.items()}
         if t.search == "optuna":

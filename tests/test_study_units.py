@@ -146,3 +146,25 @@ def test_the_checkpoint_pruner_deletes_only_checkpoints_no_saved_state_can_name(
         fresh.on_checkpoint(iteration=i, trials=[trial], trial=trial, checkpoint=checkpoint(i))
     assert len(list(tmp_path.iterdir())) == 6
     assert pickle.loads(pickle.dumps(fresh))._registered == {}  # a restored driver prunes only its own
+
+
+def test_the_tune_grid_starts_its_costliest_configurations_and_a_tie_goes_to_the_cheapest() -> None:
+    from types import SimpleNamespace
+
+    grid = [{"d_model": d, "update_epochs": e} for e in (1, 2, 4) for d in (64, 128, 256)]
+    order = [(c["d_model"], c["update_epochs"]) for c in S.costly_first(grid, {"d_model": 128, "update_epochs": 1})]
+    assert order[0] == (256, 4) and order[-1] == (64, 1) and len(set(order)) == 9
+    costs = [S.config_cost({"d_model": d, "update_epochs": e}) for d, e in order]
+    assert costs == sorted(costs, reverse=True)  # longest first: the stage's last trials are its cheapest
+    # Without d_model in the grid the base's width counts the same for all: epochs decide.
+    assert [c["update_epochs"] for c in S.costly_first([{"update_epochs": e} for e in (1, 4, 2)],
+                                                       {"d_model": 64})] == [4, 2, 1]
+    # Three configurations at CartPole's cap: the cheapest wins, in whatever order they ran.
+    results = [SimpleNamespace(config={"subsample_fraction": 1.0, "d_model": d, "update_epochs": e},
+                               metrics={"score": 500.0, "env_steps": 250_600, "trial_id": f"t{d}{e}"})
+               for d, e in ((256, 4), (64, 1), (128, 2))]
+    for ordered in (results, results[::-1]):
+        assert S.best_per_p(ordered, ("d_model", "update_epochs"))["1"]["settings"] == {"d_model": 64, "update_epochs": 1}
+    # A better score still beats a cheaper configuration.
+    results[0].metrics["score"] = 500.5
+    assert S.best_per_p(results, ("d_model", "update_epochs"))["1"]["settings"]["d_model"] == 256
