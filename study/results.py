@@ -107,7 +107,38 @@ def read_dry_run(path: Path) -> dict[str, Any] | None:
             out["tune_s"] = _seconds(ln)
         elif ln.startswith("stage threshold:"):
             out["first_wave_s"] = _seconds(ln)
+        elif ln.startswith("rate model:"):
+            m = re.search(r"= ([-\d.e+]+) \+ ([-\d.e+]+) x", ln)
+            if m:
+                out["model"] = [float(m.group(1)), float(m.group(2))]
+        m = re.search(r"(\d+) trial\(s\) at a time", ln)
+        if m:
+            out["slots"] = int(m.group(1))
     return out
+
+
+def first_wave_at_chosen(dry: Mapping[str, Any], source: Any, wave: Mapping[str, Any]) -> float | None:
+    """The dry run's rate model (a + b x cost) applied to the first wave as it ran, at the settings the tune
+    stage chose (from a p = 1 seed run's params): the estimate the real first wave is compared with, so
+    that the ratio measures the estimate's error and not the tune stage's choice."""
+    from study import names as N
+    from study.stages import config_cost
+
+    if "model" not in dry or not wave.get("seed_runs"):
+        return None
+    runs = [r for r in source.runs if r.tags.get(N.TAG_ROLE) == N.ROLE_TRIAL
+            and r.tags.get(N.TAG_STAGE) == N.STAGE_THRESHOLD and r.params.get("subsample_fraction") in ("1", "1.0")]
+    stage = next((r for r in source.runs if r.tags.get(N.TAG_ROLE) == N.ROLE_STAGE
+                  and r.tags.get(N.TAG_STAGE) == N.STAGE_THRESHOLD), None)
+    if not runs or stage is None:
+        return None
+    params = runs[0].params
+    cost = config_cost({k: float(params[k]) for k in ("d_model", "update_epochs") if k in params})
+    per_trial = int(stage.params.get("seeds_per_trial", 1))
+    budget = float(stage.params.get("budget_steps", 0))
+    trials = -(-wave["seed_runs"] // per_trial)
+    a, b = dry["model"]
+    return wave["seed_runs"] * budget * (a + b * cost) / min(dry.get("slots", 1), trials)
 
 
 def _machine() -> dict[str, Any]:
@@ -178,6 +209,10 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
             entry["waves"] = waves
         stages.append(entry)
     env = next(iter(summary["envs"].values()), {})
+    dry = read_dry_run(dry_run) if dry_run is not None else None
+    waves = next((st.get("waves") for st in stages if st["stage"] == N.STAGE_THRESHOLD), None)
+    if dry and waves:
+        dry["first_wave_at_chosen_s"] = first_wave_at_chosen(dry, source, waves[0])
     record = {
         "experiment": manifest["experiment"]["name"],
         "env_id": next(iter(summary["envs"]), None) or ENVS.get(manifest["experiment"]["name"]),
@@ -189,7 +224,7 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
         "env_steps": sum(s["env_steps"] for s in stages),
         "seeds_per_p": env.get("seeds", {}),
         "load_average": read_load(load) if load is not None else None,
-        "dry_run": read_dry_run(dry_run) if dry_run is not None else None,
+        "dry_run": dry,
         "archive": {"bytes": sum(p.stat().st_size for p in archive.rglob("*") if p.is_file()),
                     "metric_points": manifest["tables"]["metrics"]["rows"], "runs": manifest["tables"]["runs"]["rows"]},
     }
@@ -259,7 +294,11 @@ def record_markdown(record: Mapping[str, Any]) -> str:
         lines += ["", "## The dry run's estimate against the real times", "",
                   "| | estimate | real | real / estimate |", "|---|---|---|---|"]
         for name, est, real in (("tune stage", dry.get("tune_s"), tune and tune["wall_time_s"]),
-                                ("first threshold wave", dry.get("first_wave_s"), first and first["wall_time_s"])):
+                                ("first threshold wave", dry.get("first_wave_s"), first and first["wall_time_s"]),
+                                ("first threshold wave, the rate model at the chosen settings",
+                                 dry.get("first_wave_at_chosen_s"), first and first["wall_time_s"])):
+            if est is None and "chosen" in name:
+                continue
             ratio = f"{real / est:.2f}" if est and real else "-"
             lines.append(f"| {name} | {_hms(est)} | {_hms(real)} | {ratio} |")
         lines += ["", "```", *dry["text"], "```"]
@@ -317,9 +356,13 @@ def estimate_ratios(results: Path) -> dict[str, list[tuple[str, float]]]:
         waves = (stages.get("threshold") or {}).get("waves") or []
         real = {"tune": tune.get("wall_time_s") if tune.get("status") == "finished" else None,
                 "first_wave": waves[0]["wall_time_s"] if waves and waves[0]["status"] == "finished" else None}
-        for stage, key in (("tune", "tune_s"), ("first_wave", "first_wave_s")):
-            if dry.get(key) and real[stage]:
-                out[stage].append((record["experiment"], real[stage] / dry[key]))
+        # The tune estimate counts only from a dry run that modelled each configuration's rate; the first
+        # wave's at the settings the tune stage chose where the dry run printed its rate model.
+        estimate = {"tune": dry.get("tune_s") if "model" in dry else None,
+                    "first_wave": dry.get("first_wave_at_chosen_s") or dry.get("first_wave_s")}
+        for stage in ("tune", "first_wave"):
+            if estimate[stage] and real[stage]:
+                out[stage].append((record["experiment"], real[stage] / estimate[stage]))
     return out
 
 

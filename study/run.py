@@ -125,9 +125,10 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
     return plans
 
 
-def measure_rate(spec: StudySpec, seconds: float = 3.0) -> float:
+def measure_rate(spec: StudySpec, seconds: float = 3.0, settings: dict[str, Any] | None = None) -> float:
     """Summed env steps per second of one trial (``seeds_per_trial`` seeds) of the study's base config at
-    p = 1, measured on this machine with the learner a trial uses (no Ray), evaluations included.
+    p = 1 (with ``settings`` over it), measured on this machine with the learner a trial uses (no Ray),
+    evaluations included.
 
     The first update (set-up and the first evaluation) is left out of the timing; the training rate is
     then measured for about ``seconds`` without evaluations, and the measured cost of one evaluation of
@@ -142,7 +143,7 @@ def measure_rate(spec: StudySpec, seconds: float = 3.0) -> float:
 
     torch.set_num_threads(spec.cpus_per_trial)
     with threadpool_limits(limits=spec.cpus_per_trial, user_api="blas"):
-        configs = trial_configs({**spec.base_params(), "total_steps": 10**12,
+        configs = trial_configs({**spec.base_params(), **(settings or {}), "total_steps": 10**12,
                                  "seeds": list(range(spec.seeds_per_trial))})
         learner = make_learner(configs)
         learner.train_iteration()
@@ -159,24 +160,86 @@ def measure_rate(spec: StudySpec, seconds: float = 3.0) -> float:
     return 1.0 / per_step
 
 
+@dataclass(frozen=True)
+class RateModel:
+    """Seconds per env step of a trial as a + b x config_cost (stages.config_cost: width and epochs), from
+    the rates measured at the base settings and at the tune space's costliest configuration; without a
+    swept width or epochs (or equal costs) every configuration takes the base's time."""
+
+    base: dict[str, Any]
+    a: float
+    b: float
+
+    def seconds_per_step(self, settings: dict[str, Any] | None = None) -> float:
+        from study.stages import config_cost
+
+        return self.a + self.b * config_cost({**self.base, **(settings or {})})
+
+
+def tune_configurations(spec: StudySpec) -> list[dict[str, Any]]:
+    """The tune space's configurations of width and epochs (those swept), every combination; [{}] when it
+    sweeps neither."""
+    import itertools
+
+    from study.stages import COST_KEYS
+
+    t = spec.tune
+    swept = [k for k in COST_KEYS if t is not None and k in t.space and t.space[k].kind == "choice"]
+    return [dict(zip(swept, values)) for values in itertools.product(*(t.space[k].values for k in swept))]
+
+
+def rate_model(spec: StudySpec) -> tuple[RateModel, float, dict[str, Any]]:
+    """(the model, the base rate, the costliest tune configuration of width and epochs)."""
+    from study.stages import config_cost
+
+    base = spec.base_config().to_dict()
+    rate = measure_rate(spec)
+    configurations = sorted(tune_configurations(spec), key=lambda c: config_cost({**base, **c}))
+    costliest = configurations[-1]
+    # The second point: the costliest configuration, or the cheapest where the base is the costliest.
+    other = costliest if config_cost({**base, **costliest}) > config_cost(base) else configurations[0]
+    here, there = config_cost(base), config_cost({**base, **other})
+    if not other or here == there:
+        return RateModel(base, 1.0 / rate, 0.0), rate, costliest
+    slope = (1.0 / measure_rate(spec, settings=other) - 1.0 / rate) / (there - here)
+    slope = max(0.0, slope)  # a noisy measurement must not make a costlier configuration cheaper
+    return RateModel(base, 1.0 / rate - slope * here, slope), rate, costliest
+
+
 def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> None:
-    """Wall-time estimate per stage from a short measured rate: env steps / (rate x trials at once)."""
+    """Wall-time estimate per stage from short measured rates: the tune stage's configurations each at
+    their own modelled rate (:class:`RateModel`), the threshold stage at the base settings and, when the
+    tune stage can choose another width or epochs, at its costliest configuration as the upper end."""
     from study.progress import duration_text
 
-    rate = measure_rate(spec)
+    model, rate, costliest = rate_model(spec)
     slots = max(1, num_cpus // spec.cpus_per_trial)
     print(f"  rough estimate: one trial of {spec.seeds_per_trial} seed(s) trains {spec.env_id} at {rate:,.0f} "
           f"env steps/s here (3 s alone after its first update, p = 1, early training, evaluations included); "
           f"{slots} trial(s) at a time on {num_cpus} CPUs")
+    print(f"    rate model: seconds per env step = {model.a:.4g} + {model.b:.4g} x (update_epochs + 1) x d_model^2")
+    upper = 1.0
+    if model.b > 0 and model.seconds_per_step(costliest) > model.seconds_per_step() * 1.05:
+        upper = model.seconds_per_step(costliest) / model.seconds_per_step()
+        print(f"    at the tune space's costliest configuration ({', '.join(f'{k} {v}' for k, v in costliest.items())}) "
+              f"{1 / model.seconds_per_step(costliest):,.0f} env steps/s: the threshold stage runs up to "
+              f"{upper:.1f}x longer if the tune stage chooses it")
+    configurations = tune_configurations(spec)
     total = first_wave = 0.0
     for p in plans:
-        seconds = p.max_env_steps / (rate * min(slots, p.trials))
+        if p.stage == "tune":
+            # Every configuration's share of the trials, each at its own rate.
+            per_step = sum(model.seconds_per_step(c) for c in configurations) / len(configurations)
+            seconds = p.max_env_steps * per_step / min(slots, p.trials)
+        else:
+            seconds = p.max_env_steps * model.seconds_per_step() / min(slots, p.trials)
         total += seconds
         if p.stage == "threshold" and spec.threshold and spec.threshold.seeds.looks > 1:
-            wave = p.seed_runs * p.budget_steps / (rate * min(slots, p.trials))
+            wave = p.seed_runs * p.budget_steps * model.seconds_per_step() / min(slots, p.trials)
             first_wave += wave
-            print(f"    stage threshold: about {duration_text(wave)} for the first wave, "
-                  f"{duration_text(seconds)} at most (if every wave runs for every p)")
+            span = f"{duration_text(wave)}" + (f" to {duration_text(wave * upper)}" if upper > 1.05 else "")
+            print(f"    stage threshold: about {span} for the first wave, "
+                  f"{duration_text(seconds)} at most with the base settings (if every wave runs for every p)")
             continue
         first_wave += seconds
         bound = " at most (ASHA stops weak trials earlier)" if p.stage == "tune" else ""
@@ -186,18 +249,21 @@ def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> No
               "most, plus Ray start-up and Tune's overhead (a few %)")
     else:
         print(f"    whole study: about {duration_text(total)}, plus Ray start-up and Tune's overhead (a few %)")
-    print_correction(plans, rate, slots)
+    print_correction(plans, model, slots, configurations)
 
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 """The committed studies whose records hold their dry run's estimate beside the real times."""
 
 
-def print_correction(plans: list[StagePlan], rate: float, slots: int, results: Path = RESULTS) -> None:
+def print_correction(plans: list[StagePlan], model: RateModel, slots: int,
+                     configurations: list[dict[str, Any]] | None = None, results: Path = RESULTS,
+                     chosen: dict[str, Any] | None = None) -> None:
     """The estimate corrected by the median real / estimate ratio of the committed default studies
     (study.results.estimate_ratios): the short measurement leaves out what grows later in training
-    (longer evaluation episodes), trials slowing each other down, the tune space's larger settings and
-    Tune's own work, and they add up to more than the 25% a rough estimate may miss."""
+    (longer evaluation episodes), trials slowing each other down and Tune's own work, which add up to
+    more than the 25% a rough estimate may miss. The threshold stage is corrected at the base settings
+    (``chosen``: the settings it will run)."""
     from study.progress import duration_text
     from study.results import estimate_ratios
 
@@ -206,11 +272,15 @@ def print_correction(plans: list[StagePlan], rate: float, slots: int, results: P
         return
     factors = {k: statistics.median(r for _, r in v) for k, v in ratios.items() if v}
     seen = "; ".join(f"{k.replace('_', ' ')} " + ", ".join(f"{n} {r:.2f}" for n, r in v) for k, v in ratios.items() if v)
+    configurations = configurations or [{}]
     corrected = 0.0
     for p in plans:
-        factor = factors.get("tune" if p.stage == "tune" else "first_wave", max(factors.values()))
-        steps = p.max_env_steps if p.stage == "tune" else p.seed_runs * p.budget_steps
-        corrected += factor * steps / (rate * min(slots, p.trials))
+        if p.stage == "tune":
+            per_step = sum(model.seconds_per_step(c) for c in configurations) / len(configurations)
+            corrected += factors.get("tune", max(factors.values())) * p.max_env_steps * per_step / min(slots, p.trials)
+        else:
+            corrected += (factors.get("first_wave", max(factors.values())) * p.seed_runs * p.budget_steps
+                          * model.seconds_per_step(chosen) / min(slots, p.trials))
     print(f"    corrected by the real / estimate ratios of the committed studies ({seen}; results/*/record.md): "
           f"the whole study with its first wave about {duration_text(corrected)}")
 

@@ -60,29 +60,40 @@ def test_the_tables_are_those_the_committed_files_give() -> None:
         assert text.split(R.BEGIN, 1)[1].split(R.END, 1)[0].strip() == expected.strip(), path
 
 
-def record(name: str, tune: float, first_wave: float, status: str = "finished") -> dict:
-    return {"experiment": name, "dry_run": {"tune_s": 100.0, "first_wave_s": 200.0},
+def record(name: str, tune: float, first_wave: float, status: str = "finished", model: bool = True) -> dict:
+    dry = {"tune_s": 100.0, "first_wave_s": 200.0} | ({"model": [1e-5, 1e-10]} if model else {})
+    return {"experiment": name, "dry_run": dry,
             "stages": [{"stage": "tune", "status": status, "wall_time_s": tune},
                        {"stage": "threshold", "status": status,
                         "waves": [{"wave": 1, "status": status, "wall_time_s": first_wave}]}]}
 
 
 def test_the_dry_run_is_corrected_by_the_committed_real_over_estimate_ratios(tmp_path: Path, capsys) -> None:
-    from study.run import StagePlan, print_correction
+    from study.run import RateModel, StagePlan, print_correction
 
     for name, rec in (("a", record("a", 150.0, 300.0)), ("b", record("b", 250.0, 500.0)),
-                      ("c", record("c", 900.0, 900.0, status="running"))):  # an unfinished stage does not count
+                      ("c", record("c", 900.0, 900.0, status="running")),  # an unfinished stage does not count
+                      ("d", record("d", 1000.0, 400.0, model=False))):  # an unmodelled tune estimate neither
         (tmp_path / name).mkdir()
         (tmp_path / name / "record.json").write_text(json.dumps(rec))
     ratios = R.estimate_ratios(tmp_path)
-    assert ratios == {"tune": [("a", 1.5), ("b", 2.5)], "first_wave": [("a", 1.5), ("b", 2.5)]}
+    assert ratios == {"tune": [("a", 1.5), ("b", 2.5)], "first_wave": [("a", 1.5), ("b", 2.5), ("d", 2.0)]}
     plans = [StagePlan("tune", 4, 20, 1000, 20_000, []), StagePlan("threshold", 8, 40, 1000, 160_000, [])]
-    print_correction(plans, rate=100.0, slots=2, results=tmp_path)
+    flat = RateModel({}, 1 / 100, 0.0)  # 100 env steps/s whatever the settings
+    print_correction(plans, flat, slots=2, results=tmp_path)
     # Median factor 2 on 20k and on the first wave's 40k env steps, at 100 steps/s on 2 slots: 600 s.
     out = capsys.readouterr().out
     assert "tune a 1.50, b 2.50" in out and "about 10 min" in out
-    print_correction(plans, rate=100.0, slots=2, results=tmp_path / "none")
+    print_correction(plans, flat, slots=2, results=tmp_path / "none")
     assert capsys.readouterr().out == ""
+
+
+def test_the_rate_model_prices_width_and_epochs() -> None:
+    from study.run import RateModel
+
+    model = RateModel({"d_model": 128, "update_epochs": 1}, a=1e-5, b=1e-10)
+    assert model.seconds_per_step() == pytest.approx(1e-5 + 1e-10 * 2 * 128**2)
+    assert model.seconds_per_step({"d_model": 256, "update_epochs": 4}) == pytest.approx(1e-5 + 1e-10 * 5 * 256**2)
 
 
 def test_a_study_over_two_sessions_is_recorded_with_both_and_its_dry_run(tmp_path: Path) -> None:
@@ -103,9 +114,13 @@ def test_a_study_over_two_sessions_is_recorded_with_both_and_its_dry_run(tmp_pat
     dry = tmp_path / "dry_run.txt"
     dry.write_text("measured 2026-12-20T09:59:00Z, load 0.5 0.4 0.3\n"
                    "    stage tune: about 44 min at most (ASHA stops weak trials earlier)\n"
-                   "    stage threshold: about 1.5 h for the first wave, 5.8 h at most (if every wave runs)\n")
+                   "  rough estimate: one trial of 5 seed(s) trains Hopper-v5 at 6,890 env steps/s here (...); "
+                   "2 trial(s) at a time on 2 CPUs\n"
+                   "    rate model: seconds per env step = 2.5e-05 + 2.1e-10 x (update_epochs + 1) x d_model^2\n"
+                   "    stage threshold: about 1.5 h to 2 h for the first wave, 5.8 h at most (if every wave runs)\n")
     parsed = R.read_dry_run(dry)
     assert parsed["tune_s"] == 44 * 60 and parsed["first_wave_s"] == 1.5 * 3600
+    assert parsed["model"] == [2.5e-05, 2.1e-10] and parsed["slots"] == 2
     assert R.read_log(tmp_path / "none.txt") == {"sessions": []} and R.read_load(tmp_path / "none") is None
     assert R.main(["collect", "pong", "--work", str(tmp_path)]) == 2
     assert R.main(["collect", "hopper", "--work", str(tmp_path)]) == 2  # no store there: says how to run it

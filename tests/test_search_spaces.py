@@ -124,7 +124,11 @@ def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> No
     assert "rough estimate: one trial of 5 seed(s) trains Hopper-v5 at" in result.stdout
     assert "whole study: about" in result.stdout
     # The committed studies' real / estimate ratios correct it (results/*/record.json).
-    assert "corrected by the real / estimate ratios of the committed studies (tune cartpole" in result.stdout
+    assert "corrected by the real / estimate ratios of the committed studies (" in result.stdout
+    # Each tune configuration at its own modelled rate; the threshold stage up to the costliest one's.
+    assert "rate model: seconds per env step = " in result.stdout
+    # Hopper's base (the paper's 10 epochs, d_model 128) is its space's costliest: no longer threshold stage.
+    assert "costliest configuration" not in result.stdout
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
 
 
