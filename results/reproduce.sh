@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs the five default studies one after another, each in its own MLflow store and Tune folder under
 # $WORK (default ./results-work), resuming any that an earlier run left unfinished, and logs every line
-# with a UTC time stamp (the record's wave times come from these lines) plus the load average each minute.
+# with a UTC time stamp (the record's wave times come from these lines) plus the load average each minute;
+# before a study's first start it saves the dry run's estimate (dry_run.txt) that its record compares with.
 #
 #   nice -n 19 results/reproduce.sh [ENV ...]          # default: all five, cheapest first
 #   python -m study.results collect ENV                 # then: archive, report and record into results/ENV
@@ -20,6 +21,11 @@ for env in "${ENVS[@]}"; do
   [ -e "$dir/DONE" ] && { echo "$env: done already ($dir/DONE)"; continue; }
   resume=()
   [ -d "$dir/ray_results/$env" ] && resume=(--resume)
+  if [ ${#resume[@]} -eq 0 ]; then  # the estimate the record compares the real times with
+    { echo "measured $(date -u +%FT%TZ), load $(cut -d' ' -f1-3 /proc/loadavg)"
+      RAY_AUTH_MODE=disabled "$PY" -m study.run "search_spaces/$env.py" --dry-run 2>&1 | grep -v "settotalmass\|^$"
+    } > "$dir/dry_run.txt"
+  fi
   (while sleep 60; do echo "load $(cut -d' ' -f1-3 /proc/loadavg)"; done) | stamp >> "$dir/load.log" &
   watcher=$!
   echo "command: $PY -m study.run search_spaces/$env.py --tracking-uri sqlite:///$dir/mlflow.db --storage-path $dir/ray_results ${resume[*]}" | stamp >> "$dir/log.txt"
