@@ -13,13 +13,8 @@ Everything else is the default of study/spec.py: the preset's budget for the thr
 per tune trial), the default p grid (1.0 ... 0.5), 5 seeds per trial, and threshold seeds in waves of 5 up
 to 20 where the answer is still open.
 
-The mechanism controls run beside subsample at p = 0.75 (the paper's claim) and 0.5: ``steps_matched``
-(every transition, the optimizer steps of subsample at that p) and ``resampled`` (subsample's minibatches,
-drawn afresh from all transitions every epoch). They tell a drop that comes from fewer gradient steps from
-one that comes from the dropped data; they are read beside the compared arm, never judged, and add 4 cells
-to the first wave's 8 (1.5 x its env steps), and again in a later wave that reopens 0.75 or 0.5.
-The gradient diagnostics (lag cosines, noise scales, design effect: the mechanism beside p*) are on, every
-4th update, which keeps their cost to about a quarter of what diagnosing every update costs.
+The mechanism controls (steps_matched, resampled at p = 0.75 and 0.5) and the gradient diagnostics (every
+4th update) are those of every default file: search_spaces/__init__.py says why and what they cost.
 """
 
 STUDY = {
