@@ -21,6 +21,17 @@ for env in "${ENVS[@]}"; do
   [ -e "$dir/DONE" ] && { echo "$env: done already ($dir/DONE)"; continue; }
   resume=()
   [ -d "$dir/ray_results/$env" ] && resume=(--resume)
+  # A fresh WORK (another machine or session) continues from what results/ holds: a collected study
+  # that is complete is skipped; an unfinished one is imported and resumed from its MLflow record alone,
+  # with the logs of its earlier sessions.
+  if [ ! -e "$dir/mlflow.db" ] && [ -f "results/$env/archive/manifest.json" ]; then
+    if "$PY" -c "import json, sys; sys.exit(0 if json.load(open('results/$env/record.json'))['complete'] else 1)"; then
+      echo "$env: complete in results/$env"; touch "$dir/DONE"; continue
+    fi
+    "$PY" -m study.archive import "results/$env/archive" --tracking-uri "sqlite:///$dir/mlflow.db" || exit 1
+    cp results/"$env"/run/* "$dir"/ 2>/dev/null
+    resume=(--resume)
+  fi
   if [ ${#resume[@]} -eq 0 ]; then  # the estimate the record compares the real times with
     { echo "measured $(date -u +%FT%TZ), load $(cut -d' ' -f1-3 /proc/loadavg)"
       RAY_AUTH_MODE=disabled "$PY" -m study.run "search_spaces/$env.py" --dry-run 2>&1 | grep -v "settotalmass\|^$"

@@ -4,7 +4,7 @@
     python -m study.results table [--results results]
 
 ``collect`` turns the study that ``results/reproduce.sh`` ran for ENV (its MLflow store and log under
-``WORK/ENV``) into ``results/ENV/``: the archive (``python -m study.archive``), the report made from that
+``WORK/ENV``) into ``results/ENV/``: the run's log, load log and dry run (``run/``), the archive (``python -m study.archive``), the report made from that
 archive alone (``python -m study.report --archive``: report.md, summary.json, the plots), the tune stage's
 best_config.json, and record.json / record.md: the commands and git commits, the machine, each stage's and
 wave's wall time, env steps and seed runs, the seeds per p, the load average while it ran and the dry
@@ -337,6 +337,12 @@ def collect(env: str, work: Path, results: Path) -> Path:
     for path in manifest["study"].get("best_config", []):
         shutil.copyfile(out / "archive" / "files" / path, out / "best_config.json")
     record = study_record(out / "archive", summary, source / "log.txt", source / "load.log", source / "dry_run.txt")
+    # The run's own text files, so that a later session on a fresh WORK keeps its history (reproduce.sh
+    # copies them back before it resumes the study from the archive).
+    (out / "run").mkdir(exist_ok=True)
+    for name in ("log.txt", "load.log", "dry_run.txt"):
+        if (source / name).is_file():
+            shutil.copyfile(source / name, out / "run" / name)
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
     (out / "record.md").write_text(record_markdown(record))
     return out
