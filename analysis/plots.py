@@ -112,7 +112,7 @@ def plot_curves(env: EnvResult, runs: Mapping[RunKey, SeedRun], path: Path, leve
             ax.tick_params(labelbottom=True)
             ax.set_xlabel("env_steps")
     axes.flat[0].legend(fontsize=7)
-    fig.suptitle(f"{env.env_id}: seed mean with {level:.0%} t band; shaded: learning window (blue), "
+    fig.suptitle(f"{env.env_id}: seed mean with {level * 100:g}% t band; shaded: learning window (blue), "
                  "tail window (grey)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)

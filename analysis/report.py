@@ -253,7 +253,7 @@ def mechanism_at_baseline(env: EnvResult, mech: Mechanism, level: float) -> list
     seeds = max(s.seeds for s in at.values())
     lines = ["### Mechanism at p = 1 (not judged)", "",
              f"Beside p* = {env.p_star:g} and each metric's own threshold ({per_metric_text(env)}). Tail window, "
-             f"seed mean [{level:.0%} t interval] over {seeds} seed(s); noise scales and the design effect "
+             f"seed mean [{level * 100:g}% t interval] over {seeds} seed(s); noise scales and the design effect "
              "as ratios of tail means (every update counted).", ""]
     if lags:
         lines += ["Mean cosine of single-transition policy gradients k rollout steps apart (the paper's "
@@ -281,7 +281,7 @@ def mechanism_lines(env: EnvResult, mech: Mechanism, level: float) -> list[str]:
     present = [m for m in PER_P_METRICS if any(m in row for row in mech.per_p.values())]
     if present:
         lines += ["### Mechanism inputs per p (not judged)", "",
-                  f"Tail window, seed mean [{level:.0%} t interval]; noise scales and the design effect as ratios "
+                  f"Tail window, seed mean [{level * 100:g}% t interval]; noise scales and the design effect as ratios "
                   "of tail means."
                   + (f" `{KL}` is the paper's in-update estimate, which depends on the number of optimizer steps "
                      f"(the kl criteria judge `{env.kl_estimate}`)." if KL in present else ""), "",
@@ -292,7 +292,7 @@ def mechanism_lines(env: EnvResult, mech: Mechanism, level: float) -> list[str]:
     if mech.arms:
         names_ = sorted({n for row in mech.arms.values() for n in row} - {"subsample"})
         lines += ["### Control arms", "",
-                  f"Final return per seed (as in the analysis), seed mean [{level:.0%} t interval] (seeds). "
+                  f"Final return per seed (as in the analysis), seed mean [{level * 100:g}% t interval] (seeds). "
                   "subsample vs resampled: data reuse across epochs; resampled vs steps_matched: minibatch size "
                   "(docs/method.md).", "",
                   "| p | subsample | " + " | ".join(names_) + " |", "|---|---|" + "---|" * len(names_)]
