@@ -479,8 +479,19 @@ def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) ->
     found = (f"p* = {p_star:g}, in {_interval(env)}" if p_star < 1 else
              "no p < 1 is shown equivalent on every metric (p* = 1)")
     unfinished = "" if record["complete"] else " The study is unfinished; these verdicts are of the seeds run so far."
+    at1 = env.get("mechanism", {}).get("at_p1", {})
+    mech = ""
+    if "grad_cosine_lag1" in at1 and "grad_cosine_random_pairs" in at1:
+        mech = (f" At p = 1 the gradients of neighbouring transitions have a mean cosine of "
+                f"{_stat(at1['grad_cosine_lag1'])} against {_stat(at1['grad_cosine_random_pairs'])} for random "
+                f"pairs" + (f", and the design effect is {_stat(at1['grad_design_effect'])}"
+                            if "grad_design_effect" in at1 else "") + ".")
+    arms = env.get("mechanism", {}).get("arms", {}).get(PAPER_P, {})
+    if "steps_matched" in arms and "resampled" in arms:
+        mech += (f" Final return at p = 0.75: subsample {_stat(arms.get('subsample'), 3)}, steps_matched "
+                 f"{_stat(arms['steps_matched'], 3)}, resampled {_stat(arms['resampled'], 3)}.")
     return (f"**{env_id}.** The paper: p = 0.75 agrees with vanilla PPO on every stability metric. The study: "
-            f"{found}; at p = 0.75, {said}. Open p: {_open(env)}.{unfinished}")
+            f"{found}; at p = 0.75, {said}. Open p: {_open(env)}.{mech}{unfinished}")
 
 
 def _replace(text: str, block: str) -> str:
