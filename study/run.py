@@ -249,7 +249,7 @@ def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> No
               "most, plus Ray start-up and Tune's overhead (a few %)")
     else:
         print(f"    whole study: about {duration_text(total)}, plus Ray start-up and Tune's overhead (a few %)")
-    print_correction(plans, model, slots, configurations)
+    print_correction(plans, model, slots, configurations, name=spec.name)
 
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -258,9 +258,9 @@ RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 def print_correction(plans: list[StagePlan], model: RateModel, slots: int,
                      configurations: list[dict[str, Any]] | None = None, results: Path = RESULTS,
-                     chosen: dict[str, Any] | None = None) -> None:
-    """The estimate corrected by the median real / estimate ratio of the committed default studies
-    (study.results.estimate_ratios): the short measurement leaves out what grows later in training
+                     chosen: dict[str, Any] | None = None, name: str | None = None) -> None:
+    """The estimate corrected by the real / estimate ratio of the committed default studies
+    (study.results.estimate_ratios): the study ``name``'s own where it has one, else their median: the short measurement leaves out what grows later in training
     (longer evaluation episodes), trials slowing each other down and Tune's own work, which add up to
     more than the 25% a rough estimate may miss. The threshold stage is corrected at the base settings
     (``chosen``: the settings it will run)."""
@@ -270,7 +270,9 @@ def print_correction(plans: list[StagePlan], model: RateModel, slots: int,
     ratios = estimate_ratios(results) if results.is_dir() else {}
     if not any(ratios.values()):
         return
-    factors = {k: statistics.median(r for _, r in v) for k, v in ratios.items() if v}
+    # The study's own earlier ratio where it has one (the error differs between environments: CartPole's
+    # short episodes grow to 500-step evaluations, a costlier choice weighs on Acrobot), else the median.
+    factors = {k: dict(v).get(name, statistics.median(r for _, r in v)) for k, v in ratios.items() if v}
     seen = "; ".join(f"{k.replace('_', ' ')} " + ", ".join(f"{n} {r:.2f}" for n, r in v) for k, v in ratios.items() if v)
     configurations = configurations or [{}]
     corrected = 0.0

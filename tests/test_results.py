@@ -84,6 +84,9 @@ def test_the_dry_run_is_corrected_by_the_committed_real_over_estimate_ratios(tmp
     # Median factor 2 on 20k and on the first wave's 40k env steps, at 100 steps/s on 2 slots: 600 s.
     out = capsys.readouterr().out
     assert "tune a 1.50, b 2.50" in out and "about 10 min" in out
+    # The study's own ratio where it has one: b's 2.5 on both stages, 750 s.
+    print_correction(plans, flat, slots=2, results=tmp_path, name="b")
+    assert "about 12 min" in capsys.readouterr().out
     print_correction(plans, flat, slots=2, results=tmp_path / "none")
     assert capsys.readouterr().out == ""
 
