@@ -77,6 +77,8 @@ class RunRecord:
     params: Mapping[str, str]
     metrics: frozenset[str]
     """The metric keys the run logged."""
+    status: str = "FINISHED"
+    """The run's MLflow status (RUNNING while its trial trains)."""
 
 
 class RunSource:
@@ -119,7 +121,7 @@ def find_experiment(client: MlflowClient, name: str | None) -> Experiment:
 
 def _record(run: Run) -> RunRecord:
     return RunRecord(run.info.run_id, run.info.start_time or 0, run.data.tags, run.data.params,
-                     frozenset(run.data.metrics))
+                     frozenset(run.data.metrics), run.info.status)
 
 
 class MlflowRunSource(RunSource):
@@ -165,7 +167,8 @@ def load_runs(source: RunSource, stage_run_id: str | None = None) -> LoadedRuns:
     ``stage_run_id``: only the runs nested under that threshold stage run; None: those of
     :func:`analysed_stage` (so that a stage run afresh is not mixed with an earlier one), else every
     threshold trial run (stores written before stage runs). A missing
-    ``trial_status`` tag counts as completed (stores written before the tag). If one (env, p, seed) of an
+    ``trial_status`` tag counts as completed (stores written before the tag), unless the run is still
+RUNNING (its trial is training: left out and listed). If one (env, p, seed) of an
     arm appears twice, the later run is kept.
     """
     notes: list[str] = []
@@ -202,6 +205,10 @@ def load_runs(source: RunSource, stage_run_id: str | None = None) -> LoadedRuns:
             continue
         status = tags.get(names.TAG_TRIAL_STATUS, names.STATUS_COMPLETED)
         where = f"env {key.env_id!r} {method} p={key.p:g} seed={key.seed} (run {run_id})"
+        if names.TAG_TRIAL_STATUS not in tags and run.status == "RUNNING":
+            # Its trial is still training (a study looked at mid-wave): its histories stop part-way.
+            left_out.append(f"{where}: still running (no trial_status yet)")
+            continue
         if status not in USED_STATUSES:
             why = "" if status in LEFT_OUT_STATUSES else f" (not one of {', '.join(USED_STATUSES)})"
             left_out.append(f"{where}: trial_status {status!r}{why}")

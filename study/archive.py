@@ -495,8 +495,8 @@ class ArchiveRunSource(RunSource):
         for run_id, key in self._points:
             logged.setdefault(run_id, set()).add(key)
         self.runs = [RunRecord(r["run_id"], int(r["start_time"] or 0), tags.get(r["run_id"], {}),
-                                params.get(r["run_id"], {}), frozenset(logged.get(r["run_id"], ())))
-                      for r in tables["runs"]]
+                               params.get(r["run_id"], {}), frozenset(logged.get(r["run_id"], ())), r["status"])
+                     for r in tables["runs"]]
 
     runs: list[RunRecord]
     """Every run of the archive."""

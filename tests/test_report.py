@@ -414,3 +414,25 @@ def test_a_report_by_hand_uses_the_settings_the_stage_run_recorded(
     assert AnalysisSettings.from_params(settings.to_params()) == settings
     with pytest.raises(ValueError, match=r"analysis params cannot be read: .*unknown margin 'kll'"):
         AnalysisSettings.from_params({names.PARAM_MARGINS: '{"kll": 2}'})
+
+
+def test_a_seed_run_still_training_is_left_out_not_read_as_complete(tmp_path: Path) -> None:
+    """A study looked at mid-wave: a run with no trial_status yet and MLflow status RUNNING stops part-way;
+    counting it as complete (what a missing tag means for stores written before the tag) would judge a
+    truncated run."""
+    from analysis.loader import load_threshold_runs
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id, stage_id = log_threshold_study(client, tmp_path, "midwave", (1.0, 0.9), n_seeds=3)
+    rng = np.random.default_rng(1)
+    running = log_trial(client, exp_id, stage_id, 0.9, 3, _histories(rng, 0.9), method="subsample",
+                        trial_id="busy", status=None)
+    client.update_run(running, status="RUNNING")  # as a trial that is still training leaves it
+    log_trial(client, exp_id, stage_id, 0.9, 4, _histories(rng, 0.9), method="subsample",
+              trial_id="old", status=None)  # finished, from before the tag: counts as completed
+    loaded = load_threshold_runs(client, client.get_experiment(exp_id), stage_id)
+    assert len(loaded.runs) == 3 + 3 + 1 and all(k.seed != 3 or k.p != 0.9 for k in loaded.runs)
+    assert [w for w in loaded.left_out if "still running" in w] == [
+        f"env '{ENV}' subsample p=0.9 seed=3 (run {running}): still running (no trial_status yet)"]
+    assert any(k.p == 0.9 and k.seed == 4 for k in loaded.runs)
