@@ -327,10 +327,14 @@ def collect(env: str, work: Path, results: Path) -> Path:
     fresh.rename(out / "archive")
     for old in (*out.glob("*.png"), out / "report.md", out / "summary.json", out / "best_config.json"):
         old.unlink(missing_ok=True)
+    from study import names as N
+    from study.archive import ArchiveRunSource
+
     manifest = json.loads((out / "archive" / "manifest.json").read_text())
-    threshold_runs = sum(s.get("seed_runs") or 0 for s in manifest["study"]["stages"] if s["stage"] == "threshold")
+    finished = [r for r in ArchiveRunSource(out / "archive").trial_runs(None)
+                if r.status != "RUNNING" or N.TAG_TRIAL_STATUS in r.tags]
     summary: dict[str, Any] = {"envs": {}}
-    if threshold_runs:  # else the study is still in its tune stage: the archive and the record only
+    if finished:  # else no threshold seed run has ended yet: the archive and the record only
         if report_main(["--archive", str(out / "archive"), "--out", str(out)]) != 0:
             raise ResultsError(f"the report of {env} from its archive failed (above)")
         summary = json.loads((out / "summary.json").read_text())

@@ -26,9 +26,9 @@ def test_every_collected_study_is_a_default_study_with_all_its_files() -> None:
         env_id = R.ENVS[name]
         record = json.loads((folder / "record.json").read_text())
         assert (folder / "record.md").is_file()
-        if not (folder / "summary.json").is_file():  # collected during its tune stage: no threshold run yet
+        if not (folder / "summary.json").is_file():  # collected before any threshold seed run ended
             assert not record["complete"] and all(
-                s["stage"] == "tune" or s["seed_runs"] == 0 for s in record["stages"])
+                s["stage"] == "tune" or s["finished_seed_runs"] == 0 for s in record["stages"])
             continue
         for file in ("report.md", "best_config.json", f"{env_id}_curves.png", f"{env_id}_verdicts.png"):
             assert (folder / file).is_file(), folder / file
