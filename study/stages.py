@@ -878,6 +878,14 @@ def seed_run_complete(client: Any, run: Any) -> bool:
     return status != N.STATUS_COMPLETED or max(steps) >= total
 
 
+def end_if_running(client: Any, run: Any) -> None:
+    """End a complete seed run that MLflow still shows RUNNING: the driver was killed between its
+    trial_status tag and the end of the run, and nothing else would end it."""
+    if run.info.status == "RUNNING":
+        diverged = run.data.tags.get(N.TAG_TRIAL_STATUS) == N.STATUS_DIVERGED
+        client.set_terminated(run.info.run_id, "FAILED" if diverged else "FINISHED")
+
+
 def _stage_seed_runs(ctx: Context, stage: str, stage_run_id: str) -> tuple[Any, list[Any]]:
     from mlflow.tracking import MlflowClient
 
@@ -911,6 +919,7 @@ def missing_threshold_trials(ctx: Context, run: StageState, ps: Sequence[float],
             continue
         if seed_run_complete(client, r) and key not in complete:
             complete.add(key)
+            end_if_running(client, r)
         else:
             client.delete_run(r.info.run_id)
     todo: dict[tuple[int, ...], list[dict[str, Any]]] = {}
@@ -953,6 +962,8 @@ def recovered_tune_trials(ctx: Context, run: StageState, delete_incomplete: bool
     out = []
     for trial_id, seed_runs in by_trial.items():
         if len(seed_runs) == ctx.spec.seeds_per_trial and all(seed_run_complete(client, r) for r in seed_runs):
+            for r in seed_runs:
+                end_if_running(client, r)
             params = seed_runs[0].data.params
             config = {**ctx.spec.base_params(), "total_steps": t.budget_steps, "seeds": tune_seeds(ctx.spec),
                       "stop_on_divergence": True, **{k: _typed(d, params[k]) for k, d in t.space.items() if k in params}}
