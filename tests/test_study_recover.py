@@ -89,8 +89,9 @@ def test_resume_from_mlflow_alone_and_from_an_imported_archive(tmp_path: Path) -
     assert "recovered from MLflow" in result.stdout and "[tune] finished before" in result.stdout
     assert_complete(first)
     after = histories(uri)
-    for name, history in done.items():  # complete seed runs were not run again: same run, same history
-        assert after[name] == history, name
+    for name, (run_id, _, status, history) in done.items():  # complete seed runs were not run again: same
+        # run, same history; one the kill caught between its trial_status tag and its end is now ended.
+        assert after[name] == (run_id, "FINISHED", status, history), name
 
     # A fresh folder and store: import the archive taken after the kill, then --resume to the end.
     second = tmp_path / "second"
