@@ -175,6 +175,10 @@ class RateModel:
 
         return self.a + self.b * config_cost({**self.base, **(settings or {})})
 
+    def mean_seconds_per_step(self, configurations: list[dict[str, Any]]) -> float:
+        """A tune stage's seconds per env step: each configuration's share of the trials at its own rate."""
+        return sum(self.seconds_per_step(c) for c in configurations) / len(configurations)
+
 
 def tune_configurations(spec: StudySpec) -> list[dict[str, Any]]:
     """The tune space's configurations of width and epochs (those swept), every combination; [{}] when it
@@ -228,9 +232,7 @@ def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> No
     total = first_wave = 0.0
     for p in plans:
         if p.stage == "tune":
-            # Every configuration's share of the trials, each at its own rate.
-            per_step = sum(model.seconds_per_step(c) for c in configurations) / len(configurations)
-            seconds = p.max_env_steps * per_step / min(slots, p.trials)
+            seconds = p.max_env_steps * model.mean_seconds_per_step(configurations) / min(slots, p.trials)
         else:
             seconds = p.max_env_steps * model.seconds_per_step() / min(slots, p.trials)
         total += seconds
@@ -258,12 +260,11 @@ RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 def print_correction(plans: list[StagePlan], model: RateModel, slots: int,
                      configurations: list[dict[str, Any]] | None = None, results: Path = RESULTS,
-                     chosen: dict[str, Any] | None = None, name: str | None = None) -> None:
+                     name: str | None = None) -> None:
     """The estimate corrected by the real / estimate ratio of the committed default studies
     (study.results.estimate_ratios): the study ``name``'s own where it has one, else their median: the short measurement leaves out what grows later in training
     (longer evaluation episodes), trials slowing each other down and Tune's own work, which add up to
-    more than the 25% a rough estimate may miss. The threshold stage is corrected at the base settings
-    (``chosen``: the settings it will run)."""
+    more than the 25% a rough estimate may miss. The threshold stage is corrected at the base settings."""
     from study.progress import duration_text
     from study.results import estimate_ratios
 
@@ -278,11 +279,11 @@ def print_correction(plans: list[StagePlan], model: RateModel, slots: int,
     corrected = 0.0
     for p in plans:
         if p.stage == "tune":
-            per_step = sum(model.seconds_per_step(c) for c in configurations) / len(configurations)
-            corrected += factors.get("tune", max(factors.values())) * p.max_env_steps * per_step / min(slots, p.trials)
+            corrected += (factors.get("tune", max(factors.values())) * p.max_env_steps
+                          * model.mean_seconds_per_step(configurations) / min(slots, p.trials))
         else:
             corrected += (factors.get("first_wave", max(factors.values())) * p.seed_runs * p.budget_steps
-                          * model.seconds_per_step(chosen) / min(slots, p.trials))
+                          * model.seconds_per_step() / min(slots, p.trials))
     print(f"    corrected by the real / estimate ratios of the committed studies ({seen}; results/*/record.md): "
           f"the whole study with its first wave about {duration_text(corrected)}")
 
