@@ -20,8 +20,12 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m study.run search_spaces/demo/cartpole_quick.py
 
+# Two workers, one test file each at a time (a file's module fixtures run once): most tests wait on Ray
+# starts, subprocesses and sqlite, so two of them share the 2-core CI machine well (about 10 min, not 16).
+TEST_WORKERS ?= 2
+
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 clean:
 	rm -rf $(VENV) runs ray_results mlruns mlflow.db .pytest_cache

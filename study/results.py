@@ -478,7 +478,8 @@ def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) ->
     for m in METRICS:
         if m in at:
             groups.setdefault(at[m]["verdict"], []).append(m)
-    said = "; ".join(f"{v}: {', '.join(ms)}" for v, ms in groups.items()) or "p = 0.75 not run"
+    said = ("at p = 0.75, " + "; ".join(f"{v}: {', '.join(ms)}" for v, ms in groups.items()) if groups
+            else "p = 0.75 has not run yet")
     p_star = env["p_star"]
     found = (f"p* = {p_star:g}, in {_interval(env)}" if p_star < 1 else
              "no p < 1 is shown equivalent on every metric (p* = 1)")
@@ -495,7 +496,7 @@ def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) ->
         mech += (f" Final return at p = 0.75: subsample {_stat(arms.get('subsample'), 3)}, steps_matched "
                  f"{_stat(arms['steps_matched'], 3)}, resampled {_stat(arms['resampled'], 3)}.")
     return (f"**{env_id}.** The paper: p = 0.75 agrees with vanilla PPO on every stability metric. The study: "
-            f"{found}; at p = 0.75, {said}. Open p: {_open(env)}.{mech}{unfinished}")
+            f"{found}; {said}. Open p: {_open(env)}.{mech}{unfinished}")
 
 
 def _replace(text: str, block: str) -> str:
