@@ -419,6 +419,20 @@ def _arm(mech: Mapping[str, Any], p: str) -> str:
     return " / ".join(_stat(row.get(a), 3) for a in ("subsample", "steps_matched", "resampled"))
 
 
+def _would_take(path: Path) -> str:
+    """What a study not yet run would take, from its committed dry run: '; dry run: about X with the first
+    wave (corrected by the committed studies), Y at most' (empty without one)."""
+    if not path.is_file():
+        return ""
+    text = path.read_text()
+    whole = re.search(r"whole study: about (.+?) with the first wave, (.+?) at most", text)
+    corrected = re.search(r"the whole study with its first wave about (.+)$", text, re.M)
+    if whole is None:
+        return ""
+    first = f"{corrected.group(1).strip()} (corrected)" if corrected else whole.group(1)
+    return f"; dry run: about {first} with the first wave, {whole.group(2)} at most"
+
+
 def tables(results: Path) -> tuple[str, str]:
     """(results/README.md's generated block, README.md's short block)."""
     rows, mech_rows, arm_rows, short, paragraphs = [], [], [], [], []
@@ -426,7 +440,7 @@ def tables(results: Path) -> tuple[str, str]:
     for name, env_id in ENVS.items():
         folder = results / name
         if not (folder / "summary.json").is_file():
-            state = "not run yet"
+            state = "not run yet" + _would_take(folder / "run" / "dry_run.txt")
             if (folder / "record.json").is_file():
                 record = json.loads((folder / "record.json").read_text())
                 state = "running: " + ", ".join(f"{s['stage']} {s['status']} ({s['finished_seed_runs']} seed runs)"

@@ -127,3 +127,16 @@ def test_a_study_over_two_sessions_is_recorded_with_both_and_its_dry_run(tmp_pat
     assert R.read_log(tmp_path / "none.txt") == {"sessions": []} and R.read_load(tmp_path / "none") is None
     assert R.main(["collect", "pong", "--work", str(tmp_path)]) == 2
     assert R.main(["collect", "hopper", "--work", str(tmp_path)]) == 2  # no store there: says how to run it
+
+
+def test_a_study_not_run_yet_says_what_its_dry_run_says_it_would_take(tmp_path: Path) -> None:
+    (tmp_path / "hopper" / "run").mkdir(parents=True)
+    (tmp_path / "hopper" / "run" / "dry_run.txt").write_text(
+        "    whole study: about 2.1 h with the first wave, 9.7 h at most, plus Ray start-up\n"
+        "    corrected by the real / estimate ratios of the committed studies (first wave cartpole 1.52; "
+        "results/*/record.md): the whole study with its first wave about 3.4 h\n")
+    block, short = R.tables(tmp_path)
+    hopper = next(ln for ln in block.splitlines() if ln.startswith("| Hopper-v5"))
+    assert "not run yet; dry run: about 3.4 h (corrected) with the first wave, 9.7 h at most" in hopper
+    assert "| HalfCheetah-v5 | not run yet |" in block  # no dry run: nothing claimed
+    assert "3.4 h (corrected)" in short
