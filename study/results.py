@@ -40,6 +40,11 @@ METRICS = ("kl", "entropy", "explained_variance", "value_bias", "critic_loss", "
 SHORT = {"kl": "kl", "entropy": "ent", "explained_variance": "ev", "value_bias": "vb", "critic_loss": "cl",
          "eval_return": "ret"}
 PAPER_P = "0.75"
+# The p values the paper ran per environment besides vanilla (its hyperparameter tables; curves only, 5
+# seeds). On the MuJoCo pair it also lowered epochs and width with p; the default studies keep the p = 1
+# settings at every p, so a verdict there is about p alone.
+PAPER_TRIED = {"CartPole-v1": ("0.75",), "Acrobot-v1": ("0.8", "0.65"), "LunarLander-v3": ("0.75", "0.65"),
+               "HalfCheetah-v5": ("0.85", "0.75", "0.65"), "Hopper-v5": ("0.85", "0.75", "0.65")}
 STAMP = re.compile(r"^(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ) (.*)$")
 
 
@@ -485,15 +490,27 @@ def tables(results: Path) -> tuple[str, str]:
     return block, short_block
 
 
-def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) -> str:
-    """What the paper claimed and what the study found for one environment, in the verdicts' words only."""
-    at = env["verdicts"].get(PAPER_P, {})
+def _said(env: Mapping[str, Any], p: str) -> str:
+    """'At p = X, equivalent: kl, ...; inconclusive: ...' in the verdicts' words (or that p has not run)."""
+    at = env["verdicts"].get(p, {})
     groups: dict[str, list[str]] = {}
     for m in METRICS:
         if m in at:
             groups.setdefault(at[m]["verdict"], []).append(m)
-    said = ("at p = 0.75, " + "; ".join(f"{v}: {', '.join(ms)}" for v, ms in groups.items()) if groups
-            else "p = 0.75 has not run yet")
+    if not groups:
+        return f"No seed run at p = {p} has finished yet"
+    return f"At p = {p}, " + "; ".join(f"{v}: {', '.join(ms)}" for v, ms in groups.items())
+
+
+def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) -> str:
+    """What the paper claimed and what the study found for one environment, in the verdicts' words only."""
+    tried = PAPER_TRIED.get(env_id, (PAPER_P,))
+    claim = ("The paper: p = 0.75 is the lowest p at which every stability metric agrees with vanilla PPO; on "
+             f"{env_id} it ran p = {' and '.join((', '.join(tried[:-1]), tried[-1])) if len(tried) > 1 else tried[0]}"
+             " (curves only, 5 seeds"
+             + (", fewer epochs and a narrower network at lower p" if env_id in ("HalfCheetah-v5", "Hopper-v5")
+                else "") + ").")
+    said = ". ".join(_said(env, p) for p in sorted(set((PAPER_P, *tried)), key=float, reverse=True))
     p_star = env["p_star"]
     found = (f"p* = {p_star:g}, in {_interval(env)}" if p_star < 1 else
              "no p < 1 is shown equivalent on every metric (p* = 1)")
@@ -509,8 +526,8 @@ def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) ->
     if "steps_matched" in arms and "resampled" in arms:
         mech += (f" Final return at p = 0.75: subsample {_stat(arms.get('subsample'), 3)}, steps_matched "
                  f"{_stat(arms['steps_matched'], 3)}, resampled {_stat(arms['resampled'], 3)}.")
-    return (f"**{env_id}.** The paper: p = 0.75 agrees with vanilla PPO on every stability metric. The study: "
-            f"{found}; {said}. Open p: {_open(env)}.{mech}{unfinished}")
+    return (f"**{env_id}.** {claim} The study (every p at the p = 1 settings): {found}. {said}. "
+            f"Open p: {_open(env)}.{mech}{unfinished}")
 
 
 def _replace(text: str, block: str) -> str:

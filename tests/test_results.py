@@ -140,3 +140,15 @@ def test_a_study_not_run_yet_says_what_its_dry_run_says_it_would_take(tmp_path: 
     assert "not run yet; dry run: about 3.4 h (corrected) with the first wave, 9.7 h at most" in hopper
     assert "| HalfCheetah-v5 | not run yet |" in block  # no dry run: nothing claimed
     assert "3.4 h (corrected)" in short
+
+
+def test_each_paragraph_names_the_p_the_paper_ran_there_and_the_verdicts_at_each() -> None:
+    summary = json.loads((RESULTS / "acrobot" / "summary.json").read_text())
+    record = json.loads((RESULTS / "acrobot" / "record.json").read_text())
+    env = summary["envs"]["Acrobot-v1"]
+    text = R.paragraph("Acrobot-v1", env, record)
+    assert "on Acrobot-v1 it ran p = 0.8 and 0.65" in text
+    for p in ("0.8", "0.75", "0.65"):  # the paper's p values and 0.75, each with its six verdicts
+        said = text.split(f"At p = {p}, ", 1)[1].split(". ", 1)[0]
+        assert sorted(m for part in said.split("; ") for m in part.split(": ", 1)[1].split(", ")) == sorted(R.METRICS)
+        assert env["verdicts"][p]["eval_return"]["verdict"] + ": eval_return" in said
