@@ -30,7 +30,7 @@ from typing import Any
 
 from study import names as N
 from study.preflight import is_uri
-from study.spec import StudySpec, TuneStageSpec, steps_text
+from study.spec import THRESHOLD_ARMS, StudySpec, TuneStageSpec, steps_text
 from study.state import FAILED, FINISHED, RUNNING, StageState, StudyState, Wave, fingerprint, study_folder
 from trainables.trial_config import p_key, resolve_config, updates_per_report
 
@@ -896,10 +896,13 @@ def _stage_seed_runs(ctx: Context, stage: str, stage_run_id: str) -> tuple[Any, 
 
 
 def _run_cell(run: Any) -> str:
+    """The cell a threshold seed run belongs to, from its tags: every control arm (``THRESHOLD_ARMS`` but
+    subsample) is its own cell, as ``ThresholdSpec.cells`` names it."""
     tags = run.data.tags
     cell = {"subsample_fraction": float(tags.get(N.TAG_P, "1"))}
-    if tags.get(N.TAG_METHOD) == "steps_matched":
-        cell["method"] = "steps_matched"
+    method = tags.get(N.TAG_METHOD)
+    if method in THRESHOLD_ARMS and method != "subsample":
+        cell["method"] = method
     return cell_name(cell)
 
 

@@ -168,3 +168,45 @@ def test_the_tune_grid_starts_its_costliest_configurations_and_a_tie_goes_to_the
     # A better score still beats a cheaper configuration.
     results[0].metrics["score"] = 500.5
     assert S.best_per_p(results, ("d_model", "update_epochs"))["1"]["settings"]["d_model"] == 256
+
+
+ARMS_STUDY = """
+STUDY = {
+    "name": "cells", "env_id": "CartPole-v1", "seeds_per_trial": 2,
+    "threshold": {"p_grid": [1.0, 0.75], "seeds": [0, 1], "budget_steps": 2800,
+                  "arms": ["subsample", "steps_matched", "resampled"], "arm_p_grid": [0.75]},
+}
+"""
+
+
+def test_a_recovered_wave_finds_each_control_arm_under_its_own_cell(tmp_path: Path) -> None:
+    """Every (cell, seed) complete but one resampled seed: only that one is to run again, and no complete
+    run is deleted (a resampled run read as the subsample cell made it a duplicate, deleted one of the two
+    and ran the resampled cell again, over and over)."""
+    spec = load(tmp_path, ARMS_STUDY)
+    ctx = study_context(spec, tmp_path, resume=True)
+    client = MlflowClient(ctx.tracking_uri)
+    stage = client.create_run(ctx.experiment_id, tags={N.TAG_ROLE: N.ROLE_STAGE, N.TAG_STAGE: N.STAGE_THRESHOLD})
+    cells = spec.threshold.cells([1.0, 0.75])
+    assert len(cells) == 4  # p = 1, p = 0.75 and its two controls
+    made = []
+    for cell in cells:
+        for seed in (0, 1):
+            method = cell.get("method") or ("vanilla" if cell["subsample_fraction"] == 1 else "subsample")
+            complete = not (method == "resampled" and seed == 1)
+            run = client.create_run(ctx.experiment_id, tags={
+                N.TAG_ROLE: N.ROLE_TRIAL, N.TAG_STAGE: N.STAGE_THRESHOLD, N.TAG_PARENT: stage.info.run_id,
+                N.TAG_P: f"{cell['subsample_fraction']:g}", N.TAG_METHOD: method, N.TAG_SEED: str(seed),
+                **({N.TAG_TRIAL_STATUS: N.STATUS_COMPLETED} if complete else {})})
+            client.log_param(run.info.run_id, "rollout_steps", 1400)
+            client.log_param(run.info.run_id, "total_steps", 2800)
+            for step in (1400, 2800) if complete else (1400,):
+                client.log_metric(run.info.run_id, "env_steps", step, step=step)
+            client.set_terminated(run.info.run_id, "FINISHED" if complete else "KILLED")
+            made.append((run.info.run_id, complete))
+    state = StageState(status=RUNNING, fingerprint="", plan={}, mlflow_run_id=stage.info.run_id)
+    todo = S.missing_threshold_trials(ctx, state, [1.0, 0.75], [0, 1])
+    assert todo == [{"cells": [{"subsample_fraction": 0.75, "method": "resampled"}], "seeds": [1]}]
+    lifecycle = {run_id: client.get_run(run_id).info.lifecycle_stage for run_id, _ in made}
+    assert [lifecycle[r] for r, complete in made if complete] == ["active"] * 7
+    assert [lifecycle[r] for r, complete in made if not complete] == ["deleted"]  # the incomplete one only
