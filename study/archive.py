@@ -20,7 +20,9 @@ checks every table (columns, types, nulls, run ids, key and value limits, links 
 file (path inside the archive, allowed kind, size, SHA-256) before it writes anything; a bad archive is
 refused with one ``error:`` line and the store is left as it was. An import is idempotent: each
 imported run carries its source run id (tag ``archive.source_run_id``) and is marked complete
-(``archive.complete``) last, so a second import adds nothing and an interrupted one is completed.
+(``archive.complete``) last, so a second import adds nothing and an interrupted one is completed. An
+export names an imported run by its source run id (without those two tags), so a study continued after
+an import exports to an archive that imports again like the first.
 
 ``study.report --archive DIR`` reports from an archive's tables directly (:class:`ArchiveRunSource`, no
 store: a whole study's archive in seconds, where an import writes about 8k metric points a second).
@@ -119,29 +121,39 @@ def export_archive(tracking_uri: str, experiment: str, out: Path) -> dict[str, A
         raise ArchiveError(f"{out} is not empty; give a new folder for the archive")
     (out / "files").mkdir(parents=True, exist_ok=True)
     runs = search_all(client, exp.experiment_id, order_by=["attributes.start_time ASC"])
+    # A run imported from an archive is exported under its source run id, with the import's own tags left
+    # out: an archive of a study continued after an import names its runs as the first archive did, so it
+    # imports again (into a fresh store, or as nothing new into either store it came through). An import
+    # cut short (no complete tag) is left out.
+    partial = [r for r in runs if TAG_SOURCE in r.data.tags and r.data.tags.get(TAG_COMPLETE) != "true"]
+    for run in partial:
+        print(f"note: run {run.info.run_id}: an import cut short, left out", file=sys.stderr)
+    runs = [r for r in runs if r not in partial]
+    aid = {r.info.run_id: r.data.tags.get(TAG_SOURCE, r.info.run_id) for r in runs}
     rows: dict[str, list[dict[str, Any]]] = {name: [] for name in TABLES}
     files: list[dict[str, Any]] = []
     columns: dict[str, list[Any]] = {c: [] for c, _, _ in TABLES["metrics"]}  # columnar: millions of points
     for run in runs:
-        run_id = run.info.run_id
+        store_id, run_id = run.info.run_id, aid[run.info.run_id]
         rows["runs"].append({"run_id": run_id, "run_name": run.info.run_name, "status": run.info.status,
                              "start_time": run.info.start_time, "end_time": run.info.end_time})
         rows["params"] += [{"run_id": run_id, "key": k, "value": v} for k, v in run.data.params.items()]
-        rows["tags"] += [{"run_id": run_id, "key": k, "value": v} for k, v in run.data.tags.items()]
+        rows["tags"] += [{"run_id": run_id, "key": k, "value": aid.get(v, v) if k == PARENT else v}
+                         for k, v in run.data.tags.items() if k not in (TAG_SOURCE, TAG_COMPLETE)]
         for key in run.data.metrics:
-            history = client.get_metric_history(run_id, key)
+            history = client.get_metric_history(store_id, key)
             columns["run_id"] += [run_id] * len(history)
             columns["key"] += [key] * len(history)
             columns["step"] += [int(m.step) for m in history]
             columns["value"] += [float(m.value) for m in history]
             columns["timestamp"] += [int(m.timestamp) for m in history]
-        for artifact in _artifacts(client, run_id):
+        for artifact in _artifacts(client, store_id):
             if Path(artifact).suffix.lower() not in FILE_KINDS:
-                print(f"note: run {run_id}: artifact {artifact} left out (not a data file)", file=sys.stderr)
+                print(f"note: run {store_id}: artifact {artifact} left out (not a data file)", file=sys.stderr)
                 continue
             target = out / "files" / run_id / artifact
             target.parent.mkdir(parents=True, exist_ok=True)
-            local = Path(client.download_artifacts(run_id, artifact, str(target.parent)))
+            local = Path(client.download_artifacts(store_id, artifact, str(target.parent)))
             if local != target:  # MLflow puts a file at dst/<its base name>
                 local.replace(target)
             files.append({"run_id": run_id, "path": artifact, "size": target.stat().st_size,

@@ -91,6 +91,27 @@ def test_export_import_twice_and_report_from_the_archive(study: Path, tmp_path: 
     # Importing into the store the archive came from adds nothing either.
     assert A.import_archive(archive, original) == {"imported": 0, "skipped": len(source)}
 
+    # The study continued in the fresh store (one new run under an imported stage run), exported again: the
+    # imported runs keep their source ids and lose the import's tags, so the second archive imports into a
+    # new store, adds only the new run to the first store, and nothing to the store it came from.
+    stage = next(r for r in imported if r.data.tags.get(N.TAG_ROLE) == N.ROLE_STAGE)
+    new = fresh.create_run(stage.info.experiment_id, run_name="continued",
+                           tags={N.TAG_PARENT: stage.info.run_id, "note": "after the import"})
+    fresh.set_terminated(new.info.run_id)
+    second = tmp_path / "second-archive"
+    assert A.main(["export", "--experiment", "arch", "--out", str(second), "--tracking-uri", target]) == 0
+    _, tables = A.read_archive(second)
+    assert {r["run_id"] for r in tables["runs"]} == {r.info.run_id for r in source} | {new.info.run_id}
+    assert not [t for t in tables["tags"] if t["key"].startswith("archive.")]
+    parent = {t["run_id"]: t["value"] for t in tables["tags"] if t["key"] == N.TAG_PARENT}
+    assert parent[new.info.run_id] == stage.data.tags[A.TAG_SOURCE]  # the stage run's id in the first store
+    assert A.import_archive(second, target) == {"imported": 0, "skipped": len(source) + 1}
+    assert A.import_archive(second, original) == {"imported": 1, "skipped": len(source)}
+    added = next(r for r in all_runs(original, "arch") if r.info.run_name == "continued")
+    assert added.data.tags[N.TAG_PARENT] == stage.data.tags[A.TAG_SOURCE]
+    third = f"sqlite:///{tmp_path / 'third.db'}"
+    assert A.import_archive(second, third) == {"imported": len(source) + 1, "skipped": 0}
+
     out = tmp_path / "report"
     assert report_main(["--archive", str(archive), "--out", str(out)]) == 0
     assert (json.loads((out / "summary.json").read_text())
