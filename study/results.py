@@ -180,13 +180,24 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
         steps, values = source.history(run_id, "env_steps")
         return float(values.max()) if values.size else 0.0
 
+    logged = read_log(log) if log is not None else {"sessions": []}
+    windows = [(_time(s["start"]), _time(s["end"])) for s in logged["sessions"]]
+
+    def within(start_ms: float, end_ms: float) -> float:
+        """Seconds of [start, end] that fall inside the logged sessions (a study continued in a later
+        session does not count the time between them); all of it without a log."""
+        start, end = start_ms / 1000, end_ms / 1000
+        if not windows:
+            return end - start
+        return sum(max(0.0, min(end, b) - max(start, a)) for a, b in windows)
+
     def span(ids: Sequence[str]) -> dict[str, Any]:
         starts = [runs[i]["start_time"] for i in ids if runs[i]["start_time"]]
         ends = [runs[i]["end_time"] for i in ids if runs[i]["end_time"] and not math.isnan(runs[i]["end_time"])]
         finished = sum(1 for i in ids if runs[i]["status"] != "RUNNING")
-        wall = (max(ends) - min(starts)) / 1000 if starts and ends else None
+        wall = within(min(starts), max(ends)) if starts and ends else None
         # Core-seconds the trials used: a trial holds one core and trains seeds_per_trial seed runs together.
-        busy = sum((runs[i]["end_time"] - runs[i]["start_time"]) / 1000 for i in ids
+        busy = sum(within(runs[i]["start_time"], runs[i]["end_time"]) for i in ids
                    if runs[i]["start_time"] and runs[i]["end_time"] and not math.isnan(runs[i]["end_time"]))
         idle = None if not wall else round(max(0.0, 1 - busy / per_trial / (wall * cores)), 3)
         return {"seed_runs": len(ids), "finished_seed_runs": finished,
@@ -222,7 +233,7 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
         "experiment": manifest["experiment"]["name"],
         "env_id": next(iter(summary["envs"]), None) or ENVS.get(manifest["experiment"]["name"]),
         "study_file": f"search_spaces/{manifest['experiment']['name']}.py",
-        **(read_log(log) if log is not None else {"sessions": []}),
+        **logged,
         "machine": _machine(),
         "packages": manifest.get("package_versions", {}),
         "stages": stages,

@@ -152,3 +152,21 @@ def test_each_paragraph_names_the_p_the_paper_ran_there_and_the_verdicts_at_each
         said = text.split(f"At p = {p}, ", 1)[1].split(". ", 1)[0]
         assert sorted(m for part in said.split("; ") for m in part.split(": ", 1)[1].split(", ")) == sorted(R.METRICS)
         assert env["verdicts"][p]["eval_return"]["verdict"] + ": eval_return" in said
+
+
+@pytest.mark.parametrize("name", COLLECTED)
+def test_the_committed_record_is_rebuilt_from_its_archive_and_logs(name: str) -> None:
+    """record.json is the data's (the machine aside), and a stage's or wave's wall time counts only the
+    sessions' time: a study continued two days later does not count the days between."""
+    folder = RESULTS / name
+    committed = json.loads((folder / "record.json").read_text())
+    summary = (json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file()
+               else {"envs": {}})
+    run = folder / "run"
+    rebuilt = R.study_record(folder / "archive", summary, run / "log.txt", run / "load.log", run / "dry_run.txt")
+    assert {k: v for k, v in rebuilt.items() if k != "machine"} == {
+        k: v for k, v in committed.items() if k != "machine"}
+    total = committed["wall_time_s"]
+    for stage in committed["stages"]:
+        for part in (stage, *stage.get("waves", [])):
+            assert part["wall_time_s"] is None or part["wall_time_s"] <= total + 1, (stage["stage"], part)
