@@ -485,8 +485,9 @@ def tables(results: Path) -> tuple[str, str]:
         paragraphs.append(paragraph(env_id, env, record))
     legend = ("Verdicts at p = 0.75: = equivalent, ≠ different (Holm), ? inconclusive, … insufficient, n/d not "
               "decidable; kl (kl_after), ent entropy, ev explained_variance, vb value_bias, cl critic_loss, ret "
-              "eval_return. Intervals are (largest p shown different, p*]. Open p: verdicts more seeds can change, "
-              "with the most seeds per side that a criterion there needs (design figure).")
+              "eval_return. Intervals are (largest p shown different, p*]. Open p: the p whose verdict more seeds can "
+              "change so that p* moves, with the baseline p = 1 that every comparison shares, and the most seeds "
+              "per side that a criterion there needs (design figure); the shipped studies stop at 20 seeds per p.")
     block = "\n".join([
         "| env | p* (all metrics) | interval | each metric's own p* | at p = 0.75 | seeds per p | open p | cost |",
         "|---|---|---|---|---|---|---|---|", *rows, "", legend, "",
