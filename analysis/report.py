@@ -83,14 +83,12 @@ def _fmt(x: float | None) -> str:
 
 
 def interval_text(env: EnvResult) -> str:
-    """Where the threshold lies, in words that match what is controlled."""
-    if env.p_star >= BASELINE_P:
-        upper = "no p < 1 shown equivalent"
-    else:
-        upper = f"p* = {env.p_star:g}"
-    if env.p_different is None:
-        return f"{upper}; no p shown different (Holm)"
-    return f"({env.p_different:g}, {env.p_star:g}]: {upper}, p = {env.p_different:g} shown different (Holm)"
+    """Where the threshold lies, ``(p_different, p*]``, and why, in words that match what is controlled."""
+    lower = "-" if env.p_different is None else f"{env.p_different:g}"
+    why = ["no p < 1 shown equivalent"] if env.p_star >= BASELINE_P else []
+    why.append("no p shown different (Holm)" if env.p_different is None
+               else f"p = {env.p_different:g} shown different (Holm)")
+    return f"({lower}, {env.p_star:g}]: {', '.join(why)}"
 
 
 def per_metric_text(env: EnvResult) -> str:
@@ -346,7 +344,8 @@ def render_markdown(
                  f"; return range {env.facts.return_range[0]:g} to {env.facts.return_range[1]:g} (ceiling guard on)")
         opened = open_p(env)
         lines += [f"## {env.env_id}", "",
-                  f"- p* = {env.p_star:g}; {interval_text(env)} (paper: {env.paper_p_star:g}); {env.stop_reason}",
+                  f"- p* = {env.p_star:g}, the threshold in {interval_text(env)}; the paper's p* {env.paper_p_star:g}; "
+                  f"stop: {env.stop_reason}",
                   "- p shown different without adjustment: "
                   + ("none" if env.p_different_unadjusted is None else f"largest {env.p_different_unadjusted:g}")
                   + f" (Holm family: {env.holm_family} tests)",

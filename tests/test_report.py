@@ -175,7 +175,7 @@ def test_report_finds_the_known_p_star(study_report: tuple[ReportResult, list[st
     assert env.n_seeds == {1.0: 5, 0.9: 5, 0.8: 5, 0.7: 5, 0.65: 5, 0.5: 6}  # extra runs were not read
     assert env.facts == ENV_FACTS[ENV]
     text = result.report_path.read_text()
-    assert re.search(r"^\| CartPole-v1 \| 0\.7 \| \(0\.65, 0\.7\]: p\* = 0\.7, p = 0\.65 shown different \(Holm\) "
+    assert re.search(r"^\| CartPole-v1 \| 0\.7 \| \(0\.65, 0\.7\]: p = 0\.65 shown different \(Holm\) "
                      r"\| kl [\d.]+, entropy 0\.7, [^|]* \| p = 0\.65: entropy level_tail different[^|]* \| 0\.75 \|$",
                      text, re.M), text[:2000]
     assert re.search(r"^\| 0\.65 \| entropy \| level_tail \(deciding\) \| different \(Holm\) \|", text, re.M)
@@ -276,7 +276,7 @@ def test_analysis_run_is_nested_holds_p_star_and_the_files(
     assert run.data.tags[names.TAG_STAGE] == names.STAGE_THRESHOLD
     assert run.data.tags[names.TAG_PARENT] == store[2]  # the stage run whose trials it analysed
     assert run.data.tags["p_star"] == "0.7" and run.data.metrics["p_star"] == 0.7
-    assert "| CartPole-v1 | 0.7 | (0.65, 0.7]: p* = 0.7, p = 0.65 shown different (Holm) |" in run.data.tags[names.TAG_NOTE]
+    assert "| CartPole-v1 | 0.7 | (0.65, 0.7]: p = 0.65 shown different (Holm) |" in run.data.tags[names.TAG_NOTE]
     assert run.info.run_name == "analysis" and run.info.status == "FINISHED"
     artifacts = {a.path for a in client.list_artifacts(result.analysis_run_id)}
     assert artifacts == {"report.md", "summary.json", "CartPole-v1_curves.png", "CartPole-v1_verdicts.png"}
@@ -343,7 +343,7 @@ def test_two_seeds_warn_and_still_write_an_insufficient_report(
     assert main(["--tracking-uri", uri]) == 0  # the only experiment with threshold runs; default --out
     captured = capsys.readouterr()
     assert "warning: env 'CartPole-v1': a verdict needs >= 3 seeds per side (p=1: 2, p=0.75: 2 seed(s))" in captured.err
-    summary_row = (r"^CartPole-v1\s+1\s+no p < 1 shown equivalent; no p shown different \(Holm\)\s+kl 1, .*"
+    summary_row = (r"^CartPole-v1\s+1\s+\(-, 1\]: no p < 1 shown equivalent, no p shown different \(Holm\)\s+kl 1, .*"
                    r"p = 0\.75: \w+ \w+ insufficient .*\s+0\.75$")
     assert re.search(summary_row, captured.out, re.M), captured.out
     out = tmp_path / "reports" / "few"
