@@ -116,6 +116,9 @@ def read_dry_run(path: Path) -> dict[str, Any] | None:
             m = re.search(r"= ([-\d.e+]+) \+ ([-\d.e+]+) x", ln)
             if m:
                 out["model"] = [float(m.group(1)), float(m.group(2))]
+        m = re.search(r"^first wave (\d+) seed runs", ln)
+        if m:
+            out["first_wave_seed_runs"] = int(m.group(1))
         m = re.search(r"(\d+) trial\(s\) at a time", ln)
         if m:
             out["slots"] = int(m.group(1))
@@ -125,7 +128,8 @@ def read_dry_run(path: Path) -> dict[str, Any] | None:
 def first_wave_at_chosen(dry: Mapping[str, Any], source: Any, wave: Mapping[str, Any]) -> float | None:
     """The dry run's rate model (a + b x cost) applied to the first wave as it ran, at the settings the tune
     stage chose (from a p = 1 seed run's params): the estimate the real first wave is compared with, so
-    that the ratio measures the estimate's error and not the tune stage's choice."""
+    that the ratio measures the estimate's error and not the tune stage's choice. The whole wave as the dry
+    run planned it, so that a wave still running is not priced at the seed runs it has started."""
     from study import names as N
     from study.stages import config_cost
 
@@ -141,9 +145,10 @@ def first_wave_at_chosen(dry: Mapping[str, Any], source: Any, wave: Mapping[str,
     cost = config_cost({k: float(params[k]) for k in ("d_model", "update_epochs") if k in params})
     per_trial = int(stage.params.get("seeds_per_trial", 1))
     budget = float(stage.params.get("budget_steps", 0))
-    trials = -(-wave["seed_runs"] // per_trial)
+    seed_runs = dry.get("first_wave_seed_runs", wave["seed_runs"])
+    trials = -(-seed_runs // per_trial)
     a, b = dry["model"]
-    return wave["seed_runs"] * budget * (a + b * cost) / min(dry.get("slots", 1), trials)
+    return seed_runs * budget * (a + b * cost) / min(dry.get("slots", 1), trials)
 
 
 def _machine() -> dict[str, Any]:

@@ -12,6 +12,7 @@ import pytest
 
 from analysis.report import main as report_main
 from study import results as R
+from study.archive import ArchiveRunSource
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
@@ -170,3 +171,19 @@ def test_the_committed_record_is_rebuilt_from_its_archive_and_logs(name: str) ->
     for stage in committed["stages"]:
         for part in (stage, *stage.get("waves", [])):
             assert part["wall_time_s"] is None or part["wall_time_s"] <= total + 1, (stage["stage"], part)
+
+
+@pytest.mark.parametrize("name", [n for n in COLLECTED if (RESULTS / n / "run" / "dry_run.txt").is_file()])
+def test_the_first_wave_is_priced_whole_while_it_runs(name: str) -> None:
+    """The rate model's estimate of the first wave at the chosen settings is the wave the dry run planned
+    (60 seed runs), not the part of it that had started when the study was collected."""
+    folder = RESULTS / name
+    dry = R.read_dry_run(folder / "run" / "dry_run.txt")
+    source = ArchiveRunSource(folder / "archive")
+    assert dry["first_wave_seed_runs"] == 60
+    started = R.first_wave_at_chosen(dry, source, {"seed_runs": 10, "status": "running"})
+    if started is None:  # no threshold seed run at p = 1 in the archive yet
+        return
+    assert started == R.first_wave_at_chosen(dry, source, {"seed_runs": 60, "status": "finished"})
+    a, b = dry["model"]
+    assert started > 60 * 1e5 * a / dry["slots"]  # the budget is at least 100k env steps per seed run
