@@ -400,7 +400,11 @@ def estimate_ratios(results: Path) -> dict[str, list[tuple[str, float]]]:
 # -- table ----------------------------------------------------------------------------------------------
 
 def _fmt(x: float | None, digits: int = 3) -> str:
-    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}g}"
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    if abs(x) >= 10 ** digits:  # a return in the thousands as a whole number, not 3.6e+03
+        return f"{x:.0f}"
+    return f"{x:.{digits}g}"
 
 
 def _stat(stat: Mapping[str, Any] | None, digits: int = 2) -> str:

@@ -187,3 +187,10 @@ def test_the_first_wave_is_priced_whole_while_it_runs(name: str) -> None:
     assert started == R.first_wave_at_chosen(dry, source, {"seed_runs": 60, "status": "finished"})
     a, b = dry["model"]
     assert started > 60 * 1e5 * a / dry["slots"]  # the budget is at least 100k env steps per seed run
+
+
+def test_a_return_in_the_thousands_is_written_whole() -> None:
+    """HalfCheetah-v5's returns read 3.6e+03 [1.9e+03, 5.3e+03] in the arms table."""
+    assert R._stat({"mean": 3598.4, "ci": [1897.6, 5299.2]}, 3) == "3598 [1898, 5299]"
+    assert R._stat({"mean": 0.05575, "ci": [-0.000033, 214.2]}, 2) == "0.056 [-3.3e-05, 214]"
+    assert R._fmt(-81.94) == "-81.9" and R._fmt(None) == "-"
