@@ -125,10 +125,10 @@ def export_archive(tracking_uri: str, experiment: str, out: Path) -> dict[str, A
     # out: an archive of a study continued after an import names its runs as the first archive did, so it
     # imports again (into a fresh store, or as nothing new into either store it came through). An import
     # cut short (no complete tag) is left out.
-    partial = [r for r in runs if TAG_SOURCE in r.data.tags and r.data.tags.get(TAG_COMPLETE) != "true"]
-    for run in partial:
-        print(f"note: run {run.info.run_id}: an import cut short, left out", file=sys.stderr)
-    runs = [r for r in runs if r not in partial]
+    partial = {r.info.run_id for r in runs if TAG_SOURCE in r.data.tags and r.data.tags.get(TAG_COMPLETE) != "true"}
+    for run_id in sorted(partial):
+        print(f"note: run {run_id}: an import cut short, left out", file=sys.stderr)
+    runs = [r for r in runs if r.info.run_id not in partial]
     aid = {r.info.run_id: r.data.tags.get(TAG_SOURCE, r.info.run_id) for r in runs}
     rows: dict[str, list[dict[str, Any]]] = {name: [] for name in TABLES}
     files: list[dict[str, Any]] = []

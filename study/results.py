@@ -45,6 +45,7 @@ PAPER_P = "0.75"
 # settings at every p, so a verdict there is about p alone.
 PAPER_TRIED = {"CartPole-v1": ("0.75",), "Acrobot-v1": ("0.8", "0.65"), "LunarLander-v3": ("0.75", "0.65"),
                "HalfCheetah-v5": ("0.85", "0.75", "0.65"), "Hopper-v5": ("0.85", "0.75", "0.65")}
+PAPER_LOWERED_SETTINGS = ("HalfCheetah-v5", "Hopper-v5")
 STAMP = re.compile(r"^(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ) (.*)$")
 
 
@@ -447,9 +448,10 @@ def _arm(mech: Mapping[str, Any], p: str) -> str:
 def _would_take(path: Path) -> str:
     """What a study not yet run would take, from its committed dry run: '; dry run: about X with the first
     wave (corrected by the committed studies), Y at most' (empty without one)."""
-    if not path.is_file():
+    dry = read_dry_run(path)
+    if dry is None:
         return ""
-    text = path.read_text()
+    text = "\n".join(dry["text"])
     whole = re.search(r"whole study: about (.+?) with the first wave, (.+?) at most", text)
     corrected = re.search(r"the whole study with its first wave about (.+)$", text, re.M)
     if whole is None:
@@ -526,11 +528,11 @@ def _said(env: Mapping[str, Any], p: str) -> str:
 def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) -> str:
     """What the paper claimed and what the study found for one environment, in the verdicts' words only."""
     tried = PAPER_TRIED.get(env_id, (PAPER_P,))
+    ran = tried[0] if len(tried) == 1 else ", ".join(tried[:-1]) + " and " + tried[-1]
     claim = ("The paper: p = 0.75 is the lowest p at which every stability metric agrees with vanilla PPO; on "
-             f"{env_id} it ran p = {' and '.join((', '.join(tried[:-1]), tried[-1])) if len(tried) > 1 else tried[0]}"
-             " (curves only, 5 seeds"
-             + (", fewer epochs and a narrower network at lower p" if env_id in ("HalfCheetah-v5", "Hopper-v5")
-                else "") + ").")
+             f"{env_id} it ran p = {ran} (curves only, 5 seeds"
+             + (", fewer epochs and a narrower network at lower p" if env_id in PAPER_LOWERED_SETTINGS else "")
+             + ").")
     said = ". ".join(_said(env, p) for p in sorted(set((PAPER_P, *tried)), key=float, reverse=True))
     p_star = env["p_star"]
     found = (f"p* = {p_star:g}, in {_interval(env)}" if p_star < 1 else
