@@ -40,6 +40,8 @@ METRICS = ("kl", "entropy", "explained_variance", "value_bias", "critic_loss", "
 SHORT = {"kl": "kl", "entropy": "ent", "explained_variance": "ev", "value_bias": "vb", "critic_loss": "cl",
          "eval_return": "ret"}
 PAPER_P = "0.75"
+SAID_ORDER = ("equivalent", "different", "inconclusive", "insufficient", "not decidable")
+"""The order a paragraph names the verdicts at one p in, whichever metric comes first."""
 # The p values the paper ran per environment besides vanilla (its hyperparameter tables; curves only, 5
 # seeds). On the MuJoCo pair it also lowered epochs and width with p; the default studies keep the p = 1
 # settings at every p, so a verdict there is about p alone.
@@ -522,7 +524,8 @@ def _said(env: Mapping[str, Any], p: str) -> str:
             groups.setdefault(at[m]["verdict"], []).append(m)
     if not groups:
         return f"No seed run at p = {p} has finished yet"
-    return f"At p = {p}, " + "; ".join(f"{v}: {', '.join(ms)}" for v, ms in groups.items())
+    order = [v for v in SAID_ORDER if v in groups] + sorted(set(groups) - set(SAID_ORDER))
+    return f"At p = {p}, " + "; ".join(f"{v}: {', '.join(groups[v])}" for v in order)
 
 
 def paragraph(env_id: str, env: Mapping[str, Any], record: Mapping[str, Any]) -> str:

@@ -153,6 +153,8 @@ def test_each_paragraph_names_the_p_the_paper_ran_there_and_the_verdicts_at_each
         said = text.split(f"At p = {p}, ", 1)[1].split(". ", 1)[0]
         assert sorted(m for part in said.split("; ") for m in part.split(": ", 1)[1].split(", ")) == sorted(R.METRICS)
         assert env["verdicts"][p]["eval_return"]["verdict"] + ": eval_return" in said
+        named = [part.split(": ", 1)[0] for part in said.split("; ")]  # equivalent first, whatever kl's is
+        assert named == [v for v in R.SAID_ORDER if v in named]
 
 
 @pytest.mark.parametrize("name", COLLECTED)
