@@ -508,7 +508,7 @@ def tables(results: Path) -> tuple[str, str]:
         "| env | p* | cos lag 1 | cos lag 4 | cos lag 64 | cos random pairs | design effect | B_simple / T |",
         "|---|---|---|---|---|---|---|---|", *mech_rows, "",
         f"Final return of subsample / steps_matched / resampled (seed mean [{level * 100:g}% t interval]):", "",
-        "| env | p = 0.75 | p = 0.5 |", "|---|---|---|", *arm_rows, "", *paragraphs])
+        "| env | p = 0.75 | p = 0.5 |", "|---|---|---|", *arm_rows, "", "\n\n".join(paragraphs)])
     short_block = "\n".join(["| env | p* | interval | at p = 0.75 | cost |", "|---|---|---|---|---|", *short, "",
                              "Verdicts at p = 0.75 per metric (= equivalent, ≠ different, ? inconclusive); the "
                              "whole table, the mechanism and the control arms: [results/README.md](results/README.md)."])

@@ -59,6 +59,9 @@ def test_the_tables_are_those_the_committed_files_give() -> None:
     for path, expected in ((RESULTS / "README.md", block), (ROOT / "README.md", short)):
         text = path.read_text()
         assert text.split(R.BEGIN, 1)[1].split(R.END, 1)[0].strip() == expected.strip(), path
+    lines = block.splitlines()  # one markdown paragraph per environment: a blank line before each
+    starts = [i for i, ln in enumerate(lines) if ln.startswith("**")]
+    assert len(starts) == len(COLLECTED) and all(lines[i - 1] == "" for i in starts)
 
 
 def record(name: str, tune: float, first_wave: float, status: str = "finished", model: bool = True) -> dict:
