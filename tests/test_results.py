@@ -61,7 +61,8 @@ def test_the_tables_are_those_the_committed_files_give() -> None:
         assert text.split(R.BEGIN, 1)[1].split(R.END, 1)[0].strip() == expected.strip(), path
     lines = block.splitlines()  # one markdown paragraph per environment: a blank line before each
     starts = [i for i, ln in enumerate(lines) if ln.startswith("**")]
-    assert len(starts) == len(COLLECTED) and all(lines[i - 1] == "" for i in starts)
+    answered = [name for name in COLLECTED if (RESULTS / name / "summary.json").is_file()]
+    assert len(starts) == len(answered) and all(lines[i - 1] == "" for i in starts)
 
 
 def record(name: str, tune: float, first_wave: float, status: str = "finished", model: bool = True) -> dict:
