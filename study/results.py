@@ -32,6 +32,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from analysis.model import Verdict
+
 ENVS: dict[str, str] = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1", "lunarlander": "LunarLander-v3",
                         "halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5"}
 """The default studies (search_spaces/<name>.py), cheapest first."""
@@ -40,8 +42,9 @@ METRICS = ("kl", "entropy", "explained_variance", "value_bias", "critic_loss", "
 SHORT = {"kl": "kl", "entropy": "ent", "explained_variance": "ev", "value_bias": "vb", "critic_loss": "cl",
          "eval_return": "ret"}
 PAPER_P = "0.75"
-SAID_ORDER = ("equivalent", "different", "inconclusive", "insufficient", "not decidable")
-"""The order a paragraph names the verdicts at one p in, whichever metric comes first."""
+SAID_ORDER = tuple(v.value for v in Verdict)
+"""The order a paragraph names the verdicts at one p in (the Verdict enum's: equivalent, different, ...),
+whichever metric comes first."""
 # The p values the paper ran per environment besides vanilla (its hyperparameter tables; curves only, 5
 # seeds). On the MuJoCo pair it also lowered epochs and width with p; the default studies keep the p = 1
 # settings at every p, so a verdict there is about p alone.
