@@ -228,6 +228,8 @@ def _fit(ctx: Context, stage: str, run: StageState, wave: Wave, param_space: dic
     os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", str(slots))
     if ctx.resume and tune.Tuner.can_restore(wave.path):
         print(f"[{stage}] resuming from {wave.path}")
+        print(f"[{stage}] (if Ray warns 'Failed to fetch metrics' for some trials, those had not reported a "
+              "result before the stop; they start from the beginning now)")
         for note in (before_restore() if before_restore is not None else ()):
             print(f"[{stage}] {note}")
         tuner = tune.Tuner.restore(wave.path, trainable=trainable, resume_unfinished=True,
