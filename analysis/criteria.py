@@ -24,7 +24,7 @@ from analysis.statistics import (
     ceiling_excess, ceiling_seeds, decide, difference_interval, floored_sd, p_value_different, ratio_interval,
     seeds_needed,
 )
-from study.names import STATUS_DIVERGED
+from records.names import STATUS_DIVERGED
 from trainables.ppo.metrics import EVAL_RETURN
 
 SCALE_DIFFERENCE = "difference"

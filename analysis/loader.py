@@ -1,7 +1,7 @@
 """Reading a study's threshold-stage runs and analysis settings (the analysis' only input), from MLflow or
-from any other :class:`RunSource` (study.archive reads an archive's tables directly, no store needed).
+from any other :class:`RunSource` (records.archive reads an archive's tables directly, no store needed).
 
-Threshold trial runs are tagged role=trial, stage=threshold (study.names), one per (env_id,
+Threshold trial runs are tagged role=trial, stage=threshold (records.names), one per (env_id,
 subsample_fraction, seed); runs of method vanilla/subsample form the compared arm, the control arms
 (ARM_METHODS) are read beside it. Runs whose ``trial_status`` is completed or diverged are used; stopped
 and failed runs are left out and listed.
@@ -13,7 +13,6 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-import numpy as np
 from mlflow.entities import Experiment, Run
 from mlflow.tracking import MlflowClient
 
@@ -21,7 +20,8 @@ from analysis.margins import Margins
 from analysis.model import (
     BASELINE_P, DEFAULT_ALPHA, DEFAULT_KL_ESTIMATE, KL_ESTIMATES, History, RunKey, SeedRun,
 )
-from study import names, tracking
+from records import names, store
+from records.source import MlflowRunSource, RunRecord, RunSource
 from trainables.ppo.metrics import ENTROPY_SQUASHED, GRADIENT_DIAGNOSTICS, KL, KL_AFTER, RETURN_MEAN, STABILITY_METRICS
 
 THRESHOLD_METHODS = ("vanilla", "subsample")
@@ -64,42 +64,6 @@ class LoadedRuns:
     """env_id -> rollout_steps param of its p = 1 runs (when recorded)."""
 
 
-# -- where the runs come from --------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class RunRecord:
-    """One run as the loader needs it, whatever holds it."""
-
-    run_id: str
-    start_time: int
-    """Milliseconds since the epoch (0: unknown)."""
-    tags: Mapping[str, str]
-    params: Mapping[str, str]
-    metrics: frozenset[str]
-    """The metric keys the run logged."""
-    status: str = "FINISHED"
-    """The run's MLflow status (RUNNING while its trial trains)."""
-
-
-class RunSource:
-    """A study's runs: its threshold stage runs, their trial runs and metric histories."""
-
-    name: str
-    """The experiment's name."""
-
-    def stage_runs(self) -> list[RunRecord]:
-        """The threshold stage runs (tags role=stage, stage=threshold)."""
-        raise NotImplementedError
-
-    def trial_runs(self, stage_run_id: str | None, limit: int | None = None) -> list[RunRecord]:
-        """The threshold trial runs (role=trial, stage=threshold) nested under that stage run (None: all)."""
-        raise NotImplementedError
-
-    def history(self, run_id: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
-        """(steps, values) of one metric of a run, as logged (float arrays)."""
-        raise NotImplementedError
-
-
 def find_experiment(client: MlflowClient, name: str | None) -> Experiment:
     """The named experiment, or the only one holding threshold runs when no name is given."""
     if name is not None:
@@ -108,7 +72,7 @@ def find_experiment(client: MlflowClient, name: str | None) -> Experiment:
             listed = ", ".join(sorted(e.name for e in client.search_experiments())) or "none"
             raise ReportError(f"unknown experiment {name!r} at {client.tracking_uri}; experiments: {listed}")
         return experiment
-    experiments, with_runs = tracking.experiments_with(client, tracking.trial_filter(names.STAGE_THRESHOLD))
+    experiments, with_runs = store.experiments_with(client, store.trial_filter(names.STAGE_THRESHOLD))
     if len(with_runs) == 1:
         return with_runs[0]
     if not with_runs:
@@ -117,32 +81,6 @@ def find_experiment(client: MlflowClient, name: str | None) -> Experiment:
                           f"{listed}); run a threshold stage first, or pass --tracking-uri")
     listed = ", ".join(sorted(e.name for e in with_runs))
     raise ReportError(f"several experiments have threshold-stage runs ({listed}); pick one with --experiment")
-
-
-def _record(run: Run) -> RunRecord:
-    return RunRecord(run.info.run_id, run.info.start_time or 0, run.data.tags, run.data.params,
-                     frozenset(run.data.metrics), run.info.status)
-
-
-class MlflowRunSource(RunSource):
-    """The runs of one experiment of an MLflow store."""
-
-    def __init__(self, client: MlflowClient, experiment: Experiment) -> None:
-        self.client, self.experiment, self.name = client, experiment, experiment.name
-
-    def stage_runs(self) -> list[RunRecord]:
-        return [_record(r) for r in tracking.search_all(
-            self.client, self.experiment.experiment_id,
-            f"tags.{names.TAG_ROLE} = '{names.ROLE_STAGE}' and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")]
-
-    def trial_runs(self, stage_run_id: str | None, limit: int | None = None) -> list[RunRecord]:
-        found = tracking.search_all(self.client, self.experiment.experiment_id,
-                                    tracking.trial_filter(names.STAGE_THRESHOLD, stage_run_id),
-                                    **({"max_results": limit} if limit else {}))
-        return [_record(r) for r in found]
-
-    def history(self, run_id: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
-        return tracking.metric_history(self.client, run_id, metric)
 
 
 def _histories(source: RunSource, run: RunRecord) -> dict[str, History]:
@@ -256,7 +194,7 @@ def analysis_runs(client: MlflowClient, experiment: Experiment, stage_run_id: st
     """The live analysis runs of one threshold stage run (what a new report of it replaces); None: the
     analysis runs nested under no stage run (stores written before stage runs). Those of other stage
     runs are kept."""
-    found = tracking.search_all(client, experiment.experiment_id, f"tags.{names.TAG_ROLE} = '{names.ROLE_ANALYSIS}' "
+    found = store.search_all(client, experiment.experiment_id, f"tags.{names.TAG_ROLE} = '{names.ROLE_ANALYSIS}' "
                                 f"and tags.{names.TAG_STAGE} = '{names.STAGE_THRESHOLD}'")
     return [r for r in found if r.data.tags.get(names.TAG_PARENT) == stage_run_id]
 

@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from analysis.margins import EnvFacts, Margins
-from study.names import STATUS_COMPLETED, STATUS_DIVERGED
+from records.names import STATUS_COMPLETED, STATUS_DIVERGED
 from trainables.ppo.metrics import KL, KL_AFTER, STABILITY_METRICS
 
 
@@ -391,9 +391,3 @@ class ThresholdAnalysis:
     def ci_level(self) -> float:
         """Level of every interval: 1 - 2 alpha / looks (two one-sided tests at alpha / looks)."""
         return 1.0 - 2.0 * self.alpha_per_look
-
-    def to_summary(self, experiment: str) -> dict[str, Any]:
-        """The content of summary.json (NaN written as null); shape in docs/analysis.md."""
-        from analysis.summary import analysis_summary
-
-        return analysis_summary(self, experiment)

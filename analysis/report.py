@@ -9,7 +9,7 @@ verdict-grid PNG, and logs them to an analysis MLflow run (tag role=analysis, st
 under the latest threshold stage run, with p* as metric and tag and the summary table as its
 description. A rerun deletes that stage run's previous analysis run(s) once the new one is complete
 (those of other stage runs stay). With ``--archive`` the runs are read from a study archive's tables
-(study.archive.ArchiveRunSource, any :class:`analysis.loader.RunSource` works) and only the files are
+(records.archive.ArchiveRunSource, any :class:`records.source.RunSource` works) and only the files are
 written. The study runner calls ``write_report`` at the end of a threshold
 stage; by hand, the margins, alpha, looks, KL estimate and seed maximum are those the stage run recorded
 (``AnalysisSettings``). docs/analysis.md has the method.
@@ -43,9 +43,9 @@ from analysis.model import (
     ThresholdAnalysis, ThresholdError, ThresholdWarning, Verdict,
 )
 from analysis.plots import grid_metrics, plot_curves, plot_grid
-from analysis.summary import above_max
+from analysis.summary import above_max, analysis_summary
 from analysis.walk import analyse, open_p
-from study import names, tracking
+from records import names, store
 from trainables.ppo.metrics import KL, STABILITY_METRICS
 
 
@@ -401,7 +401,7 @@ def write_files(
     report_path = out_dir / "report.md"
     mechanisms = env_mechanisms(analysis, loaded)
     report_path.write_text(render_markdown(source.name, analysis, figures, out_dir, loaded, mechanisms))
-    summary = analysis.to_summary(source.name)
+    summary = analysis_summary(analysis, source.name)
     for env_id, mech in mechanisms.items():
         summary["envs"][env_id]["mechanism"] = mech.to_dict()
     summary["left_out_runs"] = list(loaded.left_out)
@@ -438,12 +438,12 @@ def write_report(
     p_stars = {names.TAG_P_STAR if single else f"{names.TAG_P_STAR}_{file_stem(env_id)}": env.p_star
                for env_id, env in analysis.envs.items()}
     tags.update({k: f"{v:g}" for k, v in p_stars.items()})
-    run_id = tracking.log_analysis_run(client, experiment.experiment_id, names.ANALYSIS_RUN_NAME, tags, p_stars,
+    run_id = store.log_analysis_run(client, experiment.experiment_id, names.ANALYSIS_RUN_NAME, tags, p_stars,
                                        {"alpha": analysis.alpha, "looks": analysis.looks},
                                        (report_path, summary_path, *figure_paths))
     # Only now that the new run is complete: the earlier analysis runs of the stage go (soft delete:
     # MLflow keeps them in its trash until `mlflow gc`), so exactly one live analysis run remains.
-    tracking.delete_runs(client, previous)
+    store.delete_runs(client, previous)
     return ReportResult(experiment.name, {e: a.p_star for e, a in analysis.envs.items()}, report_path,
                         figure_paths, run_id, analysis, summary_path, tuple(previous))
 
@@ -468,7 +468,7 @@ def _show(caught: Sequence[warnings.WarningMessage]) -> None:
 
 def _archive_main(archive: Path, experiment: str | None, out: Path | None) -> int:
     """``--archive``: the analysis of an archive's tables, written to ``out``; nothing is logged anywhere."""
-    from study.archive import ArchiveError, ArchiveRunSource
+    from records.archive import ArchiveError, ArchiveRunSource
 
     try:
         source = ArchiveRunSource(archive)
@@ -496,12 +496,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tracking-uri", default=None,
                         help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {names.DEFAULT_TRACKING_URI})")
     parser.add_argument("--out", type=Path, help="output folder (default reports/<experiment>)")
-    parser.add_argument("--archive", type=Path, help="report from a study archive (python -m study.archive) "
+    parser.add_argument("--archive", type=Path, help="report from a study archive (python -m records.archive) "
                                                      "instead, read directly; no analysis run is logged")
     args = parser.parse_args(argv)
     if args.archive is not None:
         return _archive_main(args.archive, args.experiment, args.out)
-    args.tracking_uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    args.tracking_uri = store.resolve_tracking_uri(args.tracking_uri)
     try:
         experiment = args.experiment
         if experiment is None:

@@ -28,7 +28,7 @@ from analysis.model import (
     ThresholdWarning, Verdict, Windows, combine,
 )
 from analysis.statistics import holm
-from study.names import STATUS_DIVERGED
+from records.names import STATUS_DIVERGED
 from trainables.ppo.metrics import EVAL_RETURN, KL, RETURN_MEAN, STABILITY_METRICS
 
 LEVEL_WINDOWS: tuple[str, ...] = ("tail", "learning")

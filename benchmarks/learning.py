@@ -56,8 +56,8 @@ def eval_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def summarize(out: Path, envs: list[str], ps: list[float], seeds: list[int], preset: str) -> str:
-    lines = [f"| env | preset | p | seeds | final eval_return (mean ± sd) | best of seed-mean curve | "
-             f"first reached at | target |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| env | preset | p | seeds | final eval_return (mean ± sd) | best of seed-mean curve | "
+             "first reached at | target |", "|---|---|---|---|---|---|---|---|"]
     for env in envs:
         for p in ps:
             curves = [eval_curve(run_file(out, env, p, s, preset)) for s in seeds

@@ -60,7 +60,7 @@ from mlflow.tracking import MlflowClient
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this checkout's study.ui, whatever the environment has installed
 
-from study.names import ROLE_ANALYSIS, STAGE_THRESHOLD, TAG_P, TAG_REPRO_COMMAND, TAG_ROLE, TAG_STAGE
+from records.names import ROLE_ANALYSIS, STAGE_THRESHOLD, TAG_P, TAG_REPRO_COMMAND, TAG_ROLE, TAG_STAGE
 from study.ui import (CHARTS_FILTER, COMPARED_METRICS, THRESHOLD_TRIALS_FILTER, run_link, runs_link,
                       saved_view_link, saved_view_tag)
 

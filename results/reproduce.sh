@@ -28,7 +28,7 @@ for env in "${ENVS[@]}"; do
     if "$PY" -c "import json, sys; sys.exit(0 if json.load(open('results/$env/record.json'))['complete'] else 1)"; then
       echo "$env: complete in results/$env"; touch "$dir/DONE"; continue
     fi
-    "$PY" -m study.archive import "results/$env/archive" --tracking-uri "sqlite:///$dir/mlflow.db" || exit 1
+    "$PY" -m records.archive import "results/$env/archive" --tracking-uri "sqlite:///$dir/mlflow.db" || exit 1
     cp results/"$env"/run/* "$dir"/ 2>/dev/null
     resume=(--resume)
   fi

@@ -4,7 +4,7 @@
     python -m study.results table [--results results]
 
 ``collect`` turns the study that ``results/reproduce.sh`` ran for ENV (its MLflow store and log under
-``WORK/ENV``) into ``results/ENV/``: the run's log, load log and dry run (``run/``), the archive (``python -m study.archive``), the report made from that
+``WORK/ENV``) into ``results/ENV/``: the run's log, load log and dry run (``run/``), the archive (``python -m records.archive``), the report made from that
 archive alone (``python -m study.report --archive``: report.md, summary.json, the plots), the tune stage's
 best_config.json, and record.json / record.md: the commands and git commits, the machine, each stage's and
 wave's wall time, env steps and seed runs, the seeds per p, the load average while it ran and the dry
@@ -136,7 +136,7 @@ def first_wave_at_chosen(dry: Mapping[str, Any], source: Any, wave: Mapping[str,
     stage chose (from a p = 1 seed run's params): the estimate the real first wave is compared with, so
     that the ratio measures the estimate's error and not the tune stage's choice. The whole wave as the dry
     run planned it, so that a wave still running is not priced at the seed runs it has started."""
-    from study import names as N
+    from records import names as N
     from study.stages import config_cost
 
     if "model" not in dry or not wave.get("seed_runs"):
@@ -178,8 +178,8 @@ def _machine() -> dict[str, Any]:
 def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, load: Path | None,
                  dry_run: Path | None) -> dict[str, Any]:
     """record.json's content (module docstring) from the archive, the report's summary and the run's files."""
-    from study import names as N
-    from study.archive import PARENT, ArchiveRunSource, read_archive
+    from records import names as N
+    from records.archive import PARENT, ArchiveRunSource, read_archive
 
     manifest, tables = read_archive(archive)
     source = ArchiveRunSource(archive)
@@ -336,7 +336,7 @@ def record_markdown(record: Mapping[str, Any]) -> str:
 def collect(env: str, work: Path, results: Path) -> Path:
     """results/ENV from WORK/ENV (module docstring); returns the folder."""
     from analysis.report import main as report_main
-    from study.archive import main as archive_main
+    from records.archive import main as archive_main
 
     if env not in ENVS:
         raise ResultsError(f"unknown study {env!r}; one of {', '.join(ENVS)}")
@@ -354,8 +354,8 @@ def collect(env: str, work: Path, results: Path) -> Path:
     fresh.rename(out / "archive")
     for old in (*out.glob("*.png"), out / "report.md", out / "summary.json", out / "best_config.json"):
         old.unlink(missing_ok=True)
-    from study import names as N
-    from study.archive import ArchiveRunSource
+    from records import names as N
+    from records.archive import ArchiveRunSource
 
     manifest = json.loads((out / "archive" / "manifest.json").read_text())
     finished = [r for r in ArchiveRunSource(out / "archive").trial_runs(None)

@@ -31,7 +31,7 @@ os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_
 # its own progress lines (study.progress).
 os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
 
-from study import names as N  # noqa: E402
+from records import names as N  # noqa: E402
 from study.preflight import (PreflightError, check_env_id, check_storage_path, check_tracking_uri,  # noqa: E402
                              existing_file, is_uri, positive_int, study_lock)
 from study.spec import SpecError, StudySpec, load_study, smoke_variant, steps_text  # noqa: E402
@@ -383,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         print_estimate(spec, plans, num_cpus)
         return 0
 
-    from study.tracking import resolve_tracking_uri
+    from records.store import resolve_tracking_uri
 
     quiet_libraries()
     tracking_uri = resolve_tracking_uri(args.tracking_uri)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from study import names as N
+from records import names as N
 from study.preflight import is_uri
 from study.spec import THRESHOLD_ARMS, StudySpec, TuneStageSpec, steps_text
 from study.state import FAILED, FINISHED, RUNNING, StageState, StudyState, Wave, fingerprint, study_folder
@@ -820,7 +820,8 @@ def recover_state(ctx: Context) -> list[str]:
 
     from mlflow.tracking import MlflowClient
 
-    from study.tracking import read_stage_state, search_all
+    from records.store import search_all
+    from study.tracking import read_stage_state
 
     client = MlflowClient(ctx.tracking_uri)
     experiment = client.get_experiment_by_name(ctx.spec.name)
@@ -891,7 +892,7 @@ def end_if_running(client: Any, run: Any) -> None:
 def _stage_seed_runs(ctx: Context, stage: str, stage_run_id: str) -> tuple[Any, list[Any]]:
     from mlflow.tracking import MlflowClient
 
-    from study.tracking import search_all, trial_filter
+    from records.store import search_all, trial_filter
 
     client = MlflowClient(ctx.tracking_uri)
     return client, search_all(client, ctx.experiment_id, trial_filter(stage, stage_run_id))

@@ -1,7 +1,7 @@
 """Every MLflow read and write of a study: the tracking-URI rule, experiments, stage runs, the seed runs
 of every trial (logged from the driver), reconciliation from checkpoints, and the queries and analysis
 run of the threshold report. Ray-free: the Tune callback that drives :class:`SeedRunLogger` is the
-one-line adapter ``study.callbacks.MlflowTrialLogger``. The layout is in ``study/names.py`` and
+one-line adapter ``study.callbacks.MlflowTrialLogger``. The layout is in ``records/names.py`` and
 docs/mlflow.md.
 
 Logging happens only in the driver (one writer for sqlite) and is batched: rows are buffered and sent
@@ -23,7 +23,6 @@ durable record on the Tune storage) and writes what is missing.
 from __future__ import annotations
 
 import collections
-import os
 import pickle
 import threading
 import time
@@ -31,26 +30,15 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from mlflow.entities import Experiment, Metric, Param, Run, RunTag
+from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
+from records.store import seed_run_filter
 from trainables.ppo.metrics import ENV_STEPS
 from trainables.trial_config import DIVERGENCE, HISTORY, HISTORY_FILE, p_key, split_params, trial_configs
 
 MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch call
-
-
-def resolve_tracking_uri(uri: str | None) -> str:
-    """The one tracking-URI rule of every command: ``--tracking-uri``, else ``$MLFLOW_TRACKING_URI``,
-    else ``sqlite:///mlflow.db`` in the working directory; a relative sqlite path made absolute, so that
-    every printout names one file."""
-    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or N.DEFAULT_TRACKING_URI
-    prefix = "sqlite:///"
-    if uri.startswith(prefix) and not uri[len(prefix):].startswith("/"):
-        return prefix + str(Path(uri[len(prefix):]).resolve())
-    return uri
 
 
 EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
@@ -77,68 +65,6 @@ def get_or_create_experiment(client: MlflowClient, name: str) -> str:
         if experiment.tags.get(key) is None:
             client.set_experiment_tag(experiment.experiment_id, key, value)
     return experiment.experiment_id
-
-
-def search_all(client: MlflowClient, experiment_id: str, filter_string: str = "",
-               max_results: int | None = None, order_by: list[str] | None = None) -> list[Run]:
-    """Every run of the experiment matching the filter (search_runs is paged)."""
-    runs: list[Run] = []
-    token: str | None = None
-    while True:
-        page = client.search_runs([experiment_id], filter_string=filter_string,
-                                  max_results=max_results or 1000, page_token=token, order_by=order_by)
-        runs.extend(page)
-        token = page.token
-        if not token or (max_results is not None and len(runs) >= max_results):
-            return runs
-
-
-def seed_run_filter(parent_run_id: str, trial_id: str, seed: int) -> str:
-    """The filter of one seed's run of a trial under a stage run (at most one run matches)."""
-    return (f"tags.{N.TAG_PARENT} = '{parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial_id}' "
-            f"and tags.{N.TAG_SEED} = '{seed}'")
-
-
-def trial_filter(stage: str, parent_run_id: str | None = None) -> str:
-    """The filter of a stage's seed runs (under one stage run, if given)."""
-    text = f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}' and tags.{N.TAG_STAGE} = '{stage}'"
-    return text + (f" and tags.{N.TAG_PARENT} = '{parent_run_id}'" if parent_run_id else "")
-
-
-def experiments_with(client: MlflowClient, filter_string: str) -> tuple[list[Experiment], list[Experiment]]:
-    """(every experiment, those holding at least one run matching the filter)."""
-    experiments = client.search_experiments()
-    return experiments, [e for e in experiments if search_all(client, e.experiment_id, filter_string, max_results=1)]
-
-
-def metric_history(client: MlflowClient, run_id: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
-    """(steps, values) of one metric of a run, as logged (float arrays; empty when never logged)."""
-    points = client.get_metric_history(run_id, metric)
-    return (np.array([m.step for m in points], dtype=float), np.array([m.value for m in points], dtype=float))
-
-
-def log_analysis_run(client: MlflowClient, experiment_id: str, name: str, tags: Mapping[str, str],
-                     metrics: Mapping[str, float], params: Mapping[str, Any], files: Sequence[Path]) -> str:
-    """A finished run holding an analysis (tags, metrics at step 0, params, files as artifacts);
-    marked FAILED and re-raised if logging fails halfway."""
-    run = client.create_run(experiment_id, run_name=name, tags=dict(tags))
-    try:
-        timestamp = int(time.time() * 1000)
-        client.log_batch(run.info.run_id, metrics=[Metric(k, float(v), timestamp, 0) for k, v in metrics.items()],
-                         params=[Param(k, str(v)) for k, v in params.items()])
-        for path in files:
-            client.log_artifact(run.info.run_id, str(path))
-    except BaseException:
-        client.set_terminated(run.info.run_id, status="FAILED")
-        raise
-    client.set_terminated(run.info.run_id)
-    return run.info.run_id
-
-
-def delete_runs(client: MlflowClient, run_ids: Sequence[str]) -> None:
-    """Soft-delete runs (MLflow keeps them in its trash until ``mlflow gc``)."""
-    for run_id in run_ids:
-        client.delete_run(run_id)
 
 
 def new_stage_run(client: MlflowClient, experiment_id: str, stage: str, params: Mapping[str, Any]) -> str:

@@ -44,7 +44,7 @@ import re
 import time
 from urllib.parse import quote, urlencode, urlsplit
 
-from study.names import ROLE_TRIAL, STAGE_THRESHOLD, TAG_P, TAG_ROLE, TAG_STAGE
+from records.names import ROLE_TRIAL, STAGE_THRESHOLD, TAG_P, TAG_ROLE, TAG_STAGE
 from trainables.ppo.metrics import CRITIC_LOSS, ENTROPY, EVAL_RETURN, EXPLAINED_VARIANCE, KL, VALUE_BIAS
 
 THRESHOLD_TRIALS_FILTER = f"tags.{TAG_ROLE} = '{ROLE_TRIAL}' and tags.{TAG_STAGE} = '{STAGE_THRESHOLD}'"

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""A study archive (python -m study.archive): export -> import into an empty store -> the same report;
+"""A study archive (python -m records.archive): export -> import into an empty store -> the same report;
 a second import adds nothing; crafted, truncated and older-schema archives are refused before anything
 is written. One tiny real study (Ray, Optuna, MLflow sqlite) serves every test of the file."""
 
@@ -14,8 +14,8 @@ import pyarrow.parquet as pq
 import pytest
 from mlflow.tracking import MlflowClient
 
-from study import archive as A
-from study import names as N
+from records import archive as A
+from records import names as N
 from study.report import main as report_main
 from tests.study_helpers import run_study
 

@@ -12,7 +12,7 @@ import torch
 from mlflow.tracking import MlflowClient
 from ray.tune.experiment import Trial
 
-from study import names as N
+from records import names as N
 from study.callbacks import MlflowTrialLogger
 from study.tracking import get_or_create_experiment, new_stage_run
 from trainables.ppo import metrics as M

@@ -16,8 +16,9 @@ from matplotlib import image as mpimg
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
-from study import names
+from records import names
 from trainables.ppo import metrics as M
+from analysis.summary import analysis_summary
 from analysis.margins import ENV_FACTS, EnvFacts
 from analysis.report import (
     ReportResult, analysis_runs, find_experiment, grid_metrics, main, write_report,
@@ -210,7 +211,7 @@ def test_runs_left_out_skipped_and_diverged_are_listed(study_report: tuple[Repor
 def test_summary_json_is_the_analysis_summary(study_report: tuple[ReportResult, list[str]]) -> None:
     result, _ = study_report
     summary = json.loads(result.summary_path.read_text())
-    expected = json.loads(json.dumps(result.analysis.to_summary("study")))
+    expected = json.loads(json.dumps(analysis_summary(result.analysis, "study")))
     # Beside the analysis: each environment's mechanism numbers, those report.md's mechanism tables show.
     mechanisms = {env_id: env.pop("mechanism") for env_id, env in summary["envs"].items()}
     assert {k: v for k, v in summary.items() if k != "left_out_runs"} == expected

@@ -12,7 +12,7 @@ import pytest
 
 from analysis.report import main as report_main
 from study import results as R
-from study.archive import ArchiveRunSource
+from records.archive import ArchiveRunSource
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
 from tests.study_helpers import run_study, study_runs
 
 BUDGET = 8400  # six CartPole rollouts

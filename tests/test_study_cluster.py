@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pytest
 
-from study import names as N
+from records import names as N
 from study.preflight import PreflightError
 from study.ray_setup import TOKEN_NOTICE, init_ray, parse_address
 from tests.study_helpers import ROOT, run_study, study_runs

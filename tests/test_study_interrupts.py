@@ -12,7 +12,7 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
 from study import stages as S
 from study.spec import load_study
 from study.state import FAILED, StageState, StudyState, fingerprint

@@ -12,7 +12,7 @@ from pathlib import Path
 import optuna
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
 from study.search import TUNE_TRIAL_ID
 from tests.study_helpers import kill_at_event, run_study, study_command, study_env, study_runs
 

@@ -12,8 +12,8 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from study import archive as A
-from study import names as N
+from records import archive as A
+from records import names as N
 from tests.study_helpers import kill_at_event, run_study, study_command, study_env, study_runs
 
 BUDGET = 4200  # 3 CartPole updates per seed

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
 from tests.study_helpers import run_study, study_command, study_env, study_runs
 
 BUDGET = 42_000  # 30 CartPole updates per seed

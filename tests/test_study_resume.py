@@ -8,7 +8,7 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
 from tests.study_helpers import run_study, study_command, study_env, study_runs
 
 BUDGET = 140_000  # 100 CartPole rollouts per trial: long enough to interrupt

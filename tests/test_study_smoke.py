@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
 from study.spec import load_study
 from tests.study_helpers import ROOT, run_study, study_runs
 from trainables.ppo.config import config_keys

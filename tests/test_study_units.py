@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from study import names as N
+from records import names as N
 from study import run as R
 from study import stages as S
 from tests.study_helpers import study_context

@@ -16,7 +16,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 import study.run  # noqa: F401 - its Tune environment settings (no CSV/TensorBoard loggers, quiet output)
-from study import names as N
+from records import names as N
 from study import stages as S
 from study.spec import StudySpec, load_study
 from study.state import FAILED, FINISHED, StudyState

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from analysis.summary import analysis_summary
 from analysis.margins import EnvFacts, Margins
 from analysis import (
     Harm, History, RunKey, SeedRun, ThresholdError, ThresholdWarning, Verdict, Windows, analyse, combine,
@@ -188,7 +189,7 @@ def test_every_metric_gets_its_criteria() -> None:
 
 def test_analysis_is_reproducible() -> None:
     runs = synthetic_runs(10, entropy_drift=drift_below_07)
-    assert quiet_analyse(runs).to_summary("x") == quiet_analyse(runs).to_summary("x")
+    assert analysis_summary(quiet_analyse(runs), "x") == analysis_summary(quiet_analyse(runs), "x")
 
 
 def test_missing_baseline_is_a_clear_error() -> None:

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from analysis.summary import analysis_summary
 from analysis.margins import EnvFacts
 from analysis import History, RunKey, SeedRun, ThresholdWarning, Verdict, analyse
 from threshold_helpers import ENV, STEP, T, synthetic_runs
@@ -48,7 +49,7 @@ def test_a_diverged_seed_counts_as_random_and_keeps_what_it_logged() -> None:
     assert by_name["level_tail"].n_p == 4  # it never reached the tail
     # It reached 120,000 of the learning window (to 145,000): its values count, the NaN row does not.
     assert by_name["level_learning"].n_p == 5
-    summary = result.to_summary("x")["envs"][ENV]
+    summary = analysis_summary(result, "x")["envs"][ENV]
     assert summary["diverged"] == [{"p": 0.9, "seed": 2, "last_env_steps": 120_000.0}]
     json.dumps(summary, allow_nan=False)
 

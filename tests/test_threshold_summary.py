@@ -1,4 +1,4 @@
-"""ThresholdAnalysis.to_summary: the summary.json shape the runner and the closing notes read."""
+"""analysis_summary: the summary.json shape the runner and the closing notes read."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import warnings
 
 import pytest
 
+from analysis.summary import analysis_summary
 from analysis import ThresholdWarning, analyse
 from threshold_helpers import ENV, FACTS, synthetic_runs
 from trainables.ppo.metrics import STABILITY_METRICS
@@ -29,7 +30,7 @@ def test_summary_has_the_agreed_shape_and_is_strict_json() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ThresholdWarning)
         result = analyse(runs, FACTS, looks=2)
-    summary = json.loads(json.dumps(result.to_summary("exp"), allow_nan=False))  # no NaN anywhere
+    summary = json.loads(json.dumps(analysis_summary(result, "exp"), allow_nan=False))  # no NaN anywhere
     assert summary["experiment"] == "exp"
     assert (summary["alpha"], summary["looks"]) == (0.05, 2)
     assert summary["alpha_per_look"] == pytest.approx(0.025) and summary["ci_level"] == pytest.approx(0.95)

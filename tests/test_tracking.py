@@ -8,9 +8,10 @@ import pytest
 from mlflow.tracking import MlflowClient
 from ray.tune.experiment import Trial
 
-from study import names as N
+from records import names as N
 from study.callbacks import MlflowTrialLogger
-from study.tracking import get_or_create_experiment, new_stage_run, resolve_tracking_uri
+from records.store import resolve_tracking_uri
+from study.tracking import get_or_create_experiment, new_stage_run
 from trainables.trial_config import DIVERGENCE, HISTORY
 
 

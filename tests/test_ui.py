@@ -10,13 +10,13 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import parse_qs
 
 import mlflow
 import pytest
 from mlflow.tracking import MlflowClient
 
-from study.names import TAG_P
+from records.names import TAG_P
 from study.ui import (CHARTS_FILTER, COMPARED_METRICS, P_ORDER_KEY, SAVED_VIEW_KEY, SAVED_VIEW_MAX_CHARS,
                       SAVED_VIEW_NAME, SAVED_VIEW_TAG_PREFIX, THRESHOLD_TRIALS_FILTER, run_link, runs_link,
                       saved_view_link, saved_view_state, saved_view_tag)

@@ -1,7 +1,7 @@
 """A study's results as a portable archive: Parquet tables and a JSON manifest, no MLflow schema in it.
 
-    python -m study.archive export --experiment NAME --out DIR [--tracking-uri URI]
-    python -m study.archive import DIR [--tracking-uri URI]
+    python -m records.archive export --experiment NAME --out DIR [--tracking-uri URI]
+    python -m records.archive import DIR [--tracking-uri URI]
 
 An archive folder holds:
 
@@ -43,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from analysis.loader import RunRecord, RunSource
-from study import names as N
+from records import names as N
+from records.source import RunRecord, RunSource
+from records.store import resolve_tracking_uri, search_all
 
 FORMAT = "ppo-subsample-study-archive"
 SCHEMA_VERSION = 1
@@ -108,7 +109,6 @@ def export_archive(tracking_uri: str, experiment: str, out: Path) -> dict[str, A
     import pyarrow.parquet as pq
     from mlflow.tracking import MlflowClient
 
-    from study.tracking import search_all
 
     client = MlflowClient(tracking_uri)
     exp = client.get_experiment_by_name(experiment)
@@ -397,7 +397,6 @@ def import_archive(archive: Path, tracking_uri: str) -> dict[str, int]:
     from mlflow.entities import Metric, Param
     from mlflow.tracking import MlflowClient
 
-    from study.tracking import search_all
 
     archive = Path(archive)
     manifest, tables = read_archive(archive)
@@ -533,9 +532,7 @@ class ArchiveRunSource(RunSource):
 def main(argv: Sequence[str] | None = None) -> int:
     from mlflow.exceptions import MlflowException
 
-    from study.tracking import resolve_tracking_uri
-
-    parser = argparse.ArgumentParser(prog="python -m study.archive", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m records.archive", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     export = commands.add_parser("export", help="write a study's archive")
     export.add_argument("--experiment", required=True, help="the study's MLflow experiment (its name)")

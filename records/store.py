@@ -1,0 +1,92 @@
+"""The MLflow side of a study's record: the tracking-URI rule, the queries of the layout in
+:mod:`records.names` (paged search, the filters of stage and seed runs, metric histories) and the analysis
+run the report writes. Every command that reads or writes a study's store goes through these, so one
+rule names the store and one set of filters finds its runs; the study's own writes (stage runs, seed
+runs, reconciliation) are in ``study.tracking``."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mlflow.entities import Experiment, Metric, Param, Run
+from mlflow.tracking import MlflowClient
+
+from records import names as N
+
+
+def resolve_tracking_uri(uri: str | None) -> str:
+    """The one tracking-URI rule of every command: ``--tracking-uri``, else ``$MLFLOW_TRACKING_URI``,
+    else ``sqlite:///mlflow.db`` in the working directory; a relative sqlite path made absolute, so that
+    every printout names one file."""
+    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or N.DEFAULT_TRACKING_URI
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not uri[len(prefix):].startswith("/"):
+        return prefix + str(Path(uri[len(prefix):]).resolve())
+    return uri
+
+
+def search_all(client: MlflowClient, experiment_id: str, filter_string: str = "",
+               max_results: int | None = None, order_by: list[str] | None = None) -> list[Run]:
+    """Every run of the experiment matching the filter (search_runs is paged)."""
+    runs: list[Run] = []
+    token: str | None = None
+    while True:
+        page = client.search_runs([experiment_id], filter_string=filter_string,
+                                  max_results=max_results or 1000, page_token=token, order_by=order_by)
+        runs.extend(page)
+        token = page.token
+        if not token or (max_results is not None and len(runs) >= max_results):
+            return runs
+
+
+def seed_run_filter(parent_run_id: str, trial_id: str, seed: int) -> str:
+    """The filter of one seed's run of a trial under a stage run (at most one run matches)."""
+    return (f"tags.{N.TAG_PARENT} = '{parent_run_id}' and tags.{N.TAG_TRIAL_ID} = '{trial_id}' "
+            f"and tags.{N.TAG_SEED} = '{seed}'")
+
+
+def trial_filter(stage: str, parent_run_id: str | None = None) -> str:
+    """The filter of a stage's seed runs (under one stage run, if given)."""
+    text = f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}' and tags.{N.TAG_STAGE} = '{stage}'"
+    return text + (f" and tags.{N.TAG_PARENT} = '{parent_run_id}'" if parent_run_id else "")
+
+
+def experiments_with(client: MlflowClient, filter_string: str) -> tuple[list[Experiment], list[Experiment]]:
+    """(every experiment, those holding at least one run matching the filter)."""
+    experiments = client.search_experiments()
+    return experiments, [e for e in experiments if search_all(client, e.experiment_id, filter_string, max_results=1)]
+
+
+def metric_history(client: MlflowClient, run_id: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of one metric of a run, as logged (float arrays; empty when never logged)."""
+    points = client.get_metric_history(run_id, metric)
+    return (np.array([m.step for m in points], dtype=float), np.array([m.value for m in points], dtype=float))
+
+
+def log_analysis_run(client: MlflowClient, experiment_id: str, name: str, tags: Mapping[str, str],
+                     metrics: Mapping[str, float], params: Mapping[str, Any], files: Sequence[Path]) -> str:
+    """A finished run holding an analysis (tags, metrics at step 0, params, files as artifacts);
+    marked FAILED and re-raised if logging fails halfway."""
+    run = client.create_run(experiment_id, run_name=name, tags=dict(tags))
+    try:
+        timestamp = int(time.time() * 1000)
+        client.log_batch(run.info.run_id, metrics=[Metric(k, float(v), timestamp, 0) for k, v in metrics.items()],
+                         params=[Param(k, str(v)) for k, v in params.items()])
+        for path in files:
+            client.log_artifact(run.info.run_id, str(path))
+    except BaseException:
+        client.set_terminated(run.info.run_id, status="FAILED")
+        raise
+    client.set_terminated(run.info.run_id)
+    return run.info.run_id
+
+
+def delete_runs(client: MlflowClient, run_ids: Sequence[str]) -> None:
+    """Soft-delete runs (MLflow keeps them in its trash until ``mlflow gc``)."""
+    for run_id in run_ids:
+        client.delete_run(run_id)
