@@ -137,7 +137,7 @@ def first_wave_at_chosen(dry: Mapping[str, Any], source: Any, wave: Mapping[str,
     that the ratio measures the estimate's error and not the tune stage's choice. The whole wave as the dry
     run planned it, so that a wave still running is not priced at the seed runs it has started."""
     from records import names as N
-    from study.stages import config_cost
+    from study.stages.tune import config_cost
 
     if "model" not in dry or not wave.get("seed_runs"):
         return None

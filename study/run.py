@@ -87,7 +87,8 @@ class StagePlan:
 
 
 def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
-    from study.stages import stage_intervals, tune_seeds, tune_trials
+    from study.stages.common import stage_intervals, tune_seeds
+    from study.stages.tune import tune_trials
     from trainables.trial_config import updates_per_report
 
     def report_note(budget: int) -> str:
@@ -162,16 +163,16 @@ def measure_rate(spec: StudySpec, seconds: float = 3.0, settings: dict[str, Any]
 
 @dataclass(frozen=True)
 class RateModel:
-    """Seconds per env step of a trial as a + b x config_cost (stages.config_cost: width and epochs), from
-    the rates measured at the base settings and at the tune space's costliest configuration; without a
-    swept width or epochs (or equal costs) every configuration takes the base's time."""
+    """Seconds per env step of a trial as a + b x config_cost (``study.stages.tune.config_cost``: width and
+    epochs), from the rates measured at the base settings and at the tune space's costliest configuration;
+    without a swept width or epochs (or equal costs) every configuration takes the base's time."""
 
     base: dict[str, Any]
     a: float
     b: float
 
     def seconds_per_step(self, settings: dict[str, Any] | None = None) -> float:
-        from study.stages import config_cost
+        from study.stages.tune import config_cost
 
         return self.a + self.b * config_cost({**self.base, **(settings or {})})
 
@@ -185,7 +186,7 @@ def tune_configurations(spec: StudySpec) -> list[dict[str, Any]]:
     sweeps neither."""
     import itertools
 
-    from study.stages import COST_KEYS
+    from study.stages.tune import COST_KEYS
 
     t = spec.tune
     swept = [k for k in COST_KEYS if t is not None and k in t.space and t.space[k].kind == "choice"]
@@ -194,7 +195,7 @@ def tune_configurations(spec: StudySpec) -> list[dict[str, Any]]:
 
 def rate_model(spec: StudySpec) -> tuple[RateModel, float, dict[str, Any]]:
     """(the model, the base rate, the costliest tune configuration of width and epochs)."""
-    from study.stages import config_cost
+    from study.stages.tune import config_cost
 
     base = spec.base_config().to_dict()
     rate = measure_rate(spec)
@@ -405,17 +406,20 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     """Everything after the checks of the file: state, fingerprints, Ray, the stages, the report."""
     from mlflow.tracking import MlflowClient
 
-    from study import stages as S
+    from study.stages.common import Context, PlanChanged, StudyInterrupted, check_resumable
+    from study.stages.recovery import recover_state
+    from study.stages.threshold import run_threshold, threshold_plan
+    from study.stages.tune import run_tune, tune_plan
     from study.state import StudyState
     from study.tracking import get_or_create_experiment
     from trainables.trial_config import standalone_command
 
     state = StudyState.load(storage, spec.name)
-    ctx = S.Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
-                    standalone_command)
+    ctx = Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
+                  standalone_command)
     if args.resume and not state.stages:
         # No study state on the storage (a new machine, a wiped ray_results): continue from MLflow's record.
-        for note in S.recover_state(ctx):
+        for note in recover_state(ctx):
             print(f"[resume] {note}")
     # A changed study is never resumed silently: compare the plans before Ray starts. The threshold plan
     # depends on the tune stage's choice, so it is compared here only when the tune stage will not run
@@ -423,10 +427,10 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     tune_done = args.resume and _finished(state, N.STAGE_TUNE)
     try:
         if "tune" in stages and spec.tune is not None:
-            S.check_resumable(ctx, N.STAGE_TUNE, S.tune_plan(spec))
+            check_resumable(ctx, N.STAGE_TUNE, tune_plan(spec))
         if "threshold" in stages and spec.threshold is not None and ("tune" not in stages or tune_done):
-            S.check_resumable(ctx, N.STAGE_THRESHOLD, S.threshold_plan(spec, _tune_choice(state)))
-    except S.PlanChanged as exc:
+            check_resumable(ctx, N.STAGE_THRESHOLD, threshold_plan(spec, _tune_choice(state)))
+    except PlanChanged as exc:
         return error(str(exc))
     start = time.monotonic()
     failed: list[str] = []
@@ -442,21 +446,21 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
                 previous = state.stages[N.STAGE_TUNE]
                 print(f"[tune] finished before (MLflow run {previous.mlflow_run_id}); using its best settings per p")
             else:
-                S.run_tune(ctx)
+                run_tune(ctx)
                 failed += state.stages[N.STAGE_TUNE].failed_trials
         if "threshold" in stages:
             if args.resume and _finished(state, N.STAGE_THRESHOLD):
                 previous = state.stages[N.STAGE_THRESHOLD]
                 print(f"[threshold] finished before (MLflow run {previous.mlflow_run_id}); nothing to run")
             else:
-                failed += S.run_threshold(ctx, _tune_choice(state)).failed
+                failed += run_threshold(ctx, _tune_choice(state)).failed
             _report(spec, tracking_uri)
-    except (KeyboardInterrupt, S.StudyInterrupted) as exc:
+    except (KeyboardInterrupt, StudyInterrupted) as exc:
         _mark_interrupted(ctx, stages)
         print(f"\ninterrupted ({str(exc) or 'Ctrl-C'}); continue with: python -m study.run {args.file} --resume"
               + (" --smoke" if args.smoke else ""), file=sys.stderr)
         return 130
-    except S.PlanChanged as exc:
+    except PlanChanged as exc:
         # Raised by run_threshold before its stage run is reopened: that run is left as it was (its
         # state says what it was), and the tune stage run ended normally.
         return error(str(exc))

@@ -80,7 +80,7 @@ class Wave:
     """The wave's trials that failed for good when it last ended (as in ``StageState.failed_trials``)."""
     recovered: bool = False
     """Rebuilt from MLflow (``--resume`` without the Tune storage): the wave's seed runs that MLflow holds
-    complete count, the others run again from the start (``study.stages.recover_state``)."""
+    complete count, the others run again from the start (``study.stages.recovery.recover_state``)."""
     rerun: list[dict[str, Any]] = field(default_factory=list)
     """A recovered threshold wave's current Tune run: ``{"cells": [...], "seeds": [...]}`` per trial."""
 

@@ -151,3 +151,24 @@ def test_circles_finds_a_planted_circle() -> None:
 
 def test_no_import_circle() -> None:
     assert circles(import_graph()) == []
+
+
+STAGE_LEVELS = {"study.stages.common": 0, "study.stages.recovery": 1, "study.stages.tune": 2,
+                "study.stages.threshold": 2}
+"""The stage modules, lowest first (the two stages side by side): a module imports only lower ones."""
+
+
+def test_stage_modules_import_downward_and_not_the_facade() -> None:
+    graph = import_graph()
+    assert {m for m in graph if m.startswith("study.stages.")} == set(STAGE_LEVELS)
+    sideways_or_up = [f"{m} imports {d}" for m, level in STAGE_LEVELS.items() for d in sorted(graph[m])
+                      if STAGE_LEVELS.get(d, -1) >= level]
+    assert sideways_or_up == []
+    # ``study.stages`` only re-exports for outside callers; the packages import the modules themselves.
+    assert sorted(m for m, deps in graph.items() if "study.stages" in deps) == []
+
+
+def test_stage_modules_are_each_readable_in_one_sitting() -> None:
+    lengths = {p.name: len(p.read_text().splitlines()) for p in (ROOT / "study" / "stages").glob("*.py")}
+    assert len(lengths) == len(STAGE_LEVELS) + 1  # and the package's __init__
+    assert {name: n for name, n in lengths.items() if n > 400} == {}

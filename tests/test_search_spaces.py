@@ -7,7 +7,7 @@ import pytest
 
 from study.run import plan
 from study.spec import SpecError, load_study, smoke_variant
-from study.stages import enumerates
+from study.stages.tune import enumerates
 from tests.study_helpers import ROOT, run_study
 
 FILES = sorted(p for p in (ROOT / "search_spaces").glob("*.py") if p.name != "__init__.py")
