@@ -1,5 +1,6 @@
 """Every search-space file loads, validates and yields its planned trials; bad files fail before Ray."""
 
+import re
 import textwrap
 from pathlib import Path
 
@@ -257,3 +258,11 @@ def test_cli_reports_a_wrong_type_in_one_error_line(tmp_path: Path) -> None:
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 2 and len(lines) == 1, result.stderr
     assert lines[0].startswith("error: ") and "gamma='0.99' (str) is not allowed" in lines[0]
+
+
+def test_the_readme_lists_the_real_hopper_file() -> None:
+    # README.md shows "the whole Hopper study" as a listing: it must be the file, to the character.
+    readme = (ROOT / "README.md").read_text()
+    listings = re.findall(r"The whole Hopper study[^\n]*:\n\n```python\n(.*?)```\n", readme, flags=re.S)
+    assert len(listings) == 1, "README.md should show the whole Hopper study once, in a ```python block"
+    assert listings[0] == (ROOT / "search_spaces" / "hopper.py").read_text()
