@@ -86,12 +86,29 @@ def test_every_tabulated_setting_names_its_source_and_k_is_the_notebooks() -> No
     assert PPOConfig.skip_k == 3 and PPOConfig.log_std_init == -0.5  # the notebooks' K and initial log-std
 
 
+# The tuned preset (docs/method.md, "--preset tuned"; presets.tuned_preset): the paper's settings and, for
+# MuJoCo only, observation and reward normalisation, linear learning-rate decay, a larger actor and critic
+# learning rate and a shorter horizon, the common-practice values (CleanRL's PPO for MuJoCo).
+TUNED_MUJOCO = {"normalize_observations": True, "normalize_rewards": True, "anneal_lr": True,
+                "actor_lr": 3e-4, "critic_lr": 1e-3, "gamma": 0.99, "gae_lambda": 0.95}
+
+
 @pytest.mark.parametrize("env_id", PAPER_ENVS)
 def test_every_preset_is_a_valid_config(env_id: str) -> None:
+    """Both presets build a PPOConfig that holds every value they give, at p = 1, a tabulated p < 1 and an
+    untabulated one, for Method 3 and the steps-matched control; the tuned preset is the paper's plus
+    exactly the documented changes for MuJoCo, and the paper's itself for a discrete env."""
+    assert not set(TUNED_MUJOCO) & {"d_model", "update_epochs", "clip_coef", "total_steps"}
     for p in (1.0, 0.75, 0.5):
         for method in (None, "steps_matched"):
-            make_config(paper_preset(env_id, p, method))
-            make_config(tuned_preset(env_id, p, method))
+            paper, tuned = paper_preset(env_id, p, method), tuned_preset(env_id, p, method)
+            for params in (paper, tuned):
+                config = make_config(params).to_dict()
+                assert {key: config[key] for key in params} == params, (p, method)
+            expected = paper | TUNED_MUJOCO if env_id in MUJOCO_ENVS else paper
+            assert tuned == expected, (p, method)
+            if env_id in MUJOCO_ENVS:  # none of the changes is already the paper's value
+                assert all(paper.get(key, getattr(PPOConfig, key)) != value for key, value in TUNED_MUJOCO.items())
 
 
 def test_unknown_env_preset() -> None:

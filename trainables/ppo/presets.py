@@ -111,9 +111,10 @@ def paper_preset(env_id: str, subsample_fraction: float = 1.0, method: str | Non
 
 
 def tuned_preset(env_id: str, subsample_fraction: float = 1.0, method: str | None = None) -> dict[str, Any]:
-    """Opt-in MuJoCo preset: the paper's settings plus observation and reward normalisation, a larger
-    actor learning rate and linear learning-rate decay (common practice, e.g. CleanRL's PPO). Not the
-    paper's method; use it when the faithful preset falls short. Discrete envs get the paper preset.
+    """Opt-in MuJoCo preset: the paper's settings plus observation and reward normalisation, larger
+    learning rates (actor 3e-4, critic 1e-3), linear learning-rate decay, gamma 0.99 and GAE lambda 0.95
+    (common practice, e.g. CleanRL's PPO). Not the paper's method; use it when the faithful preset falls
+    short. Discrete envs get the paper preset.
     """
     params = paper_preset(env_id, subsample_fraction, method)
     if env_id in MUJOCO_ENVS:
