@@ -65,10 +65,16 @@ def test_episodes_run_across_rollouts() -> None:
     for t in range(99):
         if not first.episode_end[t]:
             np.testing.assert_array_equal(first.next_obs[t], first.obs[t + 1])
-    # The last transition bootstraps from the observation the next rollout starts from.
-    second, _ = trainer.collect_rollout()
-    if not first.episode_end[-1]:
-        np.testing.assert_array_equal(first.next_obs[-1], second.obs[0])
+    # The case under test: the first rollout ends inside an episode (7-step episodes end at steps 6, 13,
+    # ..., 97 of it, so steps 98 and 99 begin the next one).
+    assert not first.episode_end[-1] and ends[-1] < 99
+    second, finished_second = trainer.collect_rollout()
+    # The last transition bootstraps from the observation the next rollout starts from: no reset between.
+    np.testing.assert_array_equal(first.next_obs[-1], second.obs[0])
+    # The episode the second rollout finishes first began in the first one: its return (CartPole pays 1 a
+    # step) counts the steps of both rollouts.
+    first_end = int(np.flatnonzero(second.episode_end)[0])
+    assert finished_second[0] == (99 - ends[-1]) + (first_end + 1) > first_end + 1
     assert trainer.env_steps == 200
     trainer.close()
 
