@@ -162,9 +162,18 @@ def test_a_study_file_cannot_end_the_runner(tmp_path: Path, body: str, message: 
 
 
 def test_without_a_preset_the_method_follows_p(tmp_path: Path) -> None:
+    from study.stages import threshold_plan
+    from trainables.trial_config import resolve_config
+
     body = variant().replace('"env_id": "CartPole-v1",', '"env_id": "CartPole-v1", "preset": None,')
     spec = load_study(write(tmp_path, body))
-    assert spec.threshold.p_grid == (1.0, 0.75)  # p = 0.75 resolves to method subsample with no preset
+    assert spec.preset is None and spec.threshold.p_grid == (1.0, 0.75)
+    # The configs the threshold trials run (their plan's): vanilla PPO at p = 1, Method 3 below it.
+    configs = threshold_plan(spec, None)["configs"]
+    assert {cell: config["method"] for cell, config in configs.items()} == {"p=1": "vanilla", "p=0.75": "subsample"}
+    # A tune trial that samples p from the space resolves its method the same way.
+    for p, method in ((1.0, "vanilla"), (0.75, "subsample")):
+        assert resolve_config({**spec.base_params(), "subsample_fraction": p}).method == method
 
 
 def test_the_steps_matched_arm_runs_beside_every_p_below_one(tmp_path: Path) -> None:
