@@ -183,16 +183,39 @@ def test_the_committed_record_is_rebuilt_from_its_archive_and_logs(name: str) ->
 def test_the_first_wave_is_priced_whole_while_it_runs(name: str) -> None:
     """The rate model's estimate of the first wave at the chosen settings is the wave the dry run planned
     (60 seed runs), not the part of it that had started when the study was collected."""
+    from records import names as N
+
     folder = RESULTS / name
     dry = R.read_dry_run(folder / "run" / "dry_run.txt")
     source = ArchiveRunSource(folder / "archive")
-    assert dry["first_wave_seed_runs"] == 60
-    started = R.first_wave_at_chosen(dry, source, {"seed_runs": 10, "status": "running"})
-    if started is None:  # no threshold seed run at p = 1 in the archive yet
-        return
-    assert started == R.first_wave_at_chosen(dry, source, {"seed_runs": 60, "status": "finished"})
+    record = json.loads((folder / "record.json").read_text())
+    assert dry["first_wave_seed_runs"] == 60 and dry["slots"] == 2
+    running, finished = {"seed_runs": 10, "status": "running"}, {"seed_runs": 60, "status": "finished"}
+    if "model" not in dry:
+        # Acrobot and CartPole were measured before the dry run printed its rate model: no estimate at the
+        # chosen settings, and the record compares the first wave with the dry run's own figure for the
+        # whole wave (its "about N min for the first wave"), which no wave's progress changes.
+        assert R.first_wave_at_chosen(dry, source, running) is None
+        assert R.first_wave_at_chosen(dry, source, finished) is None
+        assert record["dry_run"]["first_wave_s"] == dry["first_wave_s"]
+        assert record["dry_run"]["first_wave_at_chosen_s"] is None
+        wave = next(s for s in record["stages"] if s["stage"] == "threshold")["waves"][0]
+        assert dict(R.estimate_ratios(RESULTS)["first_wave"])[name] == wave["wall_time_s"] / dry["first_wave_s"]
+        # Their archives still price a running wave whole under a rate model: a stand-in one.
+        dry = dry | {"model": [2e-5, 1e-10]}
+    else:  # the record holds the whole wave's price
+        assert record["dry_run"]["first_wave_at_chosen_s"] == R.first_wave_at_chosen(dry, source, finished)
+    started = R.first_wave_at_chosen(dry, source, running)
+    assert started is not None and started == R.first_wave_at_chosen(dry, source, finished)
+    # Worked out here: 60 seed runs x the budget x the seconds per env step at the chosen width and epochs,
+    # over the 2 trials that run at a time (12 trials of 5 seeds).
+    stage = next(r for r in source.runs if r.tags.get(N.TAG_ROLE) == N.ROLE_STAGE
+                 and r.tags.get(N.TAG_STAGE) == N.STAGE_THRESHOLD)
+    chosen = next(r for r in source.runs if r.tags.get(N.TAG_ROLE) == N.ROLE_TRIAL
+                  and r.tags.get(N.TAG_STAGE) == N.STAGE_THRESHOLD and float(r.params["subsample_fraction"]) == 1)
     a, b = dry["model"]
-    assert started > 60 * 1e5 * a / dry["slots"]  # the budget is at least 100k env steps per seed run
+    per_step = a + b * (int(chosen.params["update_epochs"]) + 1) * int(chosen.params["d_model"]) ** 2
+    assert started == pytest.approx(60 * float(stage.params["budget_steps"]) * per_step / 2, rel=1e-12)
 
 
 def test_a_return_in_the_thousands_is_written_whole() -> None:
