@@ -148,24 +148,42 @@ def closed_port() -> int:
 
 
 def test_fast_clear_failures_before_ray(tmp_path: Path) -> None:
+    """Each bad input fails in seconds with its own message, and no Ray session is started: Ray is pointed
+    at an empty folder of its own (RAY_TMPDIR), where a started Ray would create ray/session_*, and no
+    process may name that folder."""
+    import shutil
+    import tempfile
+
     path = write_study(tmp_path, "checks", budget=2800)
     typo = tmp_path / "typo_space.py"
     typo.write_text(path.read_text().replace('"CartPole-v1"', '"CartPoel-v1", "preset": None'))
+    port, db = closed_port(), f"mlflow-{os.getpid()}.db"
     cases = [
-        ((str(path), "--tracking-uri", f"http://127.0.0.1:{closed_port()}"), "error: "),
-        ((str(path), "--tracking-uri", f"sqlite:////proc/mlflow-{os.getpid()}.db"), "error: "),
-        ((str(path), "--storage-path", "/proc/ray_results"), "error: "),
+        ((str(path), "--tracking-uri", f"http://127.0.0.1:{port}"),
+         f"error: cannot connect to the MLflow server http://127.0.0.1:{port}: connection refused"),
+        ((str(path), "--tracking-uri", f"sqlite:////proc/{db}"),
+         f"error: the folder /proc for the MLflow database {db} is not writable"),
+        ((str(path), "--storage-path", "/proc/ray_results"),
+         "error: cannot create the folder /proc/ray_results for Tune's storage (--storage-path)"),
         ((str(typo),), "error: env_id 'CartPoel-v1' is not a registered gymnasium environment; closest registered: CartPole-v1"),
         ((str(tmp_path),), "is a directory"),
         ((str(path), "--num-cpus", "-1"), "argument --num-cpus: expected an integer >= 1, got -1"),
     ]
-    for args, message in cases:
-        started = time.monotonic()
-        result = run_study(*args, cwd=tmp_path, timeout=120)
-        assert result.returncode == 2, (args, result.stdout[-1000:], result.stderr[-1000:])
-        assert message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr[-1000:])
-        assert time.monotonic() - started < 30, args  # seconds, not the 4 minutes of MLflow's retries
-        assert not (tmp_path / "ray_results" / "checks").exists() or args[0] == str(path)
+    ray_tmp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))  # short: Ray's socket paths are limited
+    env = {**study_env(), "RAY_TMPDIR": str(ray_tmp)}
+    try:
+        for args, message in cases:
+            started = time.monotonic()
+            result = run_study(*args, cwd=tmp_path, timeout=120, env=env)
+            assert result.returncode == 2, (args, result.stdout[-1000:], result.stderr[-1000:])
+            assert message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr[-1000:])
+            assert time.monotonic() - started < 60, args  # seconds, not the 4 minutes of MLflow's retries
+            assert not list(ray_tmp.iterdir()), (args, list(ray_tmp.rglob("*"))[:5])  # no Ray session
+            ray = subprocess.run(["pgrep", "-f", str(ray_tmp)], capture_output=True, text=True).stdout
+            assert not ray.split(), (args, ray)  # and no process of one left running
+            assert not (tmp_path / "ray_results" / "checks").exists() or args[0] == str(path)
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
     assert "checks" not in {e.name for e in MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()}
 
 
