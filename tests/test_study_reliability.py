@@ -122,6 +122,22 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
     assert proc.returncode == 0, out[-3000:] + err[-3000:]
     assert "lost its process; retrying from its last checkpoint" in out
     assert_complete(tmp_path, "worker", seed_runs=4)
+    # Complete histories would come from a restart too (the rows are deterministic and logged once per
+    # env_steps), so where each retry started is read from Tune's own record of the trial, every result it
+    # reported: a restore's first result is a checkpoint's step plus one update, past the first update,
+    # and repeats every row the checkpoint held; a restart would begin again at 1400 env steps, one row.
+    files = sorted(tmp_path.glob("ray_results/worker/threshold-*/*/result.json"))
+    assert len(files) == 2  # both trials of two seeds ran when their workers were killed
+    for file in files:
+        results = [json.loads(line) for line in file.read_text().splitlines()]
+        retries = [i for i, r in enumerate(results) if i > 0 and r["iterations_since_restore"] == 1]
+        assert len(retries) == 1, (file, retries)
+        killed, first = results[retries[0] - 1], results[retries[0]]
+        assert 1400 < first["env_steps"] <= killed["env_steps"] + 1400, (file, first["env_steps"])
+        restored = list(range(1400, int(first["env_steps"]) + 1, 1400))
+        assert {seed: [row["env_steps"] for row in rows] for seed, rows in first["history"].items()} == \
+            {"0": restored, "1": restored}
+        assert [r["env_steps"] for r in results[retries[0]:]] == list(range(int(first["env_steps"]), BUDGET + 1, 1400))
 
 
 def test_resume_refuses_an_edited_study(tmp_path: Path) -> None:
