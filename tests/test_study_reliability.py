@@ -122,6 +122,22 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
     assert proc.returncode == 0, out[-3000:] + err[-3000:]
     assert "lost its process; retrying from its last checkpoint" in out
     assert_complete(tmp_path, "worker", seed_runs=4)
+    # Complete histories would come from a restart too (the rows are deterministic and logged once per
+    # env_steps), so where each retry started is read from Tune's own record of the trial, every result it
+    # reported: a restore's first result is a checkpoint's step plus one update, past the first update,
+    # and repeats every row the checkpoint held; a restart would begin again at 1400 env steps, one row.
+    files = sorted(tmp_path.glob("ray_results/worker/threshold-*/*/result.json"))
+    assert len(files) == 2  # both trials of two seeds ran when their workers were killed
+    for file in files:
+        results = [json.loads(line) for line in file.read_text().splitlines()]
+        retries = [i for i, r in enumerate(results) if i > 0 and r["iterations_since_restore"] == 1]
+        assert len(retries) == 1, (file, retries)
+        killed, first = results[retries[0] - 1], results[retries[0]]
+        assert 1400 < first["env_steps"] <= killed["env_steps"] + 1400, (file, first["env_steps"])
+        restored = list(range(1400, int(first["env_steps"]) + 1, 1400))
+        assert {seed: [row["env_steps"] for row in rows] for seed, rows in first["history"].items()} == \
+            {"0": restored, "1": restored}
+        assert [r["env_steps"] for r in results[retries[0]:]] == list(range(int(first["env_steps"]), BUDGET + 1, 1400))
 
 
 def test_resume_refuses_an_edited_study(tmp_path: Path) -> None:
@@ -148,24 +164,42 @@ def closed_port() -> int:
 
 
 def test_fast_clear_failures_before_ray(tmp_path: Path) -> None:
+    """Each bad input fails in seconds with its own message, and no Ray session is started: Ray is pointed
+    at an empty folder of its own (RAY_TMPDIR), where a started Ray would create ray/session_*, and no
+    process may name that folder."""
+    import shutil
+    import tempfile
+
     path = write_study(tmp_path, "checks", budget=2800)
     typo = tmp_path / "typo_space.py"
     typo.write_text(path.read_text().replace('"CartPole-v1"', '"CartPoel-v1", "preset": None'))
+    port, db = closed_port(), f"mlflow-{os.getpid()}.db"
     cases = [
-        ((str(path), "--tracking-uri", f"http://127.0.0.1:{closed_port()}"), "error: "),
-        ((str(path), "--tracking-uri", f"sqlite:////proc/mlflow-{os.getpid()}.db"), "error: "),
-        ((str(path), "--storage-path", "/proc/ray_results"), "error: "),
+        ((str(path), "--tracking-uri", f"http://127.0.0.1:{port}"),
+         f"error: cannot connect to the MLflow server http://127.0.0.1:{port}: connection refused"),
+        ((str(path), "--tracking-uri", f"sqlite:////proc/{db}"),
+         f"error: the folder /proc for the MLflow database {db} is not writable"),
+        ((str(path), "--storage-path", "/proc/ray_results"),
+         "error: cannot create the folder /proc/ray_results for Tune's storage (--storage-path)"),
         ((str(typo),), "error: env_id 'CartPoel-v1' is not a registered gymnasium environment; closest registered: CartPole-v1"),
         ((str(tmp_path),), "is a directory"),
         ((str(path), "--num-cpus", "-1"), "argument --num-cpus: expected an integer >= 1, got -1"),
     ]
-    for args, message in cases:
-        started = time.monotonic()
-        result = run_study(*args, cwd=tmp_path, timeout=120)
-        assert result.returncode == 2, (args, result.stdout[-1000:], result.stderr[-1000:])
-        assert message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr[-1000:])
-        assert time.monotonic() - started < 30, args  # seconds, not the 4 minutes of MLflow's retries
-        assert not (tmp_path / "ray_results" / "checks").exists() or args[0] == str(path)
+    ray_tmp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))  # short: Ray's socket paths are limited
+    env = {**study_env(), "RAY_TMPDIR": str(ray_tmp)}
+    try:
+        for args, message in cases:
+            started = time.monotonic()
+            result = run_study(*args, cwd=tmp_path, timeout=120, env=env)
+            assert result.returncode == 2, (args, result.stdout[-1000:], result.stderr[-1000:])
+            assert message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr[-1000:])
+            assert time.monotonic() - started < 60, args  # seconds, not the 4 minutes of MLflow's retries
+            assert not list(ray_tmp.iterdir()), (args, list(ray_tmp.rglob("*"))[:5])  # no Ray session
+            ray = subprocess.run(["pgrep", "-f", str(ray_tmp)], capture_output=True, text=True).stdout
+            assert not ray.split(), (args, ray)  # and no process of one left running
+            assert not (tmp_path / "ray_results" / "checks").exists() or args[0] == str(path)
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
     assert "checks" not in {e.name for e in MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()}
 
 
