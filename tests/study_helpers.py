@@ -117,3 +117,29 @@ def kill_at_event(proc, cwd: Path, study: str, event: str, timeout: float = 300.
             return True
         time.sleep(poll)
     return False
+
+
+def assert_complete_study(folder: Path, experiment: str, trials: dict[str, int], budgets: dict[str, int],
+                          metrics: tuple[str, ...] = ("env_steps",), interval: int = 1400) -> None:
+    """A study that ended whole, however often it was killed and resumed: one FINISHED stage run per stage
+    in ``trials`` (continued, never duplicated), ``trials[stage]`` seed runs of each stage, every one
+    FINISHED and completed with each of ``metrics`` logged once per update from ``interval`` to its stage's
+    budget (none missing, none twice), and no threshold (p, method, seed) cell run twice."""
+    runs = study_runs(folder, experiment)
+    stages = runs.get(N.ROLE_STAGE, [])
+    assert sorted(r.data.tags[N.TAG_STAGE] for r in stages) == sorted(trials), [r.info.run_name for r in stages]
+    assert all(r.info.status == "FINISHED" for r in stages), [(r.info.run_name, r.info.status) for r in stages]
+    seed_runs = runs.get(N.ROLE_TRIAL, [])
+    counts = {stage: sum(r.data.tags[N.TAG_STAGE] == stage for r in seed_runs) for stage in trials}
+    assert counts == trials, [r.info.run_name for r in seed_runs]
+    client = MlflowClient(f"sqlite:///{folder / 'mlflow.db'}")
+    for run in seed_runs:
+        expected = list(range(interval, budgets[run.data.tags[N.TAG_STAGE]] + 1, interval))
+        for metric in metrics:
+            steps = [m.step for m in client.get_metric_history(run.info.run_id, metric)]
+            assert steps == expected, (run.info.run_name, metric, steps)
+        assert run.info.status == "FINISHED" and run.data.tags[N.TAG_TRIAL_STATUS] == N.STATUS_COMPLETED, \
+            (run.info.run_name, run.info.status, run.data.tags.get(N.TAG_TRIAL_STATUS))
+    cells = [(r.data.tags[N.TAG_P], r.data.tags.get(N.TAG_METHOD), r.data.tags[N.TAG_SEED]) for r in seed_runs
+             if r.data.tags[N.TAG_STAGE] == "threshold"]
+    assert len(set(cells)) == len(cells), sorted(cells)

@@ -1,5 +1,6 @@
-"""Nothing lost, nothing mixed up, with real processes: a killed driver, a killed trial worker, an edited
-study file. Real Ray (two CPUs), a real sqlite MLflow store in tmp_path."""
+"""Nothing lost, nothing mixed up, with real processes: a killed driver, a killed trial worker, bad input
+refused before Ray, a diverging trial (an edited study refused: tests/test_study_lifecycle.py). Real Ray
+(two CPUs), a real sqlite MLflow store in tmp_path."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from records import names as N
-from tests.study_helpers import run_study, study_command, study_env, study_runs
+from tests.study_helpers import assert_complete_study, run_study, study_command, study_env, study_runs
 
 BUDGET = 42_000  # 30 CartPole updates per seed
 
@@ -69,16 +70,8 @@ def kill_driver(proc: subprocess.Popen) -> None:
 
 
 def assert_complete(tmp_path: Path, experiment: str, seed_runs: int) -> None:
-    runs = study_runs(tmp_path, experiment)
-    assert len(runs[N.ROLE_STAGE]) == 1  # the stage run was continued, not duplicated
-    trials = runs[N.ROLE_TRIAL]
-    assert len(trials) == seed_runs, [r.info.run_name for r in trials]  # one run per (trial, seed)
-    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    for run in trials:
-        for metric in ("env_steps", "kl", "critic_loss"):
-            steps = [m.step for m in client.get_metric_history(run.info.run_id, metric)]
-            assert steps == list(range(1400, BUDGET + 1, 1400)), (run.info.run_name, metric, steps)
-        assert run.info.status == "FINISHED" and run.data.tags[N.TAG_TRIAL_STATUS] == N.STATUS_COMPLETED
+    assert_complete_study(tmp_path, experiment, trials={"threshold": seed_runs}, budgets={"threshold": BUDGET},
+                          metrics=("env_steps", "kl", "critic_loss"))
 
 
 def test_driver_killed_twice_then_resumed_gives_complete_histories(tmp_path: Path) -> None:
@@ -138,21 +131,6 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
         assert {seed: [row["env_steps"] for row in rows] for seed, rows in first["history"].items()} == \
             {"0": restored, "1": restored}
         assert [r["env_steps"] for r in results[retries[0]:]] == list(range(int(first["env_steps"]), BUDGET + 1, 1400))
-
-
-def test_resume_refuses_an_edited_study(tmp_path: Path) -> None:
-    path = write_study(tmp_path, "edited", budget=2800)
-    first = run_study(str(path), cwd=tmp_path)
-    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    write_study(tmp_path, "edited", grid="[1.0, 0.9, 0.75]", budget=4200)
-    started = time.monotonic()
-    again = run_study(str(path), "--resume", cwd=tmp_path)
-    assert again.returncode == 2, again.stdout[-2000:] + again.stderr[-2000:]
-    assert "error: the threshold stage of study 'edited' started with another plan" in again.stderr
-    assert "p_grid: [1.0, 0.75] -> [1.0, 0.9, 0.75]" in again.stderr
-    assert "budget_steps: 2800 -> 4200" in again.stderr and "--name" in again.stderr
-    assert "Traceback" not in again.stderr and time.monotonic() - started < 60  # before Ray starts
-    assert len(study_runs(tmp_path, "edited")[N.ROLE_TRIAL]) == 4  # nothing ran
 
 
 def closed_port() -> int:
