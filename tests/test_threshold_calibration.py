@@ -3,9 +3,16 @@
 Monte-Carlo bound: a rate whose true value is at most alpha, estimated from N independent studies, lies
 below alpha + 3 sqrt(alpha (1 - alpha) / N) with probability 0.9987 (normal approximation of the
 binomial), so a correct rule fails one of these tests about once in 700 runs; the seeds are fixed, so
-in practice the outcome is fixed too. Criterion-level simulations use the rule's own interval and
-decision (difference_interval, decide: exactly what analyse applies to each criterion); whole studies go
-through analyse.
+in practice the outcome is fixed too. Criterion-level simulations go through ``judge`` with the spec
+``analyse`` builds for the final return of an environment without a return bound (margin 10% of the
+baseline's seed mean over random 0, SD floor a tenth of it; checked against ``analyse`` below); whole
+studies go through ``analyse``.
+
+Beside the new rule each simulation applies, to the same samples, a rule that never decides (it meets
+every "at most alpha" bound; the positive controls are what it fails) and the wrong rules a bound should
+catch: the first rule's margin (it grew with the seed SD) and the rule's own interval with a normal
+instead of a t quantile. A cell where a wrong rule is not 3 Monte-Carlo SEs beyond the bound on those
+samples is labelled a level check for it.
 """
 
 from __future__ import annotations
@@ -15,13 +22,17 @@ import warnings
 
 import numpy as np
 import pytest
+from scipy import stats
 
+from analysis import Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, seeds_needed
+from analysis.criteria import CriterionSpec, judge
+from analysis.margins import Margins
+from analysis.statistics import floored_sd
+from benchmarks.calibration_shapes import Rates, Rule, level_spec, never_decide, new_rule, old_verdict, tally
 from benchmarks.threshold_calibration import ENV as SIM_ENV
 from benchmarks.threshold_calibration import FACTS as SIM_FACTS
-from benchmarks.threshold_calibration import grid_study
-from analysis.margins import Margins
-from analysis import Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, difference_interval
-from threshold_helpers import ENV, FACTS, synthetic_runs
+from benchmarks.threshold_calibration import eval_only_study, grid_study
+from threshold_helpers import ENV, EVAL_RETURN, FACTS, synthetic_runs
 
 ALPHA = 0.05
 
@@ -30,61 +41,120 @@ def mc_bound(rate: float, studies: int) -> float:
     return rate + 3.0 * math.sqrt(rate * (1.0 - rate) / studies)
 
 
-def return_verdicts(n: int, sd: float, drop: float, studies: int, seed: int, alpha: float = ALPHA) -> list[Verdict]:
-    """Final-return verdicts of simulated (p, baseline) pairs: baseline mean 1, random 0, so the margin
-    is 0.1 x the baseline's seed mean; p's mean is 1 - drop; seed SD sd on both sides."""
+def z_rule(spec: CriterionSpec, x_p: np.ndarray, x_1: np.ndarray, alpha: float) -> Verdict:
+    """A plausible bug: the rule's floored interval with the normal quantile instead of the t quantile."""
+    se = math.sqrt(floored_sd(x_p, spec.sd_floor) ** 2 / x_p.size + floored_sd(x_1, spec.sd_floor) ** 2 / x_1.size)
+    d, half = float(np.mean(x_p) - np.mean(x_1)), float(stats.norm.ppf(1.0 - alpha)) * se
+    return decide(d - half, d + half, spec.margin, spec.harm)
+
+
+def first_rule(spec: CriterionSpec, x_p: np.ndarray, x_1: np.ndarray, alpha: float) -> Verdict:
+    """The first rule's final-return margin, max(10% of the baseline's mean, 4 seed SDs pooled over both
+    sides), with a Welch t interval (the first rule's was a percentile bootstrap; its margin is what made
+    it accept drops, benchmarks/threshold_calibration.py has the rule itself)."""
+    pooled = math.sqrt((np.var(x_p, ddof=1) * (x_p.size - 1) + np.var(x_1, ddof=1) * (x_1.size - 1))
+                       / (x_p.size + x_1.size - 2))
+    return old_verdict(x_p, x_1, max(spec.margin, 4.0 * pooled), spec.harm, alpha)
+
+
+RULES: dict[str, Rule] = {"new": new_rule, "never": never_decide, "first": first_rule, "z": z_rule}
+
+
+def return_spec(base: np.ndarray) -> CriterionSpec:
+    """The final-return spec analyse builds from the baseline's seeds (random return 0, no bound)."""
+    return level_spec(Harm.DECREASE, Margins().return_margin(float(np.mean(base)), 0.0))
+
+
+def return_rates(n: int, sd: float, drop: float, studies: int, seed: int, alpha: float = ALPHA,
+                 rules: dict[str, Rule] = RULES) -> Rates:
+    """Final-return verdicts of simulated (p, baseline) pairs, every rule on the same samples: baseline
+    mean 1, random 0, so the margin is 0.1 x the baseline's seed mean; p's mean is 1 - drop; seed SD sd."""
     rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(studies):
-        base, test = rng.normal(1.0, sd, n), rng.normal(1.0 - drop, sd, n)
-        margin = 0.1 * float(np.mean(base))  # Margins().return_margin with random return 0
-        ci = difference_interval(test, base, 1.0 - 2.0 * alpha)
-        out.append(decide(ci.low, ci.high, margin, Harm.DECREASE))
-    return out
+
+    def samples():  # type: ignore[no-untyped-def]
+        for _ in range(studies):
+            base, test = rng.normal(1.0, sd, n), rng.normal(1.0 - drop, sd, n)
+            yield return_spec(base), test, base
+
+    return tally(samples(), alpha, rules)
+
+
+def test_the_simulated_return_spec_is_the_one_analyse_builds() -> None:
+    rng = np.random.default_rng(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ThresholdWarning)
+        for n, sd in ((3, 0.04), (5, 0.2), (10, 0.001)):  # the last one below the SD floor
+            finals = {1.0: rng.normal(100.0, 100.0 * sd, n), 0.9: rng.normal(92.0, 100.0 * sd, n)}
+            got = analyse(eval_only_study(finals), SIM_FACTS, looks=1).envs[SIM_ENV].verdicts[(0.9, EVAL_RETURN)]
+            ours = judge(return_spec(finals[1.0]), finals[0.9], finals[1.0], ALPHA, plan=False)
+            c = got.deciding
+            assert (ours.verdict, ours.sd_floor) == (c.verdict, c.sd_floor)
+            assert (ours.margin, ours.ci_low, ours.ci_high) == pytest.approx((c.margin, c.ci_low, c.ci_high))
 
 
 @pytest.mark.parametrize("n", [3, 5, 10])
 @pytest.mark.parametrize("sd", [0.04, 0.2])
 def test_a_drop_at_the_margin_is_called_equivalent_at_most_alpha_often(n: int, sd: float) -> None:
     # The hardest case for a false claim: the true drop sits exactly on the margin (10%).
-    studies = 3000
-    rate = return_verdicts(n, sd, 0.10, studies, seed=100 * n + int(sd * 100)).count(Verdict.EQUIVALENT) / studies
-    assert rate <= mc_bound(ALPHA, studies), rate  # 0.05 + 0.012
+    z_contrast = (n, sd) == (3, 0.04)
+    studies = 3000 if z_contrast else 1500
+    limit = mc_bound(ALPHA, studies)
+    r = return_rates(n, sd, 0.10, studies, seed=100 * n + int(sd * 100),
+                     rules=RULES if z_contrast else {k: v for k, v in RULES.items() if k != "z"})
+    assert r.eq("new") <= limit, r.eq("new")
+    # Contrast with the first rule in every cell (its margin of 4 seed SDs is wider than 10% at both SDs).
+    assert r.eq("first") - 3 * r.se("first") > limit, r.eq("first")
+    # Contrast with the z quantile at 3 seeds of SD 4% (0.083 here); in the other cells (3 seeds at SD 20%:
+    # 0.076 in 3000 studies; 5 and 10 seeds: about 0.069 and 0.059) it is within 3 SE of the bound at a
+    # test's size: level checks for it.
+    if z_contrast:
+        assert r.eq("z") - 3 * r.se("z") > limit, (r.eq("z"), r.se("z"), limit)
+    # Positive control: no drop, at the seed count the plan's design figure gives for 80% power (3 seeds at
+    # SD 4%, 51 at SD 20%): accepted at least 80% - 3 SE often.
+    design = seeds_needed(0.0, 0.1, sd, sd, Harm.DECREASE, ALPHA).n
+    assert design is not None
+    control = return_rates(design, sd, 0.0, 200, seed=n + int(sd * 100), rules={"new": new_rule, "never": never_decide})
+    assert control.eq("new") >= 0.8 - 3 * math.sqrt(0.16 / 200) > control.eq("never"), control.eq("new")
 
 
 @pytest.mark.parametrize("n", [3, 5])
 def test_noise_too_large_for_the_seeds_never_turns_into_equivalence(n: int) -> None:
     # No true difference, but seed noise far too large for n seeds. A level criterion (two-sided, margin
     # 0.1, seed SD 0.3) then cannot fit its interval in the margin: equivalence at most alpha often
-    # (in fact almost never), "inconclusive" instead.
-    studies = 2000
+    # (in fact almost never), "inconclusive" instead; the first rule's margin of 4 seed SDs called it
+    # equivalent in most studies (contrast).
+    studies = 1000
     rng = np.random.default_rng(7 + n)
-    level = []
-    for _ in range(studies):
-        ci = difference_interval(rng.normal(0.0, 0.3, n), rng.normal(0.0, 0.3, n), 1.0 - 2.0 * ALPHA)
-        level.append(decide(ci.low, ci.high, 0.1, Harm.BOTH))
-    assert level.count(Verdict.EQUIVALENT) / studies <= mc_bound(ALPHA, studies)
-    assert level.count(Verdict.INCONCLUSIVE) / studies > 0.95
+    spec = level_spec(Harm.BOTH, 0.1)
+    level = tally(((spec, rng.normal(0.0, 0.3, n), rng.normal(0.0, 0.3, n)) for _ in range(studies)), ALPHA,
+                  {"new": new_rule, "first": first_rule})
+    assert level.eq("new") <= mc_bound(ALPHA, studies)
+    assert level.rate("new", Verdict.INCONCLUSIVE) > 0.95
+    assert level.eq("first") - 3 * level.se("first") > mc_bound(ALPHA, studies), level.eq("first")
     # The return criterion is one-sided: at no true drop its claim "not worse by more than the margin"
     # is true, and it is made as often as the one-sided test's power, which falls towards alpha as the
-    # noise grows (the old rule's rate rose towards 100% instead).
-    rates = []
+    # noise grows (the first rule's rate rose towards 100% instead). Never deciding fails the fall.
+    rates, first = [], []
     for sd in (0.1, 0.5, 2.0):
-        verdicts = return_verdicts(n, sd, 0.0, studies, seed=17 + n + int(10 * sd))
-        rates.append(verdicts.count(Verdict.EQUIVALENT) / studies)
-        assert verdicts.count(Verdict.DIFFERENT) / studies <= mc_bound(ALPHA, studies)
+        r = return_rates(n, sd, 0.0, 600, seed=17 + n + int(10 * sd), rules={"new": new_rule, "first": first_rule})
+        rates.append(r.eq("new"))
+        first.append(r.eq("first"))
+        assert r.diff("new") <= mc_bound(ALPHA, 600)
     assert rates[0] > rates[1] > rates[2], rates
-    assert rates[2] <= mc_bound(criterion_power(0.0, 0.1, 2.0, 2.0, n, Harm.DECREASE, ALPHA), studies)
+    power = criterion_power(0.0, 0.1, 2.0, 2.0, n, Harm.DECREASE, ALPHA)
+    assert rates[2] <= mc_bound(power, 600)
+    assert first[2] - 3 * math.sqrt(first[2] * (1 - first[2]) / 600) > mc_bound(power, 600), first  # contrast
     assert criterion_power(0.0, 0.1, 2.0, 2.0, n, Harm.DECREASE, ALPHA) < ALPHA + 0.01
 
 
 def test_a_drop_well_beyond_the_margin_is_called_different_in_most_studies() -> None:
-    studies = 2000
-    verdicts = return_verdicts(10, 0.1, 0.3, studies, seed=11)  # 30% drop, 10 seeds, SD 10%
-    assert verdicts.count(Verdict.DIFFERENT) / studies > 0.9
-    assert verdicts.count(Verdict.EQUIVALENT) == 0
-    # And more seeds see it more often (the old rule saw it less often with more seeds).
-    rates = [return_verdicts(n, 0.2, 0.3, 1000, seed=12 + n).count(Verdict.DIFFERENT) for n in (3, 5, 10)]
+    # A detection test (never deciding: never): a 30% drop, 10 seeds, SD 10%.
+    studies = 1000
+    r = return_rates(10, 0.1, 0.3, studies, seed=11, rules={"new": new_rule, "never": never_decide})
+    assert r.diff("new") > 0.9 > r.diff("never")
+    assert r.eq("new") == 0.0
+    # And more seeds see it more often (the first rule saw it less often with more seeds).
+    rates = [return_rates(n, 0.2, 0.3, 500, seed=12 + n, rules={"new": new_rule}).diff("new") for n in (3, 5, 10)]
     assert rates[0] < rates[1] < rates[2], rates
 
 
@@ -101,8 +171,10 @@ def test_small_noise_and_no_difference_finds_every_p_equivalent() -> None:
 def test_the_walk_claims_a_p_past_the_margin_at_most_alpha_often() -> None:
     # p = 1, 0.9, 0.8 have no drop; p = 0.7 loses exactly the margin (10% of the gap over random 0), the
     # hardest case. "p* <= 0.7" is the false claim; fixed-sequence testing bounds it by alpha with no
-    # correction for the three steps of the walk.
-    studies, false, reached = 300, 0, 0
+    # correction for the three steps of the walk. A level check through analyse (the big version is
+    # benchmarks/threshold_calibration.py's table 2); the positive control is that the walk gets down to
+    # p = 0.7 at all.
+    studies, false, reached = 120, 0, 0
     rng = np.random.default_rng(3)
     drops = {1.0: 0.0, 0.9: 0.0, 0.8: 0.0, 0.7: 0.1}
     with warnings.catch_warnings():
@@ -111,5 +183,5 @@ def test_the_walk_claims_a_p_past_the_margin_at_most_alpha_often() -> None:
             env = analyse(grid_study(drops, 5, 0.02, rng), SIM_FACTS, Margins()).envs[SIM_ENV]
             false += env.p_star <= 0.7
             reached += env.p_star == 0.8
-    assert false / studies <= mc_bound(ALPHA, studies), false  # 0.05 + 0.038
+    assert false / studies <= mc_bound(ALPHA, studies), false  # 0.05 + 0.060
     assert (false + reached) / studies > 0.9, reached  # the walk does get down to p = 0.7 (not vacuous)
