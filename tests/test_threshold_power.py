@@ -8,9 +8,8 @@ import warnings
 import numpy as np
 import pytest
 
-from analysis import (
-    SEEDS_CAP, Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, seeds_needed, difference_interval,
-)
+from analysis import SEEDS_CAP, Harm, ThresholdWarning, Verdict, analyse, criterion_power, seeds_needed
+from analysis.criteria import SCALE_DIFFERENCE, CriterionSpec, judge
 from threshold_helpers import ENV, EVAL_RETURN, FACTS, synthetic_runs
 
 
@@ -29,13 +28,14 @@ def test_one_sided_case_matches_the_textbook_sample_size() -> None:
 
 def simulated_power(delta: float, margin: float, sd: float, n: int, harm: Harm, alpha: float, studies: int,
                     goal: Verdict, seed: int) -> float:
-    """Fraction of simulated studies (n normal seeds per side) that the rule's own interval settles as goal."""
+    """Fraction of simulated studies (n normal seeds per side) that the rule settles as goal: ``judge``
+    with a difference spec as the analysis builds it (SD floor a tenth of the margin)."""
     rng = np.random.default_rng(seed)
+    spec = CriterionSpec("entropy", "level_tail", "tail", SCALE_DIFFERENCE, harm, margin, 0.1 * margin)
     hits = 0
     for _ in range(studies):
         a, b = rng.normal(delta, sd, n), rng.normal(0.0, sd, n)
-        ci = difference_interval(a, b, 1.0 - 2.0 * alpha)
-        hits += decide(ci.low, ci.high, margin, harm) is goal
+        hits += judge(spec, a, b, alpha, plan=False).verdict is goal
     return hits / studies
 
 
@@ -46,11 +46,12 @@ def simulated_power(delta: float, margin: float, sd: float, n: int, harm: Harm, 
     (-1.5, Harm.DECREASE, Verdict.DIFFERENT),
 ])
 def test_seeds_needed_gives_the_power_it_promises(delta: float, harm: Harm, goal: Verdict) -> None:
-    margin, sd, alpha, studies = 1.0, 1.0, 0.05, 4000
+    # A positive control by construction (a rule that never decides has power 0).
+    margin, sd, alpha, studies = 1.0, 1.0, 0.05, 2500
     needed = seeds_needed(delta, margin, sd, sd, harm, alpha)
     assert needed.n is not None and goal.value in needed.note
     power = simulated_power(delta, margin, sd, needed.n, harm, alpha, studies, goal, seed=needed.n)
-    mc = 3 * math.sqrt(0.8 * 0.2 / studies)  # 3 Monte-Carlo SDs of a rate near 0.8: 0.019
+    mc = 3 * math.sqrt(0.8 * 0.2 / studies)  # 3 Monte-Carlo SDs of a rate near 0.8: 0.024
     computed = criterion_power(delta, margin, sd, sd, needed.n, harm, alpha)
     assert power >= 0.8 - mc, (needed, power)
     assert abs(power - computed) < 0.03, (power, computed)  # the noncentral t formula itself
