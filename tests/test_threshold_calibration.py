@@ -97,16 +97,16 @@ def test_the_simulated_return_spec_is_the_one_analyse_builds() -> None:
 def test_a_drop_at_the_margin_is_called_equivalent_at_most_alpha_often(n: int, sd: float) -> None:
     # The hardest case for a false claim: the true drop sits exactly on the margin (10%).
     z_contrast = (n, sd) == (3, 0.04)
-    studies = 3000 if z_contrast else 1500
+    studies = 5000 if z_contrast else 1500
     limit = mc_bound(ALPHA, studies)
     r = return_rates(n, sd, 0.10, studies, seed=100 * n + int(sd * 100),
                      rules=RULES if z_contrast else {k: v for k, v in RULES.items() if k != "z"})
     assert r.eq("new") <= limit, r.eq("new")
     # Contrast with the first rule in every cell (its margin of 4 seed SDs is wider than 10% at both SDs).
     assert r.eq("first") - 3 * r.se("first") > limit, r.eq("first")
-    # Contrast with the z quantile at 3 seeds of SD 4% (0.083 here); in the other cells (3 seeds at SD 20%:
-    # 0.076 in 3000 studies; 5 and 10 seeds: about 0.069 and 0.059) it is within 3 SE of the bound at a
-    # test's size: level checks for it.
+    # Contrast with the z quantile at 3 seeds of SD 4% (5000 studies); in the other cells (3 seeds at SD 20%:
+    # 0.082 +- 0.007 in 1500 studies; 5 seeds 0.063-0.068, 10 seeds about 0.053) it is within 3 SE of the
+    # bound at a test's size: level checks for it.
     if z_contrast:
         assert r.eq("z") - 3 * r.se("z") > limit, (r.eq("z"), r.se("z"), limit)
     # Positive control: no drop, at the seed count the plan's design figure gives for 80% power (3 seeds at
