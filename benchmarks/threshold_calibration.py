@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/threshold_calibration.py            # full tables (~10 min on one core)
     .venv/bin/python benchmarks/threshold_calibration.py --quick    # a tenth of the studies (~1 min)
 
-Prints three tables (not a timing measurement; run it under the shared lock on a shared machine):
+Prints four tables (not a timing measurement; run it under the shared lock on a shared machine):
 
 1. Final-return criterion, new rule (analysis.analyse on simulated studies) beside the first rule
    (study/threshold.py before its first rewrite, loaded from git history): for 3, 5, 10 seeds per side x seed
@@ -20,6 +20,10 @@ Prints three tables (not a timing measurement; run it under the shared lock on a
    truth).
 3. Coverage of the two-sided 90% and 95% intervals of a difference of seed means: Welch t against the
    percentile bootstrap (scipy.stats.bootstrap, 2000 resamples), normal seeds, equal and unequal SDs.
+4. The margin's edge (a 10% drop) through ``judge`` with the spec analyse builds, beside a rule that never
+   decides, the first rule's margin and a normal instead of a t quantile, all on the same samples, and
+   the positive control at the design seed count: the big version of
+   tests/test_threshold_calibration.py's test_a_drop_at_the_margin_is_called_equivalent_at_most_alpha_often.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from types import ModuleType
 
@@ -41,9 +46,14 @@ from scipy import stats
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from analysis.criteria import CriterionSpec  # noqa: E402
 from analysis.margins import EnvFacts, Margins  # noqa: E402
+from analysis.statistics import decide, floored_sd  # noqa: E402
 from analysis import (  # noqa: E402
-    History, RunKey, SeedRun, ThresholdWarning, Verdict, analyse, difference_interval,
+    Harm, History, RunKey, SeedRun, ThresholdWarning, Verdict, analyse, difference_interval, seeds_needed,
+)
+from benchmarks.calibration_shapes import (  # noqa: E402
+    Rates, Rule, level_spec, never_decide, new_rule, old_verdict, tally,
 )
 from trainables.ppo.metrics import EVAL_RETURN, RETURN_MEAN, STABILITY_METRICS  # noqa: E402
 
@@ -227,6 +237,60 @@ def table_3(studies: int) -> None:
     print(f"   Monte-Carlo SE of a coverage near 0.9: {math.sqrt(0.09 / studies):.4f}")
 
 
+# -- table 4: the margin's edge against wrong rules (tests/test_threshold_calibration.py, bigger) ----------
+
+def z_rule(spec: CriterionSpec, x_p: np.ndarray, x_1: np.ndarray, alpha: float) -> Verdict:
+    """A plausible bug: the rule's floored interval with the normal quantile instead of the t quantile."""
+    se = math.sqrt(floored_sd(x_p, spec.sd_floor) ** 2 / x_p.size + floored_sd(x_1, spec.sd_floor) ** 2 / x_1.size)
+    d, half = float(np.mean(x_p) - np.mean(x_1)), float(stats.norm.ppf(1.0 - alpha)) * se
+    return decide(d - half, d + half, spec.margin, spec.harm)
+
+
+def first_rule(spec: CriterionSpec, x_p: np.ndarray, x_1: np.ndarray, alpha: float) -> Verdict:
+    """The first rule's final-return margin, max(10% of the baseline's mean, 4 seed SDs pooled over both
+    sides), with a Welch t interval (the first rule's was a percentile bootstrap; its margin is what made
+    it accept drops; table 1 runs the rule itself)."""
+    pooled = math.sqrt((np.var(x_p, ddof=1) * (x_p.size - 1) + np.var(x_1, ddof=1) * (x_1.size - 1))
+                       / (x_p.size + x_1.size - 2))
+    return old_verdict(x_p, x_1, max(spec.margin, 4.0 * pooled), spec.harm, alpha)
+
+
+EDGE_RULES: dict[str, Rule] = {"new": new_rule, "never": never_decide, "first": first_rule, "z": z_rule}
+
+
+def return_spec(base: np.ndarray) -> CriterionSpec:
+    """The final-return spec analyse builds from the baseline's seeds (random return 0, no bound)."""
+    return level_spec(Harm.DECREASE, Margins().return_margin(float(np.mean(base)), 0.0))
+
+
+def return_rates(n: int, sd: float, drop: float, studies: int, seed: int, alpha: float = 0.05,
+                 rules: Mapping[str, Rule] = EDGE_RULES) -> Rates:
+    """Final-return verdicts of simulated (p, baseline) pairs, every rule on the same samples: baseline
+    mean 1, random 0, so the margin is 0.1 x the baseline's seed mean; p's mean is 1 - drop; seed SD sd."""
+    rng = np.random.default_rng(seed)
+
+    def samples() -> Iterator[tuple[CriterionSpec, np.ndarray, np.ndarray]]:
+        for _ in range(studies):
+            base, test = rng.normal(1.0, sd, n), rng.normal(1.0 - drop, sd, n)
+            yield return_spec(base), test, base
+
+    return tally(samples(), alpha, rules)
+
+
+def table_4(studies: int) -> None:
+    print(f"\n4. the margin's edge (drop 10%) through judge, every rule on the same {studies} samples per row; "
+          "accepted: no drop at the design seed count (80% power promised), 500 studies")
+    print(f"{'seeds':>5} {'sd':>4} | {'new':>6} {'z':>6} {'first':>6} {'never':>6} | {'design n':>8} {'accepted':>8}")
+    for n in SEEDS:
+        for sd in (0.04, 0.2):
+            r = return_rates(n, sd, 0.10, studies, seed=100 * n + int(sd * 100))
+            design = seeds_needed(0.0, 0.1, sd, sd, Harm.DECREASE, 0.05).n
+            ok = return_rates(design, sd, 0.0, 500, seed=n + int(sd * 100), rules={"new": new_rule}) if design else None
+            print(f"{n:>5} {sd:>4.0%} | {r.eq('new'):>6.4f} {r.eq('z'):>6.4f} {r.eq('first'):>6.4f} {r.eq('never'):>6.4f} | "
+                  f"{design!s:>8} {ok.eq('new') if ok else float('nan'):>8.3f}")
+    print(f"   Monte-Carlo SE of a rate near 0.05: {math.sqrt(0.05 * 0.95 / studies):.4f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--studies", type=int, default=2000, help="simulated studies per cell of table 1")
@@ -245,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     table_1(args.studies, args.old_studies, old)
     table_2(args.grids, max(args.grids, args.old_studies), old)
     table_3(args.coverage)
+    table_4(args.studies)
     print(f"\n({time.perf_counter() - start:.0f} s)")
     return 0
 

@@ -22,16 +22,16 @@ import warnings
 
 import numpy as np
 import pytest
-from scipy import stats
 
-from analysis import Harm, ThresholdWarning, Verdict, analyse, criterion_power, decide, seeds_needed
-from analysis.criteria import CriterionSpec, judge
+from analysis import Harm, ThresholdWarning, Verdict, analyse, criterion_power, seeds_needed
+from analysis.criteria import judge
 from analysis.margins import Margins
-from analysis.statistics import floored_sd
-from benchmarks.calibration_shapes import Rates, Rule, level_spec, never_decide, new_rule, old_verdict, tally
+from benchmarks.calibration_shapes import level_spec, never_decide, new_rule, tally
+from benchmarks.threshold_calibration import (
+    EDGE_RULES, eval_only_study, first_rule, grid_study, return_rates, return_spec,
+)
 from benchmarks.threshold_calibration import ENV as SIM_ENV
 from benchmarks.threshold_calibration import FACTS as SIM_FACTS
-from benchmarks.threshold_calibration import eval_only_study, grid_study
 from threshold_helpers import ENV, EVAL_RETURN, FACTS, synthetic_runs
 
 ALPHA = 0.05
@@ -41,42 +41,7 @@ def mc_bound(rate: float, studies: int) -> float:
     return rate + 3.0 * math.sqrt(rate * (1.0 - rate) / studies)
 
 
-def z_rule(spec: CriterionSpec, x_p: np.ndarray, x_1: np.ndarray, alpha: float) -> Verdict:
-    """A plausible bug: the rule's floored interval with the normal quantile instead of the t quantile."""
-    se = math.sqrt(floored_sd(x_p, spec.sd_floor) ** 2 / x_p.size + floored_sd(x_1, spec.sd_floor) ** 2 / x_1.size)
-    d, half = float(np.mean(x_p) - np.mean(x_1)), float(stats.norm.ppf(1.0 - alpha)) * se
-    return decide(d - half, d + half, spec.margin, spec.harm)
-
-
-def first_rule(spec: CriterionSpec, x_p: np.ndarray, x_1: np.ndarray, alpha: float) -> Verdict:
-    """The first rule's final-return margin, max(10% of the baseline's mean, 4 seed SDs pooled over both
-    sides), with a Welch t interval (the first rule's was a percentile bootstrap; its margin is what made
-    it accept drops, benchmarks/threshold_calibration.py has the rule itself)."""
-    pooled = math.sqrt((np.var(x_p, ddof=1) * (x_p.size - 1) + np.var(x_1, ddof=1) * (x_1.size - 1))
-                       / (x_p.size + x_1.size - 2))
-    return old_verdict(x_p, x_1, max(spec.margin, 4.0 * pooled), spec.harm, alpha)
-
-
-RULES: dict[str, Rule] = {"new": new_rule, "never": never_decide, "first": first_rule, "z": z_rule}
-
-
-def return_spec(base: np.ndarray) -> CriterionSpec:
-    """The final-return spec analyse builds from the baseline's seeds (random return 0, no bound)."""
-    return level_spec(Harm.DECREASE, Margins().return_margin(float(np.mean(base)), 0.0))
-
-
-def return_rates(n: int, sd: float, drop: float, studies: int, seed: int, alpha: float = ALPHA,
-                 rules: dict[str, Rule] = RULES) -> Rates:
-    """Final-return verdicts of simulated (p, baseline) pairs, every rule on the same samples: baseline
-    mean 1, random 0, so the margin is 0.1 x the baseline's seed mean; p's mean is 1 - drop; seed SD sd."""
-    rng = np.random.default_rng(seed)
-
-    def samples():  # type: ignore[no-untyped-def]
-        for _ in range(studies):
-            base, test = rng.normal(1.0, sd, n), rng.normal(1.0 - drop, sd, n)
-            yield return_spec(base), test, base
-
-    return tally(samples(), alpha, rules)
+RULES = EDGE_RULES  # new, never, first (the first rule's margin), z (a normal quantile): benchmarks/threshold_calibration.py
 
 
 def test_the_simulated_return_spec_is_the_one_analyse_builds() -> None:
@@ -110,11 +75,13 @@ def test_a_drop_at_the_margin_is_called_equivalent_at_most_alpha_often(n: int, s
     if z_contrast:
         assert r.eq("z") - 3 * r.se("z") > limit, (r.eq("z"), r.se("z"), limit)
     # Positive control: no drop, at the seed count the plan's design figure gives for 80% power (3 seeds at
-    # SD 4%, 51 at SD 20%): accepted at least 80% - 3 SE often.
+    # SD 4%, 51 at SD 20%). Simulated it is 0.82-0.85 at 51 seeds but 0.73-0.77 at 3 (500 studies,
+    # benchmarks/threshold_calibration.py table 4: the plug-in power is a little optimistic at 3 seeds), so
+    # the control asks for 0.65, 3 SE below that, in 200 studies.
     design = seeds_needed(0.0, 0.1, sd, sd, Harm.DECREASE, ALPHA).n
     assert design is not None
     control = return_rates(design, sd, 0.0, 200, seed=n + int(sd * 100), rules={"new": new_rule, "never": never_decide})
-    assert control.eq("new") >= 0.8 - 3 * math.sqrt(0.16 / 200) > control.eq("never"), control.eq("new")
+    assert control.eq("new") >= 0.65 > control.eq("never"), control.eq("new")
 
 
 @pytest.mark.parametrize("n", [3, 5])
