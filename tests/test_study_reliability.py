@@ -17,7 +17,7 @@ from mlflow.tracking import MlflowClient
 from records import names as N
 from tests.study_helpers import assert_complete_study, run_study, study_command, study_env, study_runs
 
-BUDGET = 42_000  # 30 CartPole updates per seed
+BUDGET = 21_000  # 15 CartPole updates per seed
 
 STUDY = """
 STUDY = {{
@@ -81,7 +81,7 @@ def test_driver_killed_twice_then_resumed_gives_complete_histories(tmp_path: Pat
     wait_for(proc, db, "killed", 4 * 1400)  # early: a few updates logged
     kill_driver(proc)
     proc = start(path, tmp_path, "--resume")
-    wait_for(proc, db, "killed", logged_steps(db, "killed") + 20 * 1400)  # later, mid-way
+    wait_for(proc, db, "killed", logged_steps(db, "killed") + 12 * 1400)  # later, mid-way
     kill_driver(proc)
     result = run_study(str(path), "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
@@ -106,7 +106,7 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
     path = write_study(tmp_path, "worker")
     db = tmp_path / "mlflow.db"
     proc = start(path, tmp_path)
-    wait_for(proc, db, "worker", 4 * 10 * 1400)  # each seed about 10 updates in
+    wait_for(proc, db, "worker", 4 * 7 * 1400)  # each seed about 7 of its 15 updates in
     pids = worker_pids(proc.pid)  # start_new_session: the driver leads its own session
     assert pids, "no trial worker found"
     for pid in pids:

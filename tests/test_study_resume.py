@@ -9,9 +9,9 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from records import names as N
-from tests.study_helpers import run_study, study_command, study_env, study_runs
+from tests.study_helpers import assert_complete_study, run_study, study_command, study_env, study_runs
 
-BUDGET = 140_000  # 100 CartPole rollouts per trial: long enough to interrupt
+BUDGET = 28_000  # 20 CartPole rollouts per trial: long enough to interrupt after the first few
 
 STUDY = f"""
 STUDY = {{
@@ -44,7 +44,7 @@ def test_interrupt_then_resume(tmp_path: Path) -> None:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 400
     while logged_steps(tmp_path / "mlflow.db") < 5600 and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(1.0)
+        time.sleep(0.2)
     assert proc.poll() is None, "the study ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=300)
@@ -55,16 +55,8 @@ def test_interrupt_then_resume(tmp_path: Path) -> None:
 
     result = run_study(str(path), "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    runs = study_runs(tmp_path, "resume")
-    assert len(runs[N.ROLE_STAGE]) == 1  # the interrupted stage run was continued, not duplicated
-    trials = runs[N.ROLE_TRIAL]
-    assert len(trials) == 2
-    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    for run in trials:
-        steps = [m.step for m in client.get_metric_history(run.info.run_id, "env_steps")]
-        assert steps == sorted(set(steps)), "a metric point was logged twice"
-        assert steps[-1] == BUDGET and steps == list(range(1400, BUDGET + 1, 1400)), "a metric point is missing"
-        assert run.info.status == "FINISHED"
+    # The interrupted stage run continued, not duplicated; no metric point lost or logged twice.
+    assert_complete_study(tmp_path, "resume", trials={"threshold": 2}, budgets={"threshold": BUDGET})
 
     # Resuming a finished study runs nothing again.
     again = run_study(str(path), "--resume", cwd=tmp_path)
