@@ -337,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--golden", action="store_true",
                         help="run the golden rebuild (tests/test_results.py) on the mutants the selection misses")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per pytest run (default 600)")
+    parser.add_argument("--show-tests", action="store_true", help="print each catching file's first failing test")
     parser.add_argument("--list", action="store_true", help="list the mutants (checked to apply) and stop")
     args = parser.parse_args(argv)
     if args.jobs < 1:
@@ -386,7 +387,10 @@ def main(argv: list[str] | None = None) -> int:
                     golden, secs = bool(g), secs + more
                 results[m.name] = (sorted(caught), golden, secs)
                 files = ", ".join(sorted(caught)) or ("ONLY THE GOLDEN REBUILD" if golden else "SURVIVED")
-                print(f"{m.name:48s} {secs:5.0f} s  {files}", flush=True)
+                lines = [f"{m.name:48s} {secs:5.0f} s  {files}"]
+                if args.show_tests:
+                    lines += [f"    {test}" for _, test in sorted(caught.items())]
+                print("\n".join(lines), flush=True)
             finally:
                 free.append(copy)
 
