@@ -305,7 +305,7 @@ class Copy:
                 "-o", "addopts=", *selection, *(f"--deselect={d}" for d in deselect)]
         start = time.monotonic()
         try:
-            proc = subprocess.run(args, cwd=self.root, env=self.env, capture_output=True, text=True,
+            proc = subprocess.run(args, cwd=self.root, env=self.env, capture_output=True, text=True, check=False,
                                   timeout=timeout)
         except subprocess.TimeoutExpired:
             return {"(timeout)": f"over {timeout:g} s"}, time.monotonic() - start

@@ -17,25 +17,58 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from scipy import stats
+from threshold_helpers import ENV, FACTS, synthetic_runs
 
 from analysis import (
-    CriterionResult, CriterionSpec, EnvFacts, Harm, History, Margins, MetricVerdict, RunKey, SeedRun, SeedsNeeded,
-    Span, ThresholdAnalysis, Verdict, Windows, analyse, final_return, judge, window_values,
+    CriterionResult,
+    CriterionSpec,
+    EnvFacts,
+    Harm,
+    History,
+    Margins,
+    MetricVerdict,
+    RunKey,
+    SeedRun,
+    SeedsNeeded,
+    Span,
+    ThresholdAnalysis,
+    Verdict,
+    Windows,
+    analyse,
+    final_return,
+    judge,
+    window_values,
 )
 from analysis.criteria import SCALE_DIFFERENCE, SCALE_RATIO, Ceiling, deciding
 from analysis.margins import ENV_FACTS
 from analysis.mechanism import B_OVER_T, T_OVER_DEFF, mechanism, seed_mechanism
 from analysis.statistics import (
-    ceiling_excess, ceiling_seeds, clopper_pearson_upper, criterion_power, decide, degrees_of_freedom,
-    difference_interval, holm, mean_ci, p_value_different, ratio_interval,
+    ceiling_excess,
+    ceiling_seeds,
+    clopper_pearson_upper,
+    criterion_power,
+    decide,
+    degrees_of_freedom,
+    difference_interval,
+    holm,
+    mean_ci,
+    p_value_different,
+    ratio_interval,
 )
 from analysis.summary import above_max
 from analysis.walk import metric_verdict, metric_walks
 from records.names import STATUS_DIVERGED
-from threshold_helpers import ENV, FACTS, synthetic_runs
 from trainables.ppo.metrics import (
-    ENTROPY, EVAL_RETURN, GRAD_DESIGN_EFFECT, GRAD_NOISE_SCALE, GRAD_NOISE_SIGNAL, GRAD_NOISE_TRACE,
-    GRAD_NOISE_TRACE_BLOCKS, KL, KL_AFTER, VALUE_BIAS,
+    ENTROPY,
+    EVAL_RETURN,
+    GRAD_DESIGN_EFFECT,
+    GRAD_NOISE_SCALE,
+    GRAD_NOISE_SIGNAL,
+    GRAD_NOISE_TRACE,
+    GRAD_NOISE_TRACE_BLOCKS,
+    KL,
+    KL_AFTER,
+    VALUE_BIAS,
 )
 
 # One-sided t quantiles t_{0.95, df} from a printed table (not from the code under test).
@@ -440,7 +473,7 @@ def test_kl_floor_is_in_kl_units_and_no_kl_seed_is_dropped() -> None:
     runs[key] = SeedRun({**h, KL_AFTER: shifted})
     env = analyse(runs, FACTS).envs[ENV]
     budget = float(h[KL_AFTER].steps[-1])
-    tail = lambda hist: hist.values[hist.steps >= 0.5 * budget]  # noqa: E731
+    tail = lambda hist: hist.values[hist.steps >= 0.5 * budget]
     base_level = np.mean([tail(runs[RunKey(ENV, 1.0, s)].histories[KL_AFTER]).mean() for s in range(5)])
     c = next(c for c in env.verdicts[(0.9, KL)].criteria if c.name == "level_tail")
     assert c.sd_floor == pytest.approx(0.1 * 0.5 * base_level)
