@@ -9,7 +9,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -364,6 +364,9 @@ class EnvResult:
     max_seeds: int | None = None
     """The plan's largest seeds per p (seeds-needed figures above it are flagged); None: not known."""
     paper_p_star: float = PAPER_P_STAR
+    criterion_values: Mapping[tuple[str, str], Any] = field(default_factory=dict, compare=False, repr=False)
+    """(metric, criterion name) -> (its analysis.criteria.CriterionSpec, {p: per-seed values, shape (n_p,)})
+    for every criterion, baseline included: what :mod:`analysis.dose` fits across p."""
 
     def row_verdict(self, p: float) -> Verdict:
         """The verdict of p over all six metrics."""

@@ -350,7 +350,16 @@ def analyse_env(
                      max(raw_different, default=None), stop_p, stop_verdict, stop_metric, stop_criterion,
                      stop_reason, non_monotone, n_seeds, facts, env.budget, spans, target, diverged,
                      tuple(env_notes), alpha_per_look, metric_walks(p_values, verdicts), env.kl_estimate, family,
-                     max_seeds)
+                     max_seeds, criterion_values=_criterion_values(p_found, finals, return_spec, samples, specs))
+
+
+def _criterion_values(p_found, finals, return_spec, samples, specs):  # type: ignore[no-untyped-def]
+    """(metric, criterion) -> (spec, {p: per-seed values}) of every criterion (EnvResult.criterion_values)."""
+    out = {(EVAL_RETURN, return_spec.name): (return_spec, {p: finals[p].array() for p in p_found})}
+    for (metric, kind, window), spec in specs.items():
+        out[(metric, spec.name)] = (spec, {p: samples[(kind, window, metric, p)].array() for p in p_found
+                                           if (kind, window, metric, p) in samples})
+    return out
 
 
 def analyse(

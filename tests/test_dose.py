@@ -1,0 +1,178 @@
+"""The dose-response analysis (analysis/dose.py): its fits, its fixed sequences, and seeded calibration on
+worlds resampled from a committed study's real p = 1 seeds (benchmarks/dose_calibration.py has the full
+tables). Bound for a rate whose true value is at most r, from N studies: r + 3 sqrt(r (1 - r) / N).
+Each calibration test also runs the rule it guards against on the same samples and shows it fails."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.criteria import SCALE_DIFFERENCE, SCALE_RATIO, CriterionSpec
+from analysis.dose import (
+    MODELS, DoseError, DoseResult, different_from_lowest, env_dose, fit_criterion, metric_dose, tolerated_drop,
+)
+from analysis.model import Harm, Verdict
+from benchmarks.dose_calibration import P_GRID, SHAPES, baseline_values, rates, true_tolerated
+
+ROOT = Path(__file__).resolve().parents[1]
+ALPHA = 0.05
+
+
+def bound(rate: float, studies: int) -> float:
+    return rate + 3.0 * math.sqrt(rate * (1.0 - rate) / studies)
+
+
+def spec(harm: Harm = Harm.BOTH, margin: float = 1.0, scale: str = SCALE_DIFFERENCE, **kw) -> CriterionSpec:
+    return CriterionSpec("entropy", "level_tail", "tail", scale, harm, margin, **kw)
+
+
+def world(effect, n: int = 10, sd: float = 0.3, seed: int = 0) -> dict[float, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {p: rng.normal(effect(1.0 - p), sd, n) for p in P_GRID}
+
+
+# -- the fixed sequences -------------------------------------------------------------------------------
+
+def test_tolerated_drop_stops_at_the_first_dose_not_shown_inside() -> None:
+    doses = (0.1, 0.2, 0.3, 0.4)
+    low = (-0.5, -0.5, -1.5, -0.5)  # 0.3 not inside: 0.4 is not claimed though its bound is inside
+    high = (0.5, 0.5, 0.5, 0.5)
+    assert tolerated_drop(doses, low, high, 1.0, Harm.BOTH) == 0.2
+    assert tolerated_drop(doses, low, high, 1.0, Harm.INCREASE) == 0.4  # only the upper side counts
+    assert tolerated_drop(doses, (-2.0,) * 4, high, 1.0, Harm.BOTH) == 0.0
+
+
+def test_different_walks_up_from_the_lowest_p_and_stops_at_the_first_failure() -> None:
+    doses = (0.1, 0.2, 0.3, 0.5)
+    low = (-0.2, 1.2, 0.5, 2.0)  # 0.5 shown beyond, 0.3 not: 0.2 is not claimed
+    high = (0.3, 2.0, 1.5, 3.0)
+    assert different_from_lowest(doses, low, high, 1.0, Harm.BOTH) == 0.5
+    low = (-0.2, 1.2, 1.1, 2.0)
+    assert different_from_lowest(doses, low, high, 1.0, Harm.BOTH) == 0.8
+    assert different_from_lowest(doses, low, high, 1.0, Harm.DECREASE) is None
+
+
+# -- the fit ---------------------------------------------------------------------------------------------
+
+def test_a_hockey_stick_is_fitted_as_one_and_located() -> None:
+    # No effect up to d = 0.2, then 10 margins per unit d: the hockey stick takes most of the weight, its
+    # change point lands near 0.2, the crossing near 0.3, and the tolerated drop is 0.25.
+    r = fit_criterion(spec(), world(lambda d: max(0.0, d - 0.2) * 10.0, n=20, sd=0.1), ALPHA)
+    weights = {m.name: m.weight for m in r.models}
+    hockey = next(m for m in r.models if m.name == "hockey")
+    assert max(weights, key=weights.get) in ("hockey", "sigemax") and weights["hockey"] > 0.2, weights
+    assert abs(hockey.theta - 0.2) < 0.03, hockey
+    assert r.crossing is not None and abs(r.crossing - 0.3) < 0.03, r.crossing
+    assert r.tolerated_drop == 0.25 and r.p_model == 0.75
+    assert r.verdicts[-1] is Verdict.DIFFERENT and r.p_different is not None and r.p_different <= 0.65
+    assert r.lack_of_fit_p > 0.01
+
+
+def test_a_line_fits_a_line_and_lack_of_fit_flags_a_jump() -> None:
+    line = fit_criterion(spec(), world(lambda d: 2.0 * d, n=20, sd=0.1, seed=1), ALPHA)
+    assert line.lack_of_fit_p > 0.01
+    assert np.allclose(line.effect, 2.0 * np.array(line.doses), atol=0.1)
+    # A zig-zag no shape has: the best shape's lack of fit is rejected.
+    zig = fit_criterion(spec(), world(lambda d: 0.8 * (round(d * 20) % 2), n=20, sd=0.05, seed=2), ALPHA)
+    assert zig.lack_of_fit_p < 0.001
+
+
+def test_a_ratio_criterion_is_judged_on_the_log_of_the_mean_ratio() -> None:
+    rng = np.random.default_rng(3)
+    values = {p: rng.normal(1.0, 0.05, 10) * math.exp(0.5 * (1.0 - p)) for p in P_GRID}
+    r = fit_criterion(spec(scale=SCALE_RATIO, margin=math.log(1.5)), values, ALPHA)
+    assert np.allclose(r.effect, 0.5 * np.array(r.doses), atol=0.05)
+
+
+def test_the_ceiling_guard_is_kept_for_seeds_at_a_return_cap() -> None:
+    from analysis.criteria import Ceiling
+    values = {p: np.full(10, 500.0) for p in P_GRID}
+    capped = spec(Harm.DECREASE, margin=47.6, sd_floor=2.4, ceiling=Ceiling(500.0, 490.0, 2.4))
+    r = fit_criterion(capped, values, ALPHA)
+    # 10 seeds at the cap cannot exclude 26% collapsing: nothing is shown inside (the pairwise guard's
+    # reason), while without the cap every dose would be.
+    assert r.tolerated_drop == 0.0
+    assert fit_criterion(spec(Harm.DECREASE, margin=47.6, sd_floor=2.4), values, ALPHA).tolerated_drop == 0.5
+
+
+def test_bad_input_gets_a_clear_error_or_not_decidable() -> None:
+    with pytest.raises(DoseError, match="alpha"):
+        fit_criterion(spec(), world(lambda d: 0.0), 0.7)
+    with pytest.raises(DoseError, match="subset"):
+        fit_criterion(spec(), world(lambda d: 0.0), ALPHA, models=("cubic",))
+    no_base = {p: v for p, v in world(lambda d: 0.0).items() if p < 1.0}
+    assert "baseline" in fit_criterion(spec(), no_base, ALPHA).not_decidable
+    assert fit_criterion(spec(not_decidable="no tail window"), world(lambda d: 0.0), ALPHA).not_decidable
+    assert "needs >= 2" in fit_criterion(spec(), {1.0: np.zeros(5), 0.9: np.ones(5)}, ALPHA).not_decidable
+
+
+def test_per_metric_and_all_metric_take_the_most_restrictive() -> None:
+    values = {("entropy", "level_tail"): (spec(), world(lambda d: 0.0, seed=4)),
+              ("entropy", "variability_tail"): (
+                  CriterionSpec("entropy", "variability_tail", "tail", SCALE_DIFFERENCE, Harm.INCREASE, 1.0),
+                  world(lambda d: max(0.0, d - 0.2) * 10.0, sd=0.1, seed=5)),
+              ("kl", "level_tail"): (CriterionSpec("kl", "level_tail", "tail", SCALE_DIFFERENCE, Harm.BOTH, 1.0),
+                                     world(lambda d: 0.0, seed=6))}
+    env = env_dose("E", values, ALPHA, ("entropy", "kl"))
+    assert env.per_metric["entropy"].criterion == "variability_tail"
+    assert env.per_metric["entropy"].p_model == pytest.approx(0.75)
+    assert env.per_metric["kl"].p_model == pytest.approx(0.5)
+    assert env.metric == "entropy" and env.p_model == pytest.approx(0.75)
+    assert metric_dose("x", [fit_criterion(spec(not_decidable="why"), {}, ALPHA)]).p_model is None
+
+
+# -- calibration on real seeds --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def hopper() -> dict:
+    if not (ROOT / "results" / "hopper" / "archive" / "manifest.json").is_file():
+        pytest.skip("no committed Hopper-v5 archive")
+    return baseline_values("hopper")
+
+
+@pytest.mark.parametrize("criterion", [("entropy", "level_tail"), ("eval_return", "final_return")])
+def test_the_bound_keeps_the_tolerated_drop_error_where_the_point_estimate_does_not(hopper, criterion) -> None:
+    # Hopper-v5's real p = 1 seeds resampled into every p (20 at 1 and 0.9, 5 below), no effect up to
+    # d = 0.2, then one margin at d = 0.25: the tolerated drop must not pass 0.2 more than alpha. The same
+    # rule on the point estimate passes it in about half the studies.
+    spec_, base = hopper[criterion]
+    studies = 150
+    r = rates(spec_, base, "hockey@0.2", 20, 5, ALPHA, studies, seed=21, resamples=150)
+    assert r["truth"] == 0.2
+    assert r["past"] <= bound(ALPHA, studies), r
+    assert r["past_point"] > 0.3, r
+    # Positive control: the true tolerated drop is found (the mean is near 0.2) and more often than the
+    # pairwise walk's, and the lowest p (4 margins) is shown different.
+    assert r["tolerated"] > 0.17 and r["tolerated"] > r["pairwise"] + 0.03, r
+    assert r["different"] > 0.9, r
+
+
+def test_the_hockey_stick_is_needed_on_a_hockey_stick_world(hopper) -> None:
+    # No effect up to d = 0.2, then steep (1 margin at 0.25), 20 seeds at every p: with the hockey stick the
+    # crossing's interval (level 1 - 2 alpha = 0.9) holds the true crossing 0.25 and the tolerated drop is
+    # the true 0.2; the issue's minimal set without it (linear, power, emax) smooths the change point into
+    # the doses before it: the interval misses the crossing in most studies and the drop is lost. (The
+    # sigmoid Emax of MODELS also bends sharply; benchmarks/dose_calibration.py has it.)
+    spec_, base = hopper[("entropy", "level_tail")]
+    studies = 60
+    with_h = rates(spec_, base, "hockey@0.2", 20, 20, ALPHA, studies, seed=23, models=("linear", "power", "emax",
+                                                                                       "hockey"), resamples=150)
+    without = rates(spec_, base, "hockey@0.2", 20, 20, ALPHA, studies, seed=23, models=("linear", "power", "emax"),
+                    resamples=150)
+    assert with_h["crossing"] == 0.25
+    assert with_h["covered"] >= 0.9 - 3.0 * math.sqrt(0.09 / studies), with_h
+    assert without["covered"] < 0.5, without
+    assert with_h["tolerated"] > without["tolerated"] + 0.02, (with_h, without)
+    assert with_h["past"] <= bound(ALPHA, studies)
+    assert "hockey" in MODELS
+
+
+def test_a_flat_world_is_located_below_the_grid_and_not_called_different(hopper) -> None:
+    spec_, base = hopper[("entropy", "level_tail")]
+    r = rates(spec_, base, "flat", 20, 5, ALPHA, 60, seed=22, resamples=150)
+    assert r["different"] <= bound(ALPHA, 60) and r["tolerated"] > r["pairwise"], r
+    assert true_tolerated(SHAPES["flat"]) == 0.5
