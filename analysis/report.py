@@ -86,8 +86,8 @@ def interval_text(env: EnvResult) -> str:
     """Where the threshold lies, ``(p_different, p*]``, and why, in words that match what is controlled."""
     lower = "-" if env.p_different is None else f"{env.p_different:g}"
     why = ["no p < 1 shown equivalent"] if env.p_star >= BASELINE_P else []
-    why.append("no p shown different (Holm)" if env.p_different is None
-               else f"p = {env.p_different:g} shown different (Holm)")
+    why.append("no p shown different (fixed sequence up from the lowest p)" if env.p_different is None
+               else f"p = {env.p_different:g} shown different (fixed sequence up from the lowest p)")
     return f"({lower}, {env.p_star:g}]: {', '.join(why)}"
 
 
@@ -165,8 +165,9 @@ def method_lines(analysis: ThresholdAnalysis) -> list[str]:
         "equivalent on all six metrics (fixed-sequence: 'every p >= p* is equivalent' holds at alpha' "
         "without further correction). Each metric's own threshold is the same walk on that metric alone "
         "(each holds at alpha' on its own, not jointly). p_different = the largest p with a criterion "
-        "shown different after Holm's correction over every decidable criterion at every p (family-wise "
-        "alpha'); with p*, the threshold lies in (p_different, p*] with probability at least 1 - 2 alpha'.",
+        "shown different by each criterion's fixed sequence from the lowest p upward (a criterion moves "
+        "up only while the lower p was shown different), the sequences sharing alpha' Holm-style "
+        "(family-wise alpha'); with p*, the threshold lies in (p_different, p*] with probability at least 1 - 2 alpha'.",
         f"- Seeds needed (inconclusive criteria), seeds per side for {POWER:.0%} power at the observed SDs: "
         "plug-in (if the observed estimate is the true difference) and design (if the true difference is "
         "0; with a return bound, at least the seeds the ceiling guard needs); a design figure above the "
@@ -209,7 +210,7 @@ def _criteria_table(env: EnvResult) -> list[str]:
             v = env.verdicts[(p, metric)]
             for c in v.criteria:
                 mark = " (deciding)" if c is v.deciding and len(v.criteria) > 1 else ""
-                verdict = c.verdict.value + (" (Holm)" if c.different_holm else "")
+                verdict = c.verdict.value + (" (adjusted)" if c.different_holm else "")
                 note = c.note.replace("|", "/") if c.note else ""
                 lines.append(
                     f"| {p:g} | {metric} | {c.name}{mark} | {verdict} "
@@ -324,7 +325,7 @@ def render_markdown(
              "p* is the lowest subsampling fraction p such that it and every larger tested p are shown "
              "equivalent to p = 1 on all six stability metrics; each metric's own threshold is the same "
              "walk on that metric alone. The threshold lies in (p_different, p*], p_different being shown "
-             "different after Holm's correction. 'inconclusive' and 'insufficient' mean more seeds are "
+             "different by fixed sequences from the lowest p upward. 'inconclusive' and 'insufficient' mean more seeds are "
              "needed, 'not decidable' that no number of seeds can settle it; neither means 'agrees'. "
              f"The kl criteria judge `{analysis.kl_estimate}`.", ""]
     lines += summary_table(analysis) + [""]
@@ -348,7 +349,7 @@ def render_markdown(
                   f"stop: {env.stop_reason}",
                   "- p shown different without adjustment: "
                   + ("none" if env.p_different_unadjusted is None else f"largest {env.p_different_unadjusted:g}")
-                  + f" (Holm family: {env.holm_family} tests)",
+                  + f" (adjusted family: {env.holm_family} tests in fixed sequences from the lowest p up)",
                   f"- seeds per p: {seeds}; budget {env.budget:g} env_steps"
                   + (f"; plan's maximum {env.max_seeds} seeds per p" if env.max_seeds else ""),
                   f"- windows (env_steps): {'; '.join(spans)}; learning target return "

@@ -4,7 +4,8 @@ Input: per run (env_id, p, seed) a :class:`~analysis.model.SeedRun`. For every e
 and every stability metric, each criterion is judged (:func:`analysis.criteria.judge`); a metric takes
 the most serious verdict of its decidable criteria; p* is the last p of the fixed-sequence walk down from
 p = 1 that is equivalent on all six metrics, and each metric also gets its own walk. p_different is the
-largest p with a difference shown after Holm's correction over every decidable criterion at every p.
+largest p with a difference shown by per-criterion fixed sequences from the lowest p upward that share
+alpha Holm-style (:func:`different_sequence`).
 docs/analysis.md has the method and its calibration.
 """
 
@@ -27,7 +28,6 @@ from analysis.model import (
     EnvResult, Harm, MetricVerdict, MetricWalk, RunKey, SeedRun, Span, ThresholdAnalysis, ThresholdError,
     ThresholdWarning, Verdict, Windows, combine,
 )
-from analysis.statistics import holm
 from records.names import STATUS_DIVERGED
 from trainables.ppo.metrics import EVAL_RETURN, KL, RETURN_MEAN, STABILITY_METRICS
 
@@ -80,23 +80,60 @@ def metric_walks(p_values: tuple[float, ...], verdicts: Mapping[tuple[float, str
     return out
 
 
-def _holm_family(p_values: tuple[float, ...], verdicts: dict[tuple[float, str], MetricVerdict],
-                 alpha: float) -> tuple[dict[tuple[float, str], MetricVerdict], int]:
-    """The verdicts with ``different_holm`` set on every criterion Holm rejects at family-wise alpha, over
-    every decidable criterion with a p-value at every p; and the family's size."""
-    keys = [(p, m, i) for p in p_values for m in STABILITY_METRICS
-            for i, c in enumerate(verdicts[(p, m)].criteria)
-            if c.verdict not in (Verdict.NOT_DECIDABLE, Verdict.INSUFFICIENT) and math.isfinite(c.p_value)]
-    rejected = holm([verdicts[(p, m)].criteria[i].p_value for p, m, i in keys], alpha)
+def different_sequence(p_values: tuple[float, ...], verdicts: Mapping[tuple[float, str], MetricVerdict],
+                       alpha: float) -> tuple[set[tuple[float, str, int]], int]:
+    """The (p, metric, criterion index) shown different at family-wise level alpha, and the family's size.
+
+    Each criterion is a fixed sequence of its own from the lowest p upward: its hypothesis at a p is only
+    tested once it was rejected at every lower tested p, so it moves up only while the lower p was shown
+    different. The sequences share alpha by a Holm-type graphical procedure (Bretz et al. 2009): each
+    starts with alpha / (number of sequences) at its lowest p; a rejection passes its share on to the same
+    criterion's next p up, and a sequence rejected to its top spreads its share evenly over the others
+    (Holm's step). At the lowest p every criterion starts at alpha / K (Holm's first step, K criteria);
+    above it a criterion is tested at the share its own sequence carried up. It replaces Holm over every test of every p (each test then paid
+    for the 147 others); the family-wise error stays at alpha whatever the p-values' dependence.
+    Hypotheses without a p-value (not decidable, insufficient, NaN) are left out of their sequence.
+    """
+    chains: dict[tuple[str, int], list[tuple[float, str, int]]] = {}
+    for p in sorted(p_values):  # lowest p first
+        for m in STABILITY_METRICS:
+            for i, c in enumerate(verdicts[(p, m)].criteria):
+                if c.verdict not in (Verdict.NOT_DECIDABLE, Verdict.INSUFFICIENT) and math.isfinite(c.p_value):
+                    chains.setdefault((m, i), []).append((p, m, i))
+    size = sum(len(c) for c in chains.values())
+    weight = {k: 1.0 / len(chains) for k in chains}
+    head = {k: 0 for k in chains}
+    rejected: set[tuple[float, str, int]] = set()
+    moved = True
+    while moved:
+        moved = False
+        for k in sorted(weight):
+            p, m, i = chains[k][head[k]]
+            if verdicts[(p, m)].criteria[i].p_value <= alpha * weight[k]:
+                rejected.add((p, m, i))
+                head[k] += 1
+                if head[k] == len(chains[k]):  # done: its share goes to the others
+                    share = weight.pop(k)
+                    for other in weight:
+                        weight[other] += share / len(weight)
+                moved = True
+                break
+    return rejected, size
+
+
+def _different_family(p_values: tuple[float, ...], verdicts: dict[tuple[float, str], MetricVerdict],
+                      alpha: float) -> tuple[dict[tuple[float, str], MetricVerdict], int]:
+    """The verdicts with ``different_holm`` set on every criterion :func:`different_sequence` rejects at
+    family-wise alpha; and the family's size."""
+    rejected, size = different_sequence(p_values, verdicts, alpha)
     out = dict(verdicts)
-    for (p, m, i), r in zip(keys, rejected):
-        if r:
-            v = out[(p, m)]
-            criteria = list(v.criteria)
-            criteria[i] = replace(criteria[i], different_holm=True)
-            out[(p, m)] = MetricVerdict(v.metric, v.p, v.verdict,
-                                        criteria[i] if v.deciding is v.criteria[i] else v.deciding, tuple(criteria))
-    return out, len(keys)
+    for p, m, i in sorted(rejected):
+        v = out[(p, m)]
+        criteria = list(v.criteria)
+        criteria[i] = replace(criteria[i], different_holm=True)
+        out[(p, m)] = MetricVerdict(v.metric, v.p, v.verdict,
+                                    criteria[i] if v.deciding is v.criteria[i] else v.deciding, tuple(criteria))
+    return out, size
 
 
 class _Env:
@@ -316,7 +353,7 @@ def analyse_env(
                                       samples[(kind, window, metric, BASELINE_P)], alpha_per_look)
                                 for kind in ("level", "variability") for window in LEVEL_WINDOWS)
             verdicts[(p, metric)] = metric_verdict(metric, p, results)
-    verdicts, family = _holm_family(p_values, verdicts, alpha_per_look)
+    verdicts, family = _different_family(p_values, verdicts, alpha_per_look)
 
     # Fixed-sequence walk down from p = 1: every p >= p* is equivalent at level alpha' without correction,
     # because each test is only looked at once all tests before it have rejected (Maurer et al. 1995).
@@ -423,4 +460,5 @@ def open_p(env_result: EnvResult) -> tuple[float, ...]:
     return (BASELINE_P, env_result.stop_p)
 
 
-__all__ = ["LEVEL_WINDOWS", "analyse", "analyse_env", "metric_verdict", "metric_walks", "open_p"]
+__all__ = ["LEVEL_WINDOWS", "analyse", "analyse_env", "different_sequence", "metric_verdict", "metric_walks",
+           "open_p"]

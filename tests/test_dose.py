@@ -176,3 +176,61 @@ def test_a_flat_world_is_located_below_the_grid_and_not_called_different(hopper)
     r = rates(spec_, base, "flat", 20, 5, ALPHA, 60, seed=22, resamples=150)
     assert r["different"] <= bound(ALPHA, 60) and r["tolerated"] > r["pairwise"], r
     assert true_tolerated(SHAPES["flat"]) == 0.5
+
+
+# -- "different": per-criterion fixed sequences from the lowest p upward ----------------------------------
+
+P_BELOW = (0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
+
+
+def _family_study(rng: np.random.Generator, effect, alpha: float):
+    """One study's verdicts: every metric with two level criteria at every p (5 seeds, 20 at p = 1 and
+    0.9), the true difference effect(p, metric, index) margins; and the old rule's (Holm over all)."""
+    from analysis.criteria import judge
+    from analysis.model import MetricVerdict
+    from analysis.statistics import holm
+    from analysis.walk import different_sequence, metric_verdict
+    from trainables.ppo.metrics import STABILITY_METRICS
+
+    verdicts: dict[tuple[float, str], MetricVerdict] = {}
+    for p in P_BELOW:
+        n = 20 if p == 0.9 else 5
+        for m in STABILITY_METRICS:
+            results = tuple(judge(CriterionSpec(m, f"level_{w}", w, SCALE_DIFFERENCE, Harm.BOTH, 1.0),
+                                  effect(p, m, i) + rng.standard_normal(n), rng.standard_normal(20), alpha,
+                                  plan=False) for i, w in enumerate(("tail", "learning")))
+            verdicts[(p, m)] = metric_verdict(m, p, results)
+    rejected, size = different_sequence(P_BELOW, verdicts, alpha)
+    keys = [(p, m, i) for (p, m), v in verdicts.items() for i, c in enumerate(v.criteria)]
+    old = holm([verdicts[(p, m)].criteria[i].p_value for p, m, i in keys], alpha)
+    return rejected, {k for k, r in zip(keys, old) if r}, size
+
+
+def test_the_fixed_sequence_keeps_the_family_error_and_finds_the_lowest_p_more_often() -> None:
+    rng = np.random.default_rng(31)
+    studies = 150
+    # Null: every criterion of every p exactly at its margin (the least favourable truth for "different"),
+    # and a world where one criterion truly differs at the lowest p (3 margins) while its next p sits on
+    # the edge: a rejection anywhere but (0.5, kl, 0) is a false one.
+    def edge(p, m, i):
+        return 1.0
+
+    def one(p, m, i):
+        return 4.0 if (p, m, i) == (0.5, "kl", 0) else 1.0
+
+    false_new = false_old = found_new = found_old = 0
+    for s in range(studies):
+        new, old, size = _family_study(rng, edge if s % 2 == 0 else one, ALPHA)
+        assert size == 84
+        truth = set() if s % 2 == 0 else {(0.5, "kl", 0)}
+        false_new += bool(new - truth)
+        false_old += bool(old - truth)
+        if s % 2:
+            found_new += (0.5, "kl", 0) in new
+            found_old += (0.5, "kl", 0) in old
+    half = studies // 2
+    assert false_new / studies <= bound(ALPHA, studies), false_new
+    assert false_old / studies <= bound(ALPHA, studies)
+    # Positive control: the lowest p's 3-margin difference with 5 seeds is found more often than by Holm
+    # over all 84 tests (which then needs p < alpha / 84).
+    assert found_new / half > found_old / half + 0.15, (found_new, found_old)

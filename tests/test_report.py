@@ -277,7 +277,7 @@ def test_analysis_run_is_nested_holds_p_star_and_the_files(
     assert run.data.tags[names.TAG_STAGE] == names.STAGE_THRESHOLD
     assert run.data.tags[names.TAG_PARENT] == store[2]  # the stage run whose trials it analysed
     assert run.data.tags["p_star"] == "0.7" and run.data.metrics["p_star"] == 0.7
-    assert "| CartPole-v1 | 0.7 | (0.65, 0.7]: p = 0.65 shown different (Holm) |" in run.data.tags[names.TAG_NOTE]
+    assert "| CartPole-v1 | 0.7 | (0.65, 0.7]: p = 0.65 shown different (fixed sequence up from the lowest p) |" in run.data.tags[names.TAG_NOTE]
     assert run.info.run_name == "analysis" and run.info.status == "FINISHED"
     artifacts = {a.path for a in client.list_artifacts(result.analysis_run_id)}
     assert artifacts == {"report.md", "summary.json", "CartPole-v1_curves.png", "CartPole-v1_verdicts.png"}

@@ -76,11 +76,16 @@ def test_return_is_one_sided_higher_is_equivalent_lower_is_different() -> None:
 
 
 def test_p_different_and_non_monotone_flags() -> None:
-    # p = 0.8 clearly worse, p = 0.75 and below fine again: p* = 0.9, p_different = 0.8, the rest flagged.
+    # p = 0.8 clearly worse, p = 0.75 and below fine again: p* = 0.9, the rest flagged. "Different" is a
+    # fixed sequence from the lowest p upward, so a difference at 0.8 alone, above p's that are not shown
+    # different, is not claimed (Holm over every test of every p claimed it); the unadjusted figure keeps it.
     runs = synthetic_runs(7, n_seeds=10, return_drop=lambda p: 0.4 if p == 0.8 else 0.0)
     env = quiet_analyse(runs).envs[ENV]
-    assert (env.p_star, env.p_different, env.stop_p) == (0.9, 0.8, 0.8)
+    assert (env.p_star, env.p_different, env.p_different_unadjusted, env.stop_p) == (0.9, None, 0.8, 0.8)
     assert env.non_monotone == (0.75, 0.7, 0.65, 0.5)
+    # The same drop from 0.8 down to the lowest p: shown different all the way up to 0.8.
+    runs = synthetic_runs(7, n_seeds=10, return_drop=lambda p: 0.4 if p <= 0.8 else 0.0)
+    assert quiet_analyse(runs).envs[ENV].p_different == 0.8
     # The largest p shown different is reported even when the walk stopped above it for lack of data.
     runs = synthetic_runs(8, n_seeds=10, return_drop=lambda p: 0.4 if p <= 0.7 else 0.0)
     runs = {k: v for k, v in runs.items() if not (k.p == 0.8 and k.seed >= 2)}
