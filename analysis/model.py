@@ -384,13 +384,21 @@ class ThresholdAnalysis:
     windows: Windows
     warnings: tuple[str, ...]
     kl_estimate: str = DEFAULT_KL_ESTIMATE
+    spending: str = "even"
+    """How alpha is spent over the looks (analysis.spending.SPENDINGS): ``even`` alpha / looks, ``obf``
+    Lan-DeMets O'Brien-Fleming at ``look_fractions``."""
+    look_fractions: tuple[float, ...] = ()
+    """The information fraction of each look so far (``obf``; this analysis is the last)."""
+    nominal_alpha: float | None = None
+    """The one-sided level of this look under ``obf`` (None: the even split)."""
 
     @property
     def alpha_per_look(self) -> float:
-        """Bonferroni share of alpha per planned look: alpha / looks."""
-        return self.alpha / self.looks
+        """The one-sided level of every test of this look: alpha / looks (even), or the O'Brien-Fleming
+        nominal level of the last look (obf)."""
+        return self.alpha / self.looks if self.nominal_alpha is None else self.nominal_alpha
 
     @property
     def ci_level(self) -> float:
-        """Level of every interval: 1 - 2 alpha / looks (two one-sided tests at alpha / looks)."""
+        """Level of every interval: 1 - 2 alpha_per_look (two one-sided tests at alpha_per_look)."""
         return 1.0 - 2.0 * self.alpha_per_look

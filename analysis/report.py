@@ -131,6 +131,10 @@ def method_lines(analysis: ThresholdAnalysis) -> list[str]:
     looks = (f"{analysis.looks} planned looks (seed waves): Bonferroni split, alpha / looks = "
              f"{analysis.alpha:g} / {analysis.looks} = {analysis.alpha_per_look:.4g} per look"
              if analysis.looks > 1 else "1 look (a fixed seed list): alpha is not split")
+    if analysis.nominal_alpha is not None:
+        looks = ("Lan-DeMets O'Brien-Fleming spending over the looks at information fractions "
+                 + ", ".join(f"{t:.3g}" for t in analysis.look_fractions)
+                 + f": this look's one-sided level is {analysis.alpha_per_look:.4g}")
     kl_line = (f"The kl criteria judge `{analysis.kl_estimate}` (old vs new policy over the whole rollout after "
                "the update); the paper's in-update `kl` is shown, not judged: it falls with the number of "
                "optimizer steps, so a method that takes fewer steps shows a lower kl for that reason alone."

@@ -78,7 +78,9 @@ def env_summary(env: EnvResult) -> dict[str, Any]:
 
 def analysis_summary(analysis: ThresholdAnalysis, experiment: str) -> dict[str, Any]:
     """The content of summary.json."""
-    return {
+    spending = {} if analysis.nominal_alpha is None else {
+        "spending": analysis.spending, "look_fractions": list(analysis.look_fractions)}
+    return {**spending,
         "experiment": experiment,
         "alpha": analysis.alpha,
         "looks": analysis.looks,

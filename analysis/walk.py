@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -28,6 +28,7 @@ from analysis.model import (
     EnvResult, Harm, MetricVerdict, MetricWalk, RunKey, SeedRun, Span, ThresholdAnalysis, ThresholdError,
     ThresholdWarning, Verdict, Windows, combine,
 )
+from analysis.spending import SpendingError, nominal_levels
 from records.names import STATUS_DIVERGED
 from trainables.ppo.metrics import EVAL_RETURN, KL, RETURN_MEAN, STABILITY_METRICS
 
@@ -408,6 +409,8 @@ def analyse(
     windows: Windows | None = None,
     kl_estimate: str = DEFAULT_KL_ESTIMATE,
     max_seeds: int | None = None,
+    spending: str = "even",
+    look_fractions: Sequence[float] | None = None,
 ) -> ThresholdAnalysis:
     """Analyse every environment in ``runs`` ((env_id, p, seed) -> SeedRun).
 
@@ -415,7 +418,9 @@ def analyse(
     ``alpha``: error rate of each equivalence claim; ``looks``: planned analyses of a growing seed set
     (each uses alpha / looks, Bonferroni; 1 for a fixed seed list). ``kl_estimate``: which logged KL the
     kl criteria judge (KL_ESTIMATES). ``max_seeds``: the plan's largest seeds per p, to flag seeds-needed
-    figures above it. Raises ThresholdError for input that cannot be analysed; issues a ThresholdWarning
+    figures above it. ``spending``: ``even`` (alpha / looks at every look) or ``obf`` (Lan-DeMets
+    O'Brien-Fleming, :mod:`analysis.spending`) at ``look_fractions``, the information fraction of every
+    look so far, this one last (default: ``looks`` evenly spaced looks ending at 1). Raises ThresholdError for input that cannot be analysed; issues a ThresholdWarning
     (also kept in ``warnings``) for every note.
     """
     margins = margins or Margins()
@@ -424,6 +429,17 @@ def analyse(
         raise ThresholdError(f"alpha must be in (0, 0.5), got {alpha}")
     if isinstance(looks, bool) or not isinstance(looks, int) or looks < 1:
         raise ThresholdError(f"looks must be an integer >= 1 (planned seed waves), got {looks!r}")
+    nominal = None
+    fractions: tuple[float, ...] = ()
+    if spending != "even" or look_fractions is not None:
+        fractions = tuple(look_fractions) if look_fractions is not None else tuple(
+            (k + 1) / looks for k in range(looks))
+        try:
+            nominal = nominal_levels(fractions, alpha, spending)[-1]
+        except SpendingError as err:
+            raise ThresholdError(str(err)) from None
+        if spending == "even":
+            nominal = None
     if kl_estimate not in KL_ESTIMATES:
         raise ThresholdError(f"kl_estimate must be one of {', '.join(KL_ESTIMATES)}, got {kl_estimate!r}")
     if not runs:
@@ -438,11 +454,13 @@ def analyse(
             raise ThresholdError(f"no EnvFacts for env {env_id!r} (facts given for: "
                                  f"{', '.join(sorted(facts)) or 'none'}); analysis.margins.env_facts measures them")
         env_runs = {k: v for k, v in runs.items() if k.env_id == env_id}
-        envs[env_id] = analyse_env(env_id, env_runs, facts[env_id], margins, alpha / looks, windows, notes,
-                                   kl_estimate, max_seeds)
+        envs[env_id] = analyse_env(env_id, env_runs, facts[env_id], margins,
+                                   alpha / looks if nominal is None else nominal, windows, notes, kl_estimate,
+                                   max_seeds)
     for text in notes:
         warnings.warn(text, ThresholdWarning, stacklevel=2)
-    return ThresholdAnalysis(envs, margins, alpha, looks, windows, tuple(notes), kl_estimate)
+    return ThresholdAnalysis(envs, margins, alpha, looks, windows, tuple(notes), kl_estimate, spending, fractions,
+                             nominal)
 
 
 def open_p(env_result: EnvResult) -> tuple[float, ...]:
