@@ -367,6 +367,12 @@ class EnvResult:
     criterion_values: Mapping[tuple[str, str], Any] = field(default_factory=dict, compare=False, repr=False)
     """(metric, criterion name) -> (its analysis.criteria.CriterionSpec, {p: per-seed values, shape (n_p,)})
     for every criterion, baseline included: what :mod:`analysis.dose` fits across p."""
+    settle: Mapping[tuple[str, str], Any] = field(default_factory=dict, compare=False, repr=False)
+    """(metric, criterion name) -> (settleable at the plan's maximum, its design SeedsNeeded from the
+    p = 1 seeds alone) for every decidable criterion (:mod:`analysis.settle`)."""
+    p_star_settleable: float | None = None
+    """The all-metric walk on the settleable criteria only (metrics without one left out); None when no
+    plan maximum is declared (then every criterion counts as settleable and it equals p_star)."""
 
     def row_verdict(self, p: float) -> Verdict:
         """The verdict of p over all six metrics."""

@@ -28,6 +28,7 @@ from analysis.model import (
     EnvResult, Harm, MetricVerdict, MetricWalk, RunKey, SeedRun, Span, ThresholdAnalysis, ThresholdError,
     ThresholdWarning, Verdict, Windows, combine,
 )
+from analysis.settle import design_seeds, is_settleable
 from analysis.spending import SpendingError, nominal_levels
 from records.names import STATUS_DIVERGED
 from trainables.ppo.metrics import EVAL_RETURN, KL, RETURN_MEAN, STABILITY_METRICS
@@ -384,11 +385,33 @@ def analyse_env(
             note("p = " + ", ".join(f"{p:g}" for p in non_monotone) + f" below the stop at p = {stop_p:g} "
                  "look equivalent on all six metrics (non-monotone); the fixed-sequence walk does not "
                  "claim them")
+    values = _criterion_values(p_found, finals, return_spec, samples, specs)
+    settle = {key: (is_settleable(design, max_seeds), design) for key, (spec, by_p) in values.items()
+              if not spec.not_decidable and math.isfinite(spec.margin)
+              for design in [design_seeds(spec, by_p.get(BASELINE_P, np.zeros(0)), alpha_per_look)]}
+    p_star_settleable = None
+    if max_seeds is not None:
+        p_star_settleable = _walk(p_values, _settleable_rows(p_values, verdicts, settle))[0]
     return EnvResult(env_id, p_values, verdicts, p_star, max(holm_different, default=None),
                      max(raw_different, default=None), stop_p, stop_verdict, stop_metric, stop_criterion,
                      stop_reason, non_monotone, n_seeds, facts, env.budget, spans, target, diverged,
                      tuple(env_notes), alpha_per_look, metric_walks(p_values, verdicts), env.kl_estimate, family,
-                     max_seeds, criterion_values=_criterion_values(p_found, finals, return_spec, samples, specs))
+                     max_seeds, criterion_values=values, settle=settle, p_star_settleable=p_star_settleable)
+
+
+def _settleable_rows(p_values: tuple[float, ...], verdicts: Mapping[tuple[float, str], MetricVerdict],
+                     settle: Mapping[tuple[str, str], tuple[bool, object]]) -> dict[float, Verdict]:
+    """Each p's all-metric verdict on the settleable criteria only: a metric's verdict from its settleable
+    criteria (:func:`metric_verdict`), a metric with none left out; no metric left: not decidable."""
+    rows = {}
+    for p in p_values:
+        kept = []
+        for m in STABILITY_METRICS:
+            criteria = tuple(c for c in verdicts[(p, m)].criteria if settle.get((m, c.name), (False,))[0])
+            if criteria:
+                kept.append(metric_verdict(m, p, criteria).verdict)
+        rows[p] = combine(kept) if kept else Verdict.NOT_DECIDABLE
+    return rows
 
 
 def _criterion_values(p_found, finals, return_spec, samples, specs):  # type: ignore[no-untyped-def]
