@@ -435,3 +435,67 @@ def env_dose(env_id: str, criterion_values: Mapping[tuple[str, str], tuple[Crite
 
 __all__ = ["MODELS", "RESAMPLES", "DoseError", "DoseResult", "EnvDose", "MetricDose", "ModelFit",
            "different_from_lowest", "env_dose", "fit_criterion", "metric_dose", "tolerated_drop"]
+
+
+# -- summary.json and the report ------------------------------------------------------------------------
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def at_dose(result: DoseResult, d: float) -> Verdict | None:
+    """A criterion's model-based verdict at tested drop d (None: d not tested or not decidable)."""
+    for dose, verdict in zip(result.doses, result.verdicts):
+        if math.isclose(dose, d, abs_tol=1e-9):
+            return verdict
+    return None
+
+
+def metric_at(md: MetricDose, d: float) -> Verdict | None:
+    """A metric's model-based verdict at d: the most serious of its decidable criteria's (as the pairwise
+    rule combines them)."""
+    from analysis.model import combine
+    found = [v for r in md.criteria if r.decidable for v in [at_dose(r, d)] if v is not None]
+    return combine(found) if found else None
+
+
+def settleable_p_model(ed: EnvDose, settle: Mapping[tuple[str, str], tuple[bool, object]]) -> float | None:
+    """The all-metric p_model on the settleable criteria only (metrics without one left out)."""
+    worst = None
+    for m, md in ed.per_metric.items():
+        kept = [r for r in md.criteria if r.decidable and settle.get((m, r.criterion), (False,))[0]]
+        if kept:
+            p = max(r.p_model for r in kept)
+            worst = p if worst is None else max(worst, p)
+    return worst
+
+
+def criterion_dict(r: DoseResult, settle: tuple[bool, object] | None = None) -> dict:
+    out = {"not_decidable": r.not_decidable or None, "tolerated_drop": r.tolerated_drop if r.decidable else None,
+           "p_model": r.p_model if r.decidable else None, "crossing": _num(r.crossing),
+           "crossing_interval": list(r.crossing_interval), "p_different": r.p_different,
+           "lack_of_fit_p": _num(r.lack_of_fit_p),
+           "models": {f.name: {"weight": _num(f.weight), "aic": _num(f.aic), "theta": _num(f.theta),
+                               "lack_of_fit_p": _num(f.lack_of_fit_p)} for f in r.models},
+           "doses": list(r.doses), "effect": [_num(x) for x in r.effect],
+           "bounds": [[_num(lo), _num(hi)] for lo, hi in zip(r.low, r.high)],
+           "verdicts": [v.value for v in r.verdicts]}
+    if settle is not None:
+        ok, design = settle
+        out["settleable"] = ok
+        out["design_seeds_baseline"] = getattr(design, "n", None)
+    return out
+
+
+def env_dict(ed: EnvDose, settle: Mapping[tuple[str, str], tuple[bool, object]]) -> dict:
+    """summary.json's ``dose`` block of one environment."""
+    return {
+        "method": "AIC-averaged " + ", ".join(MODELS) + "; seed bootstrap within p, t bound on the bootstrap SD; "
+                  "tolerated drop by a fixed sequence up from d = 0",
+        "alpha": ed.alpha, "p_model": ed.p_model, "metric": ed.metric,
+        "p_model_settleable": settleable_p_model(ed, settle),
+        "per_metric": {m: {"p_model": md.p_model, "criterion": md.criterion, "p_different": md.p_different,
+                           "criteria": {r.criterion: criterion_dict(r, settle.get((m, r.criterion)))
+                                        for r in md.criteria}}
+                       for m, md in ed.per_metric.items()},
+    }

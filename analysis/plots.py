@@ -175,3 +175,53 @@ def plot_grid(env: EnvResult, path: Path) -> Path:
     plt.close(fig)
     return path
 
+
+
+def plot_dose(env: EnvResult, dose, path: Path) -> Path:  # type: ignore[no-untyped-def]
+    """One panel per metric (its deciding criterion of the dose-response fit, :mod:`analysis.dose`): the
+    per-seed effects against p, the AIC-averaged fit with its pointwise band, the margin on the harmful
+    side(s), and the tolerated drop."""
+    from analysis.criteria import SCALE_RATIO
+
+    metrics = [m for m in grid_metrics(env) if m in dose.per_metric]
+    rows, cols = _grid_shape(max(len(metrics), 1))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    for ax in axes.flat[len(metrics):]:
+        ax.axis("off")
+    for ax, metric in zip(axes.flat, metrics):
+        md = dose.per_metric[metric]
+        r = next((c for c in md.criteria if c.criterion == md.criterion), None)
+        if r is None or not r.decidable:
+            ax.set_title(f"{metric}: not decidable", fontsize=9)
+            ax.axis("off")
+            continue
+        spec, values = env.criterion_values[(metric, r.criterion)]
+        base = np.asarray(values.get(1.0, np.zeros(0)), dtype=float)
+        for p, x in sorted(values.items()):
+            x = np.asarray(x, dtype=float)
+            if spec.scale == SCALE_RATIO:
+                y = np.log(np.where(x > 0, x, np.nan) / np.mean(base)) if np.mean(base) > 0 else x * np.nan
+            else:
+                y = x - np.mean(base)
+            ax.scatter(np.full(x.size, p), y / r.margin, s=8, color="0.45", alpha=0.6, lw=0)
+        p_curve = 1.0 - np.asarray(r.curve_d)
+        ax.plot(p_curve, np.asarray(r.curve_effect) / r.margin, color="C0", lw=1.5, label="fit (AIC average)")
+        ax.fill_between(p_curve, np.clip(np.asarray(r.curve_low) / r.margin, -10, 10),
+                        np.clip(np.asarray(r.curve_high) / r.margin, -10, 10), color="C0", alpha=0.2,
+                        label=f"bound (one-sided {r.alpha:.3g})")
+        if r.harm.value in ("both", "increase"):
+            ax.axhline(1.0, color="C3", lw=1, ls="--")
+        if r.harm.value in ("both", "decrease"):
+            ax.axhline(-1.0, color="C3", lw=1, ls="--")
+        ax.axvline(r.p_model, color="black", lw=1, ls=":", label=f"p_model {r.p_model:g}")
+        ax.invert_xaxis()
+        ax.set_ylim(-4, 4)
+        ax.set_xlabel("p")
+        ax.set_ylabel("effect / margin")
+        ax.set_title(f"{metric} {r.criterion}", fontsize=9)
+        ax.legend(fontsize=6, loc="best")
+    fig.suptitle(f"{env.env_id}: each metric's deciding criterion across p (dashed: the margin)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

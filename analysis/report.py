@@ -30,6 +30,8 @@ from pathlib import Path
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
+from analysis.dose import EnvDose, env_dose, metric_at, settleable_p_model
+from analysis.dose import env_dict as dose_env_dict
 from analysis.loader import (
     LoadedRuns, MlflowRunSource, ReportError, RunSource, analysed_stage, analysis_runs, find_experiment, load_runs,
     recorded_settings, source_settings,
@@ -42,11 +44,16 @@ from analysis.model import (
     BASELINE_P, DEFAULT_ALPHA, DEFAULT_KL_ESTIMATE, MIN_SEEDS, POWER, EnvResult,
     ThresholdAnalysis, ThresholdError, ThresholdWarning, Verdict,
 )
-from analysis.plots import grid_metrics, plot_curves, plot_grid
+from analysis.plots import grid_metrics, plot_curves, plot_dose, plot_grid
 from analysis.summary import above_max, analysis_summary
 from analysis.walk import analyse, open_p
 from records import names, store
 from trainables.ppo.metrics import KL, STABILITY_METRICS
+
+
+SPENDING = "obf"
+"""How the report spends alpha over the plan's looks (analysis.spending): Lan-DeMets O'Brien-Fleming at the
+information fractions of the looks the baseline's seeds reached (analysis.walk.analyse derives them)."""
 
 
 def default_out_dir(experiment: str) -> Path:
@@ -256,7 +263,7 @@ def mechanism_at_baseline(env: EnvResult, mech: Mechanism, level: float) -> list
     seeds = max(s.seeds for s in at.values())
     lines = ["### Mechanism at p = 1 (not judged)", "",
              f"Beside p* = {env.p_star:g} and each metric's own threshold ({per_metric_text(env)}). Tail window, "
-             f"seed mean [{level * 100:g}% t interval] over {seeds} seed(s); noise scales and the design effect "
+             f"seed mean [{level * 100:.3g}% t interval] over {seeds} seed(s); noise scales and the design effect "
              "as ratios of tail means (every update counted).", ""]
     if lags:
         lines += ["Mean cosine of single-transition policy gradients k rollout steps apart (the paper's "
@@ -284,7 +291,7 @@ def mechanism_lines(env: EnvResult, mech: Mechanism, level: float) -> list[str]:
     present = [m for m in PER_P_METRICS if any(m in row for row in mech.per_p.values())]
     if present:
         lines += ["### Mechanism inputs per p (not judged)", "",
-                  f"Tail window, seed mean [{level * 100:g}% t interval]; noise scales and the design effect as ratios "
+                  f"Tail window, seed mean [{level * 100:.3g}% t interval]; noise scales and the design effect as ratios "
                   "of tail means."
                   + (f" `{KL}` is the paper's in-update estimate, which depends on the number of optimizer steps "
                      f"(the kl criteria judge `{env.kl_estimate}`)." if KL in present else ""), "",
@@ -295,7 +302,7 @@ def mechanism_lines(env: EnvResult, mech: Mechanism, level: float) -> list[str]:
     if mech.arms:
         names_ = sorted({n for row in mech.arms.values() for n in row} - {"subsample"})
         lines += ["### Control arms", "",
-                  f"Final return per seed (as in the analysis), seed mean [{level * 100:g}% t interval] (seeds). "
+                  f"Final return per seed (as in the analysis), seed mean [{level * 100:.3g}% t interval] (seeds). "
                   "subsample vs resampled: data reuse across epochs; resampled vs steps_matched: minibatch size "
                   "(docs/method.md).", "",
                   "| p | subsample | " + " | ".join(names_) + " |", "|---|---|" + "---|" * len(names_)]
@@ -321,8 +328,10 @@ def env_mechanisms(analysis: ThresholdAnalysis, loaded: LoadedRuns) -> dict[str,
 def render_markdown(
     experiment: str, analysis: ThresholdAnalysis, figures: Mapping[str, tuple[Path, Path]], out_dir: Path,
     loaded: LoadedRuns, mechanisms: Mapping[str, Mechanism] | None = None,
+    doses: Mapping[str, EnvDose] | None = None, dose_figures: Mapping[str, Path] | None = None,
 ) -> str:
-    """report.md text; figures: env_id -> (curves PNG, grid PNG), embedded relative to out_dir."""
+    """report.md text; figures: env_id -> (curves PNG, grid PNG), embedded relative to out_dir; doses:
+    env_id -> its dose-response answer (:mod:`analysis.dose`), with its figure."""
     if mechanisms is None:
         mechanisms = env_mechanisms(analysis, loaded)
     lines = [f"# Threshold report: {experiment}", "",
@@ -368,6 +377,9 @@ def render_markdown(
                                                     for d in env.diverged) or "none"),
                   "", f"![curves]({curves.relative_to(out_dir).as_posix()})", "",
                   f"![verdicts]({grid.relative_to(out_dir).as_posix()})", ""]
+        if doses is not None and env.env_id in doses:
+            lines += dose_lines(env, doses[env.env_id], out_dir,
+                                (dose_figures or {}).get(env.env_id))
         lines += mechanism_lines(env, mechanisms[env.env_id], analysis.ci_level)
         lines += ["### Criteria", ""] + _criteria_table(env) + [""]
     if loaded.left_out:
@@ -375,6 +387,48 @@ def render_markdown(
     if loaded.notes or analysis.warnings:
         lines += ["## Notes", ""] + [f"- {w}" for w in (*loaded.notes, *analysis.warnings)] + [""]
     return "\n".join(lines)
+
+
+def dose_lines(env: EnvResult, dose: EnvDose, out_dir: Path, figure: Path | None) -> list[str]:
+    """The dose-response section of one environment: the model-based answer beside the pairwise one."""
+    d_paper = round(BASELINE_P - env.paper_p_star, 12)
+    settle_p = settleable_p_model(dose, env.settle)
+    lines = ["### Dose-response (model-based, beside the pairwise walk)", "",
+             f"- located (all metrics): p_model = {_fmt(dose.p_model)}"
+             + (f" ({dose.metric})" if dose.metric else "")
+             + f"; on the settleable criteria {_fmt(settle_p)}; model-free (pairwise): {interval_text(env)}",
+             f"- pairwise p* on the settleable criteria: {_fmt(env.p_star_settleable)}, on all: {env.p_star:g}; "
+             "not settleable at the plan's maximum: "
+             + (", ".join(f"{m} {c} ({'>100' if d.n is None else d.n} seeds)"
+                          for (m, c), (ok, d) in sorted(env.settle.items()) if not ok) or "none"),
+             "",
+             f"| metric | p_model (criterion) | crossing p [interval] | model-based different | pairwise own p* "
+             f"| at p = {env.paper_p_star:g}: model / pairwise |",
+             "|---|---|---|---|---|---|"]
+    for m, md in dose.per_metric.items():
+        r = next((c for c in md.criteria if c.criterion == md.criterion), None)
+        if r is None or r.crossing is None:
+            cross = "none up to the lowest p"
+        else:
+            lo, hi = r.crossing_interval
+            cross = (f"{BASELINE_P - r.crossing:.3g} [{'<' + f'{BASELINE_P - dose_max(r):.3g}' if hi is None else f'{BASELINE_P - hi:.3g}'}"
+                     f", {'-' if lo is None else f'{BASELINE_P - lo:.3g}'}]")
+        model_at = metric_at(md, d_paper)
+        pair_at = env.verdicts.get((env.paper_p_star, m))
+        walk = env.per_metric.get(m)
+        lines.append(f"| {m} | {_fmt(md.p_model)} ({md.criterion or 'none decidable'}) | {cross} | "
+                     f"{_fmt(md.p_different)} | {walk.p_star:g} | "
+                     f"{model_at.value if model_at else 'n/a'} / {pair_at.verdict.value if pair_at else 'n/a'} |"
+                     if walk else f"| {m} | {_fmt(md.p_model)} | {cross} | {_fmt(md.p_different)} | n/a | n/a |")
+    lines.append("")
+    if figure is not None:
+        lines += [f"![dose-response]({figure.relative_to(out_dir).as_posix()})", ""]
+    return lines
+
+
+def dose_max(r) -> float:  # type: ignore[no-untyped-def]
+    """The largest tested drop of a dose-response result."""
+    return max(r.doses) if r.doses else 0.0
 
 
 # -- the report ----------------------------------------------------------------------------------------
@@ -394,7 +448,10 @@ def write_files(
     env_ids = sorted({k.env_id for k in loaded.runs})
     given = dict(facts or {})
     used_facts = {e: given[e] if e in given else env_facts(e) for e in env_ids}
-    analysis = analyse(loaded.runs, used_facts, margins, alpha, looks, kl_estimate=kl_estimate, max_seeds=max_seeds)
+    analysis = analyse(loaded.runs, used_facts, margins, alpha, looks, kl_estimate=kl_estimate, max_seeds=max_seeds,
+                       spending=SPENDING)
+    doses = {env_id: env_dose(env_id, env.criterion_values, analysis.alpha_per_look, STABILITY_METRICS)
+             for env_id, env in analysis.envs.items()}
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures: dict[str, tuple[Path, Path]] = {}
@@ -403,16 +460,25 @@ def write_files(
         env_runs = {k: v for k, v in loaded.runs.items() if k.env_id == env_id}
         figures[env_id] = (plot_curves(env, env_runs, out_dir / f"{stem}_curves.png", analysis.ci_level),
                            plot_grid(env, out_dir / f"{stem}_verdicts.png"))
+    dose_figures = {env_id: plot_dose(env, doses[env_id], out_dir / f"{file_stem(env_id)}_dose.png")
+                    for env_id, env in analysis.envs.items()}
     report_path = out_dir / "report.md"
     mechanisms = env_mechanisms(analysis, loaded)
-    report_path.write_text(render_markdown(source.name, analysis, figures, out_dir, loaded, mechanisms))
+    report_path.write_text(render_markdown(source.name, analysis, figures, out_dir, loaded, mechanisms,
+                                           doses, dose_figures))
     summary = analysis_summary(analysis, source.name)
     for env_id, mech in mechanisms.items():
         summary["envs"][env_id]["mechanism"] = mech.to_dict()
+    for env_id, env in analysis.envs.items():
+        summary["envs"][env_id]["p_star_settleable"] = env.p_star_settleable
+        summary["envs"][env_id]["not_settleable"] = {
+            f"{m} {c}": design.n for (m, c), (ok, design) in sorted(env.settle.items()) if not ok}
+        summary["envs"][env_id]["dose"] = dose_env_dict(doses[env_id], env.settle)
     summary["left_out_runs"] = list(loaded.left_out)
     summary_path = out_dir / "summary.json"
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    return analysis, report_path, summary_path, tuple(p for pair in figures.values() for p in pair)
+    return analysis, report_path, summary_path, (*(p for pair in figures.values() for p in pair),
+                                                 *dose_figures.values())
 
 
 def write_report(

@@ -455,13 +455,13 @@ def analyse(
     nominal = None
     fractions: tuple[float, ...] = ()
     if spending != "even" or look_fractions is not None:
-        fractions = tuple(look_fractions) if look_fractions is not None else tuple(
-            (k + 1) / looks for k in range(looks))
+        fractions = tuple(look_fractions) if look_fractions is not None else _reached_fractions(
+            runs, looks, max_seeds)
         try:
             nominal = nominal_levels(fractions, alpha, spending)[-1]
         except SpendingError as err:
             raise ThresholdError(str(err)) from None
-        if spending == "even":
+        if spending == "even" or fractions == (1.0,):  # one look at full information: nothing to spend
             nominal = None
     if kl_estimate not in KL_ESTIMATES:
         raise ThresholdError(f"kl_estimate must be one of {', '.join(KL_ESTIMATES)}, got {kl_estimate!r}")
@@ -484,6 +484,17 @@ def analyse(
         warnings.warn(text, ThresholdWarning, stacklevel=2)
     return ThresholdAnalysis(envs, margins, alpha, looks, windows, tuple(notes), kl_estimate, spending, fractions,
                              nominal)
+
+
+def _reached_fractions(runs: Mapping[RunKey, SeedRun], looks: int, max_seeds: int | None) -> tuple[float, ...]:
+    """The information fractions of the looks so far when none are given: the plan's ``looks`` evenly
+    spaced up to ``max_seeds`` seeds per p, kept up to the baseline seeds reached (the most of any
+    environment), that count the last look; ``looks`` even fractions ending at 1 without a maximum."""
+    if max_seeds is None or looks == 1:
+        return tuple((k + 1) / looks for k in range(looks))
+    reached = max(len({k.seed for k in runs if k.p == BASELINE_P and k.env_id == e}) for e in {k.env_id for k in runs})
+    planned = [max_seeds * (k + 1) / looks for k in range(looks)]
+    return tuple(n / max_seeds for n in planned if n < reached - 1e-9) + (min(reached / max_seeds, 1.0),)
 
 
 def open_p(env_result: EnvResult) -> tuple[float, ...]:

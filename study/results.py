@@ -425,6 +425,14 @@ def _interval(env: Mapping[str, Any]) -> str:
     return f"({_fmt(low)}, {_fmt(env['p_star'])}]" if low is not None else f"(-, {_fmt(env['p_star'])}]"
 
 
+def _model(env: Mapping[str, Any]) -> str:
+    """The dose-response p_model, on all criteria / on the settleable ones ('-' without a dose block)."""
+    dose = env.get("dose")
+    if not dose:
+        return "-"
+    return f"{_fmt(dose['p_model'])} / {_fmt(dose['p_model_settleable'])}"
+
+
 def _at(env: Mapping[str, Any], p: str) -> str:
     verdicts = env["verdicts"].get(p)
     if not verdicts:
@@ -478,8 +486,8 @@ def tables(results: Path) -> tuple[str, str]:
                 state = "running: " + ", ".join(f"{s['stage']} {s['status']} ({s['finished_seed_runs']} seed runs)"
                                                 for s in record["stages"])
                 state += f"; {_hms(record['wall_time_s'])} so far"
-            rows.append(f"| {env_id} | {state} | | | | | | |")
-            short.append(f"| {env_id} | {state} | | | |")
+            rows.append(f"| {env_id} | {state} | | | | | | | |")
+            short.append(f"| {env_id} | {state} | | | | |")
             continue
         summary = json.loads((folder / "summary.json").read_text())
         record = json.loads((folder / "record.json").read_text())
@@ -489,9 +497,10 @@ def tables(results: Path) -> tuple[str, str]:
         per = ", ".join(f"{SHORT[m]} {_fmt(env['per_metric'][m]['p_star'])}" for m in METRICS if m in env["per_metric"])
         seeds = ", ".join(f"{p}: {n}" for p, n in env["seeds"].items())
         cost = f"{_hms(record['wall_time_s'])}, {_steps(record['env_steps'])} steps"
-        rows.append(f"| [{env_id}]({name}/report.md) | {_fmt(env['p_star'])}{done} | {_interval(env)} | {per} | "
-                    f"{_at(env, PAPER_P)} | {seeds} | {_open(env)} | {cost} |")
-        short.append(f"| {env_id} | {_fmt(env['p_star'])}{done} | {_interval(env)} | {_at(env, PAPER_P)} | {cost} |")
+        rows.append(f"| [{env_id}]({name}/report.md) | {_fmt(env['p_star'])}{done} | {_interval(env)} | {_model(env)} | "
+                    f"{per} | {_at(env, PAPER_P)} | {seeds} | {_open(env)} | {cost} |")
+        short.append(f"| {env_id} | {_fmt(env['p_star'])}{done} | {_interval(env)} | {_model(env)} | "
+                     f"{_at(env, PAPER_P)} | {cost} |")
         mech = env.get("mechanism", {})
         at = mech.get("at_p1", {})
         mech_rows.append(f"| {env_id} | {_fmt(env['p_star'])} | " + " | ".join(_stat(at.get(k)) for k in (
@@ -499,20 +508,23 @@ def tables(results: Path) -> tuple[str, str]:
             "grad_design_effect", "b_simple_over_T")) + " |")
         arm_rows.append(f"| {env_id} | {_arm(mech, '0.75')} | {_arm(mech, '0.5')} |")
         paragraphs.append(paragraph(env_id, env, record))
-    legend = ("Verdicts at p = 0.75: = equivalent, ≠ different (Holm), ? inconclusive, … insufficient, n/d not "
+    legend = ("Verdicts at p = 0.75: = equivalent, ≠ different (adjusted), ? inconclusive, … insufficient, n/d not "
               "decidable; kl (kl_after), ent entropy, ev explained_variance, vb value_bias, cl critic_loss, ret "
-              "eval_return. Intervals are (largest p shown different, p*]. Open p: the p whose verdict more seeds can "
+              "eval_return. Intervals are (largest p shown different, p*]. Model-based: the dose-response p_model "
+              "(docs/analysis.md), on all criteria / on those settleable with the plan's seeds. Open p: the p whose verdict more seeds can "
               "change so that p* moves, with the baseline p = 1 that every comparison shares, and the most seeds "
               "per side that a criterion there needs (design figure); the shipped studies stop at 20 seeds per p.")
     block = "\n".join([
-        "| env | p* (all metrics) | interval | each metric's own p* | at p = 0.75 | seeds per p | open p | cost |",
-        "|---|---|---|---|---|---|---|---|", *rows, "", legend, "",
-        f"The mechanism at p = 1 (tail window, seed mean [{level * 100:g}% t interval]; not judged):", "",
+        "| env | p* (all metrics) | interval | model-based | each metric's own p* | at p = 0.75 | seeds per p | open p "
+        "| cost |",
+        "|---|---|---|---|---|---|---|---|---|", *rows, "", legend, "",
+        f"The mechanism at p = 1 (tail window, seed mean [{level * 100:.3g}% t interval]; not judged):", "",
         "| env | p* | cos lag 1 | cos lag 4 | cos lag 64 | cos random pairs | design effect | B_simple / T |",
         "|---|---|---|---|---|---|---|---|", *mech_rows, "",
-        f"Final return of subsample / steps_matched / resampled (seed mean [{level * 100:g}% t interval]):", "",
+        f"Final return of subsample / steps_matched / resampled (seed mean [{level * 100:.3g}% t interval]):", "",
         "| env | p = 0.75 | p = 0.5 |", "|---|---|---|", *arm_rows, "", "\n\n".join(paragraphs)])
-    short_block = "\n".join(["| env | p* | interval | at p = 0.75 | cost |", "|---|---|---|---|---|", *short, "",
+    short_block = "\n".join(["| env | p* | interval | model-based | at p = 0.75 | cost |", "|---|---|---|---|---|---|",
+                             *short, "",
                              "Verdicts at p = 0.75 per metric (= equivalent, ≠ different, ? inconclusive); the "
                              "whole table, the mechanism and the control arms: [results/README.md](results/README.md)."])
     return block, short_block

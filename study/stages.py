@@ -614,13 +614,15 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
     good): a warning line says why and the stage adds no more waves (``--resume`` retries the failed
     trials, then goes on).
 
-    The same analysis as the final report (``analysis``, the study's margins), with alpha split
-    over the planned looks (``SeedPlan.looks``), so each look is one of the looks the report's method
-    section counts.
+    The same analysis as the final report (``analysis``, the study's margins), with alpha spent over the
+    planned looks (``SeedPlan.looks``) as the report spends it (O'Brien-Fleming at the information
+    fraction the baseline's seeds reached), so each look is one of the looks the report's method section
+    counts.
     """
     from mlflow.tracking import MlflowClient
 
     from analysis import analyse, open_p
+    from analysis.report import SPENDING
     from analysis.loader import load_threshold_runs
     from analysis.margins import env_facts
 
@@ -633,7 +635,7 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
             loaded = load_threshold_runs(client, client.get_experiment(ctx.experiment_id), stage_run_id)
             envs = sorted({key.env_id for key in loaded.runs})
             analysis = analyse(loaded.runs, {e: env_facts(e) for e in envs}, th.margins, looks=th.seeds.looks,
-                               kl_estimate=th.kl_estimate, max_seeds=th.seeds.max)
+                               kl_estimate=th.kl_estimate, max_seeds=th.seeds.max, spending=SPENDING)
     except ValueError as exc:  # ReportError, ThresholdError, MarginError: the runs so far cannot be analysed
         print(f"[threshold] warning: no analysis before wave {k + 1} ({exc}); no more waves are added")
         return None

@@ -176,10 +176,10 @@ def test_report_finds_the_known_p_star(study_report: tuple[ReportResult, list[st
     assert env.n_seeds == {1.0: 5, 0.9: 5, 0.8: 5, 0.7: 5, 0.65: 5, 0.5: 6}  # extra runs were not read
     assert env.facts == ENV_FACTS[ENV]
     text = result.report_path.read_text()
-    assert re.search(r"^\| CartPole-v1 \| 0\.7 \| \(0\.65, 0\.7\]: p = 0\.65 shown different \(Holm\) "
+    assert re.search(r"^\| CartPole-v1 \| 0\.7 \| \(0\.65, 0\.7\]: p = 0\.65 shown different \(fixed sequence up from the lowest p\) "
                      r"\| kl [\d.]+, entropy 0\.7, [^|]* \| p = 0\.65: entropy level_tail different[^|]* \| 0\.75 \|$",
                      text, re.M), text[:2000]
-    assert re.search(r"^\| 0\.65 \| entropy \| level_tail \(deciding\) \| different \(Holm\) \|", text, re.M)
+    assert re.search(r"^\| 0\.65 \| entropy \| level_tail \(deciding\) \| different \(adjusted\) \|", text, re.M)
     assert "| entropy | 0.7 | p = 0.65: level_tail different | not tested |" in text  # its own walk
 
 
@@ -214,6 +214,10 @@ def test_summary_json_is_the_analysis_summary(study_report: tuple[ReportResult, 
     expected = json.loads(json.dumps(analysis_summary(result.analysis, "study")))
     # Beside the analysis: each environment's mechanism numbers, those report.md's mechanism tables show.
     mechanisms = {env_id: env.pop("mechanism") for env_id, env in summary["envs"].items()}
+    # And the settleability and dose-response blocks (analysis.settle, analysis.dose).
+    extra = {env_id: {k: env.pop(k) for k in ("p_star_settleable", "not_settleable", "dose")}
+             for env_id, env in summary["envs"].items()}
+    assert extra[ENV]["dose"]["per_metric"].keys() == {m for m in summary["envs"][ENV]["per_metric"]}
     assert {k: v for k, v in summary.items() if k != "left_out_runs"} == expected
     assert set(mechanisms[ENV]) == {"rollout_steps", "at_p1", "per_p", "arms"}
     env = summary["envs"][ENV]
@@ -248,7 +252,7 @@ def test_report_files_exist_and_pngs_are_valid_images(study_report: tuple[Report
     result, _ = study_report
     out = result.report_path.parent
     assert sorted(p.name for p in out.iterdir()) == [
-        "CartPole-v1_curves.png", "CartPole-v1_verdicts.png", "report.md", "summary.json"]
+        "CartPole-v1_curves.png", "CartPole-v1_dose.png", "CartPole-v1_verdicts.png", "report.md", "summary.json"]
     text = result.report_path.read_text()
     for path in result.figure_paths:
         assert f"]({path.name})" in text  # embedded by a relative path
@@ -280,7 +284,8 @@ def test_analysis_run_is_nested_holds_p_star_and_the_files(
     assert "| CartPole-v1 | 0.7 | (0.65, 0.7]: p = 0.65 shown different (fixed sequence up from the lowest p) |" in run.data.tags[names.TAG_NOTE]
     assert run.info.run_name == "analysis" and run.info.status == "FINISHED"
     artifacts = {a.path for a in client.list_artifacts(result.analysis_run_id)}
-    assert artifacts == {"report.md", "summary.json", "CartPole-v1_curves.png", "CartPole-v1_verdicts.png"}
+    assert artifacts == {"report.md", "summary.json", "CartPole-v1_curves.png", "CartPole-v1_verdicts.png",
+                         "CartPole-v1_dose.png"}
 
 
 def test_a_rerun_replaces_the_previous_analysis_run(empty_db: Path, tmp_path: Path) -> None:
@@ -300,7 +305,9 @@ def test_a_rerun_replaces_the_previous_analysis_run(empty_db: Path, tmp_path: Pa
     assert set(run.data.metrics) == {"p_star_CartPole-v1", "p_star_Acrobot-v1"}  # one per env
     assert run.data.params == {"alpha": "0.1", "looks": "2"}
     text = second.report_path.read_text()
-    assert "2 planned looks (seed waves): Bonferroni split, alpha / looks = 0.1 / 2 = 0.05 per look" in text
+    # The report spends alpha by O'Brien-Fleming over the looks (the even split gave 0.05 here).
+    assert ("O'Brien-Fleming spending over the looks at information fractions 0.5, 1: this look's one-sided "
+            "level is 0.09401") in text
     # Without mechanism inputs or a steps_matched arm the report says nothing about them.
     assert "Mechanism inputs" not in text and "steps_matched arm" not in text
 
@@ -344,7 +351,7 @@ def test_two_seeds_warn_and_still_write_an_insufficient_report(
     assert main(["--tracking-uri", uri]) == 0  # the only experiment with threshold runs; default --out
     captured = capsys.readouterr()
     assert "warning: env 'CartPole-v1': a verdict needs >= 3 seeds per side (p=1: 2, p=0.75: 2 seed(s))" in captured.err
-    summary_row = (r"^CartPole-v1\s+1\s+\(-, 1\]: no p < 1 shown equivalent, no p shown different \(Holm\)\s+kl 1, .*"
+    summary_row = (r"^CartPole-v1\s+1\s+\(-, 1\]: no p < 1 shown equivalent, no p shown different \(fixed sequence up from the lowest p\)\s+kl 1, .*"
                    r"p = 0\.75: \w+ \w+ insufficient .*\s+0\.75$")
     assert re.search(summary_row, captured.out, re.M), captured.out
     out = tmp_path / "reports" / "few"
@@ -411,7 +418,8 @@ def test_a_report_by_hand_uses_the_settings_the_stage_run_recorded(
     summary = json.loads((tmp_path / "r1" / "summary.json").read_text())
     assert summary["margins"]["eval_return"] == 0.2 and summary["margins"]["kl"] == 2.0
     text = (tmp_path / "r1" / "report.md").read_text()
-    assert "3 planned looks (seed waves): Bonferroni split, alpha / looks = 0.05 / 3 = 0.01667 per look" in text
+    assert ("O'Brien-Fleming spending over the looks at information fractions 0.333, 0.667, 1: this look's "
+            "one-sided level is 0.04506") in text  # the even split gave 0.01667
     assert AnalysisSettings.from_params(settings.to_params()) == settings
     with pytest.raises(ValueError, match=r"analysis params cannot be read: .*unknown margin 'kll'"):
         AnalysisSettings.from_params({names.PARAM_MARGINS: '{"kll": 2}'})

@@ -31,7 +31,8 @@ def test_every_collected_study_is_a_default_study_with_all_its_files() -> None:
             assert not record["complete"] and all(
                 s["stage"] == "tune" or s["finished_seed_runs"] == 0 for s in record["stages"])
             continue
-        for file in ("report.md", "best_config.json", f"{env_id}_curves.png", f"{env_id}_verdicts.png"):
+        for file in ("report.md", "best_config.json", f"{env_id}_curves.png", f"{env_id}_verdicts.png",
+                     f"{env_id}_dose.png"):
             assert (folder / file).is_file(), folder / file
         assert not list(folder.rglob("*.pkl")) and not list(folder.rglob("checkpoint*"))  # no checkpoints
 
@@ -156,7 +157,8 @@ def test_each_paragraph_names_the_p_the_paper_ran_there_and_the_verdicts_at_each
     for p in ("0.8", "0.75", "0.65"):  # the paper's p values and 0.75, each with its six verdicts
         said = text.split(f"At p = {p}, ", 1)[1].split(". ", 1)[0]
         assert sorted(m for part in said.split("; ") for m in part.split(": ", 1)[1].split(", ")) == sorted(R.METRICS)
-        assert env["verdicts"][p]["eval_return"]["verdict"] + ": eval_return" in said
+        groups = dict(part.split(": ", 1) for part in said.split("; "))
+        assert "eval_return" in groups[env["verdicts"][p]["eval_return"]["verdict"]].split(", ")
         named = [part.split(": ", 1)[0] for part in said.split("; ")]  # equivalent first, whatever kl's is
         assert named == [v for v in R.SAID_ORDER if v in named]
 
