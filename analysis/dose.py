@@ -13,7 +13,9 @@ Method (docs/analysis.md, "Dose-response"):
   linear) h = max(0, d - c), c in [0, 0.95 max d]. The nonlinear parameters are profiled over a fixed
   grid, so every fit is a weighted least squares in (e0, b), closed form and vectorised.
 - **Weights**: each p's own spread: the fit is on the p means with weights n_p / SD_p^2 (SD_p at least
-  the criterion's resolution floor), i.e. the Gaussian likelihood with each p's own variance.
+  the criterion's resolution floor), i.e. the Gaussian likelihood with each p's own variance. A ratio of
+  means (kl's level) is fitted on the log of each p's mean (weights n_p mean_p^2 / SD_p^2, the delta
+  method), so its effect is the log ratio itself; a p whose mean is <= 0 leaves it without an estimate.
 - **Combination**: model averaging by AIC weights (AIC = chi^2 + 2 x parameters), the averaged effect
   curve sum_m w_m g_m(d). **Lack of fit**: chi^2 of the best-AIC shape against chi^2(groups - parameters).
 - **Bounds**: seed-level bootstrap within each p (whole seeds resampled within their p, each p's values
@@ -208,18 +210,6 @@ def _average(fits: Mapping[str, np.ndarray], models: Sequence[str]) -> tuple[np.
     return weights, np.einsum("bm,bmd->bd", weights, g)
 
 
-def _on_scale(g: np.ndarray, e0: np.ndarray, scale: str) -> np.ndarray:
-    """The effect on the criterion's scale: the difference itself, or for a ratio of means log(1 + g / e0)
-    (-inf where the ratio is not positive, NaN without a positive baseline mean)."""
-    if scale != SCALE_RATIO:
-        return g
-    e0 = e0[:, None] if g.ndim == 2 else e0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = 1.0 + g / e0
-        out = np.where(ratio > 0, np.log(np.where(ratio > 0, ratio, 1.0)), -np.inf)
-    return np.where(e0 > 0, out, np.nan)
-
-
 def _outside(effect: np.ndarray, margin: float, harm: Harm) -> np.ndarray:
     """Whether an effect has reached the margin's edge on the harmful side(s)."""
     if harm is Harm.DECREASE:
@@ -305,18 +295,32 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
     scale_size = max(1.0, *(float(np.max(np.abs(x))) for x in xs))
     floor = max(spec.sd_floor, 1e-9 * scale_size)
 
+    ratio = spec.scale == SCALE_RATIO
+
+    def rows_without_ratio(samples: list[np.ndarray]) -> np.ndarray:
+        """Resamples with a p whose mean is <= 0 (no log ratio): their effects are NaN."""
+        return np.stack([s.mean(axis=1) <= 0 for s in samples], axis=1).any(axis=1) if ratio \
+            else np.zeros(samples[0].shape[0], dtype=bool)
+
     def stats_of(samples: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """(means (B, G), weights (B, G)) of resampled groups (each (B, n_g))."""
         means = np.stack([s.mean(axis=1) for s in samples], axis=1)
         sds = np.stack([s.std(axis=1, ddof=1) for s in samples], axis=1)
-        return means, n / np.maximum(sds, floor) ** 2
+        weights = n / np.maximum(sds, floor) ** 2
+        if ratio:  # a ratio of means: fit the log of each p's mean, delta-method weights n mean^2 / SD^2
+            positive = means > 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                logs = np.log(np.where(positive, means, 1.0))
+            rows_ok = positive.all(axis=1)
+            return (np.where(rows_ok[:, None], logs, 0.0),
+                    np.where(rows_ok[:, None], weights * np.where(positive, means, 1.0) ** 2, 1.0))
+        return means, weights
 
     # The observed fit.
     y0, w0 = stats_of([x[None, :] for x in xs])
     fits0 = _fit_all(y0, w0, d, dmax, models, grid)
     weights0, g0 = _average(fits0, models)
-    best_e0 = (weights0 * np.stack([fits0[m + ".e0"] for m in models], axis=1)).sum(axis=1)
-    effect0 = _on_scale(g0, best_e0, spec.scale)[0]
+    effect0 = np.where(rows_without_ratio([x[None, :] for x in xs])[:, None], np.nan, g0)[0]
 
     # The seed-level bootstrap within each p, each p's values first spread by sqrt(n / (n - 1)).
     rng = np.random.default_rng(seed)
@@ -327,8 +331,7 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
     yb, wb = stats_of(boot)
     fitsb = _fit_all(yb, wb, d, dmax, models, grid)
     weightsb, gb = _average(fitsb, models)
-    e0b = (weightsb * np.stack([fitsb[m + ".e0"] for m in models], axis=1)).sum(axis=1)
-    effectb = _on_scale(gb, e0b, spec.scale)
+    effectb = np.where(rows_without_ratio(boot)[:, None], np.nan, gb)
 
     with np.errstate(invalid="ignore"):
         finite = np.where(np.isfinite(effectb), effectb, np.nan)

@@ -170,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--studies", type=int, default=400)
     parser.add_argument("--alpha", type=float, default=0.0125)
     parser.add_argument("--resamples", type=int, default=200)
+    parser.add_argument("--criteria", nargs="+", default=None, help="only these, as metric:criterion")
     args = parser.parse_args(argv)
     print(f"alpha {args.alpha:g}, {args.studies} studies per cell (MC SE at alpha: "
           f"{math.sqrt(args.alpha * (1 - args.alpha) / args.studies):.4f}), {args.resamples} resamples")
@@ -179,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.envs:
         base = baseline_values(name)
         for key in CASES[name]:
+            if args.criteria and f"{key[0]}:{key[1]}" not in args.criteria:
+                continue
             spec, x = base[key]
             for shape in args.shapes:
                 for n in args.seeds:
