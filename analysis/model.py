@@ -9,7 +9,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -364,6 +364,15 @@ class EnvResult:
     max_seeds: int | None = None
     """The plan's largest seeds per p (seeds-needed figures above it are flagged); None: not known."""
     paper_p_star: float = PAPER_P_STAR
+    criterion_values: Mapping[tuple[str, str], Any] = field(default_factory=dict, compare=False, repr=False)
+    """(metric, criterion name) -> (its analysis.criteria.CriterionSpec, {p: per-seed values, shape (n_p,)})
+    for every criterion, baseline included: what :mod:`analysis.dose` fits across p."""
+    settle: Mapping[tuple[str, str], Any] = field(default_factory=dict, compare=False, repr=False)
+    """(metric, criterion name) -> (settleable at the plan's maximum, its design SeedsNeeded from the
+    p = 1 seeds alone) for every decidable criterion (:mod:`analysis.settle`)."""
+    p_star_settleable: float | None = None
+    """The all-metric walk on the settleable criteria only (metrics without one left out); None when no
+    plan maximum is declared (then every criterion counts as settleable and it equals p_star)."""
 
     def row_verdict(self, p: float) -> Verdict:
         """The verdict of p over all six metrics."""
@@ -381,13 +390,21 @@ class ThresholdAnalysis:
     windows: Windows
     warnings: tuple[str, ...]
     kl_estimate: str = DEFAULT_KL_ESTIMATE
+    spending: str = "even"
+    """How alpha is spent over the looks (analysis.spending.SPENDINGS): ``even`` alpha / looks, ``obf``
+    Lan-DeMets O'Brien-Fleming at ``look_fractions``."""
+    look_fractions: tuple[float, ...] = ()
+    """The information fraction of each look so far (``obf``; this analysis is the last)."""
+    nominal_alpha: float | None = None
+    """The one-sided level of this look under ``obf`` (None: the even split)."""
 
     @property
     def alpha_per_look(self) -> float:
-        """Bonferroni share of alpha per planned look: alpha / looks."""
-        return self.alpha / self.looks
+        """The one-sided level of every test of this look: alpha / looks (even), or the O'Brien-Fleming
+        nominal level of the last look (obf)."""
+        return self.alpha / self.looks if self.nominal_alpha is None else self.nominal_alpha
 
     @property
     def ci_level(self) -> float:
-        """Level of every interval: 1 - 2 alpha / looks (two one-sided tests at alpha / looks)."""
+        """Level of every interval: 1 - 2 alpha_per_look (two one-sided tests at alpha_per_look)."""
         return 1.0 - 2.0 * self.alpha_per_look

@@ -4,7 +4,8 @@ Input: per run (env_id, p, seed) a :class:`~analysis.model.SeedRun`. For every e
 and every stability metric, each criterion is judged (:func:`analysis.criteria.judge`); a metric takes
 the most serious verdict of its decidable criteria; p* is the last p of the fixed-sequence walk down from
 p = 1 that is equivalent on all six metrics, and each metric also gets its own walk. p_different is the
-largest p with a difference shown after Holm's correction over every decidable criterion at every p.
+largest p with a difference shown by per-criterion fixed sequences from the lowest p upward that share
+alpha Holm-style (:func:`different_sequence`).
 docs/analysis.md has the method and its calibration.
 """
 
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -27,7 +28,8 @@ from analysis.model import (
     EnvResult, Harm, MetricVerdict, MetricWalk, RunKey, SeedRun, Span, ThresholdAnalysis, ThresholdError,
     ThresholdWarning, Verdict, Windows, combine,
 )
-from analysis.statistics import holm
+from analysis.settle import design_seeds, is_settleable
+from analysis.spending import SpendingError, nominal_levels
 from records.names import STATUS_DIVERGED
 from trainables.ppo.metrics import EVAL_RETURN, KL, RETURN_MEAN, STABILITY_METRICS
 
@@ -80,23 +82,60 @@ def metric_walks(p_values: tuple[float, ...], verdicts: Mapping[tuple[float, str
     return out
 
 
-def _holm_family(p_values: tuple[float, ...], verdicts: dict[tuple[float, str], MetricVerdict],
-                 alpha: float) -> tuple[dict[tuple[float, str], MetricVerdict], int]:
-    """The verdicts with ``different_holm`` set on every criterion Holm rejects at family-wise alpha, over
-    every decidable criterion with a p-value at every p; and the family's size."""
-    keys = [(p, m, i) for p in p_values for m in STABILITY_METRICS
-            for i, c in enumerate(verdicts[(p, m)].criteria)
-            if c.verdict not in (Verdict.NOT_DECIDABLE, Verdict.INSUFFICIENT) and math.isfinite(c.p_value)]
-    rejected = holm([verdicts[(p, m)].criteria[i].p_value for p, m, i in keys], alpha)
+def different_sequence(p_values: tuple[float, ...], verdicts: Mapping[tuple[float, str], MetricVerdict],
+                       alpha: float) -> tuple[set[tuple[float, str, int]], int]:
+    """The (p, metric, criterion index) shown different at family-wise level alpha, and the family's size.
+
+    Each criterion is a fixed sequence of its own from the lowest p upward: its hypothesis at a p is only
+    tested once it was rejected at every lower tested p, so it moves up only while the lower p was shown
+    different. The sequences share alpha by a Holm-type graphical procedure (Bretz et al. 2009): each
+    starts with alpha / (number of sequences) at its lowest p; a rejection passes its share on to the same
+    criterion's next p up, and a sequence rejected to its top spreads its share evenly over the others
+    (Holm's step). At the lowest p every criterion starts at alpha / K (Holm's first step, K criteria);
+    above it a criterion is tested at the share its own sequence carried up. It replaces Holm over every test of every p (each test then paid
+    for the 147 others); the family-wise error stays at alpha whatever the p-values' dependence.
+    Hypotheses without a p-value (not decidable, insufficient, NaN) are left out of their sequence.
+    """
+    chains: dict[tuple[str, int], list[tuple[float, str, int]]] = {}
+    for p in sorted(p_values):  # lowest p first
+        for m in STABILITY_METRICS:
+            for i, c in enumerate(verdicts[(p, m)].criteria):
+                if c.verdict not in (Verdict.NOT_DECIDABLE, Verdict.INSUFFICIENT) and math.isfinite(c.p_value):
+                    chains.setdefault((m, i), []).append((p, m, i))
+    size = sum(len(c) for c in chains.values())
+    weight = {k: 1.0 / len(chains) for k in chains}
+    head = {k: 0 for k in chains}
+    rejected: set[tuple[float, str, int]] = set()
+    moved = True
+    while moved:
+        moved = False
+        for k in sorted(weight):
+            p, m, i = chains[k][head[k]]
+            if verdicts[(p, m)].criteria[i].p_value <= alpha * weight[k]:
+                rejected.add((p, m, i))
+                head[k] += 1
+                if head[k] == len(chains[k]):  # done: its share goes to the others
+                    share = weight.pop(k)
+                    for other in weight:
+                        weight[other] += share / len(weight)
+                moved = True
+                break
+    return rejected, size
+
+
+def _different_family(p_values: tuple[float, ...], verdicts: dict[tuple[float, str], MetricVerdict],
+                      alpha: float) -> tuple[dict[tuple[float, str], MetricVerdict], int]:
+    """The verdicts with ``different_holm`` set on every criterion :func:`different_sequence` rejects at
+    family-wise alpha; and the family's size."""
+    rejected, size = different_sequence(p_values, verdicts, alpha)
     out = dict(verdicts)
-    for (p, m, i), r in zip(keys, rejected):
-        if r:
-            v = out[(p, m)]
-            criteria = list(v.criteria)
-            criteria[i] = replace(criteria[i], different_holm=True)
-            out[(p, m)] = MetricVerdict(v.metric, v.p, v.verdict,
-                                        criteria[i] if v.deciding is v.criteria[i] else v.deciding, tuple(criteria))
-    return out, len(keys)
+    for p, m, i in sorted(rejected):
+        v = out[(p, m)]
+        criteria = list(v.criteria)
+        criteria[i] = replace(criteria[i], different_holm=True)
+        out[(p, m)] = MetricVerdict(v.metric, v.p, v.verdict,
+                                    criteria[i] if v.deciding is v.criteria[i] else v.deciding, tuple(criteria))
+    return out, size
 
 
 class _Env:
@@ -316,7 +355,7 @@ def analyse_env(
                                       samples[(kind, window, metric, BASELINE_P)], alpha_per_look)
                                 for kind in ("level", "variability") for window in LEVEL_WINDOWS)
             verdicts[(p, metric)] = metric_verdict(metric, p, results)
-    verdicts, family = _holm_family(p_values, verdicts, alpha_per_look)
+    verdicts, family = _different_family(p_values, verdicts, alpha_per_look)
 
     # Fixed-sequence walk down from p = 1: every p >= p* is equivalent at level alpha' without correction,
     # because each test is only looked at once all tests before it have rejected (Maurer et al. 1995).
@@ -346,11 +385,42 @@ def analyse_env(
             note("p = " + ", ".join(f"{p:g}" for p in non_monotone) + f" below the stop at p = {stop_p:g} "
                  "look equivalent on all six metrics (non-monotone); the fixed-sequence walk does not "
                  "claim them")
+    values = _criterion_values(p_found, finals, return_spec, samples, specs)
+    settle = {key: (is_settleable(design, max_seeds), design) for key, (spec, by_p) in values.items()
+              if not spec.not_decidable and math.isfinite(spec.margin)
+              for design in [design_seeds(spec, by_p.get(BASELINE_P, np.zeros(0)), alpha_per_look)]}
+    p_star_settleable = None
+    if max_seeds is not None:
+        p_star_settleable = _walk(p_values, _settleable_rows(p_values, verdicts, settle))[0]
     return EnvResult(env_id, p_values, verdicts, p_star, max(holm_different, default=None),
                      max(raw_different, default=None), stop_p, stop_verdict, stop_metric, stop_criterion,
                      stop_reason, non_monotone, n_seeds, facts, env.budget, spans, target, diverged,
                      tuple(env_notes), alpha_per_look, metric_walks(p_values, verdicts), env.kl_estimate, family,
-                     max_seeds)
+                     max_seeds, criterion_values=values, settle=settle, p_star_settleable=p_star_settleable)
+
+
+def _settleable_rows(p_values: tuple[float, ...], verdicts: Mapping[tuple[float, str], MetricVerdict],
+                     settle: Mapping[tuple[str, str], tuple[bool, object]]) -> dict[float, Verdict]:
+    """Each p's all-metric verdict on the settleable criteria only: a metric's verdict from its settleable
+    criteria (:func:`metric_verdict`), a metric with none left out; no metric left: not decidable."""
+    rows = {}
+    for p in p_values:
+        kept = []
+        for m in STABILITY_METRICS:
+            criteria = tuple(c for c in verdicts[(p, m)].criteria if settle.get((m, c.name), (False,))[0])
+            if criteria:
+                kept.append(metric_verdict(m, p, criteria).verdict)
+        rows[p] = combine(kept) if kept else Verdict.NOT_DECIDABLE
+    return rows
+
+
+def _criterion_values(p_found, finals, return_spec, samples, specs):  # type: ignore[no-untyped-def]
+    """(metric, criterion) -> (spec, {p: per-seed values}) of every criterion (EnvResult.criterion_values)."""
+    out = {(EVAL_RETURN, return_spec.name): (return_spec, {p: finals[p].array() for p in p_found})}
+    for (metric, kind, window), spec in specs.items():
+        out[(metric, spec.name)] = (spec, {p: samples[(kind, window, metric, p)].array() for p in p_found
+                                           if (kind, window, metric, p) in samples})
+    return out
 
 
 def analyse(
@@ -362,6 +432,8 @@ def analyse(
     windows: Windows | None = None,
     kl_estimate: str = DEFAULT_KL_ESTIMATE,
     max_seeds: int | None = None,
+    spending: str = "even",
+    look_fractions: Sequence[float] | None = None,
 ) -> ThresholdAnalysis:
     """Analyse every environment in ``runs`` ((env_id, p, seed) -> SeedRun).
 
@@ -369,7 +441,9 @@ def analyse(
     ``alpha``: error rate of each equivalence claim; ``looks``: planned analyses of a growing seed set
     (each uses alpha / looks, Bonferroni; 1 for a fixed seed list). ``kl_estimate``: which logged KL the
     kl criteria judge (KL_ESTIMATES). ``max_seeds``: the plan's largest seeds per p, to flag seeds-needed
-    figures above it. Raises ThresholdError for input that cannot be analysed; issues a ThresholdWarning
+    figures above it. ``spending``: ``even`` (alpha / looks at every look) or ``obf`` (Lan-DeMets
+    O'Brien-Fleming, :mod:`analysis.spending`) at ``look_fractions``, the information fraction of every
+    look so far, this one last (default: ``looks`` evenly spaced looks ending at 1). Raises ThresholdError for input that cannot be analysed; issues a ThresholdWarning
     (also kept in ``warnings``) for every note.
     """
     margins = margins or Margins()
@@ -378,6 +452,17 @@ def analyse(
         raise ThresholdError(f"alpha must be in (0, 0.5), got {alpha}")
     if isinstance(looks, bool) or not isinstance(looks, int) or looks < 1:
         raise ThresholdError(f"looks must be an integer >= 1 (planned seed waves), got {looks!r}")
+    nominal = None
+    fractions: tuple[float, ...] = ()
+    if spending != "even" or look_fractions is not None:
+        fractions = tuple(look_fractions) if look_fractions is not None else _reached_fractions(
+            runs, looks, max_seeds)
+        try:
+            nominal = nominal_levels(fractions, alpha, spending)[-1]
+        except SpendingError as err:
+            raise ThresholdError(str(err)) from None
+        if spending == "even" or fractions == (1.0,):  # one look at full information: nothing to spend
+            nominal = None
     if kl_estimate not in KL_ESTIMATES:
         raise ThresholdError(f"kl_estimate must be one of {', '.join(KL_ESTIMATES)}, got {kl_estimate!r}")
     if not runs:
@@ -392,11 +477,24 @@ def analyse(
             raise ThresholdError(f"no EnvFacts for env {env_id!r} (facts given for: "
                                  f"{', '.join(sorted(facts)) or 'none'}); analysis.margins.env_facts measures them")
         env_runs = {k: v for k, v in runs.items() if k.env_id == env_id}
-        envs[env_id] = analyse_env(env_id, env_runs, facts[env_id], margins, alpha / looks, windows, notes,
-                                   kl_estimate, max_seeds)
+        envs[env_id] = analyse_env(env_id, env_runs, facts[env_id], margins,
+                                   alpha / looks if nominal is None else nominal, windows, notes, kl_estimate,
+                                   max_seeds)
     for text in notes:
         warnings.warn(text, ThresholdWarning, stacklevel=2)
-    return ThresholdAnalysis(envs, margins, alpha, looks, windows, tuple(notes), kl_estimate)
+    return ThresholdAnalysis(envs, margins, alpha, looks, windows, tuple(notes), kl_estimate, spending, fractions,
+                             nominal)
+
+
+def _reached_fractions(runs: Mapping[RunKey, SeedRun], looks: int, max_seeds: int | None) -> tuple[float, ...]:
+    """The information fractions of the looks so far when none are given: the plan's ``looks`` evenly
+    spaced up to ``max_seeds`` seeds per p, kept up to the baseline seeds reached (the most of any
+    environment), that count the last look; ``looks`` even fractions ending at 1 without a maximum."""
+    if max_seeds is None or looks == 1:
+        return tuple((k + 1) / looks for k in range(looks))
+    reached = max(len({k.seed for k in runs if k.p == BASELINE_P and k.env_id == e}) for e in {k.env_id for k in runs})
+    planned = [max_seeds * (k + 1) / looks for k in range(looks)]
+    return tuple(n / max_seeds for n in planned if n < reached - 1e-9) + (min(reached / max_seeds, 1.0),)
 
 
 def open_p(env_result: EnvResult) -> tuple[float, ...]:
@@ -414,4 +512,5 @@ def open_p(env_result: EnvResult) -> tuple[float, ...]:
     return (BASELINE_P, env_result.stop_p)
 
 
-__all__ = ["LEVEL_WINDOWS", "analyse", "analyse_env", "metric_verdict", "metric_walks", "open_p"]
+__all__ = ["LEVEL_WINDOWS", "analyse", "analyse_env", "different_sequence", "metric_verdict", "metric_walks",
+           "open_p"]
