@@ -13,7 +13,7 @@ import pytest
 
 from analysis.criteria import SCALE_DIFFERENCE, SCALE_RATIO, CriterionSpec
 from analysis.dose import (
-    MODELS, DoseError, DoseResult, different_from_lowest, env_dose, fit_criterion, metric_dose, tolerated_drop,
+    MODELS, DoseError, different_from_lowest, env_dose, fit_criterion, metric_dose, tolerated_drop,
 )
 from analysis.model import Harm, Verdict
 from benchmarks.dose_calibration import P_GRID, SHAPES, baseline_values, rates, true_tolerated
