@@ -525,8 +525,10 @@ def tables(results: Path) -> tuple[str, str]:
         "| env | p = 0.75 | p = 0.5 |", "|---|---|---|", *arm_rows, "", "\n\n".join(paragraphs)])
     short_block = "\n".join(["| env | p* | interval | model-based | at p = 0.75 | cost |", "|---|---|---|---|---|---|",
                              *short, "",
-                             "Verdicts at p = 0.75 per metric (= equivalent, ≠ different, ? inconclusive); the "
-                             "whole table, the mechanism and the control arms: [results/README.md](results/README.md)."])
+                             "p* and its interval: the pairwise walk (no shape assumed); model-based: the dose-response "
+                             "model's p_model across p, on all criteria / on those the plan's seeds can settle. Verdicts "
+                             "at p = 0.75 per metric (= equivalent, ≠ different, ? inconclusive); the whole table, each "
+                             "metric's own p*, the mechanism and the control arms: [results/README.md](results/README.md)."])
     return block, short_block
 
 
