@@ -427,6 +427,9 @@ def check_env_id(env_id: str) -> None:
 
     if not isinstance(env_id, str) or not env_id:
         raise PreflightError(f"env_id must be a gymnasium environment id such as 'CartPole-v1', got {env_id!r}")
+    if ":" in env_id:  # "module:Id": gymnasium.make imports the module, which registers Id
+        module, env_id = env_id.split(":", 1)
+        import_env_module(module, "env_id")
     try:
         gym.spec(env_id)
         return
@@ -438,6 +441,20 @@ def check_env_id(env_id: str) -> None:
     hint = (f"; closest registered: {', '.join(close)}" if close
             else "; `python -c \"import gymnasium; print(sorted(gymnasium.registry))\"` lists the registered ids")
     raise PreflightError(f"env_id '{env_id}' is not a registered gymnasium environment{hint}")
+
+
+def import_env_module(module: str, key: str) -> None:
+    """Import the module that registers a user's environment (``module:Id`` env ids, ``env_module``);
+    PreflightError with the module's own error when it cannot be imported."""
+    from trainables.envs import load_env_module
+
+    try:
+        load_env_module(module)
+    except ImportError as exc:
+        raise PreflightError(f"{key}: cannot import the module '{module}': {exc} (it must be importable here "
+                             f"and in every Ray worker: on PYTHONPATH, or a .py file next to the study file)") from None
+    except Exception as exc:  # noqa: BLE001 - the user's module: report its error, not ours
+        raise PreflightError(f"{key}: importing '{module}' raised {type(exc).__name__}: {_one_line(exc)}") from None
 
 
 # ----------------------------------------------------------------------------------------------- CLI

@@ -71,6 +71,113 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 OVERRIDE_OPTIONS = ("name", "num_samples", "budget_steps", "seeds", "p_grid", "seeds_per_trial", "max_concurrent")
+DEFINING_OPTIONS = ("smoke", "name", "num_samples", "budget_steps", "seeds", "p_grid", "seeds_per_trial")
+"""The options that change which study runs (with the file): a ``--resume`` must give the same ones."""
+STARTED_FILE = "started.json"
+"""``<storage>/<name>/started.json``: the command line that started the study (for the printed hints)."""
+BY_FILE = ".started-by-file"
+"""``<storage>/.started-by-file/<hash of the study file's path>.json``: the studies started from a file."""
+
+
+# -------------------------------------------------------------------------------------- the command
+def _flag(option: str) -> str:
+    return "--" + option.replace("_", "-")
+
+
+def study_argv(args: argparse.Namespace, tracking_uri: str, storage: str) -> list[str]:
+    """The ``python -m study.run`` arguments (no --resume, no --dry-run) that start this study again as it
+    was started: the file, --stage, --smoke, every override, the cluster options given, and the tracking
+    URI and storage when they are not the defaults (absolute, so the command works from any folder)."""
+    from records.store import resolve_tracking_uri
+
+    out = [str(args.file)]
+    if args.stage:
+        out += ["--stage", args.stage]
+    if args.smoke:
+        out.append("--smoke")
+    for option in OVERRIDE_OPTIONS:
+        value = getattr(args, option)
+        if value is None:
+            continue
+        out += [_flag(option), *(map(repr, value) if isinstance(value, list) else [str(value)])]
+    if args.address:
+        out += ["--address", args.address]
+    if args.num_cpus:
+        out += ["--num-cpus", str(args.num_cpus)]
+    if tracking_uri != resolve_tracking_uri(N.DEFAULT_TRACKING_URI):
+        out += ["--tracking-uri", tracking_uri]
+    if storage != str(Path("ray_results").resolve()):
+        out += ["--storage-path", storage]
+    return out
+
+
+def command_text(argv: list[str], resume: bool = True) -> str:
+    import shlex
+
+    return "python -m study.run " + shlex.join(argv + (["--resume"] if resume else []))
+
+
+def _defining(args: argparse.Namespace) -> dict[str, Any]:
+    """The options of a start that a resume must repeat (the file may move; its content is the plan's check)."""
+    return {k: getattr(args, k) for k in DEFINING_OPTIONS}
+
+
+def _by_file_path(storage: str, file: Path) -> Path:
+    import hashlib
+
+    digest = hashlib.sha256(str(Path(file).resolve()).encode()).hexdigest()[:16]
+    return Path(storage) / BY_FILE / f"{digest}.json"
+
+
+def _read_json(path: Path) -> Any:
+    import json
+
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def check_resume_command(spec: StudySpec, args: argparse.Namespace, storage: str) -> str | None:
+    """Why this ``--resume`` is not the study it names, with the command that continues that study; None
+    when it is (or nothing says otherwise: no record, or a URI storage, which keeps no record).
+
+    A study's record (``<storage>/<name>/started.json``) holds the command that started it; a resume whose
+    file or defining options (--name, --smoke, the stage overrides) differ would continue another plan
+    or start a new study. Without a record for this name, the studies started from the same file in this
+    storage are named: a resume that left out ``--name`` would otherwise start the file's default study.
+    What the file itself says is not compared here: an edited file is the plan check's (PlanChanged)."""
+    if is_uri(storage):
+        return None
+    record = _read_json(Path(storage) / spec.name / STARTED_FILE)
+    if isinstance(record, dict):
+        if record.get("defining") == _defining(args):
+            return None
+        return (f"study '{spec.name}' was started with other options than this --resume gives; continue it "
+                f"with: {command_text(record['argv'])}")
+    started = _read_json(_by_file_path(storage, args.file))
+    if isinstance(started, dict) and started:
+        commands = "; ".join(command_text(argv) for argv in started.values())
+        return (f"no study '{spec.name}' to resume in {storage}, but {args.file} started "
+                f"{', '.join(repr(n) for n in started)} there; continue with: {commands}")
+    return None
+
+
+def record_start(spec: StudySpec, args: argparse.Namespace, argv: list[str], storage: str) -> None:
+    """Write the study's record and add it to its file's list (local storage only)."""
+    import json
+
+    if is_uri(storage):
+        return
+    folder = Path(storage) / spec.name
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / STARTED_FILE).write_text(json.dumps({"argv": argv, "defining": _defining(args)}, indent=1))
+    index = _by_file_path(storage, args.file)
+    index.parent.mkdir(parents=True, exist_ok=True)
+    started = _read_json(index)
+    started = started if isinstance(started, dict) else {}
+    started[spec.name] = argv
+    index.write_text(json.dumps(started, indent=1))
 
 
 # ---------------------------------------------------------------------------------------------- plan
@@ -414,6 +521,12 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     from study.tracking import get_or_create_experiment
     from trainables.trial_config import standalone_command
 
+    argv = study_argv(args, tracking_uri, storage)
+    if args.resume:
+        problem = check_resume_command(spec, args, storage)
+        if problem:
+            return error(problem)
+    record_start(spec, args, argv, storage)
     state = StudyState.load(storage, spec.name)
     ctx = Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
                   standalone_command)
@@ -457,8 +570,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
             _report(spec, tracking_uri)
     except (KeyboardInterrupt, StudyInterrupted) as exc:
         _mark_interrupted(ctx, stages)
-        print(f"\ninterrupted ({str(exc) or 'Ctrl-C'}); continue with: python -m study.run {args.file} --resume"
-              + (" --smoke" if args.smoke else ""), file=sys.stderr)
+        print(f"\ninterrupted ({str(exc) or 'Ctrl-C'}); continue with: {command_text(argv)}", file=sys.stderr)
         return 130
     except PlanChanged as exc:
         # Raised by run_threshold before its stage run is reopened: that run is left as it was (its
@@ -476,7 +588,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     _summary(spec, tracking_uri, storage, time.monotonic() - start, ctx.experiment_id)
     if failed:
         print(f"\n{len(failed)} trial(s) failed for good; the report counts only complete seeds. Retry them "
-              f"with: python -m study.run {args.file} --resume", file=sys.stderr)
+              f"with: {command_text(argv)}", file=sys.stderr)
         return 1
     return 0
 

@@ -1,0 +1,120 @@
+"""A researcher's own environment, as a new user meets it (issue 33): the printed continue / retry commands
+reproduce the study as started, unsupported spaces and bad env_kwargs fail in the preflight, env_kwargs
+and a user's registration module reach the workers, one MLflow experiment per study, the dry run shows
+the resolved hyperparameters.
+
+Real subprocess runs of ``python -m study.run`` with a real MLflow sqlite store and Tune storage in
+``tmp_path``; one tiny real study (CartPole, 2 updates per seed)."""
+
+from __future__ import annotations
+
+import os
+import shlex
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from records import names as N
+from tests.study_helpers import run_study, study_env
+
+ROOT = Path(__file__).resolve().parents[1]
+
+WORKER_FAILING_ENV = textwrap.dedent('''
+    """CartPole whose constructor raises in a Ray worker while the flag file $OWN_ENV_FLAG exists (the
+    preflight, in the driver, builds it fine)."""
+    import os
+    import sys
+
+    import gymnasium as gym
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+
+    class WorkerFailingCartPole(CartPoleEnv):
+        def __init__(self, **kwargs):
+            flag = os.environ.get("OWN_ENV_FLAG")
+            if flag and os.path.exists(flag) and "default_worker" in sys.argv[0]:
+                raise RuntimeError("failing on purpose in a Ray worker")
+            super().__init__(**kwargs)
+
+
+    if "WorkerFailingCartPole-v0" not in gym.registry:
+        gym.register("WorkerFailingCartPole-v0", entry_point=WorkerFailingCartPole, max_episode_steps=500)
+''')
+
+
+def study_file(folder: Path, name: str, env_id: str, extra: str = "", threshold: str = "") -> Path:
+    path = folder / f"{name}_study.py"
+    path.write_text(textwrap.dedent(f"""
+        STUDY = {{
+            "name": "{name}", "env_id": "{env_id}", "preset": None, "seeds_per_trial": 2, "max_failures": 0,
+            "report_every_steps": 0, "base": {{"eval_interval": 1400, "eval_episodes": 1}},
+            {extra}
+            "threshold": {{"p_grid": [1.0, 0.9, 0.75], "seeds": [0, 1, 2, 3], "budget_steps": 14000,
+                           {threshold}}},
+        }}
+    """))
+    return path
+
+
+def env_with(folder: Path, **extra: str) -> dict[str, str]:
+    env = study_env()
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(folder)])
+    env.update(extra)
+    return env
+
+
+def experiments(folder: Path) -> dict[str, str]:
+    client = MlflowClient(f"sqlite:///{folder / 'mlflow.db'}")
+    return {e.name: e.experiment_id for e in client.search_experiments()}
+
+
+def seed_runs(folder: Path, experiment: str) -> list[tuple[str, str, str]]:
+    client = MlflowClient(f"sqlite:///{folder / 'mlflow.db'}")
+    exp = client.get_experiment_by_name(experiment)
+    runs = client.search_runs([exp.experiment_id], f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}'", max_results=100)
+    return sorted((r.data.tags[N.TAG_P], r.data.tags[N.TAG_SEED], r.data.tags[N.TAG_TRIAL_STATUS]) for r in runs)
+
+
+def printed_command(stderr: str, lead: str) -> list[str]:
+    """The command printed after ``lead`` (``Retry them with: `` / ``continue with: ``), as argv to run."""
+    line = next(line for line in stderr.splitlines() if lead in line)
+    words = shlex.split(line.split(lead, 1)[1])
+    assert words[:3] == ["python", "-m", "study.run"], line
+    return words[3:]
+
+
+# ------------------------------------------------------------------------------------------------ item 1
+def test_the_printed_retry_command_reproduces_the_study_and_a_bare_resume_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "own_failing_env.py").write_text(WORKER_FAILING_ENV)
+    path = study_file(tmp_path, "own", "own_failing_env:WorkerFailingCartPole-v0")
+    flag = tmp_path / "fail"
+    flag.touch()
+    env = env_with(tmp_path, OWN_ENV_FLAG=str(flag))
+    overrides = ["--name", "own-short", "--p-grid", "1", "0.75", "--seeds", "0", "1", "--budget-steps", "2800"]
+    failed = run_study(str(path), *overrides, cwd=tmp_path, env=env, timeout=300)
+    assert failed.returncode == 1, failed.stdout[-2000:] + failed.stderr[-3000:]
+    argv = printed_command(failed.stderr, "Retry them with: ")
+    # Every override is in it, and --resume; the defaults (tracking URI, storage) are not spelled out.
+    assert argv[:1] == [str(path)] and argv[-1] == "--resume", argv
+    assert " ".join(argv[1:-1]) == "--name own-short --budget-steps 2800 --seeds 0 1 --p-grid 1.0 0.75", argv
+
+    # The same file resumed without its overrides: refused before Ray, with the exact command.
+    bare = run_study(str(path), "--resume", cwd=tmp_path, env=env, timeout=120)
+    assert bare.returncode == 2, bare.stdout[-2000:] + bare.stderr[-2000:]
+    assert "no study 'own' to resume" in bare.stderr and shlex.join(argv) in bare.stderr, bare.stderr
+    assert "own" not in experiments(tmp_path)
+    # Under its name but without the other overrides: refused too, naming the command.
+    partial = run_study(str(path), "--name", "own-short", "--resume", cwd=tmp_path, env=env, timeout=120)
+    assert partial.returncode == 2 and shlex.join(argv) in partial.stderr, partial.stderr[-2000:]
+
+    flag.unlink()
+    again = run_study(*argv, cwd=tmp_path, env=env, timeout=300)
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
+    assert "nothing to resume" not in again.stdout
+    # The retried study is the one started: 2 p x 2 seeds of 2800 steps, in its own experiment.
+    assert seed_runs(tmp_path, "own-short") == [("0.75", "0", "completed"), ("0.75", "1", "completed"),
+                                                ("1", "0", "completed"), ("1", "1", "completed")]
+    assert "own" not in experiments(tmp_path)
