@@ -443,6 +443,32 @@ def check_env_id(env_id: str) -> None:
     raise PreflightError(f"env_id '{env_id}' is not a registered gymnasium environment{hint}")
 
 
+def check_env(env_id: str, env_kwargs: dict[str, Any] | None = None, env_module: str | None = None) -> None:
+    """Raise PreflightError unless ``env_id`` (after importing ``env_module``) is registered, gymnasium makes
+    it with ``env_kwargs``, and its observation and action spaces are ones the learners support
+    (``trainables.ppo.trainer.SUPPORTED_SPACES``): one environment is made and closed here, before Ray
+    starts, so that a bad environment is one line in seconds instead of a failure in every trial."""
+    from trainables.envs import make_env
+    from trainables.ppo.trainer import SUPPORTED_SPACES, space_problem
+
+    if env_module:
+        import_env_module(env_module, "env_module")
+    check_env_id(env_id)
+    shown = f" with env_kwargs {env_kwargs}" if env_kwargs else ""
+    try:
+        env = make_env(env_id, env_kwargs, env_module)
+    except TypeError as exc:
+        raise PreflightError(f"env_kwargs: gymnasium.make('{env_id}'){shown} failed: {_one_line(exc)}") from None
+    except Exception as exc:  # noqa: BLE001 - a missing extra (box2d), a constructor's own error
+        raise PreflightError(f"cannot make '{env_id}'{shown}: {_one_line(exc)}") from None
+    try:
+        problem = space_problem(env.observation_space, env.action_space)
+    finally:
+        env.close()
+    if problem is not None:
+        raise PreflightError(f"{env_id}: {problem}, which the learners do not support; supported: {SUPPORTED_SPACES}")
+
+
 def import_env_module(module: str, key: str) -> None:
     """Import the module that registers a user's environment (``module:Id`` env ids, ``env_module``);
     PreflightError with the module's own error when it cannot be imported."""

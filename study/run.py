@@ -32,7 +32,7 @@ os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_
 os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
 
 from records import names as N  # noqa: E402
-from study.preflight import (PreflightError, check_env_id, check_storage_path, check_tracking_uri,  # noqa: E402
+from study.preflight import (PreflightError, check_env, check_storage_path, check_tracking_uri,  # noqa: E402
                              existing_file, is_uri, positive_int, study_lock)
 from study.spec import SpecError, StudySpec, load_study, smoke_variant, steps_text  # noqa: E402
 
@@ -472,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     stages_asked = (args.stage,) if args.stage else None
     try:
         spec = load_study(args.file, overrides, stages_asked)
-        check_env_id(spec.env_id)  # with or without a preset, before anything builds an environment
+        check_env(spec.env_id)  # registered, makeable, supported spaces: before Ray, with or without a preset
     except (SpecError, PreflightError) as exc:
         return error(str(exc))
     if args.smoke:

@@ -153,7 +153,7 @@ def test_a_learner_that_cannot_be_built_is_an_error_line(capsys, tmp_path: Path)
     assert main(["NoSuchEnv-v0", "--preset", "none"]) == 2
     assert "error: cannot make environment 'NoSuchEnv-v0'" in capsys.readouterr().err
     assert main(["FrozenLake-v1", "--preset", "none"]) == 2  # a Discrete observation space
-    assert "error: FrozenLake-v1: only flat Box observations are supported, got Discrete(16)" in capsys.readouterr().err
+    assert "error: FrozenLake-v1: observation space Discrete(16) is a Discrete space; supported: observations: a flat Box" in capsys.readouterr().err
     missing = tmp_path / "no" / "such" / "folder" / "m.jsonl"
     assert main(["CartPole-v1", "--total-steps", "1400", "--metrics-out", str(missing)]) == 2
     assert f"error: --metrics-out {missing}: No such file or directory" in capsys.readouterr().err
@@ -175,7 +175,7 @@ def test_a_refused_environment_is_closed(learner: str) -> None:
     ClosingRecorder.closed = []
     config = make_config({"env_id": "FrozenLake-v1"})
     factory = lambda env_id: ClosingRecorder(gym.make(env_id))  # noqa: E731
-    with pytest.raises(ValueError, match="only flat Box observations"):
+    with pytest.raises(ValueError, match="observation space Discrete.16. is a Discrete space; supported: observations: a flat Box"):
         if learner == "batched":
             SeedBatchTrainer([config, dataclasses.replace(config, seed=1)], factory)
         else:

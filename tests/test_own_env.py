@@ -118,3 +118,67 @@ def test_the_printed_retry_command_reproduces_the_study_and_a_bare_resume_is_ref
     assert seed_runs(tmp_path, "own-short") == [("0.75", "0", "completed"), ("0.75", "1", "completed"),
                                                 ("1", "0", "completed"), ("1", "1", "completed")]
     assert "own" not in experiments(tmp_path)
+
+
+# ------------------------------------------------------------------------------------------------ item 2
+@pytest.mark.parametrize("env_id, named", [
+    ("CarRacing-v3", "observation space Box(0, 255, (96, 96, 3), uint8) is an image or other multi-dimensional Box"),
+    ("Blackjack-v1", "observation space Tuple(Discrete(32), Discrete(11), Discrete(2)) is a Tuple space"),
+    ("FrozenLake-v1", "observation space Discrete(16) is a Discrete space"),
+], ids=["image", "tuple", "discrete"])
+def test_an_unsupported_space_is_one_error_line_in_the_dry_run(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                              env_id: str, named: str) -> None:
+    from study.run import main
+
+    path = study_file(tmp_path, "spaces", env_id)
+    assert main([str(path), "--dry-run"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == (f"error: {env_id}: {named}, which the learners do not support; supported: "
+                            "observations: a flat Box, shape (n,); actions: Discrete(n) starting at 0, or a flat "
+                            "Box, shape (n,), with finite bounds\n"), captured.err
+    assert captured.out == ""  # nothing planned, nothing measured
+
+
+def test_an_unsupported_action_space_is_refused_and_a_supported_one_passes(tmp_path: Path) -> None:
+    import gymnasium as gym
+
+    from study.preflight import PreflightError, check_env
+
+    (tmp_path / "own_spaces_env.py").write_text(textwrap.dedent('''
+        import gymnasium as gym
+        import numpy as np
+
+        class Unbounded(gym.Env):
+            observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+            action_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+
+        class FromOne(Unbounded):
+            action_space = gym.spaces.Discrete(3, start=1)
+
+        for name, cls in (("OwnUnbounded-v0", Unbounded), ("OwnFromOne-v0", FromOne)):
+            if name not in gym.registry:
+                gym.register(name, entry_point=cls, max_episode_steps=10)
+    '''))
+    module = str(tmp_path / "own_spaces_env.py")
+    with pytest.raises(PreflightError, match=r"^OwnUnbounded-v0: action space Box\(-inf, inf, \(2,\), float32\) "
+                                             r"has infinite bounds, which the learners do not support; supported"):
+        check_env("OwnUnbounded-v0", None, module)
+    with pytest.raises(PreflightError, match=r"^OwnFromOne-v0: action space Discrete\(3, start=1\) starts at 1, not 0"):
+        check_env("OwnFromOne-v0", None, module)
+    for supported in ("Pendulum-v1", "MountainCar-v0", "CartPole-v1"):
+        check_env(supported)  # a flat Box or Discrete action, a flat Box observation: no error
+    assert "OwnUnbounded-v0" in gym.registry
+
+
+def test_an_unsupported_space_stops_a_real_run_before_ray(tmp_path: Path) -> None:
+    import time
+
+    path = study_file(tmp_path, "image", "CarRacing-v3")
+    start = time.monotonic()
+    result = run_study(str(path), "--smoke", cwd=tmp_path, timeout=120)
+    seconds = time.monotonic() - start
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    assert result.stderr.startswith("error: CarRacing-v3: observation space Box(0, 255, (96, 96, 3), uint8)")
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert not (tmp_path / "ray_results").exists() and not (tmp_path / "mlflow.db").exists()  # before Ray, MLflow
+    assert seconds < 60, seconds

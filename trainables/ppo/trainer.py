@@ -93,20 +93,38 @@ def make_env(env_id: str) -> gym.Env:
         raise ValueError(f"cannot make environment '{env_id}': {exc}") from exc
 
 
-def check_spaces(env_id: str, envs: list[gym.Env]) -> None:
-    """ValueError unless the first of ``envs`` (all made for ``env_id``) has a flat Box observation space
-    and a Discrete or Box action space, the spaces the learners support; the envs are closed first, so a
-    refused environment leaves nothing open."""
-    obs_space, act_space = envs[0].observation_space, envs[0].action_space
-    problem = None
+SUPPORTED_SPACES = ("observations: a flat Box, shape (n,); actions: Discrete(n) starting at 0, or a flat Box, "
+                    "shape (n,), with finite bounds")
+"""The spaces the learners handle (both read obs_space.shape[0], and squash a Box action into its bounds)."""
+
+
+def space_problem(obs_space: gym.Space, act_space: gym.Space) -> str | None:
+    """What the learners cannot handle in these spaces (None: both supported; see SUPPORTED_SPACES)."""
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        problem = f"only flat Box observations are supported, got {obs_space}"
-    elif not isinstance(act_space, (gym.spaces.Box, gym.spaces.Discrete)):
-        problem = f"action space {act_space} is neither Discrete nor Box"
+        kind = ("an image or other multi-dimensional Box" if isinstance(obs_space, gym.spaces.Box)
+                else f"a {type(obs_space).__name__} space")
+        return f"observation space {obs_space} is {kind}"
+    if isinstance(act_space, gym.spaces.Discrete):
+        if int(act_space.start) != 0:
+            return f"action space {act_space} starts at {int(act_space.start)}, not 0"
+    elif isinstance(act_space, gym.spaces.Box):
+        if len(act_space.shape) != 1:
+            return f"action space {act_space} is a multi-dimensional Box"
+        if not (np.all(np.isfinite(act_space.low)) and np.all(np.isfinite(act_space.high))):
+            return f"action space {act_space} has infinite bounds"
+    else:
+        return f"action space {act_space} is a {type(act_space).__name__} space"
+    return None
+
+
+def check_spaces(env_id: str, envs: list[gym.Env]) -> None:
+    """ValueError unless the first of ``envs`` (all made for ``env_id``) has spaces the learners support
+    (:func:`space_problem`); the envs are closed first, so a refused environment leaves nothing open."""
+    problem = space_problem(envs[0].observation_space, envs[0].action_space)
     if problem is not None:
         for env in envs:
             env.close()
-        raise ValueError(f"{env_id}: {problem}")
+        raise ValueError(f"{env_id}: {problem}; supported: {SUPPORTED_SPACES}")
 
 
 class PPOTrainer:
