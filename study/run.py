@@ -253,7 +253,7 @@ def measure_rate(spec: StudySpec, seconds: float = 3.0, settings: dict[str, Any]
     with threadpool_limits(limits=spec.cpus_per_trial, user_api="blas"):
         configs = trial_configs({**spec.base_params(), **(settings or {}), "total_steps": 10**12,
                                  "seeds": list(range(spec.seeds_per_trial))})
-        learner = make_learner(configs)
+        learner = make_learner(configs, env_factory=spec.env_factory())
         learner.train_iteration()
         eval_seconds = learner.last_timings.get("eval", 0.0)
         first = learner.env_steps
@@ -472,7 +472,8 @@ def main(argv: list[str] | None = None) -> int:
     stages_asked = (args.stage,) if args.stage else None
     try:
         spec = load_study(args.file, overrides, stages_asked)
-        check_env(spec.env_id)  # registered, makeable, supported spaces: before Ray, with or without a preset
+        # Registered (after env_module), made with env_kwargs, supported spaces: before Ray, whatever the preset.
+        check_env(spec.env_id, spec.env_kwargs, spec.env_module)
     except (SpecError, PreflightError) as exc:
         return error(str(exc))
     if args.smoke:

@@ -8,6 +8,9 @@ preset and the defaults below. Every key::
         "env_id": "Hopper-v5",                 # gymnasium id (required)
         "preset": "paper",                     # base settings: paper (default) | tuned | None
         "base": {},                            # fixed overrides of the preset (config names)
+        "env_kwargs": {"max_episode_steps": 500},  # gymnasium.make keyword arguments (default {})
+        "env_module": "my_envs.py",            # registers env_id when imported: a .py path (relative to
+                                               # this file) or a module name on PYTHONPATH (default None)
         "cpus_per_trial": 1,                   # CPUs (and threads) each trial holds
         "seeds_per_trial": 5,                  # seeds a trial trains together (default DEFAULT_SEEDS_PER_TRIAL)
         "max_failures": 2,                     # retries of a trial whose process dies (default 2)
@@ -273,10 +276,24 @@ class StudySpec:
     budget / REPORTS_PER_TRIAL; 0: every update)."""
     warnings: tuple[str, ...] = ()
     """Things worth knowing that do not stop the study."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of ``gymnasium.make`` (``max_episode_steps`` included)."""
+    env_module: str | None = None
+    """The module that registers ``env_id``: a dotted name, or an absolute ``.py`` path (trainables.envs)."""
 
     def base_params(self) -> dict[str, Any]:
-        """Trial params shared by every trial of the study (before stage-specific keys)."""
-        return {"env_id": self.env_id, "preset": self.preset, **self.base}
+        """Trial params shared by every trial of the study (before stage-specific keys); env_kwargs and
+        env_module only when set, so that a study without them keeps its plan's fingerprint."""
+        env = {k: v for k, v in (("env_kwargs", self.env_kwargs), ("env_module", self.env_module)) if v}
+        return {"env_id": self.env_id, "preset": self.preset, **env, **self.base}
+
+    def env_factory(self) -> Any:
+        """The learners' env_factory (None without env_kwargs and env_module)."""
+        if not self.env_kwargs and not self.env_module:
+            return None
+        from trainables.envs import env_factory
+
+        return env_factory(self.env_kwargs, self.env_module)
 
     def base_config(self) -> PPOConfig:
         """The resolved config of the study's base at p = 1, seed 0."""
@@ -385,6 +402,15 @@ class _Reader:
         return value
 
 
+def _plain(value: Any) -> bool:
+    """True for values that travel to the workers and into the plan's JSON unchanged."""
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _plain(v) for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return all(_plain(v) for v in value)
+    return value is None or isinstance(value, (bool, int, float, str))
+
+
 def _domain(path: Path, key: str, raw: Any) -> Domain:
     section = f"tune.space.{key}"
     if not isinstance(raw, dict) or len(raw) != 1:
@@ -460,12 +486,19 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
     """Validate a STUDY dict (see the module docstring); ``sources``: keys set by command-line options."""
     top = _Reader(path, "", data, ("name", "env_id", "preset", "base", "cpus_per_trial", "seeds_per_trial",
                                    "max_failures", "max_concurrent", "tune", "threshold",
-                                   "report_every_steps"), sources)
+                                   "report_every_steps", "env_kwargs", "env_module"), sources)
     name = top.get("name", str, check=lambda v: bool(v) and v.replace("-", "").replace("_", "").isalnum(),
                    rule="letters, digits, - and _ only")
     env_id = top.get("env_id", str)
     preset = top.get("preset", (str, type(None)), "paper")
     base = top.get("base", dict, {})
+    env_kwargs = top.get("env_kwargs", dict, {}, check=lambda v: all(isinstance(k, str) for k in v) and _plain(v),
+                         rule="a dict of gymnasium.make keyword arguments with plain values (numbers, strings, "
+                              "booleans, None, lists and dicts of them)")
+    env_module = top.get("env_module", (str, type(None)), None, check=lambda v: v is None or bool(v.strip()),
+                         rule="a module name on PYTHONPATH or a .py file (relative to the study file)")
+    if env_module and env_module.endswith(".py"):
+        env_module = str((path.parent / env_module).resolve())  # workers import it by this path
     cpus = top.get("cpus_per_trial", int, 1, check=lambda v: v >= 1, rule="an integer >= 1")
     per_trial = top.get("seeds_per_trial", int, DEFAULT_SEEDS_PER_TRIAL, check=lambda v: v >= 1,
                         rule="an integer >= 1")
@@ -583,7 +616,8 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
     return StudySpec(name=name, env_id=env_id, path=path, preset=preset, base=dict(base),
                      cpus_per_trial=cpus, seeds_per_trial=per_trial, max_failures=max_failures,
                      max_concurrent=max_concurrent, tune=tune_spec, threshold=threshold_spec,
-                     report_every_steps=report_every, warnings=tuple(spec_warnings))
+                     report_every_steps=report_every, warnings=tuple(spec_warnings),
+                     env_kwargs=dict(env_kwargs), env_module=env_module)
 
 
 def smoke_variant(spec: StudySpec) -> StudySpec:

@@ -22,9 +22,11 @@ from tests.study_helpers import run_study, study_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
-WORKER_FAILING_ENV = textwrap.dedent('''
-    """CartPole whose constructor raises in a Ray worker while the flag file $OWN_ENV_FLAG exists (the
-    preflight, in the driver, builds it fine)."""
+OWN_ENVS = textwrap.dedent('''
+    """The user's own environment module, imported by path in the driver and in every worker: a CartPole
+    that never terminates (so an episode's return is its time limit), that writes where it was made and
+    with which keyword argument into the file its ``log`` argument names, and whose constructor raises in
+    a Ray worker while the flag file $OWN_ENV_FLAG exists (the preflight, in the driver, builds it fine)."""
     import os
     import sys
 
@@ -32,16 +34,24 @@ WORKER_FAILING_ENV = textwrap.dedent('''
     from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 
-    class WorkerFailingCartPole(CartPoleEnv):
-        def __init__(self, **kwargs):
+    class OwnCartPole(CartPoleEnv):
+        def __init__(self, log=None, note="", **kwargs):
             flag = os.environ.get("OWN_ENV_FLAG")
             if flag and os.path.exists(flag) and "default_worker" in sys.argv[0]:
                 raise RuntimeError("failing on purpose in a Ray worker")
             super().__init__(**kwargs)
+            if log:
+                with open(log, "a") as handle:
+                    handle.write(f"{'worker' if 'default_worker' in sys.argv[0] else 'driver'} {note}\\n")
+
+        def step(self, action):
+            obs, reward, terminated, truncated, info = super().step(action)
+            self.steps_beyond_terminated = None  # no "already terminated" warning: it never ends early
+            return obs.clip(-1.0, 1.0), 1.0, False, truncated, info
 
 
-    if "WorkerFailingCartPole-v0" not in gym.registry:
-        gym.register("WorkerFailingCartPole-v0", entry_point=WorkerFailingCartPole, max_episode_steps=500)
+    if "OwnCartPole-v0" not in gym.registry:
+        gym.register("OwnCartPole-v0", entry_point=OwnCartPole, max_episode_steps=500)
 ''')
 
 
@@ -88,8 +98,12 @@ def printed_command(stderr: str, lead: str) -> list[str]:
 
 # ------------------------------------------------------------------------------------------------ item 1
 def test_the_printed_retry_command_reproduces_the_study_and_a_bare_resume_is_refused(tmp_path: Path) -> None:
-    (tmp_path / "own_failing_env.py").write_text(WORKER_FAILING_ENV)
-    path = study_file(tmp_path, "own", "own_failing_env:WorkerFailingCartPole-v0")
+    """Item 1, and item 3 on the same tiny study: env_module (a .py next to the study file) and env_kwargs
+    (max_episode_steps and the env's own arguments) reach gymnasium.make in the workers."""
+    (tmp_path / "own_envs.py").write_text(OWN_ENVS)
+    made = tmp_path / "made.txt"
+    path = study_file(tmp_path, "own", "OwnCartPole-v0", extra=f'"env_module": "own_envs.py", "env_kwargs": '
+                      f'{{"max_episode_steps": 37, "log": "{made}", "note": "kwargs-arrived"}},')
     flag = tmp_path / "fail"
     flag.touch()
     env = env_with(tmp_path, OWN_ENV_FLAG=str(flag))
@@ -111,6 +125,7 @@ def test_the_printed_retry_command_reproduces_the_study_and_a_bare_resume_is_ref
     assert partial.returncode == 2 and shlex.join(argv) in partial.stderr, partial.stderr[-2000:]
 
     flag.unlink()
+    made.unlink()
     again = run_study(*argv, cwd=tmp_path, env=env, timeout=300)
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
     assert "nothing to resume" not in again.stdout
@@ -118,6 +133,71 @@ def test_the_printed_retry_command_reproduces_the_study_and_a_bare_resume_is_ref
     assert seed_runs(tmp_path, "own-short") == [("0.75", "0", "completed"), ("0.75", "1", "completed"),
                                                 ("1", "0", "completed"), ("1", "1", "completed")]
     assert "own" not in experiments(tmp_path)
+    # env_kwargs in the workers: the env's own argument, and the time limit (an episode never terminates,
+    # so every evaluation returns exactly max_episode_steps).
+    lines = made.read_text().split("\n")
+    assert {"driver kwargs-arrived", "worker kwargs-arrived"} <= set(lines), lines[:5]
+    assert all(line.endswith("kwargs-arrived") for line in lines if line)
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("own-short")
+    runs = client.search_runs([exp.experiment_id], f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}'")
+    returns = {v.value for r in runs for v in client.get_metric_history(r.info.run_id, "eval_return")}
+    assert returns == {37.0}, returns
+
+
+# ------------------------------------------------------------------------------------------------ item 3
+@pytest.mark.parametrize("extra, message", [
+    ('"env_kwargs": {"no_such_argument": 1},',
+     "error: env_kwargs: gymnasium.make('CartPole-v1') with env_kwargs {'no_such_argument': 1} failed: "),
+    ('"env_kwargs": {"max_episode_steps": 0.5j},',
+     "bad_study.py: env_kwargs={'max_episode_steps': 0.5j} is not allowed: a dict of gymnasium.make keyword arguments"),
+    ('"env_module": "no_such_envs.py",', "error: env_module: cannot import the module '"),
+    ('"env_module": "no_such_package_here",', "error: env_module: cannot import the module 'no_such_package_here'"),
+    ('"env_module": "raising_envs.py",', "error: env_module: importing '"),
+    ('"env_modul": "x.py",', "unknown key 'env_modul'; did you mean 'env_module'"),
+], ids=["unknown kwarg", "complex value", "missing file", "missing module", "raising module",
+        "misspelt key"])
+def test_bad_env_kwargs_and_modules_are_one_error_line_before_ray(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                                 extra: str, message: str) -> None:
+    from study.run import main
+
+    (tmp_path / "raising_envs.py").write_text("raise RuntimeError('the module itself is broken')\n")
+    path = study_file(tmp_path, "bad", "CartPole-v1", extra=extra)
+    assert main([str(path), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.startswith("error: ") and err.count("\n") == 1, err
+
+
+def test_a_registration_module_and_env_kwargs_pass_the_dry_run_and_reach_the_learner(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Without a registration module the id is unknown (as in the issue: it passed the dry run, then failed
+    in every worker); with it, the dry run measures the registered env with its kwargs."""
+    from study.run import main
+    from study.spec import load_study
+    from trainables.ppo.learner import make_learner
+    from trainables.trial_config import split_params, trial_configs
+
+    (tmp_path / "own_envs.py").write_text(OWN_ENVS)
+    made = tmp_path / "made.txt"
+    unregistered = study_file(tmp_path, "unregistered", "OwnCartPole-v0")
+    assert main([str(unregistered), "--dry-run"]) == 2
+    assert "error: env_id 'OwnCartPole-v0' is not a registered gymnasium environment" in capsys.readouterr().err
+    path = study_file(tmp_path, "registered", "OwnCartPole-v0", extra=f'"env_module": "own_envs.py", "env_kwargs": '
+                      f'{{"max_episode_steps": 37, "log": "{made}", "note": "dry"}},')
+    assert main([str(path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "rough estimate" in out and made.read_text().count("driver dry") >= 2  # the preflight and the rate
+    spec = load_study(path)
+    assert spec.env_module == str(tmp_path / "own_envs.py") and spec.env_kwargs["max_episode_steps"] == 37
+    params = {**spec.base_params(), "total_steps": 1400, "seeds": [0, 1]}
+    learner = make_learner(trial_configs(params), env_factory=split_params(params)[1].env_factory())
+    try:
+        learner.train_iteration()
+        assert learner.last_eval_return == [37.0, 37.0]  # every episode ends at the kwargs' time limit
+    finally:
+        learner.close()
+    # A study without them keeps its trial params (and so its plans' fingerprints) as before.
+    assert set(load_study(unregistered).base_params()) == {"env_id", "preset", "eval_interval", "eval_episodes"}
 
 
 # ------------------------------------------------------------------------------------------------ item 2

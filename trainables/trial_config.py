@@ -14,6 +14,9 @@ trial-level keys (``TRIAL_KEYS``):
 - ``report_every_steps``: env steps per Tune report, rounded up to whole PPO updates (0: every update);
 - ``stop_on_divergence``: end the whole trial when one of its seeds diverges (the tune stage: a config
   that diverges is the worst score, and the rest of its seeds are not worth the compute);
+- ``env_kwargs``: keyword arguments of ``gymnasium.make`` (``max_episode_steps`` included), and
+  ``env_module``: a module (dotted name or ``.py`` path) that registers the environment, imported before
+  every ``gymnasium.make`` (``trainables.envs``); both absent for a registered environment as it is;
 - ``cell``: config names set together by a grid cell (``{"subsample_fraction": 0.75, "method":
   "steps_matched"}``), merged into the trial's config names; a Tune grid over cells runs exactly the
   listed combinations instead of a cross product.
@@ -34,7 +37,7 @@ from trainables.ppo.config import ConfigError, PPOConfig, check_fraction, defaul
 from trainables.ppo.presets import PAPER_ENVS, PRESETS
 
 TRIAL_KEYS: tuple[str, ...] = ("preset", "settings_p", "per_p", "seeds", "report_every_steps",
-                               "stop_on_divergence", "cell")
+                               "stop_on_divergence", "cell", "env_kwargs", "env_module")
 """Trial params that are not PPOConfig fields."""
 
 # The layout of a trial's Tune results and checkpoints (written by trainables.tune_trainable, read by the
@@ -77,6 +80,18 @@ class TrialSettings:
     """Env steps per Tune report (0: every update)."""
     stop_on_divergence: bool = False
     """End the trial when any of its seeds diverges."""
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    """Keyword arguments of ``gymnasium.make``."""
+    env_module: str | None = None
+    """The module that registers the environment (None: none)."""
+
+    def env_factory(self) -> Any:
+        """The learners' env_factory for these settings; None for a registered environment as it is."""
+        if not self.env_kwargs and not self.env_module:
+            return None
+        from trainables.envs import env_factory
+
+        return env_factory(self.env_kwargs, self.env_module)
 
 
 def split_params(params: Mapping[str, Any]) -> tuple[dict[str, Any], TrialSettings]:
@@ -97,7 +112,14 @@ def split_params(params: Mapping[str, Any]) -> tuple[dict[str, Any], TrialSettin
         raise ConfigError(f"seeds={list(seeds)} has duplicates")
     if seeds and "seed" in config:
         raise ConfigError(f"give either seed={config['seed']!r} or seeds={list(seeds)}, not both")
+    env_kwargs = params.get("env_kwargs") or {}
+    if not isinstance(env_kwargs, Mapping) or not all(isinstance(k, str) for k in env_kwargs):
+        raise ConfigError(f"env_kwargs={env_kwargs!r} must be a dict of gymnasium.make keyword arguments")
+    env_module = params.get("env_module")
+    if env_module is not None and (not isinstance(env_module, str) or not env_module):
+        raise ConfigError(f"env_module={env_module!r} must be a module name or a .py path")
     settings = TrialSettings(
+        env_kwargs=dict(env_kwargs), env_module=env_module,
         preset=preset,
         settings_p=None if settings_p is None else check_fraction(settings_p),
         per_p=dict(params.get("per_p") or {}),

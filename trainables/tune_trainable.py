@@ -93,7 +93,7 @@ class PPOTrainable(tune.Trainable):
         # iteration (make_learner's threads).
         torch.set_num_threads(cpus)
         threadpool_limits(limits=cpus, user_api="blas")
-        self.learner: Learner = make_learner(self.configs, threads=cpus)
+        self.learner: Learner = make_learner(self.configs, threads=cpus, env_factory=self.settings.env_factory())
         self.rows: list[list[dict[str, float]]] = [[] for _ in self.seeds]
         self._replay = False
 

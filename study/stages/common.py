@@ -240,6 +240,7 @@ def _stage_run(ctx: Context, stage: str, plan: dict[str, Any], params: Mapping[s
         end_stage_run(client, previous.mlflow_run_id, "KILLED", error="superseded by a new run of the stage")
     run_id = new_stage_run(client, ctx.experiment_id, stage, {
         "study_file": str(ctx.spec.path), "env_id": ctx.spec.env_id, "preset": ctx.spec.preset,
+        **{k: v for k, v in (("env_kwargs", ctx.spec.env_kwargs), ("env_module", ctx.spec.env_module)) if v},
         "fingerprint": fingerprint(plan), **params})
     state = StageState(status=RUNNING, fingerprint=fingerprint(plan), plan=plan, mlflow_run_id=run_id)
     ctx.state.stages[stage] = state

@@ -40,9 +40,9 @@ class Learner(Protocol):
 class SerialSeeds:
     """S torch ``PPOTrainer`` runs, one update each per iteration, in seed order."""
 
-    def __init__(self, configs: Sequence[PPOConfig]) -> None:
+    def __init__(self, configs: Sequence[PPOConfig], env_factory: Any = None) -> None:
         self.configs = list(configs)
-        self.trainers = [PPOTrainer(c) for c in self.configs]
+        self.trainers = [PPOTrainer(c) if env_factory is None else PPOTrainer(c, env_factory) for c in self.configs]
 
     @property
     def done(self) -> bool:
@@ -84,15 +84,20 @@ class SerialSeeds:
             t.close()
 
 
-def make_learner(configs: Sequence[PPOConfig], threads: int = 1) -> Learner:
+def make_learner(configs: Sequence[PPOConfig], threads: int = 1, env_factory: Any = None) -> Learner:
     """The learner for a trial's seed configs (one per seed, in seed order): the seed-batched numpy
     learner on the CPU, the torch ``PPOTrainer`` per seed for CUDA or fp16 (which only it has).
 
     ``threads``: the BLAS threads of the seed-batched learner's iterations (the CPUs the trial holds);
     the torch learner uses torch's process-wide setting (``torch.set_num_threads``), set by the caller.
+    ``env_factory``: builds the environments (``trainables.envs.env_factory``: a study's env_kwargs and
+    registration module; None: ``gym.make(env_id)``); with one, the lockstep environments are not used
+    (they reproduce only the registered environments as ``gym.make`` builds them).
     """
     from trainables.ppo.batched import SeedBatchTrainer
 
     if all(c.device == "cpu" and not c.mixed_precision for c in configs):
-        return SeedBatchTrainer(configs, threads=threads)
-    return SerialSeeds(configs)
+        if env_factory is None:
+            return SeedBatchTrainer(configs, threads=threads)
+        return SeedBatchTrainer(configs, env_factory, lockstep_envs=False, threads=threads)
+    return SerialSeeds(configs, env_factory)
