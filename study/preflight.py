@@ -12,6 +12,8 @@ Ray's own retry loops (MLflow's HTTP client retries an unreachable server for ab
 - ``positive_int`` / ``existing_file``: argparse ``type=`` functions, so bad values are usage errors
   (the study file's own errors, a ``sys.exit`` in its code included, are ``study.spec.load_study``'s).
 - ``study_lock``: one running study per storage folder and study name.
+- ``claim_experiment``: one MLflow experiment per study: a study of the same name run with another Tune
+  storage is refused (a resume from MLflow alone moves the study to the new storage).
 """
 
 from __future__ import annotations
@@ -481,6 +483,64 @@ def import_env_module(module: str, key: str) -> None:
                              f"and in every Ray worker: on PYTHONPATH, or a .py file next to the study file)") from None
     except Exception as exc:  # noqa: BLE001 - the user's module: report its error, not ours
         raise PreflightError(f"{key}: importing '{module}' raised {type(exc).__name__}: {_one_line(exc)}") from None
+
+
+# ------------------------------------------------------------------------------------------ experiment
+STORAGE_TAG = "study.storage"
+"""Experiment tag: the Tune storage of the study that owns the experiment (absolute path or URI)."""
+
+
+def claim_experiment(tracking_uri: str, name: str, storage: str, resume: bool, has_state: bool) -> None:
+    """Raise PreflightError unless the MLflow experiment ``name`` is this study's; then mark it so.
+
+    The experiment belongs to the storage in its ``study.storage`` tag. A study of the same name with
+    another storage is another study (its own state, its own trials) and would write its stage runs
+    into the same experiment and its report into the same ``reports/<name>/``: refused, naming the
+    command that continues the owner. Two exceptions move the study: ``--resume`` with no study state on
+    this storage (the state is rebuilt from MLflow, as after a lost or moved storage), and an experiment
+    without the tag (made before the tag existed, or by hand), which this study claims. On a sqlite store
+    the check and the claim hold the store's lock file, so two studies started together cannot both claim
+    a new experiment; an MLflow server has no such lock (two starts within a second can both pass).
+    """
+    from mlflow.tracking import MlflowClient
+
+    scheme = urlsplit(tracking_uri).scheme.lower()
+    lock = sqlite_schema_lock(sqlite_path(tracking_uri)) if scheme == "sqlite" else contextlib.nullcontext()
+    with lock:
+        client = MlflowClient(tracking_uri)
+        try:
+            experiment = client.get_experiment_by_name(name)
+            owner = experiment.tags.get(STORAGE_TAG) if experiment is not None else None
+            if owner is not None and owner != storage and not (resume and not has_state):
+                raise PreflightError(
+                    f"study '{name}' already has the MLflow experiment '{name}' at {tracking_uri}, run with the "
+                    f"Tune storage {owner}, not this run's {storage}: two studies of one name would mix their runs "
+                    f"and reports; continue that one with: {_start_command(owner, name)}, or give this one "
+                    f"another --name")
+            if experiment is None:
+                from study.tracking import get_or_create_experiment
+
+                experiment_id = get_or_create_experiment(client, name)
+            else:
+                experiment_id = experiment.experiment_id
+            if owner != storage:
+                client.set_experiment_tag(experiment_id, STORAGE_TAG, storage)
+        except PreflightError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the store failed: one line, before Ray
+            raise PreflightError(f"MLflow at {tracking_uri}: cannot read or tag the experiment '{name}': "
+                                 f"{_one_line(exc)}") from None
+
+
+def _start_command(storage: str, name: str) -> str:
+    """The owner's continue command from its record (study.run's started.json), else a generic one."""
+    import shlex
+
+    try:
+        argv = json.loads((Path(storage) / name / "started.json").read_text())["argv"]
+        return "python -m study.run " + shlex.join([*argv, "--resume"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"python -m study.run FILE --name {name} --storage-path {storage} --resume"
 
 
 # ----------------------------------------------------------------------------------------------- CLI

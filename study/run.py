@@ -33,7 +33,7 @@ os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
 
 from records import names as N  # noqa: E402
 from study.preflight import (PreflightError, check_env, check_storage_path, check_tracking_uri,  # noqa: E402
-                             existing_file, is_uri, positive_int, study_lock)
+                             claim_experiment, existing_file, is_uri, positive_int, study_lock)
 from study.spec import SpecError, StudySpec, load_study, smoke_variant, steps_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -527,8 +527,12 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
         problem = check_resume_command(spec, args, storage)
         if problem:
             return error(problem)
-    record_start(spec, args, argv, storage)
     state = StudyState.load(storage, spec.name)
+    try:
+        claim_experiment(tracking_uri, spec.name, storage, args.resume, bool(state.stages))
+    except PreflightError as exc:
+        return error(str(exc))
+    record_start(spec, args, argv, storage)
     ctx = Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
                   standalone_command)
     if args.resume and not state.stages:

@@ -262,3 +262,49 @@ def test_an_unsupported_space_stops_a_real_run_before_ray(tmp_path: Path) -> Non
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
     assert not (tmp_path / "ray_results").exists() and not (tmp_path / "mlflow.db").exists()  # before Ray, MLflow
     assert seconds < 60, seconds
+
+
+# ------------------------------------------------------------------------------------------------ item 5
+def test_a_second_study_of_the_same_name_with_another_storage_is_refused(tmp_path: Path) -> None:
+    from study.preflight import STORAGE_TAG, claim_experiment
+    from study.run import build_parser, record_start
+    from study.spec import load_study
+
+    path = study_file(tmp_path, "twin", "CartPole-v1")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    first, second = tmp_path / "first", tmp_path / "second"
+    args = build_parser().parse_args([str(path), "--storage-path", str(first), "--seeds", "0", "1"])
+    claim_experiment(uri, "twin", str(first), resume=False, has_state=False)  # what the first study's start does
+    record_start(load_study(path, {"seeds": [0, 1]}), args, [str(path), "--seeds", "0", "1", "--storage-path",
+                                                              str(first)], str(first))
+    result = run_study(str(path), "--storage-path", str(second), "--tracking-uri", uri, cwd=tmp_path, timeout=120)
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    assert result.stderr == (
+        f"error: study 'twin' already has the MLflow experiment 'twin' at {uri}, run with the Tune storage {first}, "
+        f"not this run's {second}: two studies of one name would mix their runs and reports; continue that one "
+        f"with: python -m study.run {path} --seeds 0 1 --storage-path {first} --resume, or give this one another "
+        "--name\n"), result.stderr
+    client = MlflowClient(uri)
+    experiment = client.get_experiment_by_name("twin")
+    assert experiment.tags[STORAGE_TAG] == str(first) and client.search_runs([experiment.experiment_id]) == []
+    assert sorted(p.name for p in (second / "twin").iterdir()) == [".lock"]  # only the lock it held while checking
+
+    # The same storage is the same study; --resume with no state here moves the study (rebuilt from MLflow).
+    claim_experiment(uri, "twin", str(first), resume=False, has_state=True)
+    claim_experiment(uri, "twin", str(second), resume=True, has_state=False)
+    assert client.get_experiment_by_name("twin").tags[STORAGE_TAG] == str(second)
+    with pytest.raises(ValueError, match="run with the Tune storage .*second, not this run's .*first"):
+        claim_experiment(uri, "twin", str(first), resume=True, has_state=True)  # first's own state: another study
+
+
+def test_two_studies_started_together_claim_the_experiment_once(tmp_path: Path) -> None:
+    import subprocess
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    code = ("import sys; from study.preflight import claim_experiment, PreflightError\n"
+            "try:\n    claim_experiment(sys.argv[1], 'race', sys.argv[2], False, False)\n"
+            "except PreflightError as exc:\n    print('refused', exc); sys.exit(2)\n")
+    procs = [subprocess.Popen([sys.executable, "-c", code, uri, str(tmp_path / f"storage{i}")], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outcomes = sorted(p.wait(timeout=120) for p in procs)
+    assert outcomes == [0, 2], [p.communicate() for p in procs]
