@@ -396,8 +396,35 @@ def print_correction(plans: list[StagePlan], model: RateModel, slots: int,
           f"the whole study with its first wave about {duration_text(corrected)}")
 
 
+SET_PER_RUN = ("env_id", "method", "subsample_fraction", "seed", "total_steps")
+"""Config names each stage sets per trial (its p, seeds and budget), left out of the hyperparameter lines."""
+
+
+def hyperparameter_lines(spec: StudySpec) -> list[str]:
+    """The resolved hyperparameters every trial starts from (p = 1, before a tune stage's choice), and the
+    environment's kwargs and module when the study sets them."""
+    source = (f"the '{spec.preset}' preset for {spec.env_id}" if spec.preset is not None
+              else "no preset: the PPOConfig defaults")
+    resolved = spec.base_config().to_dict()
+    parts = [f"{k} {v}" for k, v in resolved.items() if k not in SET_PER_RUN]
+    head = f"hyperparameters at p = 1 ({source}{', with the file' + chr(39) + 's base' if spec.base else ''}): "
+    lines = [head.rstrip()]
+    for part in parts:  # whole "name value" items per line
+        if len(lines) == 1 or len(lines[-1]) + len(part) + 2 > 110:
+            lines.append("  " + part)
+        else:
+            lines[-1] += ", " + part
+    if spec.env_kwargs or spec.env_module:
+        lines.append(f"environment: gymnasium.make({spec.env_id!r}"
+                     + "".join(f", {k}={v!r}" for k, v in spec.env_kwargs.items()) + ")"
+                     + (f" after importing {spec.env_module}" if spec.env_module else ""))
+    return lines
+
+
 def print_plan(spec: StudySpec, plans: list[StagePlan]) -> None:
     print(f"study '{spec.name}' on {spec.env_id} (preset {spec.preset}) from {spec.path}")
+    for line in hyperparameter_lines(spec):
+        print(f"  {line}")
     for p in plans:
         print(f"  stage {p.stage}: {p.trials} trials ({p.seed_runs} seed runs) x up to "
               f"{steps_text(p.budget_steps)} env steps = at most {steps_text(p.max_env_steps)} env steps")

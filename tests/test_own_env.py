@@ -187,6 +187,11 @@ def test_a_registration_module_and_env_kwargs_pass_the_dry_run_and_reach_the_lea
     assert main([str(path), "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "rough estimate" in out and made.read_text().count("driver dry") >= 2  # the preflight and the rate
+    # Item 7: the dry run shows what every trial starts from, and how the environment is made.
+    assert "  hyperparameters at p = 1 (no preset: the PPOConfig defaults, with the file's base):\n" in out
+    assert "rollout_steps 1400, minibatch_size 96, update_epochs 1" in out and "eval_interval 1400, eval_episodes 1" in out
+    assert (f"  environment: gymnasium.make('OwnCartPole-v0', max_episode_steps=37, log={str(made)!r}, note='dry') "
+            f"after importing {tmp_path / 'own_envs.py'}\n") in out
     spec = load_study(path)
     assert spec.env_module == str(tmp_path / "own_envs.py") and spec.env_kwargs["max_episode_steps"] == 37
     params = {**spec.base_params(), "total_steps": 1400, "seeds": [0, 1]}
@@ -308,3 +313,34 @@ def test_two_studies_started_together_claim_the_experiment_once(tmp_path: Path) 
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
     outcomes = sorted(p.wait(timeout=120) for p in procs)
     assert outcomes == [0, 2], [p.communicate() for p in procs]
+
+
+# ------------------------------------------------------------------------------------------------ item 7
+def test_the_readme_section_on_your_own_environment_is_true(tmp_path: Path) -> None:
+    """Its minimal study file loads as written, the defaults it lists are the PPOConfig's, and the dry
+    run's hyperparameter lines print those same values."""
+    import re
+
+    from study.run import hyperparameter_lines
+    from study.spec import load_study
+    from trainables.ppo.config import PPOConfig
+
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## Your own environment\n", 1)[1].split("\n## ", 1)[0]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "pendulum.py"
+    path.write_text(code)
+    spec = load_study(path)
+    assert (spec.env_id, spec.preset, spec.threshold.budget_steps) == ("Pendulum-v1", None, 200_000)
+    defaults = " ".join(section.split("**Inherited defaults**", 1)[1].split("\n- ", 1)[0].split())
+    listed = dict(re.findall(r"`(\w+)` ([\d.e+-]+)", defaults))
+    config = PPOConfig()
+    assert set(listed) >= {"rollout_steps", "minibatch_size", "update_epochs", "d_model", "actor_lr", "gamma"}
+    for key, text in listed.items():
+        assert float(text) == getattr(config, key), (key, text)
+    assert "and a budget (`total_steps`) of 500k env steps" in defaults and config.total_steps == 500_000
+    shown = " ".join(hyperparameter_lines(spec))
+    for key in listed:
+        assert f"{key} {getattr(config, key)}" in shown, key
+    for name in ("`Discrete(n)` starting at 0", "CarRacing-v3", "env_kwargs", "env_module", "Return bounds", "Cost"):
+        assert name in section, name
