@@ -224,13 +224,22 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
         notes = [f"p grid {list(th.p_grid)} x {th.seeds.describe()}, no early stopping"
                  + (f", with the {' and '.join(a for a in th.arms if a != 'subsample')} control(s) at p = "
                     + ", ".join(f"{p:g}" for p in th.control_ps) if th.control_ps else ""),
-                 f"settings: {th.settings}; {spec.seeds_per_trial} seed(s) per trial",
+                 f"settings: {th.settings}; {seeds_per_trial_text(spec.seeds_per_trial, len(th.seeds.wave(0)))}",
                  report_note(th.budget_steps)]
         if th.seeds.looks > 1:
             notes.append(f"first wave {first} seed runs; at most {th.max_seed_runs} if every p stays open")
         plans.append(StagePlan("threshold", trials, first, th.budget_steps, th.max_seed_runs * th.budget_steps,
                                notes))
     return plans
+
+
+def seeds_per_trial_text(per_trial: int, seeds: int) -> str:
+    """How a p's ``seeds`` of one wave split into trials of ``per_trial``: "3 seed(s) per trial" for 3 seeds
+    (a trial never holds more seeds than the wave gives), "5 seed(s) per trial (and one of 2)" for 7."""
+    if seeds <= per_trial:
+        return f"{seeds} seed(s) per trial"
+    rest = seeds % per_trial
+    return f"{per_trial} seed(s) per trial" + (f" (and one of {rest})" if rest else "")
 
 
 def measure_rate(spec: StudySpec, seconds: float = 3.0, settings: dict[str, Any] | None = None) -> float:

@@ -344,3 +344,43 @@ def test_the_readme_section_on_your_own_environment_is_true(tmp_path: Path) -> N
         assert f"{key} {getattr(config, key)}" in shown, key
     for name in ("`Discrete(n)` starting at 0", "CarRacing-v3", "env_kwargs", "env_module", "Return bounds", "Cost"):
         assert name in section, name
+
+
+# ------------------------------------------------------------------------------------ item 6 (study/ only)
+def test_failed_tune_trials_are_counted_as_failed_not_as_stopped_by_asha(tmp_path: Path) -> None:
+    from ray.tune import Result
+
+    from study.stages.tune import asha_line
+
+    def result(steps: int, error: Exception | None = None) -> Result:
+        return Result(metrics={"env_steps": float(steps), "trial_id": f"t{steps}"}, checkpoint=None, error=error,
+                      path=str(tmp_path / f"t{steps}"))
+
+    both_failed = [result(0, RuntimeError("boom")), result(1400, RuntimeError("boom"))]
+    assert asha_line(both_failed, 4200) == ("[tune] ASHA stopped 0 of 2 trials before 4.2k steps; 2 failed (not "
+                                            "stopped by ASHA; named at the end)")
+    # The rule it replaces counted every trial short of the budget: "stopped 2 of 2" for the same results.
+    assert sum(1 for r in both_failed if r.metrics["env_steps"] < 4200) == 2
+    mixed = [result(1400), result(4200), result(2800, RuntimeError("boom"))]
+    assert asha_line(mixed, 4200) == ("[tune] ASHA stopped 1 of 3 trials before 4.2k steps; 1 failed (not stopped "
+                                      "by ASHA; named at the end)")
+    assert asha_line(mixed[:2], 4200) == "[tune] ASHA stopped 1 of 2 trials before 4.2k steps"
+
+
+def test_the_settings_and_seeds_lines_say_what_a_preset_free_study_runs(tmp_path: Path) -> None:
+    from study.run import plan
+    from study.spec import load_study
+    from study.stages.threshold import settings_line
+
+    spec = load_study(study_file(tmp_path, "lines", "Pendulum-v1"), {"seeds": [0, 1, 2]})
+    assert spec.seeds_per_trial == 2
+    notes = plan(spec, ("threshold",))[0].notes
+    assert "settings: baseline; 2 seed(s) per trial (and one of 1)" in notes, notes
+    five = load_study(study_file(tmp_path, "three", "Pendulum-v1"), {"seeds": [0, 1, 2], "seeds_per_trial": 5})
+    assert "settings: baseline; 3 seed(s) per trial" in plan(five, ("threshold",))[0].notes  # was "5 seed(s)"
+    assert settings_line(spec, {}) == ("[threshold] settings: baseline (every p runs the p = 1 settings: the PPOConfig "
+                                       "defaults (no preset) with the file's base)")
+    assert settings_line(spec, {"1": {"update_epochs": 4}}) == ("[threshold] settings: baseline (every p runs the p = 1 "
+                                                                "settings: {'update_epochs': 4})")
+    hopper = load_study(ROOT / "search_spaces" / "hopper.py")
+    assert settings_line(hopper, {}).endswith("settings: the 'paper' preset with the file's base)")

@@ -90,6 +90,23 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
     return sorted(opened, reverse=True)
 
 
+def settings_line(spec: StudySpec, used: dict[str, Any]) -> str:
+    """"[threshold] settings: ..." naming where the settings come from: the tune stage's choice, else the
+    preset, or (``"preset": None``) the PPOConfig defaults with the file's base."""
+    th = spec.threshold
+    assert th is not None
+    if spec.preset is None:
+        base = "the PPOConfig defaults (no preset)" + (" with the file's base" if spec.base else "")
+        column = f"{base}: no preset, so every p runs the same settings"
+    else:
+        base = f"the '{spec.preset}' preset" + (" with the file's base" if spec.base else "")
+        column = f"the {spec.preset} preset's column of each p"
+    text = {"baseline": f"(every p runs the p = 1 settings: {used.get('1') or base})",
+            "paper_table": f"({column})",
+            "per_p": f"(each p with the tune stage's best: {used or 'none: ' + base})"}[th.settings]
+    return f"[threshold] settings: {th.settings} {text}"
+
+
 def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
                   next_open: Callable[[int], Sequence[float] | None] | None = None) -> StageOutcome:
     """Run (or continue) the threshold stage, wave by wave.
@@ -110,11 +127,7 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
     plan = threshold_plan(spec, choice)
     params = threshold_params(spec, choice)
     check_resumable(ctx, N.STAGE_THRESHOLD, plan)  # a resumed tune stage may have changed the choice
-    used = params.get("per_p") or {}
-    print(f"[threshold] settings: {th.settings} "
-          + {"baseline": f"(every p runs the p = 1 settings: {used.get('1') or 'the preset'})",
-             "paper_table": "(the preset's column of each p)",
-             "per_p": f"(each p with the tune stage's best: {used or 'none: the preset'})"}[th.settings])
+    print(settings_line(spec, params.get("per_p") or {}))
     run = _stage_run(ctx, N.STAGE_THRESHOLD, plan, {
         "p_grid": list(th.p_grid), "seeds": th.seeds.describe(), "budget_steps": th.budget_steps,
         "settings": th.settings, "arms": list(th.arms), "arm_p_grid": list(th.control_ps),

@@ -55,6 +55,18 @@ COST_KEYS: tuple[str, ...] = ("d_model", "update_epochs")
 update's epochs."""
 
 
+def asha_line(results: Any, budget_steps: int) -> str:
+    """"[tune] ASHA stopped S of N trials before B steps", counting only trials that ended without an
+    error short of the budget; the trials that failed for good are counted apart (they were not stopped)."""
+    failed = sum(1 for r in results if r.error is not None)
+    stopped = sum(1 for r in results
+                  if r.error is None and r.metrics and r.metrics.get("env_steps", 0) < budget_steps)
+    line = f"[tune] ASHA stopped {stopped} of {len(results)} trials before {steps_text(budget_steps)} steps"
+    if failed:
+        line += f"; {failed} failed (not stopped by ASHA; named at the end)"
+    return line
+
+
 def config_cost(config: Mapping[str, Any]) -> float:
     """A trial's relative cost per env step from its width and epochs: (update_epochs + 1) x d_model^2
     (one forward pass to act, the update's epochs); 1 for a config that sets neither."""
@@ -205,8 +217,7 @@ def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
     failed = failed_trials(results)
     wave.status = FAILED if failed else FINISHED
     if t.scheduler == "asha":
-        stopped = sum(1 for r in results if r.metrics and r.metrics.get("env_steps", 0) < t.budget_steps)
-        print(f"[tune] ASHA stopped {stopped} of {len(results)} trials before {steps_text(t.budget_steps)} steps")
+        print(asha_line(results, t.budget_steps))
     swept = tuple(k for k in keys if k != "subsample_fraction")
     best = best_per_p(results, swept)
     chosen = {p: b["settings"] for p, b in best.items()}
