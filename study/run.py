@@ -630,8 +630,20 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     if failed:
         print(f"\n{len(failed)} trial(s) failed for good; the report counts only complete seeds. Retry them "
               f"with: {command_text(argv)}", file=sys.stderr)
+        same = same_failure(failed)
+        if same:
+            print(f"note: all {len(failed)} failed trials failed with the same error ({same}); if it is "
+                  "deterministic (a bug, a setting, the environment or its env_kwargs / env_module), the retry "
+                  "fails the same way: change what it names first", file=sys.stderr)
         return 1
     return 0
+
+
+def same_failure(failed: list[str]) -> str | None:
+    """The one error every failed trial ended with ("<trial> (p=..., seeds ...): <error>" lines), if there
+    are at least two and they share it; else None."""
+    reasons = {line.split("): ", 1)[-1] for line in failed}
+    return next(iter(reasons)) if len(failed) > 1 and len(reasons) == 1 else None
 
 
 def _finished(state: Any, stage: str) -> bool:

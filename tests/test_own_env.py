@@ -111,6 +111,8 @@ def test_the_printed_retry_command_reproduces_the_study_and_a_bare_resume_is_ref
     failed = run_study(str(path), *overrides, cwd=tmp_path, env=env, timeout=300)
     assert failed.returncode == 1, failed.stdout[-2000:] + failed.stderr[-3000:]
     argv = printed_command(failed.stderr, "Retry them with: ")
+    assert ("note: all 2 failed trials failed with the same error (RuntimeError: failing on purpose in a Ray "
+            "worker); if it is deterministic") in failed.stderr, failed.stderr[-2000:]
     # Every override is in it, and --resume; the defaults (tracking URI, storage) are not spelled out.
     assert argv[:1] == [str(path)] and argv[-1] == "--resume", argv
     assert " ".join(argv[1:-1]) == "--name own-short --budget-steps 2800 --seeds 0 1 --p-grid 1.0 0.75", argv
