@@ -564,11 +564,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
         if problem:
             return error(problem)
     state = StudyState.load(storage, spec.name)
-    try:
-        claim_experiment(tracking_uri, spec.name, storage, args.resume, bool(state.stages))
-    except PreflightError as exc:
-        return error(str(exc))
-    record_start(spec, args, argv, storage)
+    has_state = bool(state.stages)
     ctx = Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
                   standalone_command)
     if args.resume and not state.stages:
@@ -586,6 +582,12 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
             check_resumable(ctx, N.STAGE_THRESHOLD, threshold_plan(spec, _tune_choice(state)))
     except PlanChanged as exc:
         return error(str(exc))
+    try:
+        # After the plan checks: a refused resume leaves the experiment's owner as it was.
+        claim_experiment(tracking_uri, spec.name, storage, args.resume, has_state)
+    except PreflightError as exc:
+        return error(str(exc))
+    record_start(spec, args, argv, storage)
     start = time.monotonic()
     failed: list[str] = []
     from study.ray_setup import init_ray
