@@ -12,6 +12,8 @@ Ray's own retry loops (MLflow's HTTP client retries an unreachable server for ab
 - ``positive_int`` / ``existing_file``: argparse ``type=`` functions, so bad values are usage errors
   (the study file's own errors, a ``sys.exit`` in its code included, are ``study.spec.load_study``'s).
 - ``study_lock``: one running study per storage folder and study name.
+- ``claim_experiment``: one MLflow experiment per study: a study of the same name run with another Tune
+  storage is refused (a resume from MLflow alone moves the study to the new storage).
 """
 
 from __future__ import annotations
@@ -427,6 +429,9 @@ def check_env_id(env_id: str) -> None:
 
     if not isinstance(env_id, str) or not env_id:
         raise PreflightError(f"env_id must be a gymnasium environment id such as 'CartPole-v1', got {env_id!r}")
+    if ":" in env_id:  # "module:Id": gymnasium.make imports the module, which registers Id
+        module, env_id = env_id.split(":", 1)
+        import_env_module(module, "env_id")
     try:
         gym.spec(env_id)
         return
@@ -438,6 +443,104 @@ def check_env_id(env_id: str) -> None:
     hint = (f"; closest registered: {', '.join(close)}" if close
             else "; `python -c \"import gymnasium; print(sorted(gymnasium.registry))\"` lists the registered ids")
     raise PreflightError(f"env_id '{env_id}' is not a registered gymnasium environment{hint}")
+
+
+def check_env(env_id: str, env_kwargs: dict[str, Any] | None = None, env_module: str | None = None) -> None:
+    """Raise PreflightError unless ``env_id`` (after importing ``env_module``) is registered, gymnasium makes
+    it with ``env_kwargs``, and its observation and action spaces are ones the learners support
+    (``trainables.ppo.trainer.SUPPORTED_SPACES``): one environment is made and closed here, before Ray
+    starts, so that a bad environment is one line in seconds instead of a failure in every trial."""
+    from trainables.envs import make_env
+    from trainables.ppo.trainer import SUPPORTED_SPACES, space_problem
+
+    if env_module:
+        import_env_module(env_module, "env_module")
+    check_env_id(env_id)
+    shown = f" with env_kwargs {env_kwargs}" if env_kwargs else ""
+    try:
+        env = make_env(env_id, env_kwargs, env_module)
+    except TypeError as exc:
+        raise PreflightError(f"env_kwargs: gymnasium.make('{env_id}'){shown} failed: {_one_line(exc)}") from None
+    except Exception as exc:  # noqa: BLE001 - a missing extra (box2d), a constructor's own error
+        raise PreflightError(f"cannot make '{env_id}'{shown}: {_one_line(exc)}") from None
+    try:
+        problem = space_problem(env.observation_space, env.action_space)
+    finally:
+        env.close()
+    if problem is not None:
+        raise PreflightError(f"{env_id}: {problem}, which the learners do not support; supported: {SUPPORTED_SPACES}")
+
+
+def import_env_module(module: str, key: str) -> None:
+    """Import the module that registers a user's environment (``module:Id`` env ids, ``env_module``);
+    PreflightError with the module's own error when it cannot be imported."""
+    from trainables.envs import load_env_module
+
+    try:
+        load_env_module(module)
+    except ImportError as exc:
+        raise PreflightError(f"{key}: cannot import the module '{module}': {exc} (it must be importable here "
+                             f"and in every Ray worker: on PYTHONPATH, or a .py file next to the study file)") from None
+    except Exception as exc:  # noqa: BLE001 - the user's module: report its error, not ours
+        raise PreflightError(f"{key}: importing '{module}' raised {type(exc).__name__}: {_one_line(exc)}") from None
+
+
+# ------------------------------------------------------------------------------------------ experiment
+STORAGE_TAG = "study.storage"
+"""Experiment tag: the Tune storage of the study that owns the experiment (absolute path or URI)."""
+
+
+def claim_experiment(tracking_uri: str, name: str, storage: str, resume: bool, has_state: bool) -> None:
+    """Raise PreflightError unless the MLflow experiment ``name`` is this study's; then mark it so.
+
+    The experiment belongs to the storage in its ``study.storage`` tag. A study of the same name with
+    another storage is another study (its own state, its own trials) and would write its stage runs
+    into the same experiment and its report into the same ``reports/<name>/``: refused, naming the
+    command that continues the owner. Two exceptions move the study: ``--resume`` with no study state on
+    this storage (the state is rebuilt from MLflow, as after a lost or moved storage), and an experiment
+    without the tag (made before the tag existed, or by hand), which this study claims. On a sqlite store
+    the check and the claim hold the store's lock file, so two studies started together cannot both claim
+    a new experiment; an MLflow server has no such lock (two starts within a second can both pass).
+    """
+    from mlflow.tracking import MlflowClient
+
+    scheme = urlsplit(tracking_uri).scheme.lower()
+    lock = sqlite_schema_lock(sqlite_path(tracking_uri)) if scheme == "sqlite" else contextlib.nullcontext()
+    with lock:
+        client = MlflowClient(tracking_uri)
+        try:
+            experiment = client.get_experiment_by_name(name)
+            owner = experiment.tags.get(STORAGE_TAG) if experiment is not None else None
+            if owner is not None and owner != storage and not (resume and not has_state):
+                raise PreflightError(
+                    f"study '{name}' already has the MLflow experiment '{name}' at {tracking_uri}, run with the "
+                    f"Tune storage {owner}, not this run's {storage}: two studies of one name would mix their runs "
+                    f"and reports; continue that one with: {_start_command(owner, name)}, or give this one "
+                    f"another --name")
+            if experiment is None:
+                from study.tracking import get_or_create_experiment
+
+                experiment_id = get_or_create_experiment(client, name)
+            else:
+                experiment_id = experiment.experiment_id
+            if owner != storage:
+                client.set_experiment_tag(experiment_id, STORAGE_TAG, storage)
+        except PreflightError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the store failed: one line, before Ray
+            raise PreflightError(f"MLflow at {tracking_uri}: cannot read or tag the experiment '{name}': "
+                                 f"{_one_line(exc)}") from None
+
+
+def _start_command(storage: str, name: str) -> str:
+    """The owner's continue command from its record (study.run's started.json), else a generic one."""
+    import shlex
+
+    try:
+        argv = json.loads((Path(storage) / name / "started.json").read_text())["argv"]
+        return "python -m study.run " + shlex.join([*argv, "--resume"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"python -m study.run FILE --name {name} --storage-path {storage} --resume"
 
 
 # ----------------------------------------------------------------------------------------------- CLI

@@ -32,8 +32,8 @@ os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_
 os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
 
 from records import names as N  # noqa: E402
-from study.preflight import (PreflightError, check_env_id, check_storage_path, check_tracking_uri,  # noqa: E402
-                             existing_file, is_uri, positive_int, study_lock)
+from study.preflight import (PreflightError, check_env, check_storage_path, check_tracking_uri,  # noqa: E402
+                             claim_experiment, existing_file, is_uri, positive_int, study_lock)
 from study.spec import SpecError, StudySpec, load_study, smoke_variant, steps_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,6 +71,113 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 OVERRIDE_OPTIONS = ("name", "num_samples", "budget_steps", "seeds", "p_grid", "seeds_per_trial", "max_concurrent")
+DEFINING_OPTIONS = ("smoke", "name", "num_samples", "budget_steps", "seeds", "p_grid", "seeds_per_trial")
+"""The options that change which study runs (with the file): a ``--resume`` must give the same ones."""
+STARTED_FILE = "started.json"
+"""``<storage>/<name>/started.json``: the command line that started the study (for the printed hints)."""
+BY_FILE = ".started-by-file"
+"""``<storage>/.started-by-file/<hash of the study file's path>.json``: the studies started from a file."""
+
+
+# -------------------------------------------------------------------------------------- the command
+def _flag(option: str) -> str:
+    return "--" + option.replace("_", "-")
+
+
+def study_argv(args: argparse.Namespace, tracking_uri: str, storage: str) -> list[str]:
+    """The ``python -m study.run`` arguments (no --resume, no --dry-run) that start this study again as it
+    was started: the file, --stage, --smoke, every override, the cluster options given, and the tracking
+    URI and storage when they are not the defaults (absolute, so the command works from any folder)."""
+    from records.store import resolve_tracking_uri
+
+    out = [str(args.file)]
+    if args.stage:
+        out += ["--stage", args.stage]
+    if args.smoke:
+        out.append("--smoke")
+    for option in OVERRIDE_OPTIONS:
+        value = getattr(args, option)
+        if value is None:
+            continue
+        out += [_flag(option), *(map(repr, value) if isinstance(value, list) else [str(value)])]
+    if args.address:
+        out += ["--address", args.address]
+    if args.num_cpus:
+        out += ["--num-cpus", str(args.num_cpus)]
+    if tracking_uri != resolve_tracking_uri(N.DEFAULT_TRACKING_URI):
+        out += ["--tracking-uri", tracking_uri]
+    if storage != str(Path("ray_results").resolve()):
+        out += ["--storage-path", storage]
+    return out
+
+
+def command_text(argv: list[str], resume: bool = True) -> str:
+    import shlex
+
+    return "python -m study.run " + shlex.join(argv + (["--resume"] if resume else []))
+
+
+def _defining(args: argparse.Namespace) -> dict[str, Any]:
+    """The options of a start that a resume must repeat (the file may move; its content is the plan's check)."""
+    return {k: getattr(args, k) for k in DEFINING_OPTIONS}
+
+
+def _by_file_path(storage: str, file: Path) -> Path:
+    import hashlib
+
+    digest = hashlib.sha256(str(Path(file).resolve()).encode()).hexdigest()[:16]
+    return Path(storage) / BY_FILE / f"{digest}.json"
+
+
+def _read_json(path: Path) -> Any:
+    import json
+
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def check_resume_command(spec: StudySpec, args: argparse.Namespace, storage: str) -> str | None:
+    """Why this ``--resume`` is not the study it names, with the command that continues that study; None
+    when it is (or nothing says otherwise: no record, or a URI storage, which keeps no record).
+
+    A study's record (``<storage>/<name>/started.json``) holds the command that started it; a resume whose
+    file or defining options (--name, --smoke, the stage overrides) differ would continue another plan
+    or start a new study. Without a record for this name, the studies started from the same file in this
+    storage are named: a resume that left out ``--name`` would otherwise start the file's default study.
+    What the file itself says is not compared here: an edited file is the plan check's (PlanChanged)."""
+    if is_uri(storage):
+        return None
+    record = _read_json(Path(storage) / spec.name / STARTED_FILE)
+    if isinstance(record, dict):
+        if record.get("defining") == _defining(args):
+            return None
+        return (f"study '{spec.name}' was started with other options than this --resume gives; continue it "
+                f"with: {command_text(record['argv'])}")
+    started = _read_json(_by_file_path(storage, args.file))
+    if isinstance(started, dict) and started:
+        commands = "; ".join(command_text(argv) for argv in started.values())
+        return (f"no study '{spec.name}' to resume in {storage}, but {args.file} started "
+                f"{', '.join(repr(n) for n in started)} there; continue with: {commands}")
+    return None
+
+
+def record_start(spec: StudySpec, args: argparse.Namespace, argv: list[str], storage: str) -> None:
+    """Write the study's record and add it to its file's list (local storage only)."""
+    import json
+
+    if is_uri(storage):
+        return
+    folder = Path(storage) / spec.name
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / STARTED_FILE).write_text(json.dumps({"argv": argv, "defining": _defining(args)}, indent=1))
+    index = _by_file_path(storage, args.file)
+    index.parent.mkdir(parents=True, exist_ok=True)
+    started = _read_json(index)
+    started = started if isinstance(started, dict) else {}
+    started[spec.name] = argv
+    index.write_text(json.dumps(started, indent=1))
 
 
 # ---------------------------------------------------------------------------------------------- plan
@@ -117,13 +224,22 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
         notes = [f"p grid {list(th.p_grid)} x {th.seeds.describe()}, no early stopping"
                  + (f", with the {' and '.join(a for a in th.arms if a != 'subsample')} control(s) at p = "
                     + ", ".join(f"{p:g}" for p in th.control_ps) if th.control_ps else ""),
-                 f"settings: {th.settings}; {spec.seeds_per_trial} seed(s) per trial",
+                 f"settings: {th.settings}; {seeds_per_trial_text(spec.seeds_per_trial, len(th.seeds.wave(0)))}",
                  report_note(th.budget_steps)]
         if th.seeds.looks > 1:
             notes.append(f"first wave {first} seed runs; at most {th.max_seed_runs} if every p stays open")
         plans.append(StagePlan("threshold", trials, first, th.budget_steps, th.max_seed_runs * th.budget_steps,
                                notes))
     return plans
+
+
+def seeds_per_trial_text(per_trial: int, seeds: int) -> str:
+    """How a p's ``seeds`` of one wave split into trials of ``per_trial``: "3 seed(s) per trial" for 3 seeds
+    (a trial never holds more seeds than the wave gives), "5 seed(s) per trial (and one of 2)" for 7."""
+    if seeds <= per_trial:
+        return f"{seeds} seed(s) per trial"
+    rest = seeds % per_trial
+    return f"{per_trial} seed(s) per trial" + (f" (and one of {rest})" if rest else "")
 
 
 def measure_rate(spec: StudySpec, seconds: float = 3.0, settings: dict[str, Any] | None = None) -> float:
@@ -146,7 +262,7 @@ def measure_rate(spec: StudySpec, seconds: float = 3.0, settings: dict[str, Any]
     with threadpool_limits(limits=spec.cpus_per_trial, user_api="blas"):
         configs = trial_configs({**spec.base_params(), **(settings or {}), "total_steps": 10**12,
                                  "seeds": list(range(spec.seeds_per_trial))})
-        learner = make_learner(configs)
+        learner = make_learner(configs, env_factory=spec.env_factory())
         learner.train_iteration()
         eval_seconds = learner.last_timings.get("eval", 0.0)
         first = learner.env_steps
@@ -289,8 +405,35 @@ def print_correction(plans: list[StagePlan], model: RateModel, slots: int,
           f"the whole study with its first wave about {duration_text(corrected)}")
 
 
+SET_PER_RUN = ("env_id", "method", "subsample_fraction", "seed", "total_steps")
+"""Config names each stage sets per trial (its p, seeds and budget), left out of the hyperparameter lines."""
+
+
+def hyperparameter_lines(spec: StudySpec) -> list[str]:
+    """The resolved hyperparameters every trial starts from (p = 1, before a tune stage's choice), and the
+    environment's kwargs and module when the study sets them."""
+    source = (f"the '{spec.preset}' preset for {spec.env_id}" if spec.preset is not None
+              else "no preset: the PPOConfig defaults")
+    resolved = spec.base_config().to_dict()
+    parts = [f"{k} {v}" for k, v in resolved.items() if k not in SET_PER_RUN]
+    head = f"hyperparameters at p = 1 ({source}{', with the file' + chr(39) + 's base' if spec.base else ''}): "
+    lines = [head.rstrip()]
+    for part in parts:  # whole "name value" items per line
+        if len(lines) == 1 or len(lines[-1]) + len(part) + 2 > 110:
+            lines.append("  " + part)
+        else:
+            lines[-1] += ", " + part
+    if spec.env_kwargs or spec.env_module:
+        lines.append(f"environment: gymnasium.make({spec.env_id!r}"
+                     + "".join(f", {k}={v!r}" for k, v in spec.env_kwargs.items()) + ")"
+                     + (f" after importing {spec.env_module}" if spec.env_module else ""))
+    return lines
+
+
 def print_plan(spec: StudySpec, plans: list[StagePlan]) -> None:
     print(f"study '{spec.name}' on {spec.env_id} (preset {spec.preset}) from {spec.path}")
+    for line in hyperparameter_lines(spec):
+        print(f"  {line}")
     for p in plans:
         print(f"  stage {p.stage}: {p.trials} trials ({p.seed_runs} seed runs) x up to "
               f"{steps_text(p.budget_steps)} env steps = at most {steps_text(p.max_env_steps)} env steps")
@@ -365,7 +508,8 @@ def main(argv: list[str] | None = None) -> int:
     stages_asked = (args.stage,) if args.stage else None
     try:
         spec = load_study(args.file, overrides, stages_asked)
-        check_env_id(spec.env_id)  # with or without a preset, before anything builds an environment
+        # Registered (after env_module), made with env_kwargs, supported spaces: before Ray, whatever the preset.
+        check_env(spec.env_id, spec.env_kwargs, spec.env_module)
     except (SpecError, PreflightError) as exc:
         return error(str(exc))
     if args.smoke:
@@ -414,7 +558,13 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     from study.tracking import get_or_create_experiment
     from trainables.trial_config import standalone_command
 
+    argv = study_argv(args, tracking_uri, storage)
+    if args.resume:
+        problem = check_resume_command(spec, args, storage)
+        if problem:
+            return error(problem)
     state = StudyState.load(storage, spec.name)
+    has_state = bool(state.stages)
     ctx = Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
                   standalone_command)
     if args.resume and not state.stages:
@@ -432,6 +582,12 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
             check_resumable(ctx, N.STAGE_THRESHOLD, threshold_plan(spec, _tune_choice(state)))
     except PlanChanged as exc:
         return error(str(exc))
+    try:
+        # After the plan checks: a refused resume leaves the experiment's owner as it was.
+        claim_experiment(tracking_uri, spec.name, storage, args.resume, has_state)
+    except PreflightError as exc:
+        return error(str(exc))
+    record_start(spec, args, argv, storage)
     start = time.monotonic()
     failed: list[str] = []
     from study.ray_setup import init_ray
@@ -457,8 +613,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
             _report(spec, tracking_uri)
     except (KeyboardInterrupt, StudyInterrupted) as exc:
         _mark_interrupted(ctx, stages)
-        print(f"\ninterrupted ({str(exc) or 'Ctrl-C'}); continue with: python -m study.run {args.file} --resume"
-              + (" --smoke" if args.smoke else ""), file=sys.stderr)
+        print(f"\ninterrupted ({str(exc) or 'Ctrl-C'}); continue with: {command_text(argv)}", file=sys.stderr)
         return 130
     except PlanChanged as exc:
         # Raised by run_threshold before its stage run is reopened: that run is left as it was (its
@@ -476,9 +631,21 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     _summary(spec, tracking_uri, storage, time.monotonic() - start, ctx.experiment_id)
     if failed:
         print(f"\n{len(failed)} trial(s) failed for good; the report counts only complete seeds. Retry them "
-              f"with: python -m study.run {args.file} --resume", file=sys.stderr)
+              f"with: {command_text(argv)}", file=sys.stderr)
+        same = same_failure(failed)
+        if same:
+            print(f"note: all {len(failed)} failed trials failed with the same error ({same}); if it is "
+                  "deterministic (a bug, a setting, the environment or its env_kwargs / env_module), the retry "
+                  "fails the same way: change what it names first", file=sys.stderr)
         return 1
     return 0
+
+
+def same_failure(failed: list[str]) -> str | None:
+    """The one error every failed trial ended with ("<trial> (p=..., seeds ...): <error>" lines), if there
+    are at least two and they share it; else None."""
+    reasons = {line.split("): ", 1)[-1] for line in failed}
+    return next(iter(reasons)) if len(failed) > 1 and len(reasons) == 1 else None
 
 
 def _finished(state: Any, stage: str) -> bool:
