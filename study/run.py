@@ -569,7 +569,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
                   standalone_command)
     if args.resume and not state.stages:
         # No study state on the storage (a new machine, a wiped ray_results): continue from MLflow's record.
-        for note in recover_state(ctx):
+        for note in recover_state(ctx, save=False):  # saved below, once the resume is accepted
             print(f"[resume] {note}")
     # A changed study is never resumed silently: compare the plans before Ray starts. The threshold plan
     # depends on the tune stage's choice, so it is compared here only when the tune stage will not run
@@ -587,6 +587,10 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
         claim_experiment(tracking_uri, spec.name, storage, args.resume, has_state)
     except PreflightError as exc:
         return error(str(exc))
+    if ctx.state.stages and not has_state:
+        # Recovered from MLflow: only an accepted resume writes it (a refused one, an edited study on a
+        # fresh machine, must not leave a state that would make this storage look like another study's).
+        ctx.save_state()
     record_start(spec, args, argv, storage)
     start = time.monotonic()
     failed: list[str] = []

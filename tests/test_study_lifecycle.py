@@ -134,6 +134,8 @@ def life(tmp_path_factory: pytest.TempPathFactory) -> Life:
     assert A.main(["export", "--experiment", "life", "--out", str(folder / "archive"), "--tracking-uri", uri]) == 0
 
     assert A.main(["import", str(mid), "--tracking-uri", f"sqlite:///{fresh / 'mlflow.db'}"]) == 0
+    # Refused after rebuilding the state from MLflow in memory: it must leave no state on this storage, or
+    # the storage would look like another study's and the resume below be refused.
     edited_from_mlflow = refused(edited, fresh)
     recovered = run_study(str(path), "--resume", cwd=fresh)
     assert recovered.returncode == 0, recovered.stdout[-3000:] + recovered.stderr[-3000:]

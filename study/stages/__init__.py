@@ -22,7 +22,7 @@ the unit tests call).
 """
 
 from study.stages.common import (MAX_CHECKPOINTS_PER_TRIAL, Context, PlanChanged, StageOutcome, StudyInterrupted,
-                                 _stage_run, cell_name, check_resumable, checkpoint_every, failed_trials,
+                                 _stage_run, cell_name, check_resumable, checkpoint_every, failed_trials,  # noqa: F401 (_stage_run)
                                  result_configs, seed_groups, stage_intervals, trial_cell, tune_seeds)
 from study.stages.recovery import (RecoveredResult, end_if_running, missing_threshold_trials, recover_state,
                                    recovered_tune_trials, seed_run_complete)
