@@ -4,7 +4,8 @@ Pure numpy/scipy on per-seed values (one number per seed and side); no knowledge
 runs. docs/analysis.md explains each choice; in short:
 
 - :func:`difference_interval`: the t interval of mean(x_p) - mean(x_1) with each side's SD floored at a
-  declared resolution (zero spread is never certainty) and the degrees of freedom of Welch-Satterthwaite
+  declared resolution (zero spread is never certainty; a side of tied seeds takes the other side's SD,
+  :func:`side_sds`) and the degrees of freedom of Welch-Satterthwaite
   when both sides have the same number of seeds, min(n_p, n_1) - 1 (Hsu) when they differ (Welch's
   one-sided level drifts above alpha for unequal counts of skewed seeds; Hsu's does not).
 - :func:`ratio_interval`: Fieller's interval for the ratio of two arithmetic means (a quantity such as
@@ -56,15 +57,35 @@ def floored_sd(x: np.ndarray, floor: float) -> float:
     return max(sd, floor)
 
 
+def side_sds(x_p: np.ndarray, x_1: np.ndarray, floor: float) -> tuple[float, float]:
+    """(SD at p, SD at the baseline) for an interval: each :func:`floored_sd`, except that a side whose
+    seeds are all tied (two or more, one value) while the other side's are not takes the other side's
+    SD when that is larger.
+
+    All seeds on one value is a point mass (a noise floor, a cap) met by chance, not evidence of no
+    spread: on CartPole-v1's value_bias variability_tail, 9 of 20 p = 1 seeds sit at the noise floor, a
+    5-seed arm lands all on it in 2% of studies and its floored SD then let 1.76 x alpha' of false
+    "equivalent" through at the margin's edge (docs/analysis.md, "Real seeds at the margin's edge").
+    """
+    s_p, s_1 = floored_sd(x_p, floor), floored_sd(x_1, floor)
+    tied_p, tied_1 = (x.size >= 2 and bool(np.all(x == x[0])) for x in (x_p, x_1))
+    if tied_p and not tied_1:
+        s_p = max(s_p, s_1)
+    elif tied_1 and not tied_p:
+        s_1 = max(s_1, s_p)
+    return s_p, s_1
+
+
 def difference_interval(x_p: np.ndarray, x_1: np.ndarray, level: float, sd_floor: float = 0.0) -> Interval:
     """Two-sided ``level`` t interval of mean(x_p) - mean(x_1); shapes (n_p,), (n_1,), n >= 2.
 
-    Each side's SD is max(SD, sd_floor); df by :func:`degrees_of_freedom`. With sd_floor = 0 and both
-    SDs 0 the interval is the point [d, d] (only for data declared exact).
+    Each side's SD is max(SD, sd_floor), a side of tied seeds the other side's (:func:`side_sds`); df by
+    :func:`degrees_of_freedom`. With sd_floor = 0 and both SDs 0 the interval is the point [d, d] (only
+    for data declared exact).
     """
     x_p, x_1 = np.asarray(x_p, dtype=float), np.asarray(x_1, dtype=float)
-    a = floored_sd(x_p, sd_floor) ** 2 / x_p.size
-    b = floored_sd(x_1, sd_floor) ** 2 / x_1.size
+    s_p, s_1 = side_sds(x_p, x_1, sd_floor)
+    a, b = s_p ** 2 / x_p.size, s_1 ** 2 / x_1.size
     d = float(np.mean(x_p) - np.mean(x_1))
     se = math.sqrt(a + b)
     df = degrees_of_freedom(a, b, x_p.size, x_1.size)
@@ -79,14 +100,14 @@ def ratio_interval(x_p: np.ndarray, x_1: np.ndarray, level: float, sd_floor: flo
 
     Every seed counts, at or below 0 included (a per-seed KL estimate can average below 0). The set of
     R with (m_p - R m_1)^2 <= t^2 (v_p + R^2 v_1) (v: squared standard errors with the SD floor, t the
-    quantile at the df of :func:`degrees_of_freedom`) is an interval when the baseline's mean is shown
+    quantile at the df of :func:`degrees_of_freedom`, SDs by :func:`side_sds`) is an interval when the baseline's mean is shown
     positive (m_1^2 > t^2 v_1), otherwise unbounded: (-inf, inf). Bounds at or below 0 become -inf on
     the log scale. ``se`` is the delta-method SE of log(ratio) (NaN when a mean is <= 0).
     """
     x_p, x_1 = np.asarray(x_p, dtype=float), np.asarray(x_1, dtype=float)
     m_p, m_1 = float(np.mean(x_p)), float(np.mean(x_1))
-    v_p = floored_sd(x_p, sd_floor) ** 2 / x_p.size
-    v_1 = floored_sd(x_1, sd_floor) ** 2 / x_1.size
+    s_p, s_1 = side_sds(x_p, x_1, sd_floor)
+    v_p, v_1 = s_p ** 2 / x_p.size, s_1 ** 2 / x_1.size
     df = degrees_of_freedom(v_p, v_1, x_p.size, x_1.size)
     estimate = math.log(m_p / m_1) if m_p > 0 and m_1 > 0 else math.nan
     se = math.sqrt(v_p / m_p ** 2 + v_1 / m_1 ** 2) if m_p > 0 and m_1 > 0 else math.nan
