@@ -4,8 +4,8 @@ Pure numpy/scipy on per-seed values (one number per seed and side); no knowledge
 runs. docs/analysis.md explains each choice; in short:
 
 - :func:`difference_interval`: the t interval of mean(x_p) - mean(x_1) with each side's SD floored at a
-  declared resolution (zero spread is never certainty; a side of tied seeds takes the other side's SD,
-  :func:`side_sds`) and the degrees of freedom of Welch-Satterthwaite
+  declared resolution (zero spread is never certainty; the smaller side's seeds all tied take the other
+  side's SD, :func:`side_sds`) and the degrees of freedom of Welch-Satterthwaite
   when both sides have the same number of seeds, min(n_p, n_1) - 1 (Hsu) when they differ (Welch's
   one-sided level drifts above alpha for unequal counts of skewed seeds; Hsu's does not).
 - :func:`ratio_interval`: Fieller's interval for the ratio of two arithmetic means (a quantity such as
@@ -59,19 +59,21 @@ def floored_sd(x: np.ndarray, floor: float) -> float:
 
 def side_sds(x_p: np.ndarray, x_1: np.ndarray, floor: float) -> tuple[float, float]:
     """(SD at p, SD at the baseline) for an interval: each :func:`floored_sd`, except that a side whose
-    seeds are all tied (two or more, one value) while the other side's are not takes the other side's
-    SD when that is larger.
+    seeds are all tied (two or more, one value) and fewer than the other side's, which are not tied,
+    takes the other side's SD when that is larger.
 
-    All seeds on one value is a point mass (a noise floor, a cap) met by chance, not evidence of no
+    A few seeds on one value are a point mass (a noise floor, a cap) met by chance, not evidence of no
     spread: on CartPole-v1's value_bias variability_tail, 9 of 20 p = 1 seeds sit at the noise floor, a
-    5-seed arm lands all on it in 2% of studies and its floored SD then let 1.76 x alpha' of false
-    "equivalent" through at the margin's edge (docs/analysis.md, "Real seeds at the margin's edge").
+    5-seed arm lands all on it in 2% of studies and its floored SD then let 1.9 x alpha' of false
+    "equivalent" through at the margin's edge, 5 vs 20 (docs/analysis.md, "Real seeds at the margin's
+    edge"). The larger side's ties are left alone: many seeds on one value are evidence of the point
+    mass itself (CartPole's baseline at the return cap), and equal counts keep Welch's own rule.
     """
     s_p, s_1 = floored_sd(x_p, floor), floored_sd(x_1, floor)
     tied_p, tied_1 = (x.size >= 2 and bool(np.all(x == x[0])) for x in (x_p, x_1))
-    if tied_p and not tied_1:
+    if tied_p and not tied_1 and x_p.size < x_1.size:
         s_p = max(s_p, s_1)
-    elif tied_1 and not tied_p:
+    elif tied_1 and not tied_p and x_1.size < x_p.size:
         s_1 = max(s_1, s_p)
     return s_p, s_1
 
@@ -79,7 +81,7 @@ def side_sds(x_p: np.ndarray, x_1: np.ndarray, floor: float) -> tuple[float, flo
 def difference_interval(x_p: np.ndarray, x_1: np.ndarray, level: float, sd_floor: float = 0.0) -> Interval:
     """Two-sided ``level`` t interval of mean(x_p) - mean(x_1); shapes (n_p,), (n_1,), n >= 2.
 
-    Each side's SD is max(SD, sd_floor), a side of tied seeds the other side's (:func:`side_sds`); df by
+    Each side's SD is max(SD, sd_floor), a smaller side of tied seeds the other side's (:func:`side_sds`); df by
     :func:`degrees_of_freedom`. With sd_floor = 0 and both SDs 0 the interval is the point [d, d] (only
     for data declared exact).
     """

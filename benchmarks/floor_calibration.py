@@ -8,8 +8,8 @@ means scaled by exp(M)), and :func:`analysis.criteria.judge` with the analysis's
 ceiling guard, the noise floor already in the values) is asked for a verdict at one-sided alpha'. Every
 "equivalent" is false: the true difference is exactly the margin.
 
-``--old`` runs the rule this replaced (each side's SD only floored at resolution x M, a side of tied seeds
-included) on the same samples. The last column is the positive control: the same resampling with no
+``--old`` runs the rule this replaced (each side's SD only floored at resolution x M, a smaller side of tied
+seeds included) on the same samples. The last column is the positive control: the same resampling with no
 shift (a p that loses nothing), the rate of "equivalent" (true acceptances).
 
 ``--hidden`` reproduces a flawed world for comparison: the shift is applied to the raw variability before

@@ -5,8 +5,8 @@ The world: CartPole-v1's 20 committed p = 1 seeds of value_bias variability_tail
 update-to-update noise, 9 of them at the noise floor 0.498), resampled as whole seeds into a 5-seed p and
 a 20-seed baseline; the p arm moved up by exactly the margin. The rule it replaces floored a side's SD at
 resolution x M only, so a p arm that landed all on the floor (2% of studies) had an SD of 0.1 M and a mean
-below the baseline's: 1.9 x alpha' of false "equivalent". A side of tied seeds now takes the other side's
-SD (analysis.statistics.side_sds).
+below the baseline's: 1.9 x alpha' of false "equivalent". The smaller side's seeds all tied now take the
+other side's SD (analysis.statistics.side_sds).
 """
 
 from __future__ import annotations
@@ -52,14 +52,17 @@ def test_the_world_is_the_committed_one() -> None:
 
 
 def test_tied_side_takes_the_other_sides_sd() -> None:
-    spread = np.array([0.0, 1.0, 2.0, 3.0])
-    tied = np.full(5, 7.0)
-    assert side_sds(tied, spread, 0.1) == pytest.approx((np.std(spread, ddof=1), np.std(spread, ddof=1)))
-    assert side_sds(spread, tied, 0.1) == pytest.approx((np.std(spread, ddof=1), np.std(spread, ddof=1)))
-    assert side_sds(tied, tied + 1.0, 0.1) == (0.1, 0.1)  # both tied: nothing to borrow, the floor stays
+    spread = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+    sd = float(np.std(spread, ddof=1))
+    tied = np.full(4, 7.0)
+    assert side_sds(tied, spread, 0.1) == pytest.approx((sd, sd))
+    assert side_sds(spread, tied, 0.1) == pytest.approx((sd, sd))
+    assert side_sds(np.full(6, 7.0), spread, 0.1) == pytest.approx((0.1, sd))  # equal counts: Welch's own
+    assert side_sds(np.full(8, 7.0), spread, 0.1) == pytest.approx((0.1, sd))  # the larger side: a point mass
+    assert side_sds(tied, tied[:2] + 1.0, 0.1) == (0.1, 0.1)  # both tied: nothing to borrow, the floor stays
     x = np.array([1.0, 1.0, 1.5])  # not all tied: its own SD
-    assert side_sds(x, spread, 0.1) == pytest.approx((np.std(x, ddof=1), np.std(spread, ddof=1)))
-    assert side_sds(np.array([4.0]), spread, 0.1) == pytest.approx((0.1, np.std(spread, ddof=1)))
+    assert side_sds(x, spread, 0.1) == pytest.approx((np.std(x, ddof=1), sd))
+    assert side_sds(np.array([4.0]), spread, 0.1) == pytest.approx((0.1, sd))
 
 
 def test_margin_edge_false_equivalent_5_vs_20(monkeypatch: pytest.MonkeyPatch) -> None:
