@@ -138,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"{args.env}: alpha' {args.alpha:g}, {args.studies} studies per cell, "
           + ("the old rule" if args.old else "the current rule")
           + (", shift hidden by the floor (flawed world)" if args.hidden else ""))
-    print("| metric | criterion | edge | seeds (p vs 1) | at floor | true difference / M | equivalent "
+    print("| metric | criterion | edge | seeds (p vs 1) | tied at the minimum | true difference / M | equivalent "
           "| / alpha' | accepted at no loss |")
     print("|---|---|---|---|---|---|---|---|---|")
     for metric, crit, edge, n_p, n_1, ties, n, truth, rate, se, control in rows:
