@@ -102,9 +102,9 @@ def ratio_interval(x_p: np.ndarray, x_1: np.ndarray, level: float, sd_floor: flo
 
     Every seed counts, at or below 0 included (a per-seed KL estimate can average below 0). The set of
     R with (m_p - R m_1)^2 <= t^2 (v_p + R^2 v_1) (v: squared standard errors with the SD floor, t the
-    quantile at the df of :func:`degrees_of_freedom`, SDs by :func:`side_sds`) is an interval when the baseline's mean is shown
-    positive (m_1^2 > t^2 v_1), otherwise unbounded: (-inf, inf). Bounds at or below 0 become -inf on
-    the log scale. ``se`` is the delta-method SE of log(ratio) (NaN when a mean is <= 0).
+    quantile at the df of :func:`degrees_of_freedom`, SDs by :func:`side_sds`) is an interval when the
+    baseline's mean is shown positive (m_1^2 > t^2 v_1), otherwise unbounded: (-inf, inf). Bounds at or
+    below 0 become -inf on the log scale. ``se`` is the delta-method SE of log(ratio) (NaN when a mean is <= 0).
     """
     x_p, x_1 = np.asarray(x_p, dtype=float), np.asarray(x_1, dtype=float)
     m_p, m_1 = float(np.mean(x_p)), float(np.mean(x_1))
