@@ -45,6 +45,7 @@ FAST_TESTS: tuple[str, ...] = (
     "tests/test_threshold_power.py",
     "tests/test_threshold_summary.py",
     "tests/test_threshold_windows.py",
+    "tests/test_floor_calibration.py",
 )
 """The default selection: the analysis's own tests that run in seconds (about 30 s in all on the 2-core
 machine). Left out: tests/test_calibration_shapes.py and tests/test_threshold_calibration.py (seeded
@@ -68,6 +69,9 @@ S, C, M, W, MO, SU, ME = ("analysis/statistics.py", "analysis/criteria.py", "ana
 
 MUTANTS: tuple[Mutant, ...] = (
     # -- statistics.py ----------------------------------------------------------------------------------
+    Mutant("tied-smaller-side-keeps-its-floored-sd", S,
+           "    if tied_p and not tied_1 and x_p.size < x_1.size:\n        s_p = max(s_p, s_1)\n",
+           "    if tied_p and not tied_1 and x_p.size < x_1.size:\n        s_p = s_p\n"),
     Mutant("welch-for-unequal-counts", S,
            "    if n_p != n_1:\n        return float(min(n_p, n_1) - 1)\n", ""),
     Mutant("pooled-df-for-equal-counts", S,
