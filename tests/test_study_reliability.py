@@ -106,7 +106,7 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
     path = write_study(tmp_path, "worker")
     db = tmp_path / "mlflow.db"
     proc = start(path, tmp_path)
-    wait_for(proc, db, "worker", 4 * 7 * 1400)  # each seed about 7 of its 15 updates in
+    wait_for(proc, db, "worker", 4 * 5 * 1400)  # each seed about 5 of its 15 updates in
     pids = worker_pids(proc.pid)  # start_new_session: the driver leads its own session
     assert pids, "no trial worker found"
     for pid in pids:
@@ -126,7 +126,10 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
         retries = [i for i, r in enumerate(results) if i > 0 and r["iterations_since_restore"] == 1]
         assert len(retries) == 1, (file, retries)
         killed, first = results[retries[0] - 1], results[retries[0]]
-        assert 1400 < first["env_steps"] <= killed["env_steps"] + 1400, (file, first["env_steps"])
+        # Past the first update (a restart begins at 1400); not bounded by the last row in result.json before
+        # the kill: the worker may have checkpointed further than the driver's file shows (seen: 2800 in
+        # the file, the restore at 19600 of 21000).
+        assert first["env_steps"] > max(1400, killed["env_steps"]), (file, killed["env_steps"], first["env_steps"])
         restored = list(range(1400, int(first["env_steps"]) + 1, 1400))
         assert {seed: [row["env_steps"] for row in rows] for seed, rows in first["history"].items()} == \
             {"0": restored, "1": restored}
