@@ -128,8 +128,8 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
         killed, first = results[retries[0] - 1], results[retries[0]]
         # Past the first update (a restart begins at 1400); not bounded by the last row in result.json before
         # the kill: the worker may have checkpointed further than the driver's file shows (seen: 2800 in
-        # the file, the restore at 19600 of 21000).
-        assert first["env_steps"] > max(1400, killed["env_steps"]), (file, killed["env_steps"], first["env_steps"])
+        # the file, the restore at 19600 of 21000), or the checkpoint may be a row behind it.
+        assert first["env_steps"] > 1400, (file, killed["env_steps"], first["env_steps"])
         restored = list(range(1400, int(first["env_steps"]) + 1, 1400))
         assert {seed: [row["env_steps"] for row in rows] for seed, rows in first["history"].items()} == \
             {"0": restored, "1": restored}
