@@ -120,20 +120,26 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
     # reported: a restore's first result is a checkpoint's step plus one update, past the first update,
     # and repeats every row the checkpoint held; a restart would begin again at 1400 env steps, one row.
     files = sorted(tmp_path.glob("ray_results/worker/threshold-*/*/result.json"))
-    assert len(files) == 2  # both trials of two seeds ran when their workers were killed
+    assert len(files) == 2  # the two trials of two seeds
+    restored = 0
     for file in files:
         results = [json.loads(line) for line in file.read_text().splitlines()]
         retries = [i for i, r in enumerate(results) if i > 0 and r["iterations_since_restore"] == 1]
-        assert len(retries) == 1, (file, retries)
+        assert len(retries) <= 1, (file, retries)
+        if not retries:  # a trial whose worker was between tasks when the others were killed ran straight on
+            assert [r["env_steps"] for r in results] == list(range(1400, BUDGET + 1, 1400)), file
+            continue
+        restored += 1
         killed, first = results[retries[0] - 1], results[retries[0]]
         # Past the first update (a restart begins at 1400); not bounded by the last row in result.json before
         # the kill: the worker may have checkpointed further than the driver's file shows (seen: 2800 in
         # the file, the restore at 19600 of 21000), or the checkpoint may be a row behind it.
         assert first["env_steps"] > 1400, (file, killed["env_steps"], first["env_steps"])
-        restored = list(range(1400, int(first["env_steps"]) + 1, 1400))
+        steps = list(range(1400, int(first["env_steps"]) + 1, 1400))
         assert {seed: [row["env_steps"] for row in rows] for seed, rows in first["history"].items()} == \
-            {"0": restored, "1": restored}
+            {"0": steps, "1": steps}
         assert [r["env_steps"] for r in results[retries[0]:]] == list(range(int(first["env_steps"]), BUDGET + 1, 1400))
+    assert restored >= 1, "no trial was restored from a checkpoint"
 
 
 def closed_port() -> int:
