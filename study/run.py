@@ -569,7 +569,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
                   standalone_command)
     if args.resume and not state.stages:
         # No study state on the storage (a new machine, a wiped ray_results): continue from MLflow's record.
-        for note in recover_state(ctx, save=False):  # saved below, once the resume is accepted
+        for note in recover_state(ctx):  # saved below, once the resume is accepted
             print(f"[resume] {note}")
     # A changed study is never resumed silently: compare the plans before Ray starts. The threshold plan
     # depends on the tune stage's choice, so it is compared here only when the tune stage will not run

@@ -19,11 +19,11 @@ from study.state import FINISHED, StageState, Wave
 from trainables.trial_config import p_key
 
 
-def recover_state(ctx: Context, save: bool = True) -> list[str]:
+def recover_state(ctx: Context) -> list[str]:
     """``--resume`` found no state file on the storage: rebuild the study's state from MLflow, where each
-    stage run holds its stage's state (``study_state/<stage>.json``, mirrored at every save), and save it
-    on the storage (``save``; the command line saves it itself once the resume is accepted, so that a
-    refused resume leaves no state behind). Returns what it did, as lines.
+    stage run holds its stage's state (``study_state/<stage>.json``, mirrored at every save), into
+    ``ctx.state``; the caller saves it once the resume is accepted, so that a refused resume leaves no
+    state behind. Returns what it did, as lines.
 
     Every stage keeps its plan and fingerprint (so an edited study is refused as before), its status,
     its waves and choices (the tune stage's best settings per p); an unfinished wave is marked
@@ -71,8 +71,6 @@ def recover_state(ctx: Context, save: bool = True) -> list[str]:
         done = sum(1 for w in waves if w.status == FINISHED)
         notes.append(f"{stage}: stage run {run.info.run_id} ({state.status}, {done} of {len(waves)} Tune run(s) "
                      "finished) recovered from MLflow")
-    if save and ctx.state.stages:
-        ctx.save_state()
     return notes
 
 
