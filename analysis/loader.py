@@ -246,6 +246,23 @@ class AnalysisSettings:
             raise ReportError(f"the threshold stage run's analysis params cannot be read: {exc}") from None
 
 
+def extended_params(params: Mapping[str, str], tags: Mapping[str, str]) -> dict[str, str]:
+    """A threshold stage run's params with its last seed-plan extension applied (``names.TAG_EXTENSIONS``:
+    the params keep the plan the stage started with; an extension changes the looks and the seed maximum).
+    Raises ReportError for an extension tag that cannot be read."""
+    out = dict(params)
+    raw = tags.get(names.TAG_EXTENSIONS)
+    if not raw:
+        return out
+    try:
+        last = json.loads(raw)[-1]
+        out[names.PARAM_LOOKS] = str(int(last["looks"]))
+        out[names.PARAM_MAX_SEEDS] = str(int(last["max_seeds"]))
+    except (ValueError, TypeError, KeyError, IndexError) as exc:
+        raise ReportError(f"the threshold stage run's tag {names.TAG_EXTENSIONS} cannot be read: {exc}") from None
+    return out
+
+
 def recorded_settings(client: MlflowClient, experiment_name: str) -> AnalysisSettings:
     """:func:`source_settings` of an MLflow experiment."""
     return source_settings(MlflowRunSource(client, find_experiment(client, experiment_name)))
@@ -255,7 +272,7 @@ def source_settings(source: RunSource) -> AnalysisSettings:
     """The analysis settings the analysed threshold stage run recorded; else the defaults, with a printed
     note (a store written before the settings were recorded, or runs under no stage run)."""
     stage = analysed_stage(source)
-    settings = AnalysisSettings.from_params(stage.params) if stage is not None else None
+    settings = AnalysisSettings.from_params(extended_params(stage.params, stage.tags)) if stage is not None else None
     if settings is not None:
         return settings
     where = f"stage run {stage.run_id}" if stage is not None else "no threshold stage run"

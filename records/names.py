@@ -67,6 +67,12 @@ PARAM_KL_ESTIMATE = "analysis.kl_estimate"
 PARAM_MAX_SEEDS = "analysis.max_seeds"
 """Param of the threshold stage run: the plan's largest seeds per p (seeds-needed figures above it are flagged)."""
 
+TAG_EXTENSIONS = "study.extensions"
+"""Tag of a threshold stage run whose seed plan was extended (``python -m study.run FILE --extend``): a JSON
+list, one entry per extension, of ``{"after_wave", "seeds", "max_seeds", "looks", "fingerprint"}``: the waves
+it had then, the new seed plan and the new plan's fingerprint. The params keep the plan the stage started with
+(MLflow params cannot change); the last entry's ``max_seeds`` and ``looks`` are what the analysis uses."""
+
 TAG_P_STAR = "p_star"
 """Tag and metric of p* on the analysis run (``p_star_<env>`` when the study has several envs)."""
 ANALYSIS_RUN_NAME = "analysis"

@@ -59,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dry-run", action="store_true",
                         help="print the plan and a wall-time estimate from a rate measured here in seconds; no Ray")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted study")
+    parser.add_argument("--extend", action="store_true",
+                        help="--resume a study, finished or not, whose file now plans more seeds per p (a larger "
+                             "seeds max, budget or settle list; nothing else changed): the waves that ran are "
+                             "kept and the new plan's waves are added")
     overrides = parser.add_argument_group("overrides of the study file (checked like its keys)")
     overrides.add_argument("--name", help="the study's name (MLflow experiment, storage folder)")
     overrides.add_argument("--num-samples", type=int, metavar="N", help="tune.num_samples")
@@ -504,6 +508,7 @@ def quiet_libraries() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.resume = args.resume or args.extend  # an extension continues the study
     overrides = {k: getattr(args, k) for k in OVERRIDE_OPTIONS}
     stages_asked = (args.stage,) if args.stage else None
     try:
@@ -566,7 +571,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
     state = StudyState.load(storage, spec.name)
     has_state = bool(state.stages)
     ctx = Context(spec, storage, tracking_uri, "", state, args.resume, reproducibility_record(),
-                  standalone_command)
+                  standalone_command, extend=args.extend)
     if args.resume and not state.stages:
         # No study state on the storage (a new machine, a wiped ray_results): continue from MLflow's record.
         for note in recover_state(ctx):  # saved below, once the resume is accepted
@@ -609,7 +614,7 @@ def run_study(spec: StudySpec, stages: tuple[str, ...], args: argparse.Namespace
                 run_tune(ctx)
                 failed += state.stages[N.STAGE_TUNE].failed_trials
         if "threshold" in stages:
-            if args.resume and _finished(state, N.STAGE_THRESHOLD):
+            if args.resume and _finished(state, N.STAGE_THRESHOLD) and not _extended(ctx, state, spec):
                 previous = state.stages[N.STAGE_THRESHOLD]
                 print(f"[threshold] finished before (MLflow run {previous.mlflow_run_id}); nothing to run")
             else:
@@ -658,6 +663,16 @@ def _finished(state: Any, stage: str) -> bool:
 
     previous = state.stages.get(stage)
     return previous is not None and previous.status == FINISHED
+
+
+def _extended(ctx: Any, state: Any, spec: StudySpec) -> bool:
+    """True when --extend meets a threshold stage whose plan the study file has grown (run it again: its
+    finished waves are kept)."""
+    from study.stages.threshold import threshold_plan
+    from study.state import fingerprint
+
+    return bool(ctx.extend) and state.stages[N.STAGE_THRESHOLD].fingerprint != fingerprint(
+        threshold_plan(spec, _tune_choice(state)))
 
 
 def _tune_choice(state: Any) -> dict[str, dict[str, Any]] | None:

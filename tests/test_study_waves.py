@@ -127,3 +127,63 @@ def test_random_search_proposes_the_same_configurations_for_the_same_seed(flag: 
 
     first = proposals(3, "a")
     assert proposals(3, "b") == first and proposals(4, "c") != first
+
+
+def extendable(tmp_path: Path, name: str, most: int, budget: int = BUDGET, initial: int = 2) -> StudySpec:
+    path = tmp_path / f"{name}_space.py"  # the same file, edited: what a user does to extend a study
+    path.write_text(textwrap.dedent(f"""
+        STUDY = {{
+            "name": "{name}", "env_id": "{ENV_ID}", "preset": None, "seeds_per_trial": 2, "max_failures": 0,
+            "report_every_steps": 0, "base": {{"eval_interval": 1400, "eval_episodes": 1}},
+            "threshold": {{"p_grid": [1.0, 0.75], "seeds": {{"initial": {initial}, "step": 2, "max": {most}}},
+                           "budget_steps": {budget}}},
+        }}
+    """))
+    return load_study(path)
+
+
+def test_a_finished_stage_is_extended_with_its_waves_kept_and_the_new_plan_recorded(flag: Path, tmp_path: Path) -> None:
+    from analysis.loader import recorded_settings
+    from study.state import fingerprint
+
+    ctx = context(extendable(tmp_path, "grow", 2), tmp_path, resume=False)
+    assert S.run_threshold(ctx, None, lambda k: pytest.fail("a one-look plan adds no wave")).failed == []
+    first = StudyState.load(ctx.storage, "grow").stages[N.STAGE_THRESHOLD]
+    assert first.status == FINISHED and len(first.waves) == 1
+
+    grown = extendable(tmp_path, "grow", 4)
+    plan = S.threshold_plan(grown, None)
+    # A plain --resume refuses the grown plan and names --extend; a changed trial budget is no extension.
+    with pytest.raises(S.PlanChanged, match="add --extend"):
+        S.check_resumable(context(grown, tmp_path, resume=True), N.STAGE_THRESHOLD, plan)
+    for other, why in ((extendable(tmp_path, "grow", 4, budget=2 * BUDGET), "what its trials run changed"),
+                       (extendable(tmp_path, "grow", 6, initial=4), "the first wave's seeds changed")):
+        ctx = context(other, tmp_path, resume=True)
+        ctx.extend = True
+        with pytest.raises(S.PlanChanged, match=why):
+            S.check_resumable(ctx, N.STAGE_THRESHOLD, S.threshold_plan(other, None))
+
+    ctx = context(extendable(tmp_path, "grow", 4), tmp_path, resume=True)
+    ctx.extend = True
+    asked: list[int] = []
+    outcome = S.run_threshold(ctx, None, lambda k: asked.append(k) or [1.0, 0.75])
+    assert outcome.failed == [] and asked == [1]  # wave 1 kept, wave 2 (0-based 1) added
+    stage = StudyState.load(ctx.storage, "grow").stages[N.STAGE_THRESHOLD]
+    assert stage.status == FINISHED and [w.status for w in stage.waves] == [FINISHED] * 2
+    assert stage.mlflow_run_id == first.mlflow_run_id and stage.fingerprint == fingerprint(plan) != first.fingerprint
+    client = MlflowClient(ctx.tracking_uri)
+    run = client.get_run(stage.mlflow_run_id)
+    import json
+
+    (entry,) = json.loads(run.data.tags[N.TAG_EXTENSIONS])
+    assert entry == {"after_wave": 1, "seeds": [2, 2, 4], "max_seeds": 4, "looks": 2, "fingerprint": fingerprint(plan)}
+    assert run.data.params[N.PARAM_LOOKS] == "1"  # the params keep the starting plan; the analysis takes the tag
+    settings = recorded_settings(client, "grow")
+    assert (settings.looks, settings.max_seeds) == (2, 4)
+    seeds = client.search_runs([ctx.experiment_id], f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}'")
+    assert sorted((r.data.tags[N.TAG_P], int(r.data.tags[N.TAG_SEED])) for r in seeds) == sorted(
+        [(p, s) for p in ("1", "0.75") for s in range(4)])
+    # The extended stage's state, mirrored to MLflow, is what a resume from MLflow alone recovers.
+    from study.stages.recovery import recorded_fingerprints
+
+    assert stage.fingerprint in recorded_fingerprints(run)

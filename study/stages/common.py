@@ -59,6 +59,8 @@ class Context:
     command: Callable[[Any, str | None], str] | None = None
     """The standalone command of one seed's config."""
     report_dir: Path = Path("reports")
+    extend: bool = False
+    """``--extend``: a resumed threshold stage may take a grown seed plan (:func:`extension_problem`)."""
 
     @property
     def folder(self) -> str:
@@ -108,20 +110,55 @@ def trial_cell(config: Mapping[str, Any]) -> str:
     return cell_name(config.get("cell") or {"subsample_fraction": config.get("subsample_fraction", 1.0)})
 
 
+EXTENDABLE_KEYS: tuple[str, ...] = ("seeds", "budget", "settle")
+"""Keys of the threshold plan that ``--extend`` may change: how many seeds the waves may add (and where),
+never what a trial runs."""
+
+
+def extension_problem(old: Mapping[str, Any], new: Mapping[str, Any]) -> str | None:
+    """Why the threshold plan ``new`` is not an extension of ``old`` (None: it is): everything a trial runs
+    (configs, grid, arms, settings, budget per seed, seeds per trial) must be the same, the first wave and a
+    fixed seed list too; the seed maximum may only grow."""
+    from study.state import plan_diff
+
+    def kept(plan: Mapping[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in plan.items() if k not in EXTENDABLE_KEYS}
+
+    if kept(old) != kept(new):
+        return "what its trials run changed: " + "; ".join(plan_diff(kept(old), kept(new)))
+    (i0, _, m0, f0), (i1, _, m1, f1) = old.get("seeds", [0, 0, 0, []]), new.get("seeds", [0, 0, 0, []])
+    if f0 or f1:
+        return "a fixed seed list cannot be extended (give waves: seeds {initial, step, max})"
+    if i1 != i0:
+        return f"the first wave's seeds changed ({i0} -> {i1}); an extension keeps the waves that ran"
+    if m1 < m0:
+        return f"the seed maximum went down ({m0} -> {m1}); an extension only adds seeds"
+    return None
+
+
 def check_resumable(ctx: Context, stage: str, plan: dict[str, Any]) -> None:
-    """Raise PlanChanged when --resume meets a stage that started with another plan."""
+    """Raise PlanChanged when --resume meets a stage that started with another plan (with --extend: a
+    threshold plan that is not an extension of it)."""
     from study.state import plan_diff
 
     previous = ctx.state.stages.get(stage)
     if not ctx.resume or previous is None or previous.fingerprint == fingerprint(plan):
         return
+    problem = extension_problem(previous.plan, plan) if stage == N.STAGE_THRESHOLD else "not a threshold stage"
+    if ctx.extend and problem is None:
+        return
     lines = "\n  ".join(plan_diff(previous.plan, plan))
+    if ctx.extend:
+        raise PlanChanged(f"the {stage} stage of study '{ctx.spec.name}' cannot be extended ({problem}); what "
+                          f"changed:\n  {lines}")
+    hint = ("\nOnly the seed plan changed: add --extend to keep every wave that ran and add the new plan's "
+            "waves." if problem is None else "")
     raise PlanChanged(
         f"the {stage} stage of study '{ctx.spec.name}' started with another plan (fingerprint "
         f"{previous.fingerprint}, now {fingerprint(plan)}); what changed:\n  {lines}\n"
         f"--resume continues only the study as it was planned. To run the changed study, start it "
         f"under a new name (--name NEW_NAME), or run without --resume to start the {stage} stage afresh "
-        "(the old runs stay in MLflow).")
+        f"(the old runs stay in MLflow).{hint}")
 
 
 # -- one Tune run ---------------------------------------------------------------------------------------
@@ -228,6 +265,8 @@ def _stage_run(ctx: Context, stage: str, plan: dict[str, Any], params: Mapping[s
     previous = ctx.state.stages.get(stage)
     if ctx.resume and previous is not None:
         reopen_run(client, previous.mlflow_run_id)
+        if previous.fingerprint != fingerprint(plan):  # an extension (check_resumable let it through)
+            record_extension(client, previous, plan)
         # The state says what MLflow says: RUNNING, so an interrupt or an error from here on ends the
         # MLflow run (run.py ends the stage runs whose state is RUNNING).
         previous.status = RUNNING
@@ -246,6 +285,24 @@ def _stage_run(ctx: Context, stage: str, plan: dict[str, Any], params: Mapping[s
     ctx.state.stages[stage] = state
     ctx.save_state()
     return state
+
+
+def record_extension(client: Any, state: StageState, plan: dict[str, Any]) -> None:
+    """Take an extended seed plan into the stage's state and its MLflow stage run (tag
+    ``names.TAG_EXTENSIONS``: the params keep the starting plan, the analysis reads the last entry)."""
+    import json
+
+    from study.spec import SeedPlan
+
+    initial, step, most = plan["seeds"][:3]
+    looks = SeedPlan(initial, step, most).looks
+    entries = json.loads(client.get_run(state.mlflow_run_id).data.tags.get(N.TAG_EXTENSIONS) or "[]")
+    entries.append({"after_wave": len(state.waves), "seeds": [initial, step, most], "max_seeds": most,
+                    "looks": looks, "fingerprint": fingerprint(plan)})
+    client.set_tag(state.mlflow_run_id, N.TAG_EXTENSIONS, json.dumps(entries))
+    print(f"[threshold] extended after {len(state.waves)} wave(s): seeds up to {most} per p ({looks} looks); "
+          "the waves that ran are kept")
+    state.plan, state.fingerprint = plan, fingerprint(plan)
 
 
 def _new_wave(ctx: Context, stage: str, run: StageState, trials: list[dict[str, Any]]) -> Wave:

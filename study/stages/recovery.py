@@ -54,7 +54,7 @@ def recover_state(ctx: Context) -> list[str]:
             notes.append(f"the {stage} stage run {run.info.run_id} holds no study state (written by an older "
                          "version): the stage starts afresh")
             continue
-        if data.get("fingerprint") != run.data.params.get("fingerprint"):
+        if data.get("fingerprint") not in recorded_fingerprints(run):
             notes.append(f"the {stage} stage run {run.info.run_id}'s recorded state does not match its fingerprint "
                          "param: the stage starts afresh")
             continue
@@ -72,6 +72,15 @@ def recover_state(ctx: Context) -> list[str]:
         notes.append(f"{stage}: stage run {run.info.run_id} ({state.status}, {done} of {len(waves)} Tune run(s) "
                      "finished) recovered from MLflow")
     return notes
+
+
+def recorded_fingerprints(run: Any) -> set[str | None]:
+    """The plans a stage run ran under: its fingerprint param and those of its seed-plan extensions."""
+    try:
+        extended = {e.get("fingerprint") for e in json.loads(run.data.tags.get(N.TAG_EXTENSIONS) or "[]")}
+    except (ValueError, AttributeError):
+        extended = set()
+    return {run.data.params.get("fingerprint"), *extended}
 
 
 def seed_run_complete(client: Any, run: Any) -> bool:
