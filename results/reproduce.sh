@@ -7,6 +7,9 @@
 #   nice -n 19 results/reproduce.sh [ENV ...]          # default: all five, cheapest first
 #   python -m study.results collect ENV                 # then: archive, report and record into results/ENV
 #
+#   EXTEND=1 nice -n 19 results/reproduce.sh ENV       # a complete study whose search_spaces/ENV.py now plans
+#                                                       # more seeds: imported and continued with --extend
+#
 # A study that finished writes $WORK/ENV/DONE and is skipped next time. Nothing here runs in CI.
 set -u
 cd "$(dirname "$0")/.."
@@ -25,13 +28,14 @@ for env in "${ENVS[@]}"; do
   # that is complete is skipped; an unfinished one is imported and resumed from its MLflow record alone,
   # with the logs of its earlier sessions.
   if [ ! -e "$dir/mlflow.db" ] && [ -f "results/$env/archive/manifest.json" ]; then
-    if "$PY" -c "import json, sys; sys.exit(0 if json.load(open('results/$env/record.json'))['complete'] else 1)"; then
+    if [ -z "${EXTEND:-}" ] && "$PY" -c "import json, sys; sys.exit(0 if json.load(open('results/$env/record.json'))['complete'] else 1)"; then
       echo "$env: complete in results/$env"; touch "$dir/DONE"; continue
     fi
     "$PY" -m records.archive import "results/$env/archive" --tracking-uri "sqlite:///$dir/mlflow.db" || exit 1
     cp results/"$env"/run/* "$dir"/ 2>/dev/null
     resume=(--resume)
   fi
+  [ -n "${EXTEND:-}" ] && [ ${#resume[@]} -gt 0 ] && resume=(--extend)
   if [ ${#resume[@]} -eq 0 ]; then  # the estimate the record compares the real times with
     { echo "measured $(date -u +%FT%TZ), load $(cut -d' ' -f1-3 /proc/loadavg)"
       RAY_AUTH_MODE=disabled "$PY" -m study.run "search_spaces/$env.py" --dry-run 2>&1 | grep -v "settotalmass\|^$"
