@@ -329,9 +329,11 @@ def render_markdown(
     experiment: str, analysis: ThresholdAnalysis, figures: Mapping[str, tuple[Path, Path]], out_dir: Path,
     loaded: LoadedRuns, mechanisms: Mapping[str, Mechanism] | None = None,
     doses: Mapping[str, EnvDose] | None = None, dose_figures: Mapping[str, Path] | None = None,
+    budget_stop: str | None = None,
 ) -> str:
     """report.md text; figures: env_id -> (curves PNG, grid PNG), embedded relative to out_dir; doses:
-    env_id -> its dose-response answer (:mod:`analysis.dose`), with its figure."""
+    env_id -> its dose-response answer (:mod:`analysis.dose`), with its figure; budget_stop: why the
+    stage stopped adding waves at its budget (the stage run's ``names.TAG_BUDGET``), if it did."""
     if mechanisms is None:
         mechanisms = env_mechanisms(analysis, loaded)
     lines = [f"# Threshold report: {experiment}", "",
@@ -373,6 +375,8 @@ def render_markdown(
                                         " look equivalent below the stop" if env.non_monotone else "none"),
                   "- open p (more seeds can change p*): " + (", ".join(f"{p:g}" for p in opened) or "none"),
                   *open_lines(env),
+                  *([f"- budget: {budget_stop} (the threshold stage's budget stopped the waves)"]
+                    if budget_stop else []),
                   "- diverged seeds: " + (", ".join(f"p={d.p:g} seed {d.seed} (at {d.last_env_steps:g})"
                                                     for d in env.diverged) or "none"),
                   "", f"![curves]({curves.relative_to(out_dir).as_posix()})", "",
@@ -464,9 +468,12 @@ def write_files(
                     for env_id, env in analysis.envs.items()}
     report_path = out_dir / "report.md"
     mechanisms = env_mechanisms(analysis, loaded)
+    budget_stop = stage.tags.get(names.TAG_BUDGET) if stage is not None else None
     report_path.write_text(render_markdown(source.name, analysis, figures, out_dir, loaded, mechanisms,
-                                           doses, dose_figures))
+                                           doses, dose_figures, budget_stop))
     summary = analysis_summary(analysis, source.name)
+    if budget_stop:
+        summary["budget_stop"] = budget_stop
     for env_id, mech in mechanisms.items():
         summary["envs"][env_id]["mechanism"] = mech.to_dict()
     for env_id, env in analysis.envs.items():

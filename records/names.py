@@ -69,6 +69,8 @@ PARAM_MAX_SEEDS = "analysis.max_seeds"
 
 TAG_P_STAR = "p_star"
 """Tag and metric of p* on the analysis run (``p_star_<env>`` when the study has several envs)."""
+TAG_BUDGET = "budget_stop"
+"""On the threshold stage run: why the stage stopped adding waves at its budget (``threshold.budget``)."""
 ANALYSIS_RUN_NAME = "analysis"
 
 TAG_PARENT = "mlflow.parentRunId"  # MLflow's own tag for nested runs

@@ -58,19 +58,27 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default: ./ray_results)")
     parser.add_argument("--dry-run", action="store_true",
                         help="print the plan and a wall-time estimate from a rate measured here in seconds; no Ray")
+    parser.add_argument("--plan-from", type=Path, metavar="PATH", default=None,
+                        help="with --dry-run: the power plan's figures from this summary.json folder "
+                             "(results/hopper) or study archive (results/hopper/archive); default: the study's "
+                             "own runs, else the committed study of its environment")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted study")
     overrides = parser.add_argument_group("overrides of the study file (checked like its keys)")
     overrides.add_argument("--name", help="the study's name (MLflow experiment, storage folder)")
     overrides.add_argument("--num-samples", type=int, metavar="N", help="tune.num_samples")
     overrides.add_argument("--budget-steps", type=int, metavar="N", help="budget_steps of every stage run")
     overrides.add_argument("--seeds", type=int, nargs="+", metavar="S", help="threshold.seeds as a fixed list")
+    overrides.add_argument("--threshold-budget", metavar="B",
+                           help="threshold.budget, the cap on the whole threshold stage: env steps (1.2e8, "
+                                "120M) or hours at its measured rate (3h); a resume may change it")
     overrides.add_argument("--p-grid", type=float, nargs="+", metavar="P", help="threshold.p_grid")
     overrides.add_argument("--seeds-per-trial", type=int, metavar="S", help="seeds a trial trains together")
     overrides.add_argument("--max-concurrent", type=int, metavar="N", help="trials at once (0: as many as fit)")
     return parser
 
 
-OVERRIDE_OPTIONS = ("name", "num_samples", "budget_steps", "seeds", "p_grid", "seeds_per_trial", "max_concurrent")
+OVERRIDE_OPTIONS = ("name", "num_samples", "budget_steps", "seeds", "p_grid", "seeds_per_trial", "max_concurrent",
+                    "threshold_budget")
 DEFINING_OPTIONS = ("smoke", "name", "num_samples", "budget_steps", "seeds", "p_grid", "seeds_per_trial")
 """The options that change which study runs (with the file): a ``--resume`` must give the same ones."""
 STARTED_FILE = "started.json"
@@ -228,8 +236,16 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
                  report_note(th.budget_steps)]
         if th.seeds.looks > 1:
             notes.append(f"first wave {first} seed runs; at most {th.max_seed_runs} if every p stays open")
-        plans.append(StagePlan("threshold", trials, first, th.budget_steps, th.max_seed_runs * th.budget_steps,
-                               notes))
+        if th.budget is not None:
+            from study.spec import first_wave_steps
+
+            notes.append(f"budget: {th.budget.describe()} for the whole stage (the first wave "
+                         f"{steps_text(first_wave_steps(th, spec.rollout_steps()))}); no wave starts that would "
+                         "pass it")
+        most = th.max_seed_runs * th.budget_steps
+        if th.budget is not None and th.budget.env_steps is not None:
+            most = min(most, int(th.budget.env_steps))  # no wave starts that would pass the budget
+        plans.append(StagePlan("threshold", trials, first, th.budget_steps, most, notes))
     return plans
 
 
@@ -327,10 +343,12 @@ def rate_model(spec: StudySpec) -> tuple[RateModel, float, dict[str, Any]]:
     return RateModel(base, 1.0 / rate - slope * here, slope), rate, costliest
 
 
-def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> None:
+def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> float:
     """Wall-time estimate per stage from short measured rates: the tune stage's configurations each at
     their own modelled rate (:class:`RateModel`), the threshold stage at the base settings and, when the
-    tune stage can choose another width or epochs, at its costliest configuration as the upper end."""
+    tune stage can choose another width or epochs, at its costliest configuration as the upper end.
+    Returns the threshold stage's estimated env steps per second on the machine (the power plan's rate
+    when it has no measured one)."""
     from study.progress import duration_text
 
     model, rate, costliest = rate_model(spec)
@@ -369,6 +387,21 @@ def print_estimate(spec: StudySpec, plans: list[StagePlan], num_cpus: int) -> No
     else:
         print(f"    whole study: about {duration_text(total)}, plus Ray start-up and Tune's overhead (a few %)")
     print_correction(plans, model, slots, configurations, name=spec.name)
+    return slots / model.seconds_per_step()
+
+
+def print_power_plan(spec: StudySpec, plan_from: Path | None, tracking_uri: str, rate: float | None) -> None:
+    """The dry run's power plan (study.power_plan); raises SpecError for a --plan-from without figures."""
+    from study.power_plan import plan_lines, plan_source
+
+    source = plan_source(spec, plan_from, tracking_uri)
+    if source is None:
+        print("  power plan: no figures yet (no runs of this study, no committed study of "
+              f"{spec.env_id}); --plan-from names a summary.json folder or an archive")
+        return
+    where = f"the dry run's estimate, {rate:,.0f} env steps/s on this machine" if rate else ""
+    for line in plan_lines(spec, source, rate, where):
+        print(f"  {line}")
 
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -512,6 +545,8 @@ def main(argv: list[str] | None = None) -> int:
         check_env(spec.env_id, spec.env_kwargs, spec.env_module)
     except (SpecError, PreflightError) as exc:
         return error(str(exc))
+    if args.plan_from is not None and not args.dry_run:
+        return error(f"--plan-from {args.plan_from}: allowed only with --dry-run (it prices the plan before a run)")
     if args.smoke:
         spec = smoke_variant(spec)
     if args.stage and args.stage not in spec.stages:
@@ -525,7 +560,14 @@ def main(argv: list[str] | None = None) -> int:
         if address:
             print(f"  (cluster at {address}: its size is not queried in a dry run; the estimate assumes "
                   f"{num_cpus} CPUs, set --num-cpus to the cluster's)")
-        print_estimate(spec, plans, num_cpus)
+        rate = print_estimate(spec, plans, num_cpus)
+        if "threshold" in stages and spec.threshold is not None and not args.smoke:
+            from records.store import resolve_tracking_uri
+
+            try:
+                print_power_plan(spec, args.plan_from, resolve_tracking_uri(args.tracking_uri), rate)
+            except SpecError as exc:
+                return error(str(exc))
         return 0
 
     from records.store import resolve_tracking_uri

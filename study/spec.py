@@ -34,12 +34,15 @@ preset and the defaults below. Every key::
             "arm_p_grid": [0.75, 0.5],         # the p < 1 of p_grid where the controls run (default: every one)
             "margins": {"eval_return": 0.1},   # overrides of the declared margins (analysis.margins)
             "kl_estimate": "kl_after",         # the KL the kl criteria judge: kl_after (default) | kl
+            "budget": {"env_steps": 1.2e8},    # cap on the whole stage (default: none): env_steps and/or
+                                               # hours (at the stage's measured rate); no wave starts that
+                                               # would pass it
         },
     }
 
 Domains: ``choice`` (list), ``uniform`` / ``loguniform`` ([low, high]), ``int`` ([low, high], inclusive).
 Every key is checked against the config names; a misspelling names the closest valid key. Command-line
-overrides (``--budget-steps`` and friends) are applied to this dict before it is checked, so they get the
+overrides (``--budget-steps``, ``--threshold-budget`` and friends) are applied to this dict before it is checked, so they get the
 same checks and messages, naming the option instead of the file.
 
 Threshold settings: ``baseline``: every p runs the p = 1 baseline's settings (the preset's p = 1 column,
@@ -198,6 +201,24 @@ class SeedPlan:
 
 
 @dataclass(frozen=True)
+class StageBudget:
+    """A cap on the whole threshold stage: the stage adds no wave whose price would pass it
+    (``study.stages.threshold.budget_stop``). Not part of the stage's plan fingerprint: it decides only
+    whether another wave starts, never what a trial runs, so a ``--resume`` may raise or lower it."""
+
+    env_steps: float | None = None
+    """Env steps of every seed run of the stage, control arms included (None: no cap in env steps)."""
+    hours: float | None = None
+    """Wall-clock hours of the stage's waves, converted to env steps at the rate its waves so far ran
+    at (None: no cap in hours)."""
+
+    def describe(self) -> str:
+        parts = ([f"{steps_text(self.env_steps)} env steps"] if self.env_steps is not None else []) + (
+            [f"{self.hours:g} h"] if self.hours is not None else [])
+        return " and ".join(parts)
+
+
+@dataclass(frozen=True)
 class ThresholdStageSpec:
     """The threshold stage: every p of the grid times every seed, full budget, no early stopping."""
 
@@ -217,6 +238,8 @@ class ThresholdStageSpec:
     """The logged KL the kl criteria judge (analysis.model.KL_ESTIMATES)."""
     arm_p_grid: tuple[float, ...] | None = None
     """The p < 1 where the controls run; None: every p < 1 of p_grid."""
+    budget: StageBudget | None = None
+    """The cap on the whole stage (None: only the seeds plan's ``max`` limits it)."""
 
     @property
     def control_ps(self) -> tuple[float, ...]:
@@ -322,6 +345,7 @@ OVERRIDES: dict[str, tuple[str, ...]] = {
     "num_samples": ("tune", "num_samples"),
     "p_grid": ("threshold", "p_grid"),
     "seeds": ("threshold", "seeds"),
+    "threshold_budget": ("threshold", "budget"),
 }
 """Command-line option (``--num-samples`` etc.) -> where it goes in the STUDY dict. ``budget_steps`` goes
 to every stage the run includes."""
@@ -345,6 +369,8 @@ def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any],
         if value is None:
             continue
         flag = "--" + option.replace("_", "-")
+        if option == "threshold_budget" and isinstance(value, str):
+            value = parse_budget_option(value)
         if option == "budget_steps":
             targets = [(stage, "budget_steps") for stage in ("tune", "threshold")
                        if stage in out and (stages is None or stage in stages)]
@@ -362,6 +388,29 @@ def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any],
                 where[path[-1]] = value
                 sources[".".join(path)] = flag
     return out, sources
+
+
+BUDGET_SUFFIXES = {"k": 1e3, "M": 1e6, "G": 1e9}
+
+
+def parse_budget_option(text: str) -> dict[str, float]:
+    """``--threshold-budget``'s value as the file's ``budget`` dict: env steps (``1.2e8``, ``120M``,
+    ``500k``) or hours (``3h``). Raises SpecError naming the value and the forms allowed."""
+    raw = text.strip()
+    try:
+        if raw.endswith("h"):
+            value = float(raw[:-1])
+            if math.isfinite(value) and value > 0:
+                return {"hours": value}
+        else:
+            factor = BUDGET_SUFFIXES.get(raw[-1:], 1.0)
+            value = float(raw[:-1] if raw[-1:] in BUDGET_SUFFIXES else raw) * factor
+            if math.isfinite(value) and value > 0:
+                return {"env_steps": value}
+    except ValueError:
+        pass
+    raise SpecError(f"--threshold-budget: {text!r} is not allowed: env steps of the whole threshold stage "
+                    "(a number > 0: 1.2e8, 120M, 500k) or hours (a number > 0 followed by h: 3h)")
 
 
 # -- reading the file -------------------------------------------------------------------------------------
@@ -482,6 +531,39 @@ def _seed_plan(th: _Reader, seeds_per_trial: int) -> SeedPlan:
     return SeedPlan(initial=initial, step=step, max=most)
 
 
+def first_wave_steps(th: ThresholdStageSpec, rollout: int) -> int:
+    """Env steps of the threshold stage's first wave: every cell of the grid x its seeds x the per-seed
+    budget in whole rollouts (what a trial trains)."""
+    return len(th.cells(th.p_grid)) * len(th.seeds.wave(0)) * math.ceil(th.budget_steps / rollout) * rollout
+
+
+def _stage_budget(th: _Reader, stage: ThresholdStageSpec, rollout: int) -> StageBudget | None:
+    """The threshold stage's ``budget``: {"env_steps": N} and/or {"hours": H}; the env steps must cover the
+    first wave (every p, the controls, the first seeds), which always runs."""
+    if "budget" not in th.data:
+        return None
+    raw = th.data["budget"]
+    form = "{'env_steps': N} and/or {'hours': H}"
+    if not isinstance(raw, dict) or not raw:
+        th.fail(f"budget={raw!r} is not allowed: {form} (the cap on the whole threshold stage)", "budget")
+    reader = _Reader(th.path, "threshold.budget", raw, ("env_steps", "hours"), th.sources)
+    if "threshold.budget" in th.sources:  # an override's values are the option's, not the file's
+        reader.sources.update({f"threshold.budget.{k}": th.sources["threshold.budget"] for k in raw})
+
+    def positive(v: Any) -> bool:
+        return math.isfinite(v) and v > 0
+
+    steps = reader.get("env_steps", (int, float), None, check=positive, rule="a number of env steps > 0")
+    hours = reader.get("hours", (int, float), None, check=positive, rule="a number of hours > 0")
+    first = first_wave_steps(stage, rollout)
+    if steps is not None and steps < first:
+        reader.fail(f"env_steps={steps:g} is not allowed: at least the first wave's {steps_text(first)} "
+                    f"({first} env steps: {len(stage.cells(stage.p_grid))} cells x {len(stage.seeds.wave(0))} "
+                    f"seeds x {steps_text(math.ceil(stage.budget_steps / rollout) * rollout)}), which always runs",
+                    "env_steps")
+    return StageBudget(None if steps is None else float(steps), None if hours is None else float(hours))
+
+
 def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None) -> StudySpec:
     """Validate a STUDY dict (see the module docstring); ``sources``: keys set by command-line options."""
     top = _Reader(path, "", data, ("name", "env_id", "preset", "base", "cpus_per_trial", "seeds_per_trial",
@@ -521,7 +603,8 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
     threshold_spec = None
     if "threshold" in data:
         th = _Reader(path, "threshold", data["threshold"], ("p_grid", "seeds", "budget_steps", "settings",
-                                                             "margins", "arms", "arm_p_grid", "kl_estimate"), sources)
+                                                             "margins", "arms", "arm_p_grid", "kl_estimate",
+                                                             "budget"), sources)
         grid = th.get("p_grid", (list, tuple), list(DEFAULT_P_GRID), check=lambda v: len(v) > 0,
                       rule="a non-empty list of p")
         for p in grid:
@@ -566,6 +649,7 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
                              rule=f"one of {', '.join(KL_ESTIMATES)}")
         threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, margins, tuple(arms),
                                             kl_estimate, arm_grid)
+        threshold_spec = dataclasses.replace(threshold_spec, budget=_stage_budget(th, threshold_spec, rollout))
 
     tune_spec = None
     if "tune" in data:

@@ -41,7 +41,19 @@ def test_file_loads_and_plans(path: Path) -> None:
     config = spec.base_config()
     assert config.gradient_diagnostics and config.gradient_diagnostics_every == 4
     assert spec.threshold.p_grid == (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
-    assert spec.threshold.seeds.looks == 4 and spec.threshold.settings == "baseline"
+    assert spec.threshold.settings == "baseline"
+    seeds = spec.threshold.seeds
+    assert (seeds.initial, seeds.step) == (5, 5) and seeds.max > 20 and seeds.looks == 1 + (seeds.max - 5) // 5
+    # A budget on the whole stage, stated in the file: at least the committed study's threshold env steps
+    # (its extension fits it) and at most twice them; the max leaves the budget, not the count, to stop it.
+    import json
+
+    committed = next(s["env_steps"] for s in json.loads((ROOT / "results" / path.stem / "record.json")
+                                                          .read_text())["stages"] if s["stage"] == "threshold")
+    budget = spec.threshold.budget.env_steps
+    assert committed < budget <= 2 * committed and "budget" in (spec.path.read_text().split('"""')[1])
+    per_seed = committed / 90  # the committed studies: 90 seed runs each
+    assert (seeds.max - 5) * 3 * per_seed > budget - committed  # p = 0.75 with its controls to max: past it
     # Budgets come from the preset: the threshold stage its whole budget, a tune trial half of it.
     assert spec.threshold.budget_steps == spec.base_config().total_steps == 2 * spec.tune.budget_steps
     smoke = smoke_variant(spec)
@@ -85,6 +97,17 @@ def variant(space: str = '"subsample_fraction": {"choice": [1.0, 0.75]}', grid: 
      "tune: unknown key 'num_sampels'; did you mean 'num_samples'"),
     ("STUDY = {'name': 'x', 'env_id': 'CartPole-v1'}", "has neither a 'tune' nor a 'threshold' stage"),
     ("X = 1", "defines no STUDY dict"),
+    (variant().replace('"budget_steps": 2800}', '"budget_steps": 2800, "budget": {"env_steps": 0}}'),
+     r"threshold.budget: env_steps=0 is not allowed: a number of env steps > 0"),
+    (variant().replace('"budget_steps": 2800}', '"budget_steps": 2800, "budget": {"hours": -1}}'),
+     r"threshold.budget: hours=-1 is not allowed: a number of hours > 0"),
+    (variant().replace('"budget_steps": 2800}', '"budget_steps": 2800, "budget": {"env_step": 1e6}}'),
+     r"threshold.budget: unknown key 'env_step'; did you mean 'env_steps'"),
+    (variant().replace('"budget_steps": 2800}', '"budget_steps": 2800, "budget": 1e6}'),
+     r"budget=1000000.0 is not allowed: \{'env_steps': N\} and/or \{'hours': H\}"),
+    # The first wave always runs: 2 p x 2 seeds x 2800 env steps = 11200.
+    (variant().replace('"budget_steps": 2800}', '"budget_steps": 2800, "budget": {"env_steps": 11199}}'),
+     r"env_steps=11199 is not allowed: at least the first wave's 11.2k \(11200 env steps: 2 cells x 2 seeds"),
     (GOOD.replace('"name": "demo",', '"name": "demo", "report_every_steps": -5,').replace(
         "SPACE", '"d_model": {"choice": [64]}').replace("GRID", "[1.0]"),
      r"report_every_steps=-5 is not allowed: an integer >= 0 \(env steps per Tune report; 0: every update\)"),
@@ -120,7 +143,9 @@ def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> No
     result = run_study(str(ROOT / "search_spaces" / "hopper.py"), "--dry-run", cwd=tmp_path, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "stage tune: 12 trials (60 seed runs) x up to 600k env steps = at most 36M env steps" in result.stdout
-    assert "stage threshold: 12 trials (60 seed runs) x up to 1.2M env steps = at most 288M env steps" in result.stdout
+    # At most the stage's budget (180M in the file), not every wave of every p (12 cells x 30 seeds x 1.2M).
+    assert "stage threshold: 12 trials (60 seed runs) x up to 1.2M env steps = at most 180M env steps" in result.stdout
+    assert "budget: 180M env steps for the whole stage (the first wave 72M); no wave starts that would pass it" in result.stdout
     assert "with the steps_matched and resampled control(s) at p = 0.75, 0.5" in result.stdout
     assert "rough estimate: one trial of 5 seed(s) trains Hopper-v5 at" in result.stdout
     assert "whole study: about" in result.stdout
@@ -130,6 +155,12 @@ def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> No
     assert "rate model: seconds per env step = " in result.stdout
     # Hopper's base (the paper's 10 epochs, d_model 128) is its space's costliest: no longer threshold stage.
     assert "costliest configuration" not in result.stdout
+    # The power plan from the committed Hopper-v5 study, priced at its measured rate.
+    assert "power plan from the committed study " in result.stdout
+    assert "rate: 8,961 env steps/s, measured over the threshold stage of " in result.stdout
+    assert "-> 20 seeds per side: 45 seed runs (3 cell(s) at p = 0.75), 54M env steps, 1.7 h here" in result.stdout
+    assert "the paper's p = 0.75 alone: 45 seed runs, 54M env steps, 1.7 h here (within the budget)" in result.stdout
+    assert "the budget 180M env steps does not cover it: 324M env steps would (10 h here)" in result.stdout
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
 
 

@@ -13,11 +13,11 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from records import names as N
-from study.spec import StudySpec
+from study.spec import StudySpec, ThresholdStageSpec, steps_text
 from study.stages.common import (Context, StageOutcome, _fit, _finish, _new_wave, _print_failures, _seed_summary,
                                  _stage_run, cell_name, check_resumable, failed_trials, seed_groups, trial_cell)
 from study.stages.recovery import _rerun_recovered_wave
-from study.state import FAILED, FINISHED
+from study.state import FAILED, FINISHED, StageState, Wave
 from trainables.trial_config import resolve_config
 
 
@@ -92,6 +92,64 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
     return sorted(opened, reverse=True)
 
 
+def trained_steps(budget_steps: int, rollout_steps: int) -> int:
+    """Env steps one seed run trains: the per-seed budget in whole rollouts."""
+    return math.ceil(budget_steps / rollout_steps) * rollout_steps
+
+
+def wave_price(th: ThresholdStageSpec, ps: Sequence[float], seeds: int, rollout_steps: int) -> int:
+    """Env steps of a wave: its cells (every p, and the controls at those of them in control_ps) x its
+    seeds x the per-seed budget (whole rollouts)."""
+    return len(th.cells(list(ps))) * seeds * trained_steps(th.budget_steps, rollout_steps)
+
+
+def waves_spent(th: ThresholdStageSpec, waves: Sequence[Wave], rollout_steps: int) -> tuple[int, float | None]:
+    """(env steps, wall seconds) of the stage's waves so far, priced as :func:`wave_price`; the seconds
+    None when a wave has no measured wall time (its summary lacks ``wall_time_s``)."""
+    steps, seconds = 0, 0.0
+    for wave in waves:
+        ps = sorted({t["p"] for t in wave.trials}, reverse=True)
+        seeds = len({s for t in wave.trials for s in t["seeds"]})
+        steps += wave_price(th, ps, seeds, rollout_steps)
+        wall = wave.summary.get("wall_time_s")
+        seconds = None if seconds is None or wall is None else seconds + float(wall)
+    return steps, seconds
+
+
+def budget_stop(th: ThresholdStageSpec, waves: Sequence[Wave], ps: Sequence[float], seeds: int,
+                rollout_steps: int, k: int) -> str | None:
+    """The console line that stops the stage when wave ``k`` (0-based) of ``ps`` x ``seeds`` would pass
+    the stage's budget (``threshold.budget``); None when it fits (or there is no budget).
+
+    The env steps cap compares the stage's priced env steps so far plus this wave's with the budget; the
+    hours cap converts the hours left to env steps at the rate the waves so far ran at (their priced env
+    steps over their wall time): without a measured wave there is no rate yet, and the wave runs."""
+    budget = th.budget
+    if budget is None:
+        return None
+    price = wave_price(th, ps, seeds, rollout_steps)
+    spent, seconds = waves_spent(th, waves, rollout_steps)
+    head = f"[threshold] wave {k + 1} would take {steps_text(price)} env steps"
+    if budget.env_steps is not None and spent + price > budget.env_steps:
+        left = max(0.0, budget.env_steps - spent)
+        return f"{head}; {steps_text(left)} left of the {steps_text(budget.env_steps)} budget: no more waves"
+    if budget.hours is not None and seconds:
+        rate = spent / seconds
+        left_s = max(0.0, budget.hours * 3600 - seconds)
+        if price / rate > left_s:
+            return (f"{head} ({price / rate / 3600:.2g} h at the stage's measured {rate:,.0f} env steps/s); "
+                    f"{left_s / 3600:.2g} h left of the {budget.hours:g} h budget: no more waves")
+    return None
+
+
+def record_budget(ctx: Context, run: StageState, text: str) -> None:
+    """The budget's outcome on the threshold stage run in MLflow (tag ``names.TAG_BUDGET``), where the
+    report reads it."""
+    from mlflow.tracking import MlflowClient
+
+    MlflowClient(ctx.tracking_uri).set_tag(run.mlflow_run_id, N.TAG_BUDGET, text)
+
+
 def settings_line(spec: StudySpec, used: dict[str, Any]) -> str:
     """"[threshold] settings: ..." naming where the settings come from: the tune stage's choice, else the
     preset, or (``"preset": None``) the PPOConfig defaults with the file's base."""
@@ -134,6 +192,7 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
         "p_grid": list(th.p_grid), "seeds": th.seeds.describe(), "budget_steps": th.budget_steps,
         "settings": th.settings, "arms": list(th.arms), "arm_p_grid": list(th.control_ps),
         "seeds_per_trial": spec.seeds_per_trial,
+        **({"budget": th.budget.describe()} if th.budget is not None else {}),
         **AnalysisSettings(th.margins, looks=th.seeds.looks, kl_estimate=th.kl_estimate,
                            max_seeds=th.seeds.max).to_params()})
     started = time.monotonic()
@@ -158,6 +217,11 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
                 print(f"[threshold] wave {k + 1}: no p left open; the answer is settled" if not ps else
                       f"[threshold] wave {k + 1}: no seeds left in the plan")
                 break
+            stop = budget_stop(th, run.waves, ps, len(seeds), spec.rollout_steps(), k)
+            if stop is not None:  # the next wave would pass the stage's budget
+                print(stop)
+                record_budget(ctx, run, stop.removeprefix("[threshold] "))
+                break
             groups = seed_groups(seeds, spec.seeds_per_trial)
             wave = _new_wave(ctx, N.STAGE_THRESHOLD, run, [{"p": p, "seeds": g} for p in ps for g in groups])
             if k:
@@ -175,13 +239,16 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
         def describe(trial: Any) -> str:
             return f"{trial_cell(trial.config)}, seeds {trial.config['seeds']}"
 
+        wave_started = time.monotonic()
         if wave.recovered:
             results = _rerun_recovered_wave(ctx, run, k, wave, ps, seeds, params, tune_config, describe)
         else:
             results = _fit(ctx, N.STAGE_THRESHOLD, run, wave, param_space, tune_config, th.budget_steps, trials,
                            len(cells) * len(seeds), ("subsample_fraction", "method"), describe)
         wave.failed = failed_trials(results)
-        wave.summary = _seed_summary(results)
+        # The wall time of this session's part of the wave: the hours budget's rate (budget_stop).
+        wave.summary = {**_seed_summary(results), "wall_time_s": time.monotonic() - wave_started
+                        + float(wave.summary.get("wall_time_s", 0.0))}
         # A wave with a trial that failed for good is not finished: --resume restores it (resume_errored).
         wave.status = FAILED if wave.failed else FINISHED
         ctx.save_state()
