@@ -1,6 +1,7 @@
 """The committed results of the default studies: what ``results/<env>/`` holds and the tables that sum them up.
 
     python -m study.results collect ENV [--work results-work] [--results results]
+    python -m study.results record ENV [--results results]
     python -m study.results table [--results results]
 
 ``collect`` turns the study that ``results/reproduce.sh`` ran for ENV (its MLflow store and log under
@@ -10,6 +11,10 @@ best_config.json, and record.json / record.md: the commands and git commits, the
 wave's wall time, env steps and seed runs, the seeds per p, the load average while it ran and the dry
 run's estimate beside the real times. A study still running or cut short is collected as far as it got
 (its record says so). Run it after each stage or wave, then commit.
+
+``record`` rebuilds results/ENV's record.json and record.md from that folder alone (after a change of
+what a record says). A record's ``answer_cost`` is what the threshold stage's env steps bought, wave by
+wave (:func:`answer_cost`).
 
 ``table`` writes the results table from every ``results/*/summary.json`` and ``record.json`` into
 ``results/README.md`` and its short form into the top of ``README.md``, between the markers
@@ -240,6 +245,9 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
     waves = next((st.get("waves") for st in stages if st["stage"] == N.STAGE_THRESHOLD), None)
     if dry and waves:
         dry["first_wave_at_chosen_s"] = first_wave_at_chosen(dry, source, waves[0])
+    threshold_stage = next((st for st in manifest["study"]["stages"] if st["stage"] == N.STAGE_THRESHOLD), None)
+    cost = (answer_cost(source, threshold_stage["waves"], [w["env_steps"] for w in waves])
+            if summary.get("envs") and threshold_stage and waves else None)
     record = {
         "experiment": manifest["experiment"]["name"],
         "env_id": next(iter(summary["envs"]), None) or ENVS.get(manifest["experiment"]["name"]),
@@ -252,6 +260,7 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
         "seeds_per_p": env.get("seeds", {}),
         "load_average": read_load(load) if load is not None else None,
         "dry_run": dry,
+        "answer_cost": cost,
         "archive": {"bytes": sum(p.stat().st_size for p in archive.rglob("*") if p.is_file()),
                     "metric_points": manifest["tables"]["metrics"]["rows"], "runs": manifest["tables"]["runs"]["rows"]},
     }
@@ -263,6 +272,76 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
     record["complete"] = bool(sessions) and sessions[-1]["exit"] == 0 and all(
         s["status"] == "finished" for s in stages)
     return record
+
+
+COST_P = 0.75
+"""The p whose decided criteria the cost of an answer counts (the paper's claim)."""
+
+
+def _located(low: float | None, high: float | None) -> dict[str, Any]:
+    """A located interval (low, high] of the threshold and its width; low None (nothing shown different)
+    counts as 0 (the threshold may lie anywhere below high), high None as not located."""
+    return {"interval": [low, high], "width": None if high is None else round(high - (low or 0.0), 6)}
+
+
+def answer_cost(source: Any, waves: Sequence[Mapping[str, Any]], steps: Sequence[float]) -> list[dict[str, Any]]:
+    """What the threshold stage's env steps bought, wave by wave: the runs of waves 1..k re-analysed with
+    the stage's recorded settings (the alpha spent at that look, as the stage spent it), and per wave the
+    cumulative env steps (``steps``: each wave's own), the located interval and its width model-free
+    ((p_different, p*], the pairwise walk) and model-based ((the largest p a metric's fit shows different,
+    p_model], analysis.dose), and the criteria decided (equivalent or different) at p = 0.75 out of those
+    judged there, pairwise and by the model. ``waves``: the archive manifest's waves ({"trials": [{"p",
+    "seeds"}]})."""
+    import warnings as _warnings
+
+    from analysis import analyse
+    from analysis.dose import at_dose, env_dose
+    from analysis.loader import load_runs, source_settings
+    from analysis.margins import env_facts
+    from analysis.report import SPENDING
+    from trainables.ppo.metrics import STABILITY_METRICS
+
+    decided = (Verdict.EQUIVALENT, Verdict.DIFFERENT)
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore")  # the report lists what the analysis warns about
+        loaded = load_runs(source)
+        settings = source_settings(source)
+    cells: set[tuple[float, int]] = set()
+    out: list[dict[str, Any]] = []
+    spent = 0.0
+    for k, wave in enumerate(waves):
+        cells |= {(float(t["p"]), int(s)) for t in wave.get("trials") or [] for s in t["seeds"]}
+        spent += steps[k] if k < len(steps) else 0.0
+        runs = {key: run for key, run in loaded.runs.items() if (key.p, key.seed) in cells}
+        entry: dict[str, Any] = {"wave": k + 1, "env_steps": spent}
+        try:
+            with _warnings.catch_warnings():
+                _warnings.simplefilter("ignore")
+                envs = sorted({key.env_id for key in runs})
+                analysis = analyse(runs, {e: env_facts(e) for e in envs}, settings.margins, settings.alpha,
+                                   settings.looks, kl_estimate=settings.kl_estimate, max_seeds=settings.max_seeds,
+                                   spending=SPENDING)
+                env = next(iter(analysis.envs.values()))
+                dose = env_dose(env.env_id, env.criterion_values, analysis.alpha_per_look, STABILITY_METRICS)
+        except ValueError as exc:  # no p = 1 runs yet, or nothing to analyse
+            out.append({**entry, "note": str(exc)})
+            continue
+        model_low = max((md.p_different for md in dose.per_metric.values() if md.p_different is not None),
+                        default=None)
+        pairwise = [c.verdict for m in STABILITY_METRICS for c in
+                    (env.verdicts[(COST_P, m)].criteria if (COST_P, m) in env.verdicts else ())]
+        model = [at_dose(r, round(1.0 - COST_P, 6)) for md in dose.per_metric.values() for r in md.criteria
+                 if r.decidable] if COST_P in env.n_seeds else []
+        entry.update({
+            "seeds": {f"{p:g}": n for p, n in sorted(env.n_seeds.items(), reverse=True)},
+            "model_free": _located(env.p_different, env.p_star),
+            "model_based": _located(None if model_low is None else float(model_low),
+                                    None if dose.p_model is None else float(dose.p_model)),
+            f"decided_at_{COST_P:g}": {"pairwise": [sum(v in decided for v in pairwise), len(pairwise)],
+                                       "model": [sum(v in decided for v in model), len(model)]},
+        })
+        out.append(entry)
+    return out
 
 
 def _hms(seconds: float | None) -> str:
@@ -330,7 +409,36 @@ def record_markdown(record: Mapping[str, Any]) -> str:
             lines.append(f"| {name} | {_hms(est)} | {_hms(real)} | {ratio} |")
         lines += ["", "```", *dry["text"], "```"]
     lines += ["", "## Seeds per p", "", ", ".join(f"p={p}: {n}" for p, n in record["seeds_per_p"].items()), ""]
+    lines += cost_lines(record.get("answer_cost"))
     return "\n".join(lines)
+
+
+def _span(located: Mapping[str, Any]) -> str:
+    low, high = located["interval"]
+    if high is None:
+        return "not located"
+    return f"({_fmt(low) if low is not None else '-'}, {_fmt(high)}], width {_fmt(located['width'])}"
+
+
+def cost_lines(cost: Sequence[Mapping[str, Any]] | None) -> list[str]:
+    """record.md's "What the env steps bought" table (study_record's ``answer_cost``)."""
+    if not cost:
+        return []
+    key = f"decided_at_{COST_P:g}"
+    lines = ["## What the env steps bought", "",
+             "The threshold stage's runs up to each wave re-analysed as the stage analysed them at that look: the "
+             "located threshold (an interval's lower end '-' when no p is shown different: its width then counts "
+             f"from 0) and the criteria decided (equivalent or different) at p = {COST_P:g} of those judged there.",
+             "", f"| wave | env steps (cumulative) | model-free (p_different, p*] | model-based (different, p_model] "
+             f"| decided at {COST_P:g}: pairwise | by the model |", "|---|---|---|---|---|---|"]
+    for w in cost:
+        if "note" in w:
+            lines.append(f"| {w['wave']} | {_steps(w['env_steps'])} | {w['note']} | | | |")
+            continue
+        pair, model = w[key]["pairwise"], w[key]["model"]
+        lines.append(f"| {w['wave']} | {_steps(w['env_steps'])} | {_span(w['model_free'])} | "
+                     f"{_span(w['model_based'])} | {pair[0]} of {pair[1]} | {model[0]} of {model[1]} |")
+    return lines + [""]
 
 
 def collect(env: str, work: Path, results: Path) -> Path:
@@ -374,6 +482,27 @@ def collect(env: str, work: Path, results: Path) -> Path:
     for name in ("log.txt", "load.log", "dry_run.txt"):
         if (source / name).is_file():
             shutil.copyfile(source / name, out / "run" / name)
+    (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
+    (out / "record.md").write_text(record_markdown(record))
+    return out
+
+
+def rebuild_record(env: str, results: Path) -> Path:
+    """record.json and record.md of results/ENV again from what the folder holds (archive, summary.json,
+    run/), the machine kept from the old record: after a change of what a record says, without the
+    study's MLflow store."""
+    if env not in ENVS:
+        raise ResultsError(f"unknown study {env!r}; one of {', '.join(ENVS)}")
+    out = results / env
+    if not (out / "archive" / "manifest.json").is_file():
+        raise ResultsError(f"{out / 'archive'} holds no archive: collect {env} first")
+    summary = (json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file()
+               else {"envs": {}})
+    run = out / "run"
+    record = study_record(out / "archive", summary, *(run / n if (run / n).is_file() else None
+                                                      for n in ("log.txt", "load.log", "dry_run.txt")))
+    if (out / "record.json").is_file():
+        record["machine"] = json.loads((out / "record.json").read_text()).get("machine", record["machine"])
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
     (out / "record.md").write_text(record_markdown(record))
     return out
@@ -595,6 +724,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--work", type=Path, default=Path(os.environ.get("WORK", "results-work")),
                    help="where results/reproduce.sh ran the studies (default $WORK, else results-work)")
     c.add_argument("--results", type=Path, default=Path("results"))
+    r = commands.add_parser("record", help="rebuild results/ENV/record.json and record.md from that folder alone")
+    r.add_argument("env", help=f"one of {', '.join(ENVS)}")
+    r.add_argument("--results", type=Path, default=Path("results"))
     t = commands.add_parser("table", help="write the results tables into results/README.md and README.md")
     t.add_argument("--results", type=Path, default=Path("results"))
     t.add_argument("--readme", type=Path, default=Path("README.md"))
@@ -603,6 +735,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "collect":
             out = collect(args.env, args.work, args.results)
             print(f"collected {args.env} into {out}")
+        elif args.command == "record":
+            out = rebuild_record(args.env, args.results)
+            print(f"rebuilt {out / 'record.json'} and {out / 'record.md'}")
         else:
             write_tables(args.results, args.readme)
             print(f"wrote the tables into {args.results / 'README.md'} and {args.readme}")

@@ -182,3 +182,32 @@ def test_the_dry_run_plan_reads_the_committed_results_and_an_archive_the_same() 
     assert any(line.startswith("  the paper's p = 0.75 alone: 105 seed runs, 52.6M env steps") for line in lines)
     with pytest.raises(SpecError, match=r"^--plan-from: .* is not allowed: a folder or file with a summary.json"):
         plan_source(spec, ROOT / "search_spaces", None)
+
+
+# -- the cost of an answer -------------------------------------------------------------------------------
+
+def test_the_record_says_what_each_wave_bought() -> None:
+    """Re-analysed up to each wave: cumulative env steps and seeds as the waves added them, and the last
+    wave's answer is the committed summary's."""
+    from records.archive import ArchiveRunSource, read_archive
+    from study.results import answer_cost, cost_lines
+
+    folder = RESULTS / "cartpole"
+    record = json.loads((folder / "record.json").read_text())
+    summary = json.loads((folder / "summary.json").read_text())["envs"]["CartPole-v1"]
+    manifest, _ = read_archive(folder / "archive")
+    stage = next(s for s in manifest["study"]["stages"] if s["stage"] == N.STAGE_THRESHOLD)
+    waves = next(s for s in record["stages"] if s["stage"] == N.STAGE_THRESHOLD)["waves"]
+    cost = answer_cost(ArchiveRunSource(folder / "archive"), stage["waves"], [w["env_steps"] for w in waves])
+    assert [c["env_steps"] for c in cost] == [30_072_000.0, 35_084_000.0, 40_096_000.0, 45_108_000.0]
+    assert [c["seeds"]["1"] for c in cost] == [5, 10, 15, 20] and all(c["seeds"]["0.75"] == 5 for c in cost)
+    last = cost[-1]
+    assert last["seeds"] == summary["seeds"]
+    assert last["model_free"] == {"interval": [summary["p_different"], summary["p_star"]],
+                                  "width": summary["p_star"] - (summary["p_different"] or 0.0)}
+    assert last["model_based"]["interval"][1] == summary["dose"]["p_model"]
+    at = [c["verdict"] for v in summary["verdicts"]["0.75"].values() for c in v["criteria"].values()]
+    assert last["decided_at_0.75"]["pairwise"] == [sum(v in ("equivalent", "different") for v in at), len(at)]
+    assert cost[0]["decided_at_0.75"]["pairwise"][0] < last["decided_at_0.75"]["pairwise"][0]
+    table = cost_lines(cost)
+    assert table[0] == "## What the env steps bought" and len([ln for ln in table if ln.startswith("| ")]) == 5
