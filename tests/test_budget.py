@@ -22,6 +22,14 @@ RESULTS = ROOT / "results"
 HOPPER = ROOT / "search_spaces" / "hopper.py"
 
 
+@pytest.fixture(scope="module")
+def cartpole():
+    """The committed CartPole-v1 archive's tables, read once (seconds)."""
+    from records.archive import ArchiveRunSource
+
+    return ArchiveRunSource(RESULTS / "cartpole" / "archive")
+
+
 def write(tmp_path: Path, budget: str = "", name: str = "b") -> Path:
     path = tmp_path / f"{name}_space.py"
     path.write_text(textwrap.dedent(f"""
@@ -135,6 +143,40 @@ def test_the_stage_stops_at_its_budget_and_records_why_on_its_mlflow_run(tmp_pat
     assert budget_stop(bigger.threshold, stage.waves, [1.0, 0.75], 2, spec.rollout_steps(), 1) is None
 
 
+def test_the_report_says_the_budget_stopped_the_waves(cartpole, tmp_path: Path, monkeypatch) -> None:
+    """The stage run's tag (as the stage sets it) reaches report.md and summary.json; without it (every
+    committed study) neither changes (tests/test_results.py rebuilds them). The figures are not drawn."""
+    import warnings
+
+    from analysis import report as R
+    from analysis.report import write_files
+
+    monkeypatch.setattr(R, "plot_curves", lambda env, runs, path, level: path)
+    monkeypatch.setattr(R, "plot_grid", lambda env, path: path)
+    monkeypatch.setattr(R, "plot_dose", lambda env, dose, path: path)
+    from analysis.loader import source_settings
+    from records.source import RunRecord
+
+    line = "wave 5 would take 10M env steps; 4.9M left of the 50M budget: no more waves"
+
+    class Tagged(type(cartpole)):
+        def __init__(self) -> None:
+            self.__dict__.update(cartpole.__dict__)
+
+        def stage_runs(self) -> list[RunRecord]:
+            return [dataclasses.replace(r, tags={**r.tags, N.TAG_BUDGET: line}) for r in super().stage_runs()]
+
+    settings = source_settings(cartpole)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, report, summary, _ = write_files(Tagged(), tmp_path, settings.margins, settings.alpha, settings.looks,
+                                            kl_estimate=settings.kl_estimate, max_seeds=settings.max_seeds)
+    assert f"- budget: {line} (the threshold stage's budget stopped the waves)" in report.read_text()
+    assert json.loads(summary.read_text())["budget_stop"] == line
+    committed = (RESULTS / "cartpole" / "report.md").read_text()
+    assert "- budget:" not in committed and "budget_stop" not in (RESULTS / "cartpole" / "summary.json").read_text()
+
+
 # -- the power plan --------------------------------------------------------------------------------------
 
 def criterion(verdict: str, design: int | None, plug_in: int | None = None) -> dict:
@@ -164,17 +206,16 @@ def test_the_power_plan_prices_the_seeds_each_open_p_needs(tmp_path: Path) -> No
     assert "(past the budget)" in text
 
 
-def test_the_dry_run_plan_reads_the_committed_results_and_an_archive_the_same() -> None:
+def test_the_dry_run_plan_reads_the_committed_results_and_an_archive_the_same(cartpole) -> None:
     """The plan from results/cartpole/archive (re-analysed with the study's settings) is the plan from
     the summary.json that archive rebuilds, when the settings are the committed study's."""
-    from records.archive import ArchiveRunSource
     from study.power_plan import plan_lines, plan_source, reanalysed
 
     spec = load_study(ROOT / "search_spaces" / "cartpole.py")
     committed = dataclasses.replace(spec, threshold=dataclasses.replace(
         spec.threshold, seeds=SeedPlan(initial=5, step=5, max=20)))  # as the committed study ran
     from_summary = plan_source(committed, RESULTS / "cartpole", None)
-    from_archive = reanalysed(ArchiveRunSource(RESULTS / "cartpole" / "archive"), committed, "the archive")
+    from_archive = reanalysed(cartpole, committed, "the archive")
     assert from_archive.env["verdicts"] == from_summary.env["verdicts"]
     lines = plan_lines(committed, from_summary)
     assert lines[1:] == plan_lines(committed, from_archive, from_summary.rate, from_summary.rate_where)[2:]
@@ -186,10 +227,10 @@ def test_the_dry_run_plan_reads_the_committed_results_and_an_archive_the_same() 
 
 # -- the cost of an answer -------------------------------------------------------------------------------
 
-def test_the_record_says_what_each_wave_bought() -> None:
+def test_the_record_says_what_each_wave_bought(cartpole) -> None:
     """Re-analysed up to each wave: cumulative env steps and seeds as the waves added them, and the last
     wave's answer is the committed summary's."""
-    from records.archive import ArchiveRunSource, read_archive
+    from records.archive import read_archive
     from study.results import answer_cost, cost_lines
 
     folder = RESULTS / "cartpole"
@@ -198,7 +239,7 @@ def test_the_record_says_what_each_wave_bought() -> None:
     manifest, _ = read_archive(folder / "archive")
     stage = next(s for s in manifest["study"]["stages"] if s["stage"] == N.STAGE_THRESHOLD)
     waves = next(s for s in record["stages"] if s["stage"] == N.STAGE_THRESHOLD)["waves"]
-    cost = answer_cost(ArchiveRunSource(folder / "archive"), stage["waves"], [w["env_steps"] for w in waves])
+    cost = answer_cost(cartpole, stage["waves"], [w["env_steps"] for w in waves])
     assert [c["env_steps"] for c in cost] == [30_072_000.0, 35_084_000.0, 40_096_000.0, 45_108_000.0]
     assert [c["seeds"]["1"] for c in cost] == [5, 10, 15, 20] and all(c["seeds"]["0.75"] == 5 for c in cost)
     last = cost[-1]
@@ -211,3 +252,13 @@ def test_the_record_says_what_each_wave_bought() -> None:
     assert cost[0]["decided_at_0.75"]["pairwise"][0] < last["decided_at_0.75"]["pairwise"][0]
     table = cost_lines(cost)
     assert table[0] == "## What the env steps bought" and len([ln for ln in table if ln.startswith("| ")]) == 5
+
+
+def test_plan_from_needs_the_dry_run(tmp_path: Path, capsys) -> None:
+    from study.run import main
+
+    assert main([str(write(tmp_path)), "--plan-from", str(RESULTS / "cartpole")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --plan-from ") and "allowed only with --dry-run" in err and "Traceback" not in err
+    assert main([str(write(tmp_path)), "--threshold-budget", "lots", "--dry-run"]) == 2
+    assert capsys.readouterr().err.startswith("error: --threshold-budget: 'lots' is not allowed: env steps")
