@@ -329,3 +329,22 @@ def test_bad_archives_are_refused_and_the_store_left_untouched(life: Life, tmp_p
         assert [e.name for e in MlflowClient(target).search_experiments()] == before  # untouched
     assert report_main(["--archive", str(older)]) == 2
     assert "schema version 0" in capsys.readouterr().err
+
+
+def test_the_dry_runs_power_plan_reads_the_studys_own_runs(life: Life, tmp_path: Path) -> None:
+    """The power plan's figures come from the study's own store when its threshold stage has runs, else
+    from the committed study of its environment, and a dry run creates no store to look."""
+    from study.power_plan import plan_lines, plan_source
+    from study.spec import load_study
+
+    spec = load_study(life.path)
+    uri = f"sqlite:///{life.folder / 'mlflow.db'}"
+    own = plan_source(spec, None, uri)
+    assert own.where == f"this study's own runs in {uri}" and own.env["seeds"] == {"1": 2, "0.75": 2}
+    lines = plan_lines(spec, own)
+    assert lines[0].startswith(f"power plan from this study's own runs in {uri}: seeds per side")
+    assert any(line.startswith("  p = 0.75 (2 seeds; 2 at p = 1): ") for line in lines)
+    missing = tmp_path / "none.db"
+    committed = plan_source(spec, None, f"sqlite:///{missing}")
+    assert committed.where.startswith("the committed study ") and committed.env["seeds"]["1"] == 20
+    assert not missing.exists()
