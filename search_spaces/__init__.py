@@ -19,7 +19,11 @@ defaults of study/spec.py, and why; each file's docstring says only what is its 
   to the first wave's 8 (1.5 x its env steps), and again in a later wave that reopens 0.75 or 0.5.
 - The gradient diagnostics (lag cosines, noise scales, design effect: the mechanism beside p*) are on, every
   4th update, which keeps their cost to about a quarter of what diagnosing every update costs.
-- Everything else is the default of study/spec.py: the preset's budget for the threshold stage (half of it
-  per tune trial), the default p grid (1.0 ... 0.5), 5 seeds per trial, and threshold seeds in waves of 5 up
-  to 20 where the answer is still open.
+- Threshold seeds come in waves of 5 where the answer is still open, up to a ``max`` above the default 20
+  (30 or 40), and the stage has a ``budget`` in env steps on the whole stage: each file states its own,
+  between its committed study's threshold env steps (results/<env>/record.json) and twice them, from the
+  cost of a seed run there and what the committed study's design figures say more seeds can settle (the
+  dry run's power plan prints them). The budget, not the count, is what stops the cheap studies.
+- Everything else is the default of study/spec.py: the preset's budget per seed run of the threshold stage
+  (half of it per tune trial), the default p grid (1.0 ... 0.5) and 5 seeds per trial.
 """
