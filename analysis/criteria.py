@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -132,6 +132,31 @@ class Ceiling:
     """bound - the lowest value allowed: the most one collapsed seed can lose."""
     tolerance: float
     """A seed within this of the bound counts as at the bound (resolution x margin)."""
+
+
+def observed_ceiling(finals: Mapping[float, Sample], tolerance: float, floor: float,
+                     min_seeds: int = 2) -> tuple[Ceiling | None, tuple[float, ...]]:
+    """A return cap seen in the data, for an environment whose return range is not known: (the Ceiling
+    to guard with, the p values, descending, whose every seed ends at the best value).
+
+    A p is tied when it has at least ``min_seeds`` seeds with a final return and every one equals the
+    best final return of any seed at any p (to rounding: a relative 1e-9). A capped return gives exactly
+    that (every evaluation episode at the cap), a continuous one almost never, and seeds that cannot
+    spread above a value are what the ceiling guard is for (docs/analysis.md, "Ceilings"): that best value
+    is taken as the bound B, a seed within ``tolerance`` (resolution x the return margin) of it is at the
+    bound, and the most a collapsed seed can lose is B - min(``floor``, the lowest final return seen),
+    ``floor`` being the random policy's return (a collapse to random). (None, ()) when no p is tied.
+    """
+    values = [v for sample in finals.values() for v in sample.values.values() if math.isfinite(v)]
+    if not values or not tolerance > 0:
+        return None, ()
+    best = max(values)
+    tied = tuple(p for p in sorted(finals, reverse=True) if len(finals[p].values) >= min_seeds
+                 and all(math.isclose(v, best, rel_tol=1e-9, abs_tol=1e-9) for v in finals[p].values.values()))
+    width = best - min(floor, min(values))
+    if not tied or not width > 0:
+        return None, ()
+    return Ceiling(best, width, tolerance), tied
 
 
 @dataclass(frozen=True)

@@ -8,15 +8,17 @@ The defaults are justified in docs/analysis.md; a study overrides any of them wi
 Two facts per environment turn the declared rules into numbers: the return of a uniformly random
 policy (the floor the return margin is measured from) and the number of action dimensions (the
 entropy margin is per dimension). :data:`ENV_FACTS` holds the five studied environments, measured once
-by ``benchmarks/random_returns.py`` with :func:`measure_random_return`; any other environment is
-measured the same way when :func:`env_facts` is asked for it.
+by ``benchmarks/random_returns.py`` with :func:`measure_random_return`; any other environment (or one
+made with a study's ``env_kwargs`` / ``env_module``) is measured the same way when :func:`env_facts` is
+asked for it. A third fact, the return range the ceiling guard needs, is the study's declared
+``"return_range"``, the table's, or the cap ``trainables.envs.return_cap`` infers (docs/analysis.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,6 +54,10 @@ class EnvFacts:
     """(lowest, highest) episode return the environment allows, where it has a hard bound that trained
     seeds reach (CartPole-v1's 500-step cap): the final-return criterion then guards against seeds at
     the bound hiding a collapse rate (docs/analysis.md, "Ceilings"). None: no such bound."""
+    range_source: str = ""
+    """Where return_range comes from: ``table`` (ENV_FACTS), ``declared`` (the study's
+    ``"return_range"``), ``inferred: ...`` (trainables.envs.return_cap); without a range, why none is
+    known (``no per-step reward bound is known for ...``)."""
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.random_return):
@@ -85,20 +91,24 @@ class RandomReturn:
     """Action dimensions (1 if discrete)."""
 
 
-def measure_random_return(env_id: str, episodes: int = RANDOM_EPISODES, seed: int = RANDOM_SEED) -> RandomReturn:
-    """Mean return of uniformly random actions over ``episodes`` seeded episodes of ``gymnasium.make(env_id)``.
+def measure_random_return(env_id: str, episodes: int = RANDOM_EPISODES, seed: int = RANDOM_SEED,
+                          env_kwargs: Mapping[str, Any] | None = None, env_module: str | None = None) -> RandomReturn:
+    """Mean return of uniformly random actions over ``episodes`` seeded episodes of
+    ``gymnasium.make(env_id, **env_kwargs)`` (after importing ``env_module``, as the trials do).
 
     Episode i resets with ``seed + i``; the action space is seeded once with ``seed`` and sampled with
     ``action_space.sample()`` (uniform over a Discrete space or a bounded Box). Episodes end at
-    termination or at the registered time limit, as in training and evaluation.
+    termination or at the time limit, as in training and evaluation.
     """
     import gymnasium as gym  # here, not at import: the analysis itself needs no environment
+
+    from trainables.envs import make_env
 
     if episodes < 2:
         raise MarginError(f"measure_random_return needs episodes >= 2, got {episodes}")
     try:
-        env = gym.make(env_id)
-    except gym.error.Error as exc:
+        env = make_env(env_id, env_kwargs, env_module)
+    except (ValueError, ImportError, gym.error.Error) as exc:
         raise MarginError(f"cannot make environment {env_id!r} to measure its random-policy return: {exc}") \
             from exc
     try:
@@ -133,9 +143,10 @@ ENV_FACTS: Mapping[str, EnvFacts] = {
     # reset seeds 0-99, uniformly random actions, gymnasium.make with its registered time limit;
     # gymnasium 1.4, mujoco 4.0, box2d). Mean return (SD across episodes, standard error; mean length):
     # return_range: the bounds the reward structure allows (CartPole: +1 per step up to the 500-step
-    # limit; Acrobot: -1 per step up to its 500-step limit, 0 at best).
-    "CartPole-v1": EnvFacts(23.68, 1, return_range=(0.0, 500.0)),   # SD 12.26, SE 1.23; 23.7 steps
-    "Acrobot-v1": EnvFacts(-497.08, 1, return_range=(-500.0, 0.0)),  # SD 19.18, SE 1.92; 497.1 steps
+    # limit; Acrobot: -1 per step up to its 500-step limit, 0 at best). The other three have shaping or
+    # velocity terms: no per-step reward bound, no return range.
+    "CartPole-v1": EnvFacts(23.68, 1, return_range=(0.0, 500.0), range_source="table"),   # SD 12.26, SE 1.23; 23.7 steps
+    "Acrobot-v1": EnvFacts(-497.08, 1, return_range=(-500.0, 0.0), range_source="table"),  # SD 19.18, SE 1.92; 497.1 steps
     "LunarLander-v3": EnvFacts(-191.96, 1),   # SD 115.13, SE 11.51; 90.0 steps
     "HalfCheetah-v5": EnvFacts(-282.49, 6),   # SD 72.63, SE 7.26; 1000 steps (time limit only)
     "Hopper-v5": EnvFacts(16.67, 3),          # SD 17.69, SE 1.77; 22.0 steps
@@ -143,12 +154,42 @@ ENV_FACTS: Mapping[str, EnvFacts] = {
 """Random-policy return and action dimensions of the five studied environments."""
 
 
-def env_facts(env_id: str) -> EnvFacts:
-    """The table's facts for ``env_id``, else measured now with :func:`measure_random_return` (seconds)."""
-    if env_id in ENV_FACTS:
-        return ENV_FACTS[env_id]
-    measured = measure_random_return(env_id)
-    return EnvFacts(measured.mean, measured.action_dims, source="measured")
+PARAM_RETURN_RANGE = "analysis.return_range"
+"""Param of the threshold stage run: the study's declared ``"return_range"`` (JSON [low, high]), when it
+declares one."""
+
+
+def env_facts(env_id: str, env_kwargs: Mapping[str, Any] | None = None, env_module: str | None = None,
+              return_range: tuple[float, float] | Sequence[float] | None = None) -> EnvFacts:
+    """The facts of ``env_id`` as a study makes it (``env_kwargs``, ``env_module``).
+
+    Random return and action dimensions: the table's for a table environment made without env_kwargs or
+    env_module, else measured now with :func:`measure_random_return` (seconds). Return range: the
+    declared ``return_range`` if given, else the table's (same condition), else the cap
+    ``trainables.envs.return_cap`` infers (a time limit x a bounded per-step reward), else none (with
+    why in ``range_source``; the analysis then warns and guards when every seed of a p ends at the same
+    best value).
+    """
+    plain = not env_kwargs and not env_module
+    if plain and env_id in ENV_FACTS:
+        facts = ENV_FACTS[env_id]
+    else:
+        measured = measure_random_return(env_id, env_kwargs=env_kwargs, env_module=env_module)
+        facts = EnvFacts(measured.mean, measured.action_dims, source="measured")
+    if return_range is not None:
+        low, high = (float(v) for v in return_range)
+        return dataclasses.replace(facts, return_range=(low, high), range_source="declared")
+    if plain and env_id in ENV_FACTS:
+        return facts
+    from trainables.envs import return_cap
+
+    try:
+        cap = return_cap(env_id, env_kwargs, env_module)
+    except (ValueError, ImportError) as exc:
+        return dataclasses.replace(facts, return_range=None, range_source=f"no cap inferred ({exc})")
+    if cap.known:
+        return dataclasses.replace(facts, return_range=(cap.low, cap.high), range_source=cap.why)
+    return dataclasses.replace(facts, return_range=None, range_source=cap.why)
 
 
 LOG_LEVEL_METRICS: tuple[str, ...] = (CRITIC_LOSS,)

@@ -27,6 +27,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
@@ -36,19 +37,20 @@ from analysis.loader import (
     LoadedRuns, MlflowRunSource, ReportError, RunSource, analysed_stage, analysis_runs, find_experiment, load_runs,
     recorded_settings, source_settings,
 )
-from analysis.margins import EnvFacts, MarginError, Margins, env_facts
+from analysis.margins import PARAM_RETURN_RANGE, EnvFacts, MarginError, Margins, env_facts
 from analysis.mechanism import (
     B_OVER_T, LAG_METRICS, PER_P_METRICS, SCALE_METRICS, T_OVER_DEFF, Mechanism, Stat, mechanism,
 )
 from analysis.model import (
-    BASELINE_P, DEFAULT_ALPHA, DEFAULT_KL_ESTIMATE, MIN_SEEDS, POWER, EnvResult,
+    BASELINE_P, DEFAULT_ALPHA, DEFAULT_KL_ESTIMATE, MIN_SEEDS, POWER, SEEDS_CAP, EnvResult, SeedsNeeded,
     ThresholdAnalysis, ThresholdError, ThresholdWarning, Verdict,
 )
 from analysis.plots import grid_metrics, plot_curves, plot_dose, plot_grid
 from analysis.summary import above_max, analysis_summary
 from analysis.walk import analyse, open_p
 from records import names, store
-from trainables.ppo.metrics import KL, STABILITY_METRICS
+from trainables.ppo.metrics import EVAL_RETURN, KL, STABILITY_METRICS
+from trainables.ppo.presets import PAPER_ENVS
 
 
 SPENDING = "obf"
@@ -103,10 +105,42 @@ def per_metric_text(env: EnvResult) -> str:
     return ", ".join(f"{m} {w.p_star:g}" for m, w in env.per_metric.items())
 
 
+def baseline_final(env: EnvResult) -> float:
+    """The baseline's mean final return (the mean over p = 1 seeds of the analysis' per-seed final
+    return); NaN without one."""
+    found = env.criterion_values.get((EVAL_RETURN, "final_return"))
+    values = found[1].get(BASELINE_P) if found is not None else None
+    return float(np.mean(values)) if values is not None and len(values) else math.nan
+
+
+def not_learned(env: EnvResult) -> str:
+    """Why the study has no p*, when its baseline does not beat the random policy (its mean final return at
+    or below the random policy's: nothing was learned that a smaller p could keep, and no return margin
+    exists); "" otherwise. The random policy (100 seeded episodes), not the initial policy (one noisy
+    evaluation of one network), is the reference, as for the return margin."""
+    base = baseline_final(env)
+    if math.isfinite(base) and base <= env.facts.random_return:
+        return (f"the baseline does not beat the random policy (final return {base:.4g}, random "
+                f"{env.facts.random_return:.4g})")
+    return ""
+
+
+def headline(env: EnvResult) -> str:
+    """``p* = 0.75``, or ``no p*: <why>`` for a baseline that does not beat random (report and console)."""
+    why = not_learned(env)
+    return f"no p*: {why}" if why else f"p* = {env.p_star:g}"
+
+
+def paper_cell(env: EnvResult) -> str:
+    """The paper's p* for an environment the paper ran; otherwise says it did not."""
+    return f"{env.paper_p_star:g}" if env.env_id in PAPER_ENVS else "n/a (not an environment of the paper)"
+
+
 def summary_rows(analysis: ThresholdAnalysis) -> list[tuple[str, ...]]:
     """One row per environment for SUMMARY_HEADER."""
-    return [(env.env_id, f"{env.p_star:g}", interval_text(env), per_metric_text(env), env.stop_reason,
-             f"{env.paper_p_star:g}") for env in analysis.envs.values()]
+    return [(env.env_id, f"{env.p_star:g}" if not not_learned(env) else "none: " + not_learned(env),
+             interval_text(env), per_metric_text(env), env.stop_reason, paper_cell(env))
+            for env in analysis.envs.values()]
 
 
 SUMMARY_HEADER = ("env", "p* (all metrics)", "threshold interval", "each metric's own threshold", "stop reason",
@@ -121,6 +155,9 @@ def summary_table(analysis: ThresholdAnalysis) -> list[str]:
 
 def per_metric_table(env: EnvResult) -> list[str]:
     """Each metric's own walk, with its stop reason and its verdict at the paper's p."""
+    if env.env_id not in PAPER_ENVS:  # no paper's p* to compare with
+        lines = ["| metric | own threshold | stop |", "|---|---|---|"]
+        return lines + [f"| {metric} | {walk.p_star:g} | {walk.stop_reason} |" for metric, walk in env.per_metric.items()]
     paper = next((p for p in env.p_values if math.isclose(p, env.paper_p_star)), None)
     lines = ["| metric | own threshold | stop | verdict at the paper's p = "
              f"{env.paper_p_star:g} |", "|---|---|---|---|"]
@@ -164,7 +201,9 @@ def method_lines(analysis: ThresholdAnalysis) -> list[str]:
         f"least {m.resolution:g} x the margin, Welch df for equal seed counts and min(n) - 1 for unequal "
         "ones; kl as Fieller's interval of the ratio of mean levels (every seed counts, at or below 0 "
         "too), critic_loss as the ratio of geometric means. Where the environment has a return bound "
-        "(CartPole's 500), the final return's lower end is also bounded by the ceiling guard: the exact "
+        "(CartPole's 500; declared by the study, inferred from a time limit and a bounded per-step reward, "
+        "or, with none known, a best value every seed of a p ends at), the final return's lower end is also "
+        "bounded by the ceiling guard: the exact "
         "(Clopper-Pearson) bound on how many more seeds than seen may fall below the bound, each losing "
         "the whole range. Equivalent if the interval lies inside the margin, different (unadjusted) if "
         f"it lies beyond it, inconclusive otherwise, insufficient with fewer than {MIN_SEEDS} seeds on a "
@@ -207,10 +246,21 @@ def _needed(env: EnvResult, c) -> str:  # type: ignore[no-untyped-def]
     design figure is above the plan's maximum."""
     if c.seeds_needed is None:
         return ""
-    plug = str(c.seeds_needed.n) if c.seeds_needed.n is not None else "n/a"
-    design = "n/a" if c.seeds_design is None or c.seeds_design.n is None else str(c.seeds_design.n)
+    plug, design = seeds_text(c.seeds_needed), seeds_text(c.seeds_design)
     flag = f", above the plan's maximum of {env.max_seeds}" if above_max(c.seeds_design, env.max_seeds) else ""
     return f"{plug} / {design}{flag}"
+
+
+def seeds_text(needed: SeedsNeeded | None) -> str:
+    """A seeds-needed figure in words: the number; ``>100`` beyond the cap of seeds looked at; ``never
+    (why)`` where no number settles it; ``-`` without a figure."""
+    if needed is None:
+        return "-"
+    if needed.n is not None:
+        return str(needed.n)
+    if needed.note.startswith("more than") or "more than the cap" in needed.note:
+        return f">{SEEDS_CAP}"
+    return f"never ({needed.note})"
 
 
 def _criteria_table(env: EnvResult) -> list[str]:
@@ -228,7 +278,12 @@ def _criteria_table(env: EnvResult) -> list[str]:
                     f"| {_fmt(c.estimate)} | [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {_fmt(c.margin)} "
                     f"| {c.n_p} / {c.n_baseline} | {_needed(env, c)} "
                     f"| {c.values_p[0]}-{c.values_p[1]}; {c.values_baseline[0]}-{c.values_baseline[1]} | {note} |")
-    return lines
+    return lines + ["", NA_LEGEND]
+
+
+NA_LEGEND = ("n/a: no number exists there: an estimate or interval of an insufficient or not decidable "
+             "criterion, or a margin that cannot be formed (its note says why); seeds needed: "
+             f">{SEEDS_CAP} is beyond the {SEEDS_CAP} seeds per side looked at, never (why) that no number settles it.")
 
 
 def open_lines(env: EnvResult) -> list[str]:
@@ -325,6 +380,18 @@ def env_mechanisms(analysis: ThresholdAnalysis, loaded: LoadedRuns) -> dict[str,
     return out
 
 
+def range_text(facts: EnvFacts) -> str:
+    """The return range and where it comes from, or why none is known (the ceiling guard's input)."""
+    if facts.return_range is None:
+        why = f" ({facts.range_source})" if facts.range_source else ""
+        return (f"no return range known{why}: the ceiling guard is on only where every seed of a p ends at "
+                "the same best value (see notes)")
+    low, high = facts.return_range
+    source = {"table": "the reward structure, table in analysis/margins.py",
+              "declared": "declared by the study"}.get(facts.range_source, facts.range_source or "given")
+    return f"return range {low:g} to {high:g} ({source}; ceiling guard on)"
+
+
 def render_markdown(
     experiment: str, analysis: ThresholdAnalysis, figures: Mapping[str, tuple[Path, Path]], out_dir: Path,
     loaded: LoadedRuns, mechanisms: Mapping[str, Mechanism] | None = None,
@@ -354,20 +421,23 @@ def render_markdown(
             spans.append(f"{name} [{span.start:g}, {span.end:g}]" if span is not None else f"{name}: none")
         source = ("from the table in analysis/margins.py" if env.facts.source == "table"
                   else "measured at report time (100 seeded episodes of uniform random actions)")
-        bound = ("" if env.facts.return_range is None else
-                 f"; return range {env.facts.return_range[0]:g} to {env.facts.return_range[1]:g} (ceiling guard on)")
+        bound = range_text(env.facts)
         opened = open_p(env)
         lines += [f"## {env.env_id}", "",
-                  f"- p* = {env.p_star:g}, the threshold in {interval_text(env)}; the paper's p* {env.paper_p_star:g}; "
-                  f"stop: {env.stop_reason}",
+                  (f"- {headline(env)}, the threshold in {interval_text(env)}" if not not_learned(env) else
+                   f"- {headline(env)}: every p is compared with a baseline that learned nothing; the walk's "
+                   f"{env.p_star:g} (threshold in {interval_text(env)}) means nothing here")
+                  + (f"; the paper's p* {env.paper_p_star:g}" if env.env_id in PAPER_ENVS else "")
+                  + f"; stop: {env.stop_reason}",
                   "- p shown different without adjustment: "
                   + ("none" if env.p_different_unadjusted is None else f"largest {env.p_different_unadjusted:g}")
                   + f" (adjusted family: {env.holm_family} tests in fixed sequences from the lowest p up)",
                   f"- seeds per p: {seeds}; budget {env.budget:g} env_steps"
                   + (f"; plan's maximum {env.max_seeds} seeds per p" if env.max_seeds else ""),
                   f"- windows (env_steps): {'; '.join(spans)}; learning target return "
-                  f"{_fmt(env.learning_target)}",
-                  f"- random-policy return {env.facts.random_return:g} ({source}){bound}; action dimensions "
+                  + (_fmt(env.learning_target) if math.isfinite(env.learning_target) else
+                     "none (the baseline does not beat the random policy: no learning window)"),
+                  f"- random-policy return {env.facts.random_return:g} ({source}); {bound}; action dimensions "
                   f"{env.facts.action_dims}",
                   "- non-monotone: " + (", ".join(f"p = {p:g}" for p in env.non_monotone) +
                                         " look equivalent below the stop" if env.non_monotone else "none"),
@@ -420,7 +490,7 @@ def dose_lines(env: EnvResult, dose: EnvDose, out_dir: Path, figure: Path | None
                      f"{_fmt(md.p_different)} | {walk.p_star:g} | "
                      f"{model_at.value if model_at else 'n/a'} / {pair_at.verdict.value if pair_at else 'n/a'} |"
                      if walk else f"| {m} | {_fmt(md.p_model)} | {cross} | {_fmt(md.p_different)} | n/a | n/a |")
-    lines.append("")
+    lines += ["", "n/a: no value: no decidable criterion to fit, or a metric without a pairwise verdict at that p.", ""]
     if figure is not None:
         lines += [f"![dose-response]({figure.relative_to(out_dir).as_posix()})", ""]
     return lines
@@ -432,6 +502,26 @@ def dose_max(r) -> float:  # type: ignore[no-untyped-def]
 
 
 # -- the report ----------------------------------------------------------------------------------------
+
+def stage_env(params: Mapping[str, str]) -> dict[str, object]:
+    """How the threshold stage run made its environment, as :func:`analysis.margins.env_facts` takes it:
+    its ``env_kwargs`` and ``env_module`` params (as the study recorded them) and the declared
+    ``return_range`` (PARAM_RETURN_RANGE); the ones it does not record are left out."""
+    import ast
+
+    out: dict[str, object] = {}
+    try:
+        if params.get("env_kwargs"):
+            out["env_kwargs"] = ast.literal_eval(params["env_kwargs"])
+        if params.get("env_module"):
+            out["env_module"] = params["env_module"]
+        if params.get(PARAM_RETURN_RANGE):
+            low, high = json.loads(params[PARAM_RETURN_RANGE])
+            out["return_range"] = (float(low), float(high))
+    except (ValueError, SyntaxError, TypeError) as exc:
+        raise ReportError(f"the threshold stage run's environment params cannot be read: {exc}") from None
+    return out
+
 
 def write_files(
     source: RunSource, out_dir: Path, margins: Margins | None = None, alpha: float = DEFAULT_ALPHA, looks: int = 1,
@@ -447,7 +537,8 @@ def write_files(
         warnings.warn(text, ThresholdWarning, stacklevel=3)
     env_ids = sorted({k.env_id for k in loaded.runs})
     given = dict(facts or {})
-    used_facts = {e: given[e] if e in given else env_facts(e) for e in env_ids}
+    made = stage_env(stage.params if stage is not None else {})
+    used_facts = {e: given[e] if e in given else env_facts(e, **made) for e in env_ids}
     analysis = analyse(loaded.runs, used_facts, margins, alpha, looks, kl_estimate=kl_estimate, max_seeds=max_seeds,
                        spending=SPENDING)
     doses = {env_id: env_dose(env_id, env.criterion_values, analysis.alpha_per_look, STABILITY_METRICS)
@@ -474,6 +565,10 @@ def write_files(
         summary["envs"][env_id]["not_settleable"] = {
             f"{m} {c}": design.n for (m, c), (ok, design) in sorted(env.settle.items()) if not ok}
         summary["envs"][env_id]["dose"] = dose_env_dict(doses[env_id], env.settle)
+        summary["envs"][env_id]["return_range_source"] = env.facts.range_source or None
+        summary["envs"][env_id]["no_p_star"] = not_learned(env) or None
+        if env_id not in PAPER_ENVS:
+            summary["envs"][env_id]["paper_p_star"] = None  # the paper did not run it
     summary["left_out_runs"] = list(loaded.left_out)
     summary_path = out_dir / "summary.json"
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")

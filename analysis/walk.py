@@ -20,7 +20,7 @@ import numpy as np
 
 from analysis.criteria import (
     SCALE_DIFFERENCE, SCALE_LOG_RATIO, SCALE_RATIO, Ceiling, CriterionSpec, Sample, deciding, final_return, judge,
-    seed_mean_curve, variability, window_values,
+    seed_mean_curve, variability, window_values, observed_ceiling,
 )
 from analysis.margins import LOG_LEVEL_METRICS, RATIO_LEVEL_METRICS, EnvFacts, Margins
 from analysis.model import (
@@ -189,6 +189,16 @@ class _Env:
         return None, target
 
 
+def ceiling_warning(ceiling: Ceiling, tied: Sequence[float], facts: EnvFacts) -> str:
+    """The note of a cap seen in the data (:func:`analysis.criteria.observed_ceiling`)."""
+    why = f" ({facts.range_source})" if facts.range_source else ""
+    return (f"eval_return: every seed at p = {', '.join(f'{p:g}' for p in tied)} ends at the same best value "
+            f"{ceiling.bound:.6g}, and no return range is known{why}: taken as a cap, the ceiling guard is on "
+            f"(bound {ceiling.bound:.6g}, a collapse loses at most {ceiling.width:.6g}, down to the random "
+            "policy's return or the lowest seed); declare \"return_range\": [low, high] in the study file "
+            "if the environment has one")
+
+
 def analyse_env(
     env_id: str, runs: Mapping[RunKey, SeedRun], facts: EnvFacts, margins: Margins, alpha_per_look: float,
     windows: Windows, notes: list[str], kl_estimate: str = DEFAULT_KL_ESTIMATE, max_seeds: int | None = None,
@@ -237,6 +247,15 @@ def analyse_env(
     if facts.return_range is not None and math.isfinite(return_margin):
         low, high = facts.return_range
         ceiling = Ceiling(high, high - low, margins.resolution * return_margin)
+        above = [f"p={p:g} seed={seed} ({value:.6g})" for p, sample in finals.items()
+                 for seed, value in sorted(sample.values.items()) if value > high + ceiling.tolerance]
+        if above:
+            note(f"final return above the return range's top {high:g} ({facts.range_source or 'given'}): "
+                 + ", ".join(above) + "; the range is wrong for this environment as run")
+    elif math.isfinite(return_margin):  # no known range: a cap the seeds show (docs/analysis.md, "Ceilings")
+        ceiling, tied = observed_ceiling(finals, margins.resolution * return_margin, facts.random_return)
+        if ceiling is not None:
+            note(ceiling_warning(ceiling, tied, facts))
     return_spec = CriterionSpec(EVAL_RETURN, "final_return", "final", SCALE_DIFFERENCE, Harm.DECREASE,
                                 return_margin, margins.resolution * return_margin if math.isfinite(return_margin)
                                 else 0.0, ceiling, no_return)

@@ -698,7 +698,7 @@ def _report(spec: StudySpec, tracking_uri: str) -> None:
     from mlflow.exceptions import MlflowException
 
     from analysis import ThresholdWarning
-    from analysis.report import default_out_dir, write_report
+    from analysis.report import default_out_dir, headline, write_report
 
     th = spec.threshold
     try:
@@ -719,7 +719,7 @@ def _report(spec: StudySpec, tracking_uri: str) -> None:
     print(f"report: {result.report_path.resolve()}")
     print(f"summary: {result.summary_path.resolve()}")
     for env_id, env in result.analysis.envs.items():
-        print(f"  {env_id}: p* = {env.p_star:g}; stop: {env.stop_reason}")
+        print(f"  {env_id}: {headline(env)}; stop: {env.stop_reason}")
 
 
 LOCAL_UI = "http://127.0.0.1:5000"

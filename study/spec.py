@@ -11,6 +11,8 @@ preset and the defaults below. Every key::
         "env_kwargs": {"max_episode_steps": 500},  # gymnasium.make keyword arguments (default {})
         "env_module": "my_envs.py",            # registers env_id when imported: a .py path (relative to
                                                # this file) or a module name on PYTHONPATH (default None)
+        "return_range": [0, 1000],             # lowest and highest episode return (default: inferred
+                                               # where it can be, docs/analysis.md "Ceilings"; else None)
         "cpus_per_trial": 1,                   # CPUs (and threads) each trial holds
         "seeds_per_trial": 5,                  # seeds a trial trains together (default DEFAULT_SEEDS_PER_TRIAL)
         "max_failures": 2,                     # retries of a trial whose process dies (default 2)
@@ -280,6 +282,9 @@ class StudySpec:
     """Keyword arguments of ``gymnasium.make`` (``max_episode_steps`` included)."""
     env_module: str | None = None
     """The module that registers ``env_id``: a dotted name, or an absolute ``.py`` path (trainables.envs)."""
+    return_range: tuple[float, float] | None = None
+    """The declared (lowest, highest) episode return: the analysis' ceiling guard (None: inferred where
+    ``trainables.envs.return_cap`` can, else guarded only when the seeds show a cap)."""
 
     def base_params(self) -> dict[str, Any]:
         """Trial params shared by every trial of the study (before stage-specific keys); env_kwargs and
@@ -411,6 +416,16 @@ def _plain(value: Any) -> bool:
     return value is None or isinstance(value, (bool, int, float, str))
 
 
+def _is_range(value: Any) -> bool:
+    """A return range: None, or [low, high] of two finite numbers (no booleans) with low < high."""
+    if value is None:
+        return True
+    if len(value) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                  for v in value):
+        return False
+    return value[0] < value[1]
+
+
 def _domain(path: Path, key: str, raw: Any) -> Domain:
     section = f"tune.space.{key}"
     if not isinstance(raw, dict) or len(raw) != 1:
@@ -486,7 +501,7 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
     """Validate a STUDY dict (see the module docstring); ``sources``: keys set by command-line options."""
     top = _Reader(path, "", data, ("name", "env_id", "preset", "base", "cpus_per_trial", "seeds_per_trial",
                                    "max_failures", "max_concurrent", "tune", "threshold",
-                                   "report_every_steps", "env_kwargs", "env_module"), sources)
+                                   "report_every_steps", "env_kwargs", "env_module", "return_range"), sources)
     name = top.get("name", str, check=lambda v: bool(v) and v.replace("-", "").replace("_", "").isalnum(),
                    rule="letters, digits, - and _ only")
     env_id = top.get("env_id", str)
@@ -499,6 +514,9 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
                          rule="a module name on PYTHONPATH or a .py file (relative to the study file)")
     if env_module and env_module.endswith(".py"):
         env_module = str((path.parent / env_module).resolve())  # workers import it by this path
+    return_range = top.get("return_range", (list, tuple, type(None)), None, check=_is_range,
+                           rule="[low, high]: two finite numbers with low < high, the lowest and highest "
+                                "episode return the environment allows (or None)")
     cpus = top.get("cpus_per_trial", int, 1, check=lambda v: v >= 1, rule="an integer >= 1")
     per_trial = top.get("seeds_per_trial", int, DEFAULT_SEEDS_PER_TRIAL, check=lambda v: v >= 1,
                         rule="an integer >= 1")
@@ -617,7 +635,8 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
                      cpus_per_trial=cpus, seeds_per_trial=per_trial, max_failures=max_failures,
                      max_concurrent=max_concurrent, tune=tune_spec, threshold=threshold_spec,
                      report_every_steps=report_every, warnings=tuple(spec_warnings),
-                     env_kwargs=dict(env_kwargs), env_module=env_module)
+                     env_kwargs=dict(env_kwargs), env_module=env_module,
+                     return_range=None if return_range is None else (float(return_range[0]), float(return_range[1])))
 
 
 def smoke_variant(spec: StudySpec) -> StudySpec:

@@ -215,7 +215,9 @@ def test_summary_json_is_the_analysis_summary(study_report: tuple[ReportResult, 
     # Beside the analysis: each environment's mechanism numbers, those report.md's mechanism tables show.
     mechanisms = {env_id: env.pop("mechanism") for env_id, env in summary["envs"].items()}
     # And the settleability and dose-response blocks (analysis.settle, analysis.dose).
-    extra = {env_id: {k: env.pop(k) for k in ("p_star_settleable", "not_settleable", "dose")}
+    # And where the return range came from and why there is no p* (analysis.report; null here).
+    extra = {env_id: {k: env.pop(k) for k in ("p_star_settleable", "not_settleable", "dose", "return_range_source",
+                                              "no_p_star")}
              for env_id, env in summary["envs"].items()}
     assert extra[ENV]["dose"]["per_metric"].keys() == {m for m in summary["envs"][ENV]["per_metric"]}
     assert {k: v for k, v in summary.items() if k != "left_out_runs"} == expected

@@ -9,15 +9,21 @@ build their environments through :func:`env_factory`.
   ``.py`` file (the study resolves a relative path against the study file's folder), imported by path in
   every process, so it needs no ``PYTHONPATH``. An env id ``"module:Id"`` does the same through
   gymnasium, for a module on ``PYTHONPATH``.
+
+:func:`return_cap` infers an environment's return bounds where gymnasium's source bounds each step's
+reward and a time limit bounds the steps (InvertedPendulum-v5: 1000 steps x [0, 1]): the analysis' ceiling
+guard (docs/analysis.md, "Ceilings").
 """
 
 from __future__ import annotations
 
 import functools
 import importlib
+import math
 import importlib.util
 import sys
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -66,3 +72,70 @@ def env_factory(env_kwargs: Mapping[str, Any] | None = None,
 
 def _make(env_id: str, env_kwargs: dict[str, Any], env_module: str | None) -> gym.Env:
     return make_env(env_id, env_kwargs, env_module)
+
+
+# -- return caps ---------------------------------------------------------------------------------------
+
+STEP_REWARD_BOUNDS: Mapping[str, tuple[float, float, frozenset[str]]] = {
+    # (lowest, highest) reward of one step, read from gymnasium 1.4's source, and the make() keyword
+    # arguments that leave those bounds as they are (any other keyword: no cap is inferred).
+    # CartPole-v1: +1 every step, the terminating one included (cartpole.py; sutton_barto_reward=True
+    # changes it to 0 / -1, so it is not listed).
+    "CartPole-v1": (0.0, 1.0, frozenset()),
+    # Acrobot-v1: -1 per step, 0 on the step that reaches the goal (acrobot.py).
+    "Acrobot-v1": (-1.0, 0.0, frozenset()),
+    # MountainCar-v0: -1 every step (mountain_car.py); 0 is a bound no episode reaches.
+    "MountainCar-v0": (-1.0, 0.0, frozenset()),
+    # Pendulum-v1: -(theta^2 + 0.1 thdot^2 + 0.001 u^2), theta in [-pi, pi], |thdot| clipped to 8, |u| to 2:
+    # in [-16.2736044, 0] (pendulum.py; its docstring states the same bounds); g does not enter it.
+    "Pendulum-v1": (-(math.pi ** 2 + 0.1 * 8.0 ** 2 + 0.001 * 2.0 ** 2), 0.0, frozenset({"g"})),
+    # InvertedPendulum-v5: int(not terminated), 0 or 1 (inverted_pendulum_v5.py), whatever its arguments.
+    "InvertedPendulum-v5": (0.0, 1.0, frozenset({"xml_file", "frame_skip", "reset_noise_scale",
+                                                  "default_camera_config"})),
+}
+"""Per-step reward bounds of the environments whose reward gymnasium's source bounds (gymnasium 1.4
+exposes no reward range on the environment itself). Environments with an unbounded shaping or velocity
+term (LunarLander, HalfCheetah, Hopper, InvertedDoublePendulum) are not listed: a study declares
+``"return_range"`` for them, or the analysis warns when every seed of a p ends at the same best value."""
+
+NEUTRAL_KWARGS: frozenset[str] = frozenset({"max_episode_steps", "render_mode"})
+"""``gymnasium.make`` arguments that never change a step's reward (the time limit enters the cap)."""
+
+
+@dataclass(frozen=True)
+class ReturnCap:
+    """What the tool can know about an environment's episode return bounds."""
+
+    low: float | None
+    high: float | None
+    """The bounds (None, None: no cap can be inferred)."""
+    why: str
+    """How they were inferred, or why none was (one phrase, for the report)."""
+
+    @property
+    def known(self) -> bool:
+        return self.low is not None and self.high is not None
+
+
+def return_cap(env_id: str, env_kwargs: Mapping[str, Any] | None = None, env_module: str | None = None) -> ReturnCap:
+    """The episode return bounds of ``gymnasium.make(env_id, **env_kwargs)`` where they follow from a time
+    limit and a bounded per-step reward: T x (lowest, highest) step reward, T its TimeLimit
+    (``spec.max_episode_steps``, after ``env_kwargs``). Environments not in STEP_REWARD_BOUNDS, registered
+    by the user's module, with an argument that may change the reward or without a time limit get none.
+    Makes the environment once (no step) to read its time limit."""
+    kwargs = dict(env_kwargs or {})
+    if env_id not in STEP_REWARD_BOUNDS or env_module:
+        return ReturnCap(None, None, f"no per-step reward bound is known for {env_id}")
+    low, high, neutral = STEP_REWARD_BOUNDS[env_id]
+    other = sorted(set(kwargs) - NEUTRAL_KWARGS - neutral)
+    if other:
+        return ReturnCap(None, None, f"env_kwargs {', '.join(other)} may change {env_id}'s reward")
+    env = make_env(env_id, kwargs)
+    try:
+        steps = env.spec.max_episode_steps if env.spec is not None else None
+    finally:
+        env.close()
+    if not steps:
+        return ReturnCap(None, None, f"{env_id} has no time limit (max_episode_steps)")
+    return ReturnCap(steps * low, steps * high,
+                     f"inferred: time limit {steps} steps x reward per step in [{low:.6g}, {high:.6g}]")

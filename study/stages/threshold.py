@@ -6,6 +6,7 @@ far). Then the threshold report.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 import warnings
@@ -69,7 +70,7 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
 
     from analysis import analyse, open_p
     from analysis.loader import load_threshold_runs
-    from analysis.report import SPENDING
+    from analysis.report import SPENDING, headline
     from analysis.margins import env_facts
 
     th = ctx.spec.threshold
@@ -80,7 +81,8 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
             warnings.simplefilter("ignore")  # the final report lists what the analysis warns about
             loaded = load_threshold_runs(client, client.get_experiment(ctx.experiment_id), stage_run_id)
             envs = sorted({key.env_id for key in loaded.runs})
-            analysis = analyse(loaded.runs, {e: env_facts(e) for e in envs}, th.margins, looks=th.seeds.looks,
+            facts = {e: env_facts(e, ctx.spec.env_kwargs, ctx.spec.env_module, ctx.spec.return_range) for e in envs}
+            analysis = analyse(loaded.runs, facts, th.margins, looks=th.seeds.looks,
                                kl_estimate=th.kl_estimate, max_seeds=th.seeds.max, spending=SPENDING)
     except ValueError as exc:  # ReportError, ThresholdError, MarginError: the runs so far cannot be analysed
         print(f"[threshold] warning: no analysis before wave {k + 1} ({exc}); no more waves are added")
@@ -88,7 +90,7 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
     opened: set[float] = set()
     for env_id, env in analysis.envs.items():
         opened.update(open_p(env))
-        print(f"[threshold] analysis so far ({env_id}): p* = {env.p_star:g}, stop: {env.stop_reason}")
+        print(f"[threshold] analysis so far ({env_id}): {headline(env)}, stop: {env.stop_reason}")
     return sorted(opened, reverse=True)
 
 
@@ -123,6 +125,7 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
     from ray import tune
 
     from analysis.loader import AnalysisSettings
+    from analysis.margins import PARAM_RETURN_RANGE
 
     spec, th = ctx.spec, ctx.spec.threshold
     assert th is not None
@@ -134,6 +137,7 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
         "p_grid": list(th.p_grid), "seeds": th.seeds.describe(), "budget_steps": th.budget_steps,
         "settings": th.settings, "arms": list(th.arms), "arm_p_grid": list(th.control_ps),
         "seeds_per_trial": spec.seeds_per_trial,
+        **({PARAM_RETURN_RANGE: json.dumps(list(spec.return_range))} if spec.return_range else {}),
         **AnalysisSettings(th.margins, looks=th.seeds.looks, kl_estimate=th.kl_estimate,
                            max_seeds=th.seeds.max).to_params()})
     started = time.monotonic()
@@ -189,7 +193,7 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
     failed = [f for w in run.waves for f in w.failed]
     _finish(ctx, N.STAGE_THRESHOLD, run, failed, sum_summaries([w.summary for w in run.waves]), started)
     _print_failures(N.STAGE_THRESHOLD, failed)
-    print_final_returns(session_results)
+    print_final_returns(ctx.tracking_uri, ctx.experiment_id, run.mlflow_run_id)
     return StageOutcome(failed=failed)
 
 
@@ -205,17 +209,46 @@ def sum_summaries(summaries: Sequence[Mapping[str, float]]) -> dict[str, float]:
     return total
 
 
-def print_final_returns(results: Sequence[Any]) -> None:
-    """Seed-mean final eval_return per cell (p, arm) of the trials this session ran."""
-    by_cell: dict[str, list[float]] = {}
-    for result in results:
-        if result.metrics and result.config:
-            value = result.metrics.get("eval_return")
-            if value is not None and math.isfinite(value):
-                by_cell.setdefault(trial_cell(result.config), []).append(float(value))
-    if not by_cell:
+def print_final_returns(tracking_uri: str, experiment_id: str, stage_run_id: str) -> None:
+    """Seed-mean final eval_return per cell (p, arm) of the stage's runs, every wave: the report's
+    statistic (each seed's mean of its evaluations in the last Windows.final_fraction of training,
+    analysis.criteria.final_return; a diverged seed counts as the random policy's return)."""
+    from mlflow.tracking import MlflowClient
+
+    from analysis.criteria import final_return
+    from analysis.loader import load_threshold_runs
+    from analysis.margins import env_facts
+    from analysis.model import Span, Windows
+    from analysis.report import stage_env
+
+    from mlflow.exceptions import MlflowException
+
+    client = MlflowClient(tracking_uri)
+    try:
+        loaded = load_threshold_runs(client, client.get_experiment(experiment_id), stage_run_id)
+    except (ValueError, MlflowException) as exc:  # ReportError: no usable runs; or the store failed
+        print(f"\nthreshold stage, final eval_return: none ({exc})")
         return
-    print("\nthreshold stage, final eval_return (mean over trials of their seed means):")
-    for cell in sorted(by_cell, key=lambda c: (-float(c.split()[0][2:]), c)):
-        values = by_cell[cell]
-        print(f"  {cell:<22} {sum(values) / len(values):9.2f}  ({len(values)} trial(s))")
+    fraction = Windows().final_fraction
+    groups = [("subsample", loaded.runs), *loaded.arms.items()]
+    for env_id in sorted({k.env_id for k in loaded.runs}):
+        budget = max(r.last_step for k, r in loaded.runs.items() if k.env_id == env_id)
+        span = Span((1.0 - fraction) * budget, budget)
+        diverged = any(r.status == N.STATUS_DIVERGED for _, g in groups for k, r in g.items() if k.env_id == env_id)
+        # Only a diverged seed needs it (measured for an environment outside the table: seconds).
+        random_return = (env_facts(env_id, **stage_env(client.get_run(stage_run_id).data.params)).random_return
+                         if diverged else math.nan)
+        by_cell: dict[tuple[float, str], list[float]] = {}
+        for arm, group in groups:
+            for key, seed_run in group.items():
+                if key.env_id == env_id:
+                    value = final_return(seed_run, span, random_return)[0]
+                    if math.isfinite(value):
+                        by_cell.setdefault((key.p, arm), []).append(value)
+        print(f"\nthreshold stage, final eval_return of {env_id} (as in the report: each seed's mean of its "
+              f"evaluations in the last {fraction:.0%} of training, env_steps {span.start:g}-{span.end:g}; "
+              "mean over seeds):")
+        for (p, arm), values in sorted(by_cell.items(), key=lambda item: (-item[0][0], item[0][1] != "subsample",
+                                                                          item[0][1])):
+            cell = f"p={p:g}" + ("" if arm == "subsample" else f" {arm}")
+            print(f"  {cell:<22} {sum(values) / len(values):9.2f}  ({len(values)} seed(s))")
