@@ -79,7 +79,7 @@ class StageProgress(tune.Callback):
         evals = [(t.last_result or {}).get("eval_return") for t in trials]
         finite = [e for e in evals if e is not None and math.isfinite(e)]
         self._best = max([getattr(self, "_best", -math.inf), *finite])
-        best = f"{self._best:.2f}" if math.isfinite(self._best) else "n/a"
+        best = f"{self._best:.2f}" if math.isfinite(self._best) else "none yet (no evaluation reported)"
         elapsed = now - self._start
         rate = (steps - self._start_steps) / elapsed if elapsed > 0 else 0.0
         # every trial done: nothing remains, even where ASHA stopped trials short of the budget
@@ -101,7 +101,8 @@ class StageProgress(tune.Callback):
         self._ended.add(trial.trial_id)
         last = trial.last_result or {}
         eval_return = last.get("eval_return")
-        shown = "n/a" if eval_return is None or not math.isfinite(eval_return) else f"{eval_return:.2f}"
+        shown = ("none (no evaluation reported)" if eval_return is None or not math.isfinite(eval_return)
+                 else f"{eval_return:.2f}")
         at = float(last.get("env_steps", 0.0))
         self.printer(f"[{self.stage}] trial {trial.trial_id} {how}: {self.describe(trial)} -> seed-mean "
                      f"eval_return {shown} at {steps_text(at)} steps")

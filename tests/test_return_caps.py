@@ -17,6 +17,7 @@ import math
 import warnings
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -349,3 +350,17 @@ def test_the_console_final_return_is_the_reports(store: tuple[Path, str], capsys
     values = analysis.envs[IP].criterion_values[(EVAL_RETURN, "final_return")][1]
     assert rows == {"p=1": pytest.approx(float(np.mean(values[1.0]))), "p=0.75": pytest.approx(float(np.mean(values[0.75])))}
     assert rows["p=1"] == pytest.approx(88.0) and rows["p=1"] > rows["p=0.75"]
+
+
+def test_the_console_progress_says_why_there_is_no_return_yet() -> None:
+    """A trial that has reported no evaluation yet: the status and end lines say so, no bare n/a."""
+    from study.progress import StageProgress
+
+    lines: list[str] = []
+    trial = SimpleNamespace(trial_id="t0", status="RUNNING", config={"seeds": [0, 1]},
+                            last_result={"env_steps": 1400.0})
+    progress = StageProgress("threshold", 1, 2800, lambda t: "p=1, seeds [0, 1]", printer=lines.append)
+    progress.on_trial_complete(0, [trial], trial)
+    assert len(lines) == 2 and not any("n/a" in line for line in lines)
+    assert "eval_return none (no evaluation reported) at 1.4k steps" in lines[0]
+    assert "best seed-mean eval_return none yet (no evaluation reported)" in lines[1]
