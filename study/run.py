@@ -430,10 +430,29 @@ def hyperparameter_lines(spec: StudySpec) -> list[str]:
     return lines
 
 
+def return_range_line(spec: StudySpec) -> str:
+    """The return range the analysis' ceiling guard will use: declared, else inferred (a time limit x a
+    bounded per-step reward, trainables.envs.return_cap), else none known (docs/analysis.md, "Margins")."""
+    if spec.return_range is not None:
+        return f"return range: {spec.return_range[0]:g} to {spec.return_range[1]:g} (declared)"
+    from trainables.envs import return_cap
+
+    try:
+        cap = return_cap(spec.env_id, spec.env_kwargs, spec.env_module)
+    except (ValueError, ImportError) as exc:  # the preflight says what is wrong with the environment
+        return f"return range: none inferred ({exc})"
+    if cap.known:
+        return f"return range: {cap.low:g} to {cap.high:g} ({cap.why})"
+    return (f"return range: none known ({cap.why}); declare \"return_range\" if it has one, else the analysis "
+            "guards only a best value every seed of a p ends at")
+
+
 def print_plan(spec: StudySpec, plans: list[StagePlan]) -> None:
     print(f"study '{spec.name}' on {spec.env_id} (preset {spec.preset}) from {spec.path}")
     for line in hyperparameter_lines(spec):
         print(f"  {line}")
+    if spec.threshold is not None:
+        print(f"  {return_range_line(spec)}")
     for p in plans:
         print(f"  stage {p.stage}: {p.trials} trials ({p.seed_runs} seed runs) x up to "
               f"{steps_text(p.budget_steps)} env steps = at most {steps_text(p.max_env_steps)} env steps")

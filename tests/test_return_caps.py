@@ -364,3 +364,20 @@ def test_the_console_progress_says_why_there_is_no_return_yet() -> None:
     assert len(lines) == 2 and not any("n/a" in line for line in lines)
     assert "eval_return none (no evaluation reported) at 1.4k steps" in lines[0]
     assert "best seed-mean eval_return none yet (no evaluation reported)" in lines[1]
+
+
+def test_the_plan_prints_the_return_range_the_analysis_will_use(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from study.run import plan, print_plan
+
+    def printed(env_id: str, extra: str = "") -> str:
+        path = tmp_path / f"{env_id}.py"
+        path.write_text(f'STUDY = {{"name": "x", "env_id": "{env_id}", "preset": None, {extra}\n'
+                        '         "threshold": {"p_grid": [1.0, 0.5], "seeds": [0, 1, 2], "budget_steps": 14000}}\n')
+        spec = load_study(path)
+        print_plan(spec, plan(spec, ("threshold",)))
+        return next(line for line in capsys.readouterr().out.splitlines() if line.startswith("  return range:"))
+
+    assert printed(IP) == "  return range: 0 to 1000 (inferred: time limit 1000 steps x reward per step in [0, 1])"
+    assert printed(IP, '"return_range": [0, 990],') == "  return range: 0 to 990 (declared)"
+    assert printed("HalfCheetah-v5").startswith("  return range: none known (no per-step reward bound is known for "
+                                                "HalfCheetah-v5); declare \"return_range\"")
