@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from records import names
 from trainables.ppo.config import closest_hint
 from trainables.ppo.metrics import (
     CRITIC_LOSS, ENTROPY, EVAL_RETURN, EXPLAINED_VARIANCE, KL, STABILITY_METRICS, VALUE_BIAS,
@@ -154,9 +155,7 @@ ENV_FACTS: Mapping[str, EnvFacts] = {
 """Random-policy return and action dimensions of the five studied environments."""
 
 
-PARAM_RETURN_RANGE = "analysis.return_range"
-"""Param of the threshold stage run: the study's declared ``"return_range"`` (JSON [low, high]), when it
-declares one."""
+PARAM_RETURN_RANGE = names.PARAM_RETURN_RANGE  # the record layer's name, kept here for the analysis's callers
 
 
 def env_facts(env_id: str, env_kwargs: Mapping[str, Any] | None = None, env_module: str | None = None,

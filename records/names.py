@@ -64,6 +64,9 @@ PARAM_LOOKS = "analysis.looks"
 """Param of the threshold stage run: the planned looks (seed waves) alpha is split over."""
 PARAM_KL_ESTIMATE = "analysis.kl_estimate"
 """Param of the threshold stage run: which logged KL the kl criteria judge (kl_after or kl)."""
+PARAM_RETURN_RANGE = "analysis.return_range"
+"""Param of the threshold stage run: the study's declared ``"return_range"`` (JSON [low, high]), when it
+declares one."""
 PARAM_MAX_SEEDS = "analysis.max_seeds"
 """Param of the threshold stage run: the plan's largest seeds per p (seeds-needed figures above it are flagged)."""
 
