@@ -22,14 +22,17 @@ import json
 import math
 import re
 import sys
+import tempfile
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
+from analysis.criteria import SCALE_LOG_RATIO, SCALE_RATIO
 from analysis.dose import EnvDose, env_dose, metric_at, settleable_p_model
 from analysis.dose import env_dict as dose_env_dict
 from analysis.loader import (
@@ -44,7 +47,7 @@ from analysis.model import (
     BASELINE_P, DEFAULT_ALPHA, DEFAULT_KL_ESTIMATE, MIN_SEEDS, POWER, EnvResult,
     ThresholdAnalysis, ThresholdError, ThresholdWarning, Verdict,
 )
-from analysis.plots import grid_metrics, plot_curves, plot_dose, plot_grid
+from analysis.plots import grid_metrics, plot_arms, plot_curves, plot_dose, plot_grid
 from analysis.summary import above_max, analysis_summary
 from analysis.walk import analyse, open_p
 from records import names, store
@@ -85,8 +88,56 @@ class ReportResult:
 
 # -- Markdown ------------------------------------------------------------------------------------------
 
+def readable(x: float | None, digits: int = 4) -> str:
+    """A number for reading: ``digits`` significant digits, never an exponent. From 1000 on as a whole
+    number (8268, 52800), from 100 000 on in k / M / bn (153k, 1.2M); below 0.001 in positional
+    notation (0.0000127); "n/a" for None and NaN, "inf" / "-inf"."""
+    if x is None or math.isnan(x):
+        return "n/a"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    a = abs(x)
+    if a >= 99999.5:
+        return _with_unit(x, min(digits, 3))
+    if a >= 1000:
+        return f"{x:.0f}"
+    if a >= 1e-3 or a == 0:
+        return f"{x:.{digits}g}"
+    return np.format_float_positional(x, precision=min(digits, 3), unique=False, fractional=False, trim="-")
+
+
 def _fmt(x: float | None) -> str:
-    return "n/a" if x is None or not math.isfinite(x) else f"{x:.4g}"
+    return readable(x)
+
+
+def steps_text(x: float) -> str:
+    """env_steps for reading, 3 significant digits: 48k, 960k, 1.2M (below 1000 as :func:`readable`)."""
+    if math.isfinite(x) and abs(x) >= 999.5:
+        return _with_unit(x, 3)
+    return readable(x, 3)
+
+
+def _with_unit(x: float, digits: int) -> str:
+    """x in k / M / bn, the unit chosen after rounding (999 999 -> 1M, not 1e+03k)."""
+    for div, unit in ((1e9, "bn"), (1e6, "M"), (1e3, "k")):
+        if abs(x) >= div * (1 - 0.5 * 10 ** -digits):
+            return f"{x / div:.{digits}g}{unit}"
+    return f"{x:.{digits}g}"
+
+
+def factor_text(log_value: float) -> str:
+    """A log ratio as the factor it stands for: 0.1747 -> 'x1.19'."""
+    return "n/a" if not math.isfinite(log_value) else f"x{readable(math.exp(log_value), 3)}"
+
+
+def effect_parts(c) -> tuple[str, str, str]:  # type: ignore[no-untyped-def]
+    """(estimate, interval, margin) of a criterion as the reader takes them: a factor with its interval
+    for the ratio scales (x1.19, [x0.94, x1.5], x1.5), a signed difference otherwise."""
+    if c.scale in (SCALE_LOG_RATIO, SCALE_RATIO):
+        return (factor_text(c.estimate), f"[{factor_text(c.ci_low)}, {factor_text(c.ci_high)}]",
+                factor_text(c.margin))
+    est = "n/a" if not math.isfinite(c.estimate) else ("+" if c.estimate > 0 else "") + readable(c.estimate, 3)
+    return est, f"[{readable(c.ci_low, 3)}, {readable(c.ci_high, 3)}]", readable(c.margin, 3)
 
 
 def interval_text(env: EnvResult) -> str:
@@ -187,16 +238,13 @@ def method_lines(analysis: ThresholdAnalysis) -> list[str]:
         "| metric | criterion | margin (declared) |", "|---|---|---|",
         f"| eval_return | final_return (a drop hurts) | {m.eval_return:g} x (baseline final return - random "
         "return) |",
-        f"| kl | level (ratio of means, Fieller) | factor {m.kl:g} either way: log({m.kl:g}) = "
-        f"{math.log(m.kl):.4g} |",
-        f"| critic_loss | level (log ratio) | factor {m.critic_loss:g} either way: log({m.critic_loss:g}) = "
-        f"{math.log(m.critic_loss):.4g} |",
+        f"| kl | level (ratio of means, Fieller) | factor {m.kl:g} either way |",
+        f"| critic_loss | level (ratio of geometric means) | factor {m.critic_loss:g} either way |",
         f"| entropy | level (difference) | {m.entropy:g} nats x action dimensions |",
         f"| explained_variance | level (difference) | {m.explained_variance:g} |",
         f"| value_bias | level (difference) | {m.value_bias:g} x baseline's mean abs(return_mean) in the window; "
         f"fallback: {fallback} |",
-        f"| all five above | variability (log ratio, an increase hurts) | factor {m.variability:g}: "
-        f"log({m.variability:g}) = {math.log(m.variability):.4g} |",
+        f"| all five above | variability (ratio, an increase hurts) | factor {m.variability:g} |",
         f"| all | resolution | {m.resolution:g} x each margin |",
         "",
     ]
@@ -214,6 +262,7 @@ def _needed(env: EnvResult, c) -> str:  # type: ignore[no-untyped-def]
 
 
 def _criteria_table(env: EnvResult) -> list[str]:
+    """Every criterion of every p, ratios as factors (x1.19 [x0.94, x1.5] against x1.5)."""
     lines = ["| p | metric | criterion | verdict | estimate | CI | margin | seeds (p / 1) | seeds needed "
              "(plug-in / design) | values per seed (p; 1) | note |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in env.p_values:
@@ -221,13 +270,124 @@ def _criteria_table(env: EnvResult) -> list[str]:
             v = env.verdicts[(p, metric)]
             for c in v.criteria:
                 mark = " (deciding)" if c is v.deciding and len(v.criteria) > 1 else ""
-                verdict = c.verdict.value + (" (adjusted)" if c.different_holm else "")
+                verdict = c.verdict.value + (" (adjusted)" if c.different_holm else
+                                             " (unadjusted)" if c.verdict == Verdict.DIFFERENT else "")
                 note = c.note.replace("|", "/") if c.note else ""
+                est, ci, margin = effect_parts(c)
                 lines.append(
                     f"| {p:g} | {metric} | {c.name}{mark} | {verdict} "
-                    f"| {_fmt(c.estimate)} | [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {_fmt(c.margin)} "
+                    f"| {est} | {ci} | {margin} "
                     f"| {c.n_p} / {c.n_baseline} | {_needed(env, c)} "
                     f"| {c.values_p[0]}-{c.values_p[1]}; {c.values_baseline[0]}-{c.values_baseline[1]} | {note} |")
+    return lines
+
+
+# -- the first paragraph, in plain words -----------------------------------------------------------------
+
+_WORDS = ("no", "one", "two", "three", "four", "five", "six")
+
+
+def _count(n: int, what: str) -> str:
+    return f"{_WORDS[n] if n < len(_WORDS) else n} {what}{'' if n == 1 else 's'}"
+
+
+def effect_words(c) -> str:  # type: ignore[no-untyped-def]
+    """A criterion's estimate, interval and margin in words: 'about x1.19 [0.94, 1.5] against a factor
+    1.5', 'a change of +0.078 [-0.019, 0.18] against 0.15 either way', 'a drop of 12 [...] against 318'."""
+    if c.scale in (SCALE_LOG_RATIO, SCALE_RATIO):
+        if not math.isfinite(c.estimate):
+            return f"no ratio estimate (a level at or below 0) against a factor {readable(math.exp(c.margin), 3)}"
+        lo, hi = (readable(math.exp(v), 3) if math.isfinite(v) else ("0" if v < 0 else "inf")
+                  for v in (c.ci_low, c.ci_high))
+        what = "variability " if c.name.startswith("variability") else ""
+        return (f"{what}about x{readable(math.exp(c.estimate), 3)} [{lo}, {hi}] against a factor "
+                f"{readable(math.exp(c.margin), 3)}" + (" (an increase hurts)" if c.harm.value == "increase" else ""))
+    est, ci, margin = effect_parts(c)
+    side = {"decrease": f"a drop of at most {margin}", "increase": f"a rise of at most {margin}"}.get(
+        c.harm.value, f"{margin} either way")
+    return f"{est} {ci} against {side}"
+
+
+def _seeds_text(n_p: int, n_1: int, p: float) -> str:
+    return f"{n_p} seeds per side" if n_p == n_1 else f"{n_p} seeds at p = {p:g} and {n_1} at p = 1"
+
+
+def _cost(env: EnvResult, open_: Sequence) -> str:  # type: ignore[type-arg]
+    """What settling the open criteria would cost: seeds per side (plug-in, the observed difference taken
+    as true), the runs beyond those done and their env_steps; or why no seed count is given."""
+    needed = [c.seeds_needed.n if c.seeds_needed is not None else None for c in open_]
+    if not needed or any(n is None for n in needed):
+        design = [c.seeds_design.n for c in open_ if c.seeds_design is not None and c.seeds_design.n is not None]
+        return ("no seed count up to the cap settles it at the observed difference"
+                + (f" (if the true difference were 0, {max(design)} seeds per side would)" if design else ""))
+    n = max(needed)
+    have_p, have_1 = max(c.n_p for c in open_), max(c.n_baseline for c in open_)
+    more = max(0, n - have_p) + max(0, n - have_1)
+    if more == 0:
+        return f"{n} seeds per side would settle it at the observed difference"
+    flag = (f", above the plan's maximum of {env.max_seeds}" if env.max_seeds is not None and n > env.max_seeds
+            else "")
+    return (f"about {n} seeds per side would settle it if the observed difference is the true one{flag}: "
+            f"{more} more runs of {steps_text(env.budget)} env_steps, {steps_text(more * env.budget)} env_steps "
+            "in all")
+
+
+CRITERION_WORDS = {"final_return": "final return", "level_tail": "tail level", "level_learning": "learning level",
+                   "variability_tail": "tail variability", "variability_learning": "learning variability"}
+"""Criterion names as the first paragraph says them."""
+
+
+def _criterion_words(name: str) -> str:
+    return CRITERION_WORDS.get(name, name)
+
+
+def plain_paragraph(env: EnvResult) -> str:
+    """One environment's answer in plain words: what is settled, at which p, by how much, what stays open
+    and what settling it would cost. The baseline p = 1 is never called open (it is the reference; more
+    seeds of an open p also go to it)."""
+    head = f"**{env.env_id}**: "
+    if not env.p_values:
+        return head + "no p below 1 was tested."
+    lowest = min(env.p_values)
+    if env.p_star < BASELINE_P:
+        settled = (f"settled: every tested p from 1 down to p* = {env.p_star:g} is equivalent to p = 1 on all six "
+                   "metrics")
+    else:
+        settled = "nothing below p = 1 is settled yet"
+    if env.stop_p is None:
+        return (head + f"{settled}, down to the lowest tested p "
+                f"({_seeds_text(env.n_seeds.get(lowest, 0), env.n_seeds.get(BASELINE_P, 0), lowest)}); the "
+                "threshold, if any, lies below it.")
+    verdicts = {m: env.verdicts[(env.stop_p, m)] for m in STABILITY_METRICS if (env.stop_p, m) in env.verdicts}
+    equivalent = [m for m, v in verdicts.items() if v.verdict == Verdict.EQUIVALENT]
+    others = [v for v in verdicts.values() if v.verdict != Verdict.EQUIVALENT]
+    n_p, n_1 = env.n_seeds.get(env.stop_p, 0), env.n_seeds.get(BASELINE_P, 0)
+    at = (f"At p = {env.stop_p:g}, {_count(len(equivalent), 'metric')} "
+          f"{'is' if len(equivalent) == 1 else 'are'} equivalent with {_seeds_text(n_p, n_1, env.stop_p)}; ")
+    at += "; ".join(f"{v.metric}'s {_criterion_words(v.deciding.name)} is {v.verdict.value}"
+                    + (" (without adjustment only)" if v.verdict == Verdict.DIFFERENT
+                       and not v.deciding.different_holm else "")
+                    + f", {effect_words(v.deciding)}" for v in others) + "."
+    if env.p_different is not None:
+        bounds = f" The threshold lies in ({env.p_different:g}, {env.p_star:g}]."
+    elif env.p_star < BASELINE_P:
+        bounds = f" No p is shown different after adjustment: the threshold lies at or below {env.p_star:g}."
+    else:
+        bounds = ""
+    if env.stop_verdict in (Verdict.INCONCLUSIVE, Verdict.INSUFFICIENT):
+        open_ = [v.deciding for v in others if v.verdict in (Verdict.INCONCLUSIVE, Verdict.INSUFFICIENT)]
+        opened = [p for p in open_p(env) if p < BASELINE_P]
+        tail = (f" Open: p = {', '.join(f'{p:g}' for p in opened)}, where more seeds (there and at p = 1) can "
+                f"move p*; {_cost(env, open_)}.")
+        return head + f"{settled}. {at}{bounds}{tail}"
+    return head + f"{settled}. {at} More seeds cannot change this.{bounds}"
+
+
+def plain_lines(analysis: ThresholdAnalysis) -> list[str]:
+    """The report's first part: one plain paragraph per environment (:func:`plain_paragraph`)."""
+    lines = ["## In short", ""]
+    for env in analysis.envs.values():
+        lines += [plain_paragraph(env), ""]
     return lines
 
 
@@ -239,7 +399,7 @@ def open_lines(env: EnvResult) -> list[str]:
     for metric in STABILITY_METRICS:
         for c in env.verdicts[(env.stop_p, metric)].criteria:
             if c.verdict in (Verdict.INCONCLUSIVE, Verdict.INSUFFICIENT):
-                lines.append(f"  - {metric} {c.name} {c.verdict.value}"
+                lines.append(f"  - {metric} {c.name} {c.verdict.value} ({effect_words(c)})"
                              + (f": seeds per side needed (plug-in / design) {_needed(env, c)}"
                                 if c.seeds_needed is not None else f" ({c.note})" if c.note else ""))
     return lines
@@ -329,9 +489,12 @@ def render_markdown(
     experiment: str, analysis: ThresholdAnalysis, figures: Mapping[str, tuple[Path, Path]], out_dir: Path,
     loaded: LoadedRuns, mechanisms: Mapping[str, Mechanism] | None = None,
     doses: Mapping[str, EnvDose] | None = None, dose_figures: Mapping[str, Path] | None = None,
+    arm_figures: Mapping[str, Path | None] | None = None,
 ) -> str:
     """report.md text; figures: env_id -> (curves PNG, grid PNG), embedded relative to out_dir; doses:
-    env_id -> its dose-response answer (:mod:`analysis.dose`), with its figure."""
+    env_id -> its dose-response answer (:mod:`analysis.dose`), with its figure; arm_figures: env_id -> the
+    control arms' curves (None: no control arm). The first part says each answer in plain words
+    (:func:`plain_lines`); every criterion is in its own file per environment (:func:`criteria_text`)."""
     if mechanisms is None:
         mechanisms = env_mechanisms(analysis, loaded)
     lines = [f"# Threshold report: {experiment}", "",
@@ -342,16 +505,19 @@ def render_markdown(
              "needed, 'not decidable' that no number of seeds can settle it; neither means 'agrees'. "
              f"The kl criteria judge `{analysis.kl_estimate}`.", ""]
     lines += summary_table(analysis) + [""]
+    lines = lines[:2] + plain_lines(analysis) + lines[2:]
     for env in analysis.envs.values():
         lines += [f"### {env.env_id}: each metric on its own", ""] + per_metric_table(env) + [""]
     lines += method_lines(analysis)
     for env in analysis.envs.values():
-        curves, grid = figures[env.env_id]
+        curves, grid = figures[env.env_id][:2]
+        arms_figure = (arm_figures or {}).get(env.env_id)
         seeds = ", ".join(f"p={p:g}: {n}" for p, n in sorted(env.n_seeds.items(), reverse=True))
         spans = []
         for name in ("final", "tail", "learning"):
             span = env.windows.get(name)
-            spans.append(f"{name} [{span.start:g}, {span.end:g}]" if span is not None else f"{name}: none")
+            spans.append(f"{name} [{steps_text(span.start)}, {steps_text(span.end)}]" if span is not None
+                         else f"{name}: none")
         source = ("from the table in analysis/margins.py" if env.facts.source == "table"
                   else "measured at report time (100 seeded episodes of uniform random actions)")
         bound = ("" if env.facts.return_range is None else
@@ -363,7 +529,7 @@ def render_markdown(
                   "- p shown different without adjustment: "
                   + ("none" if env.p_different_unadjusted is None else f"largest {env.p_different_unadjusted:g}")
                   + f" (adjusted family: {env.holm_family} tests in fixed sequences from the lowest p up)",
-                  f"- seeds per p: {seeds}; budget {env.budget:g} env_steps"
+                  f"- seeds per p: {seeds}; budget {steps_text(env.budget)} env_steps per run"
                   + (f"; plan's maximum {env.max_seeds} seeds per p" if env.max_seeds else ""),
                   f"- windows (env_steps): {'; '.join(spans)}; learning target return "
                   f"{_fmt(env.learning_target)}",
@@ -371,17 +537,20 @@ def render_markdown(
                   f"{env.facts.action_dims}",
                   "- non-monotone: " + (", ".join(f"p = {p:g}" for p in env.non_monotone) +
                                         " look equivalent below the stop" if env.non_monotone else "none"),
-                  "- open p (more seeds can change p*): " + (", ".join(f"{p:g}" for p in opened) or "none"),
+                  "- open p (more seeds there, and at p = 1, can change p*): "
+                  + (", ".join(f"{p:g}" for p in opened if p < BASELINE_P) or "none"),
                   *open_lines(env),
                   "- diverged seeds: " + (", ".join(f"p={d.p:g} seed {d.seed} (at {d.last_env_steps:g})"
                                                     for d in env.diverged) or "none"),
+                  f"- every criterion of every p: [{criteria_name(env.env_id)}]({criteria_name(env.env_id)})",
                   "", f"![curves]({curves.relative_to(out_dir).as_posix()})", "",
                   f"![verdicts]({grid.relative_to(out_dir).as_posix()})", ""]
         if doses is not None and env.env_id in doses:
             lines += dose_lines(env, doses[env.env_id], out_dir,
                                 (dose_figures or {}).get(env.env_id))
         lines += mechanism_lines(env, mechanisms[env.env_id], analysis.ci_level)
-        lines += ["### Criteria", ""] + _criteria_table(env) + [""]
+        if arms_figure is not None:
+            lines += [f"![control arms]({arms_figure.relative_to(out_dir).as_posix()})", ""]
     if loaded.left_out:
         lines += ["## Runs left out by status", ""] + [f"- {w}" for w in loaded.left_out] + [""]
     if loaded.notes or analysis.warnings:
@@ -431,6 +600,44 @@ def dose_max(r) -> float:  # type: ignore[no-untyped-def]
     return max(r.doses) if r.doses else 0.0
 
 
+def criteria_name(env_id: str) -> str:
+    """The file holding every criterion of an environment, beside report.md."""
+    return f"{file_stem(env_id)}_criteria.md"
+
+
+def criteria_text(experiment: str, env: EnvResult) -> str:
+    """``<env>_criteria.md``: every criterion of every p with its verdict, estimate (ratios as factors),
+    interval, margin, seeds and seeds needed (the table report.md links to)."""
+    return "\n".join([
+        f"# {env.env_id}: every criterion ({experiment})", "",
+        "Against p = 1. Ratios (kl, critic_loss, every variability) as factors: x1.19 [x0.94, x1.5] against "
+        "x1.5 means the estimate is 1.19 times the baseline's, the interval 0.94 to 1.5 times, the margin a "
+        "factor 1.5. 'different (adjusted)' holds after the Holm correction of the fixed sequences, "
+        "'different (unadjusted)' only without it. The method is in [report.md](report.md).", "",
+        *_criteria_table(env), ""])
+
+
+_RELATIVE_LINK = re.compile(r"(!?)\[([^\]]*)\]\(([A-Za-z0-9_.][^()\s:#]*)\)")
+
+
+def mlflow_links(text: str, experiment_id: str, run_id: str) -> str:
+    """report.md as the MLflow UI's artifact view can use it: every relative link or image (``[x](f.md)``,
+    ``![curves](Hopper-v5_curves.png)``) becomes a link to that artifact of the run
+    (``#/experiments/<id>/runs/<run id>/artifacts/<file>``, the form of study.ui.run_link, which opens it in
+    the UI: a PNG shown, a Markdown file rendered). The UI shows an image only from an absolute http(s)
+    URL, which a report cannot know (the host and port are the reader's), and writes a relative one as
+    literal text; so each figure is a link there. Links with a scheme or a fragment are left alone."""
+    from study.ui import run_link
+
+    def sub(match: re.Match[str]) -> str:
+        bang, label, target = match.groups()
+        href = run_link("http://ui", experiment_id, run_id, artifact=target)
+        href = href[href.index("#"):]
+        return f"[{label or target}: open {target}]({href})" if bang else f"[{label}]({href})"
+
+    return _RELATIVE_LINK.sub(sub, text)
+
+
 # -- the report ----------------------------------------------------------------------------------------
 
 def write_files(
@@ -455,17 +662,20 @@ def write_files(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures: dict[str, tuple[Path, Path]] = {}
+    arm_figures: dict[str, Path | None] = {}
     for env_id, env in analysis.envs.items():
         stem = file_stem(env_id)
         env_runs = {k: v for k, v in loaded.runs.items() if k.env_id == env_id}
         figures[env_id] = (plot_curves(env, env_runs, out_dir / f"{stem}_curves.png", analysis.ci_level),
                            plot_grid(env, out_dir / f"{stem}_verdicts.png"))
+        arm_figures[env_id] = plot_arms(env, env_runs, loaded.arms, out_dir / f"{stem}_arms.png", analysis.ci_level)
+        (out_dir / criteria_name(env_id)).write_text(criteria_text(source.name, env))
     dose_figures = {env_id: plot_dose(env, doses[env_id], out_dir / f"{file_stem(env_id)}_dose.png")
                     for env_id, env in analysis.envs.items()}
     report_path = out_dir / "report.md"
     mechanisms = env_mechanisms(analysis, loaded)
     report_path.write_text(render_markdown(source.name, analysis, figures, out_dir, loaded, mechanisms,
-                                           doses, dose_figures))
+                                           doses, dose_figures, arm_figures))
     summary = analysis_summary(analysis, source.name)
     for env_id, mech in mechanisms.items():
         summary["envs"][env_id]["mechanism"] = mech.to_dict()
@@ -478,7 +688,13 @@ def write_files(
     summary_path = out_dir / "summary.json"
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     return analysis, report_path, summary_path, (*(p for pair in figures.values() for p in pair),
-                                                 *dose_figures.values())
+                                                 *dose_figures.values(),
+                                                 *(p for p in arm_figures.values() if p is not None))
+
+
+def criteria_paths(analysis: ThresholdAnalysis, out_dir: Path) -> tuple[Path, ...]:
+    """The per-environment criteria files :func:`write_files` wrote into ``out_dir``."""
+    return tuple(Path(out_dir) / criteria_name(env_id) for env_id in analysis.envs)
 
 
 def write_report(
@@ -511,7 +727,14 @@ def write_report(
     tags.update({k: f"{v:g}" for k, v in p_stars.items()})
     run_id = store.log_analysis_run(client, experiment.experiment_id, names.ANALYSIS_RUN_NAME, tags, p_stars,
                                        {"alpha": analysis.alpha, "looks": analysis.looks},
-                                       (report_path, summary_path, *figure_paths))
+                                       (report_path, summary_path, *figure_paths,
+                                        *criteria_paths(analysis, out_dir)))
+    # The run's report.md links its figures as the MLflow UI can open them (mlflow_links); the copy in
+    # out_dir keeps the relative embeds a Markdown viewer shows. The run id exists only now.
+    with tempfile.TemporaryDirectory() as tmp:
+        ui_copy = Path(tmp) / report_path.name
+        ui_copy.write_text(mlflow_links(report_path.read_text(), experiment.experiment_id, run_id))
+        client.log_artifact(run_id, str(ui_copy))
     # Only now that the new run is complete: the earlier analysis runs of the stage go (soft delete:
     # MLflow keeps them in its trash until `mlflow gc`), so exactly one live analysis run remains.
     store.delete_runs(client, previous)

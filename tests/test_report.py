@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib import colors as matplotlib_colors
 from matplotlib import image as mpimg
+from matplotlib import pyplot as plt
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
@@ -179,7 +181,10 @@ def test_report_finds_the_known_p_star(study_report: tuple[ReportResult, list[st
     assert re.search(r"^\| CartPole-v1 \| 0\.7 \| \(0\.65, 0\.7\]: p = 0\.65 shown different \(fixed sequence up from the lowest p\) "
                      r"\| kl [\d.]+, entropy 0\.7, [^|]* \| p = 0\.65: entropy level_tail different[^|]* \| 0\.75 \|$",
                      text, re.M), text[:2000]
-    assert re.search(r"^\| 0\.65 \| entropy \| level_tail \(deciding\) \| different \(adjusted\) \|", text, re.M)
+    criteria = (result.report_path.parent / "CartPole-v1_criteria.md").read_text()  # every criterion, linked
+    assert "- every criterion of every p: [CartPole-v1_criteria.md](CartPole-v1_criteria.md)" in text
+    assert re.search(r"^\| 0\.65 \| entropy \| level_tail \(deciding\) \| different \(adjusted\) \|", criteria, re.M)
+    assert "| p | metric | criterion |" not in text  # the full table is not in report.md
     assert "| entropy | 0.7 | p = 0.65: level_tail different | not tested |" in text  # its own walk
 
 
@@ -187,12 +192,12 @@ def test_method_section_states_the_margins_and_alpha_used(study_report: tuple[Re
     text = study_report[0].report_path.read_text()
     assert "at level 0.9 (two one-sided tests at 0.05)" in text
     assert "1 look (a fixed seed list): alpha is not split" in text
-    assert "| kl | level (ratio of means, Fieller) | factor 1.5 either way: log(1.5) = 0.4055 |" in text
+    assert "| kl | level (ratio of means, Fieller) | factor 1.5 either way |" in text
     assert "The kl criteria judge `kl_after`" in text
     assert "| eval_return | final_return (a drop hurts) | 0.1 x (baseline final return - random return) |" in text
     assert "random-policy return 23.68 (from the table in analysis/margins.py); return range 0 to 500" in text
-    assert re.search(r"windows \(env_steps\): final \[48000, 60000\]; tail \[30000, 60000\]; learning \[0, \d+\]",
-                     text)
+    assert re.search(r"windows \(env_steps\): final \[48k, 60k\]; tail \[30k, 60k\]; learning \[0, \d+k\]", text)
+    assert "budget 60k env_steps per run" in text
 
 
 def test_runs_left_out_skipped_and_diverged_are_listed(study_report: tuple[ReportResult, list[str]]) -> None:
@@ -252,7 +257,8 @@ def test_report_files_exist_and_pngs_are_valid_images(study_report: tuple[Report
     result, _ = study_report
     out = result.report_path.parent
     assert sorted(p.name for p in out.iterdir()) == [
-        "CartPole-v1_curves.png", "CartPole-v1_dose.png", "CartPole-v1_verdicts.png", "report.md", "summary.json"]
+        "CartPole-v1_arms.png", "CartPole-v1_criteria.md", "CartPole-v1_curves.png", "CartPole-v1_dose.png",
+        "CartPole-v1_verdicts.png", "report.md", "summary.json"]
     text = result.report_path.read_text()
     for path in result.figure_paths:
         assert f"]({path.name})" in text  # embedded by a relative path
@@ -264,11 +270,10 @@ def test_report_files_exist_and_pngs_are_valid_images(study_report: tuple[Report
     assert grid_metrics(env) == STABILITY_METRICS
     grid = mpimg.imread(out / "CartPole-v1_verdicts.png")
     assert grid.shape[1] == pytest.approx(100 * (1.9 * len(STABILITY_METRICS) + 2.5), abs=2)  # width from metrics
-    # The curves plot has a panel for each of the 6 stability metrics, return_mean and the 5 mechanism
-    # inputs logged here that it shows (kl_after, entropy_squashed, grad_noise_scale, the design effect,
-    # the lag-1 cosine): 12 panels in rows of 3 -> 4 rows (a fixed 2 x 3 grid would have dropped six).
+    # The curves plot: the six judged metrics (kl's panel is kl_after), then the unjudged return_mean, kl
+    # and entropy_squashed logged here (the gradient diagnostics are in the tables): 9 panels, 3 rows.
     curves = mpimg.imread(out / "CartPole-v1_curves.png")
-    assert curves.shape[0] == pytest.approx(100 * 3.6 * 4, abs=2)
+    assert curves.shape[0] == pytest.approx(100 * (3.4 * 3 + 0.6), abs=2)
 
 
 def test_analysis_run_is_nested_holds_p_star_and_the_files(
@@ -285,7 +290,19 @@ def test_analysis_run_is_nested_holds_p_star_and_the_files(
     assert run.info.run_name == "analysis" and run.info.status == "FINISHED"
     artifacts = {a.path for a in client.list_artifacts(result.analysis_run_id)}
     assert artifacts == {"report.md", "summary.json", "CartPole-v1_curves.png", "CartPole-v1_verdicts.png",
-                         "CartPole-v1_dose.png"}
+                         "CartPole-v1_dose.png", "CartPole-v1_arms.png", "CartPole-v1_criteria.md"}
+    # The run's report.md links each figure and the criteria file as the MLflow UI opens them (the UI
+    # writes a relative image as literal text); the copy on disk keeps the relative embeds.
+    logged = Path(client.download_artifacts(result.analysis_run_id, "report.md", str(result.report_path.parent.parent
+                                                                                     / "dl"))).read_text()
+    exp_id = run.info.experiment_id
+    route = f"#/experiments/{exp_id}/runs/{result.analysis_run_id}/artifacts/"
+    targets = re.findall(r"\]\((#/[^)]+)\)", logged)
+    assert {t.split("/artifacts/")[1].split("?")[0] for t in targets} == artifacts - {"report.md", "summary.json"}
+    assert all(t.startswith(route) and t.endswith("?workflowType=machine_learning") for t in targets)
+    assert not re.search(r"\]\((?![#a-z]+:|#)[^)]*\)", logged)  # no relative link or image is left
+    assert "![curves](CartPole-v1_curves.png)" in result.report_path.read_text()
+    assert "[curves: open CartPole-v1_curves.png](" + route + "CartPole-v1_curves.png?" in logged
 
 
 def test_a_rerun_replaces_the_previous_analysis_run(empty_db: Path, tmp_path: Path) -> None:
@@ -445,3 +462,202 @@ def test_a_seed_run_still_training_is_left_out_not_read_as_complete(tmp_path: Pa
     assert [w for w in loaded.left_out if "still running" in w] == [
         f"env '{ENV}' subsample p=0.9 seed=3 (run {running}): still running (no trial_status yet)"]
     assert any(k.p == 0.9 and k.seed == 4 for k in loaded.runs)
+
+
+# -- the report read at a glance (issue 34 items 3 and 4) -------------------------------------------------
+
+def _open_analysis():  # type: ignore[no-untyped-def]
+    """An analysis (no MLflow) whose stop is inconclusive: critic_loss varies by a factor e^0.4 from seed to
+    seed, so 5 seeds a side cannot tell x1.0 from the margin x1.5 at p = 0.9; every other metric agrees."""
+    from analysis.model import History, RunKey, SeedRun
+    from analysis.walk import analyse
+
+    rng = np.random.default_rng(5)
+    runs = {}
+    for p in (1.0, 0.9):
+        for s in range(5):
+            h = _histories(rng, p)
+            steps, values = h[M.CRITIC_LOSS]
+            h[M.CRITIC_LOSS] = (steps, 50.0 * np.exp(rng.normal(0.0, 0.4)) * np.exp(0.01 * PATTERN) + 0 * values)
+            runs[RunKey(ENV, p, s)] = SeedRun({k: History(np.asarray(a, float), np.asarray(b, float))
+                                               for k, (a, b) in h.items()})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return analyse(runs, {ENV: ENV_FACTS[ENV]}, max_seeds=20), runs
+
+
+def test_the_first_paragraph_says_what_is_settled_and_what_stays_open(
+    study_report: tuple[ReportResult, list[str]]
+) -> None:
+    from analysis.report import plain_paragraph
+
+    text = study_report[0].report_path.read_text()
+    first = text.split("## In short\n\n")[1].split("\n\n")[0]
+    assert text.index("## In short") < text.index("| env | p* (all metrics)")  # before every table
+    # Settled at 0.7; the stop at 0.65 is a 'different' by how much, against the margin, and final.
+    assert first.startswith("**CartPole-v1**: settled: every tested p from 1 down to p* = 0.7 is equivalent")
+    assert re.search(r"At p = 0\.65, five metrics are equivalent with 5 seeds per side; entropy's tail level is "
+                     r"different, \+0\.3\d+ \[0\.3\d+, 0\.3\d+\] against 0\.05 either way\. More seeds cannot change "
+                     r"this\. The threshold lies in \(0\.65, 0\.7\]\.$", first), first
+    # An open stop: the factor with its interval, the margin as a factor, the seeds and runs that would
+    # settle it; p = 1 is never called open.
+    analysis, _ = _open_analysis()
+    env = analysis.envs[ENV]
+    assert (env.stop_p, env.stop_metric, env.stop_verdict.value) == (0.9, M.CRITIC_LOSS, "inconclusive")
+    words = plain_paragraph(env)
+    c = env.verdicts[(0.9, M.CRITIC_LOSS)].deciding
+    factor = f"x{np.exp(c.estimate):.3g} [{np.exp(c.ci_low):.3g}, {np.exp(c.ci_high):.3g}] against a factor 1.5"
+    assert "nothing below p = 1 is settled yet" in words and factor in words, words
+    assert "Open: p = 0.9, where more seeds (there and at p = 1) can move p*" in words
+    n = c.seeds_needed.n
+    assert f"about {n} seeds per side would settle it" in words and f"{2 * (n - 5)} more runs of 60k env_steps" in words
+    assert "Open: p = 1" not in words and "p = 1, 0.9" not in words
+
+
+def test_numbers_are_written_for_reading_and_ratios_as_factors(study_report: tuple[ReportResult, list[str]]) -> None:
+    from analysis.report import readable, steps_text
+
+    assert [readable(x) for x in (1.20013e6, 1.27e-5, 11970.3, 0.4055, 153300, 0.0)] == [
+        "1.2M", "0.0000127", "11970", "0.4055", "153k", "0"]
+    assert [steps_text(x) for x in (48000, 634880, 1200128, 2.5e9)] == ["48k", "635k", "1.2M", "2.5bn"]
+    out = study_report[0].report_path.parent
+    texts = [(out / name).read_text() for name in ("report.md", "CartPole-v1_criteria.md")]
+    for text in texts:
+        assert not re.search(r"\de[+-]?\d", text)  # no 1.20013e+06, no 1.27e-05
+        assert "log(" not in text and "log ratio" not in text
+    # kl and critic_loss (and every variability) as factors: x1.02 [x0.99, x1.05] against x1.5.
+    rows = [line for line in texts[1].splitlines() if line.startswith("| 0.9 | critic_loss | level_tail")
+            or line.startswith("| 0.9 | kl | level_tail") or line.startswith("| 0.9 | entropy | variability_tail")]
+    assert len(rows) == 3
+    for row in rows:
+        assert re.search(r"\| x[\d.]+ \| \[x[\d.]+, x[\d.]+\] \| x1\.(5|25) \|", row), row
+
+
+def test_the_baseline_is_never_listed_as_open(empty_db: Path, tmp_path: Path) -> None:
+    uri = _copy_store(empty_db, tmp_path)
+    log_threshold_study(MlflowClient(tracking_uri=uri), tmp_path, "few", (1.0, 0.75), n_seeds=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = write_report("few", uri, tmp_path / "r")
+    text = result.report_path.read_text()
+    assert json.loads(result.summary_path.read_text())["envs"][ENV]["open_p"] == [1.0, 0.75]  # waves need both
+    assert "- open p (more seeds there, and at p = 1, can change p*): 0.75\n" in text
+    assert "Open: p = 0.75, where more seeds (there and at p = 1) can move p*" in text
+
+
+def _mechanism_runs():  # type: ignore[no-untyped-def]
+    from analysis.model import History, RunKey, SeedRun
+
+    rng = np.random.default_rng(3)
+    return {RunKey(ENV, p, 0): SeedRun({k: History(*v) for k, v in _histories(rng, p, mechanism=True).items()})
+            for p in (1.0, 0.5)}
+
+
+def test_curves_show_the_six_judged_metrics_first_and_kl_after_before_kl() -> None:
+    from analysis.plots import curve_metrics
+
+    shown = curve_metrics(_mechanism_runs(), M.KL_AFTER)
+    assert shown[:6] == (M.KL_AFTER, M.ENTROPY, M.EXPLAINED_VARIANCE, M.VALUE_BIAS, M.CRITIC_LOSS, EVAL_RETURN)
+    assert shown.index(M.KL_AFTER) < shown.index(M.KL)  # the judged estimate first, the paper's kl after
+    assert M.GRAD_NOISE_SCALE not in shown  # the gradient diagnostics are in the tables
+    assert curve_metrics(_mechanism_runs(), M.KL)[0] == M.KL  # a study judging kl shows it first
+
+
+def test_p_colours_stay_apart_for_ten_groups() -> None:
+    from analysis.plots import p_colors, p_dash
+
+    def lab(rgb):  # sRGB -> CIELAB (D65)
+        c = np.asarray(matplotlib_colors.to_rgb(rgb))
+        c = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+        xyz = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]]) @ c
+        f = np.cbrt(xyz / np.array([0.95047, 1.0, 1.08883]))
+        return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
+
+    ps = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.6, 0.5)
+    colors = p_colors(ps)
+    labs = [lab(colors[p]) for p in ps]
+    gaps = [np.linalg.norm(a - b) for a, b in zip(labs, labs[1:])]
+    assert min(gaps) > 12  # CIELAB distance of neighbours (about 2.3 is just noticeable)
+    lightness = [v[0] for v in labs[1:]]
+    assert lightness == sorted(lightness)  # sequential: lower p lighter
+    assert [p_dash(p, ps) for p in ps[:3]] == ["-", (0, (5, 1.5)), "-"]  # neighbours differ in style too
+
+
+def test_smoothing_is_light_and_positive_ratio_metrics_get_a_log_axis_and_a_positive_band() -> None:
+    from analysis.model import History
+    from analysis.plots import log_axis, mean_band, smooth, smooth_width
+
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0.0, 1.0, 2000)
+    assert smooth_width(2000) == 81 and smooth_width(20) == 1  # short series (evaluations) stay raw
+    assert np.std(smooth(noise, 81)) < 0.2 and np.allclose(smooth(np.full(50, 3.0), 9), 3.0)
+    # Heavy-tailed positive seeds (critic_loss-like): the arithmetic t band goes below 0, the geometric
+    # one (log=True) stays positive and holds the geometric mean.
+    steps = np.arange(1, 51) * 100.0
+    hs = [History(steps, np.exp(rng.normal(4.0, 1.5)) * np.ones(50)) for _ in range(5)]
+    _, _, low, _ = mean_band(hs, 0.9)
+    _, gmean, glow, ghigh = mean_band(hs, 0.9, log=True)
+    assert low.min() < 0 < glow.min() and np.all(glow < gmean) and np.all(gmean < ghigh)
+    assert log_axis(M.CRITIC_LOSS, hs) and not log_axis(M.ENTROPY, hs)
+    assert not log_axis(M.CRITIC_LOSS, [*hs, History(steps, np.full(50, -1.0))])
+
+
+def test_curves_shade_the_judged_windows_draw_the_margins_and_keep_the_suptitle_clear(
+    store: tuple[str, Path, str], study_report: tuple[ReportResult, list[str]]
+) -> None:
+    from analysis.loader import MlflowRunSource, load_runs
+    from analysis.plots import curves_figure, margin_lines
+
+    result, _ = study_report
+    env = result.analysis.envs[ENV]
+    client = MlflowClient(tracking_uri=store[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        loaded = load_runs(MlflowRunSource(client, find_experiment(client, "study")), store[2])
+    fig = curves_figure(env, loaded.runs, 0.9)
+    try:
+        fig.canvas.draw()
+        axes = {ax.get_title().split(" ")[0]: ax for ax in fig.axes if ax.get_visible() and ax.get_title()}
+        assert list(axes)[:6] == [M.KL_AFTER, M.ENTROPY, M.EXPLAINED_VARIANCE, M.VALUE_BIAS, M.CRITIC_LOSS, EVAL_RETURN]
+        assert axes[M.CRITIC_LOSS].get_yscale() == "log" and axes[M.ENTROPY].get_yscale() == "linear"
+        # The final return's margin: baseline final mean - 0.1 x (final - random), over the final window.
+        spec, values = env.criterion_values[(EVAL_RETURN, "final_return")]
+        ((_, start, end, ys),) = margin_lines(env, EVAL_RETURN)
+        assert (start, end) == (env.windows["final"].start, env.windows["final"].end)
+        assert ys == pytest.approx((np.mean(values[1.0]) - spec.margin,))
+        drawn = [ln for ln in axes[EVAL_RETURN].lines if ln.get_label() == "margin"]
+        assert drawn and drawn[0].get_ydata()[0] == pytest.approx(ys[0])
+        assert len(axes[M.ENTROPY].patches) >= 2  # the learning and tail windows
+        renderer = fig.canvas.get_renderer()
+        title = fig._suptitle.get_window_extent(renderer)
+        assert all(not title.overlaps(ax.get_tightbbox(renderer)) for ax in axes.values())
+    finally:
+        plt.close(fig)
+
+
+def test_the_verdict_grid_draws_p_star_shows_seeds_and_marks_unadjusted_verdicts(
+    study_report: tuple[ReportResult, list[str]]
+) -> None:
+    import dataclasses
+
+    from analysis.plots import P_STAR_COLOR, grid_cell_text, grid_figure, grid_row_labels, unadjusted
+
+    env = study_report[0].analysis.envs[ENV]
+
+    def p_star_lines(e):  # type: ignore[no-untyped-def]
+        fig = grid_figure(e)
+        try:
+            return [ln.get_ydata()[0] for ln in fig.axes[0].lines
+                    if matplotlib_colors.to_hex(ln.get_color()) == P_STAR_COLOR]
+        finally:
+            plt.close(fig)
+
+    assert p_star_lines(env) == [env.p_values.index(0.7) + 0.5]  # under the p* row, as the legend says
+    analysis, _ = _open_analysis()
+    assert p_star_lines(analysis.envs[ENV]) == [pytest.approx(-0.57)]  # p* = 1: just above the first row
+    assert grid_row_labels(env)[env.p_values.index(0.65)] == "p = 0.65, 5 seeds (stop)"
+    v = env.verdicts[(0.65, M.ENTROPY)]
+    assert v.verdict.value == "different" and not unadjusted(v)
+    assert grid_cell_text(v) == "level_tail\n+" + f"{v.deciding.estimate:.3g} of 0.05\nseeds 5 / 5"
+    plain = dataclasses.replace(v, deciding=dataclasses.replace(v.deciding, different_holm=False))
+    assert unadjusted(plain) and grid_cell_text(plain).startswith("level_tail (unadjusted)\n")
