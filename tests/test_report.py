@@ -523,7 +523,7 @@ def test_numbers_are_written_for_reading_and_ratios_as_factors(study_report: tup
     out = study_report[0].report_path.parent
     texts = [(out / name).read_text() for name in ("report.md", "CartPole-v1_criteria.md")]
     for text in texts:
-        assert not re.search(r"\de[+-]?\d", text)  # no 1.20013e+06, no 1.27e-05
+        assert not re.search(r"\de[+-]\d", text)  # no 1.20013e+06, no 1.27e-05 (run ids are hex)
         assert "log(" not in text and "log ratio" not in text
     # kl and critic_loss (and every variability) as factors: x1.02 [x0.99, x1.05] against x1.5.
     rows = [line for line in texts[1].splitlines() if line.startswith("| 0.9 | critic_loss | level_tail")
