@@ -447,7 +447,7 @@ def grid_figure(env: EnvResult):  # type: ignore[no-untyped-def]
     fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=7.5, frameon=False)
     top = " (on the top edge: p = 1, no p below 1 equivalent)" if env.p_star >= BASELINE_P else ""
     ax.set_title(f"{env.env_id}: verdict against p = 1 ({env.n_seeds.get(BASELINE_P, 0)} seeds); text: deciding "
-                 f"criterion, estimate of margin, seeds p / 1;\nline under the last equivalent p{top}", fontsize=9)
+                 f"criterion, estimate of margin, seeds p / 1;\nline under the last equivalent p{top}", fontsize=9, pad=14)
     return fig
 
 

@@ -327,6 +327,7 @@ def test_a_rerun_replaces_the_previous_analysis_run(empty_db: Path, tmp_path: Pa
             "level is 0.09401") in text
     # Without mechanism inputs or a steps_matched arm the report says nothing about them.
     assert "Mechanism inputs" not in text and "steps_matched arm" not in text
+    assert not list((tmp_path / "r2").glob("*_arms.png")) and "control arms" not in text
 
 
 def test_facts_can_be_given_for_an_env_outside_the_table(empty_db: Path, tmp_path: Path) -> None:
@@ -661,3 +662,23 @@ def test_the_verdict_grid_draws_p_star_shows_seeds_and_marks_unadjusted_verdicts
     assert grid_cell_text(v) == "level_tail\n+" + f"{v.deciding.estimate:.3g} of 0.05\nseeds 5 / 5"
     plain = dataclasses.replace(v, deciding=dataclasses.replace(v.deciding, different_holm=False))
     assert unadjusted(plain) and grid_cell_text(plain).startswith("level_tail (unadjusted)\n")
+
+
+def test_the_installed_mlflow_ui_writes_a_relative_image_as_text_so_the_logged_report_links_instead() -> None:
+    """Why analysis.report.mlflow_links exists, checked on the installed UI bundle: its Markdown renderer
+    shows an <img> only for a URL with a scheme and writes any other as the literal '[alt](src)'. If an
+    MLflow upgrade drops that rule, this fails: look again whether relative embeds now work."""
+    import mlflow
+
+    from analysis.report import mlflow_links
+
+    bundle = Path(mlflow.__file__).parent / "server" / "js" / "build" / "static" / "js"
+    rule = re.compile(r'img:\(\{src:(\w),alt:(\w)\}\)=>\{return\(\w=\1\)&&!/\^\[a-z\]\[a-z0-9\+\.-\]\*:/i\.test\(\w\)'
+                      r'\?\(0,\w+\.Y\)\("span",\{children:`\[\$\{\2\}\]\(\$\{\1\}\)`\}\)')
+    assert any(rule.search(f.read_text(errors="ignore")) for f in bundle.glob("main.*.js"))
+    text = "![curves](A_curves.png)\n[every criterion](A_criteria.md) [ui](http://x/y) [top](#/x)"
+    linked = mlflow_links(text, "3", "ab" * 16)
+    route = "#/experiments/3/runs/" + "ab" * 16 + "/artifacts/"
+    assert linked == (f"[curves: open A_curves.png]({route}A_curves.png?workflowType=machine_learning)\n"
+                      f"[every criterion]({route}A_criteria.md?workflowType=machine_learning) [ui](http://x/y) "
+                      "[top](#/x)")
