@@ -110,7 +110,7 @@ short series such as the evaluations)."""
 
 def smooth_width(n_points: int) -> int:
     """The moving-average width for a line of ``n_points`` (:data:`SMOOTH_FRACTION`, odd)."""
-    w = int(round(SMOOTH_FRACTION * n_points))
+    w = round(SMOOTH_FRACTION * n_points)
     return max(1, w + (w % 2 == 0)) if w >= 2 else 1
 
 
@@ -409,7 +409,6 @@ def grid_figure(env: EnvResult):  # type: ignore[no-untyped-def]
     for i, p in enumerate(env.p_values):
         for j, metric in enumerate(metrics):
             v = env.verdicts[(p, metric)]
-            c = v.deciding
             if unadjusted(v):
                 ax.add_patch(matplotlib.patches.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="///",
                                                           edgecolor="#c62828", lw=0))

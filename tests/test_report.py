@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 import shutil
@@ -527,8 +528,8 @@ def test_numbers_are_written_for_reading_and_ratios_as_factors(study_report: tup
         assert not re.search(r"\de[+-]\d", text)  # no 1.20013e+06, no 1.27e-05 (run ids are hex)
         assert "log(" not in text and "log ratio" not in text
     # kl and critic_loss (and every variability) as factors: x1.02 [x0.99, x1.05] against x1.5.
-    rows = [line for line in texts[1].splitlines() if line.startswith("| 0.9 | critic_loss | level_tail")
-            or line.startswith("| 0.9 | kl | level_tail") or line.startswith("| 0.9 | entropy | variability_tail")]
+    rows = [line for line in texts[1].splitlines() if line.startswith(
+        ("| 0.9 | critic_loss | level_tail", "| 0.9 | kl | level_tail", "| 0.9 | entropy | variability_tail"))]
     assert len(rows) == 3
     for row in rows:
         assert re.search(r"\| x[\d.]+ \| \[x[\d.]+, x[\d.]+\] \| x1\.(5|25) \|", row), row
@@ -577,7 +578,7 @@ def test_p_colours_stay_apart_for_ten_groups() -> None:
     ps = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.6, 0.5)
     colors = p_colors(ps)
     labs = [lab(colors[p]) for p in ps]
-    gaps = [np.linalg.norm(a - b) for a, b in zip(labs, labs[1:])]
+    gaps = [np.linalg.norm(a - b) for a, b in itertools.pairwise(labs)]
     assert min(gaps) > 12  # CIELAB distance of neighbours (about 2.3 is just noticeable)
     lightness = [v[0] for v in labs[1:]]
     assert lightness == sorted(lightness)  # sequential: lower p lighter
