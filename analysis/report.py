@@ -729,12 +729,14 @@ def write_report(
                                        {"alpha": analysis.alpha, "looks": analysis.looks},
                                        (report_path, summary_path, *figure_paths,
                                         *criteria_paths(analysis, out_dir)))
-    # The run's report.md links its figures as the MLflow UI can open them (mlflow_links); the copy in
-    # out_dir keeps the relative embeds a Markdown viewer shows. The run id exists only now.
+    # The run's report.md (and criteria files) link their files as the MLflow UI can open them
+    # (mlflow_links); the copies in out_dir keep the relative links a Markdown viewer follows. The run id
+    # exists only now.
     with tempfile.TemporaryDirectory() as tmp:
-        ui_copy = Path(tmp) / report_path.name
-        ui_copy.write_text(mlflow_links(report_path.read_text(), experiment.experiment_id, run_id))
-        client.log_artifact(run_id, str(ui_copy))
+        for path in (report_path, *criteria_paths(analysis, out_dir)):
+            ui_copy = Path(tmp) / path.name
+            ui_copy.write_text(mlflow_links(path.read_text(), experiment.experiment_id, run_id))
+            client.log_artifact(run_id, str(ui_copy))
     # Only now that the new run is complete: the earlier analysis runs of the stage go (soft delete:
     # MLflow keeps them in its trash until `mlflow gc`), so exactly one live analysis run remains.
     store.delete_runs(client, previous)

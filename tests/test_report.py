@@ -304,6 +304,9 @@ def test_analysis_run_is_nested_holds_p_star_and_the_files(
     assert not re.search(r"\]\((?![#a-z]+:|#)[^)]*\)", logged)  # no relative link or image is left
     assert "![curves](CartPole-v1_curves.png)" in result.report_path.read_text()
     assert "[curves: open CartPole-v1_curves.png](" + route + "CartPole-v1_curves.png?" in logged
+    criteria = Path(client.download_artifacts(result.analysis_run_id, "CartPole-v1_criteria.md",
+                                              str(result.report_path.parent.parent / "dl"))).read_text()
+    assert f"[report.md]({route}report.md?workflowType=machine_learning)" in criteria
 
 
 def test_a_rerun_replaces_the_previous_analysis_run(empty_db: Path, tmp_path: Path) -> None:
