@@ -30,7 +30,7 @@ from analysis.criteria import SCALE_DIFFERENCE, Ceiling, CriterionSpec, judge, o
 from analysis.criteria import Sample
 from analysis.margins import ENV_FACTS, PARAM_RETURN_RANGE, EnvFacts, Margins, env_facts
 from analysis.model import Harm, History, RunKey, SeedRun, SeedsNeeded, Verdict
-from analysis.report import NA_LEGEND, headline, paper_cell, seeds_text, write_report
+from analysis.report import NA_LEGEND, criteria_paths, headline, paper_cell, seeds_text, write_report
 from analysis.statistics import ceiling_seeds
 from records import names
 from study.spec import SpecError, load_study
@@ -283,15 +283,21 @@ def test_the_report_of_the_inverted_pendulum_case(store: tuple[Path, str]) -> No
     assert summary_line.endswith("| n/a (not an environment of the paper) |")
     assert "verdict at the paper's p" not in text and "the paper's p*" not in text
     # The seeds needed of the capped return: the guard's figure, flagged above the plan's 20; no bare n/a.
-    row = next(line for line in text.splitlines() if line.startswith("| 0.5 | eval_return | final_return |"))
+    (criteria,) = criteria_paths(result.analysis, root_of(result))  # every criterion's row is in its own file
+    criteria_text = criteria.read_text()
+    row = next(line for line in criteria_text.splitlines() if line.startswith("| 0.5 | eval_return | final_return |"))
     assert row.split(" | ")[8] == f"{after_design(env)} / {after_design(env)}, above the plan's maximum of 20"
-    assert NA_LEGEND in text
+    assert NA_LEGEND in criteria_text and f"]({criteria.name})" in text
     summary = json.loads(result.summary_path.read_text())["envs"][IP]
     assert summary["paper_p_star"] is None and summary["return_range"] == [0.0, 1000.0]
     assert summary["return_range_source"].startswith("inferred: time limit 1000 steps")
     assert headline(env) == f"p* = {env.p_star:g}"  # a baseline that learned: the usual headline
     # The paper's environments keep the column (tests/test_report.py reports CartPole-v1 with it).
     assert paper_cell(replace(env, env_id="CartPole-v1")) == "0.75"
+
+
+def root_of(result) -> Path:  # type: ignore[no-untyped-def]
+    return result.report_path.parent
 
 
 def after_design(env) -> int:  # type: ignore[no-untyped-def]
