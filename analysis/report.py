@@ -696,16 +696,13 @@ _RELATIVE_LINK = re.compile(r"(!?)\[([^\]]*)\]\(([A-Za-z0-9_.][^()\s:#]*)\)")
 def mlflow_links(text: str, experiment_id: str, run_id: str) -> str:
     """report.md as the MLflow UI's artifact view can use it: every relative link or image (``[x](f.md)``,
     ``![curves](Hopper-v5_curves.png)``) becomes a link to that artifact of the run
-    (``#/experiments/<id>/runs/<run id>/artifacts/<file>``, the form of study.ui.run_link, which opens it in
+    (``#/experiments/<id>/runs/<run id>/artifacts/<file>``, ``records.store.ui_artifact_fragment``, which opens it in
     the UI: a PNG shown, a Markdown file rendered). The UI shows an image only from an absolute http(s)
     URL, which a report cannot know (the host and port are the reader's), and writes a relative one as
     literal text; so each figure is a link there. Links with a scheme or a fragment are left alone."""
-    from study.ui import run_link
-
     def sub(match: re.Match[str]) -> str:
         bang, label, target = match.groups()
-        href = run_link("http://ui", experiment_id, run_id, artifact=target)
-        href = href[href.index("#"):]
+        href = store.ui_artifact_fragment(experiment_id, run_id, target)
         return f"[{label or target}: open {target}]({href})" if bang else f"[{label}]({href})"
 
     return _RELATIVE_LINK.sub(sub, text)

@@ -90,3 +90,17 @@ def delete_runs(client: MlflowClient, run_ids: Sequence[str]) -> None:
     """Soft-delete runs (MLflow keeps them in its trash until ``mlflow gc``)."""
     for run_id in run_ids:
         client.delete_run(run_id)
+
+
+def ui_artifact_fragment(experiment_id: str, run_id: str, artifact: str) -> str:
+    """``#/experiments/<id>/runs/<run id>/artifacts/<file>?workflowType=machine_learning``: where the MLflow
+    UI opens one artifact of a run, relative to the UI's root (a PNG shown, a Markdown file rendered);
+    ``study.ui.run_link`` puts a UI's address before it."""
+    from urllib.parse import quote
+
+    parts = artifact.strip("/").split("/")
+    if not artifact.strip("/") or any(p in ("", ".", "..") for p in parts):
+        raise ValueError(f"artifact {artifact!r} is not a relative artifact path like 'report.md'")
+    path = "/".join(quote(p, safe="") for p in parts)
+    return f"#/experiments/{quote(experiment_id, safe='')}/runs/{quote(run_id, safe='')}/artifacts/{path}" \
+           "?workflowType=machine_learning"

@@ -688,3 +688,9 @@ def test_the_installed_mlflow_ui_writes_a_relative_image_as_text_so_the_logged_r
     assert linked == (f"[curves: open A_curves.png]({route}A_curves.png?workflowType=machine_learning)\n"
                       f"[every criterion]({route}A_criteria.md?workflowType=machine_learning) [ui](http://x/y) "
                       "[top](#/x)")
+    # The record layer's form is the UI link study.ui prints, less the UI's address.
+    from records.store import ui_artifact_fragment
+    from study.ui import run_link
+
+    assert run_link("http://ui:5000", "3", "ab" * 16, "A_curves.png") == "http://ui:5000/" + ui_artifact_fragment(
+        "3", "ab" * 16, "A_curves.png")
