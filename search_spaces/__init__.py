@@ -22,4 +22,9 @@ defaults of study/spec.py, and why; each file's docstring says only what is its 
 - Everything else is the default of study/spec.py: the preset's budget for the threshold stage (half of it
   per tune trial), the default p grid (1.0 ... 0.5), 5 seeds per trial, and threshold seeds in waves of 5 up
   to 20 where the answer is still open.
+- Those later waves go where they narrow the answer (``analysis.schedule``): the edge of the model-free
+  walk, the model-based bound (the next p to claim and the tested p beside the estimated crossing), and
+  the p of ``"settle"`` (default ``[0.75]``, the paper's claim) until each of its settleable criteria is
+  decided; p = 1 joins every wave. The console and the report's "Waves" part say why each wave went where
+  it did.
 """

@@ -34,6 +34,7 @@ preset and the defaults below. Every key::
             "arm_p_grid": [0.75, 0.5],         # the p < 1 of p_grid where the controls run (default: every one)
             "margins": {"eval_return": 0.1},   # overrides of the declared margins (analysis.margins)
             "kl_estimate": "kl_after",         # the KL the kl criteria judge: kl_after (default) | kl
+            "settle": [0.75],                  # p < 1 whose settleable criteria get seeds until decided
         },
     }
 
@@ -75,6 +76,8 @@ THRESHOLD_ARMS: tuple[str, ...] = ("subsample", "steps_matched", "resampled")
 DEFAULT_P_GRID: tuple[float, ...] = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
 """The p values every threshold stage should cover (a warning names any that are missing), the default
 grid, and the default p choice of a tune space that names none."""
+DEFAULT_SETTLE: tuple[float, ...] = (0.75,)
+"""threshold.settle's default: the paper's claim (kept only when p_grid has it)."""
 DEFAULT_SEEDS = {"initial": 5, "step": 5, "max": 20}
 """The threshold stage's default seeds plan: 5 seeds per p, then 5 more for the p values whose verdict is
 still open, up to 20."""
@@ -217,6 +220,9 @@ class ThresholdStageSpec:
     """The logged KL the kl criteria judge (analysis.model.KL_ESTIMATES)."""
     arm_p_grid: tuple[float, ...] | None = None
     """The p < 1 where the controls run; None: every p < 1 of p_grid."""
+    settle: tuple[float, ...] = (0.75,)
+    """The p < 1 whose settleable criteria get seeds in later waves until each is decided (analysis.schedule);
+    default the paper's 0.75 (left out when the grid lacks it)."""
 
     @property
     def control_ps(self) -> tuple[float, ...]:
@@ -521,7 +527,8 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
     threshold_spec = None
     if "threshold" in data:
         th = _Reader(path, "threshold", data["threshold"], ("p_grid", "seeds", "budget_steps", "settings",
-                                                             "margins", "arms", "arm_p_grid", "kl_estimate"), sources)
+                                                             "margins", "arms", "arm_p_grid", "kl_estimate", "settle"),
+                     sources)
         grid = th.get("p_grid", (list, tuple), list(DEFAULT_P_GRID), check=lambda v: len(v) > 0,
                       rule="a non-empty list of p")
         for p in grid:
@@ -564,8 +571,18 @@ def parse_study(data: Any, path: Path, sources: Mapping[str, str] | None = None)
                                  "on each side and will say 'insufficient'")
         kl_estimate = th.get("kl_estimate", str, DEFAULT_KL_ESTIMATE, check=lambda v: v in KL_ESTIMATES,
                              rule=f"one of {', '.join(KL_ESTIMATES)}")
+        settle = th.get("settle", (list, tuple), [p for p in DEFAULT_SETTLE if p in grid],
+                        rule="a list of p < 1 from p_grid; [] for none")
+        allowed_settle = [p for p in grid if p < 1.0]
+        for p in settle:
+            if isinstance(p, bool) or not isinstance(p, (int, float)) or p not in allowed_settle:
+                th.fail(f"settle: {p!r} is not allowed: each p must be a p < 1 of p_grid ({allowed_settle})",
+                        "settle")
+        if len(set(settle)) != len(settle):
+            th.fail(f"settle has duplicates: {list(settle)}", "settle")
         threshold_spec = ThresholdStageSpec(grid, seeds, threshold_budget, settings, margins, tuple(arms),
-                                            kl_estimate, arm_grid)
+                                            kl_estimate, arm_grid, tuple(sorted({float(p) for p in settle},
+                                                                                reverse=True)))
 
     tune_spec = None
     if "tune" in data:
