@@ -31,6 +31,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from analysis.dose import EnvDose, env_dose, metric_at, settleable_p_model
+from analysis.schedule import wave_lines
 from analysis.dose import env_dict as dose_env_dict
 from analysis.loader import (
     LoadedRuns, MlflowRunSource, ReportError, RunSource, analysed_stage, analysis_runs, find_experiment, load_runs,
@@ -329,9 +330,11 @@ def render_markdown(
     experiment: str, analysis: ThresholdAnalysis, figures: Mapping[str, tuple[Path, Path]], out_dir: Path,
     loaded: LoadedRuns, mechanisms: Mapping[str, Mechanism] | None = None,
     doses: Mapping[str, EnvDose] | None = None, dose_figures: Mapping[str, Path] | None = None,
+    waves: Sequence[str] = (),
 ) -> str:
     """report.md text; figures: env_id -> (curves PNG, grid PNG), embedded relative to out_dir; doses:
-    env_id -> its dose-response answer (:mod:`analysis.dose`), with its figure."""
+    env_id -> its dose-response answer (:mod:`analysis.dose`), with its figure; waves: the "Waves" part's
+    lines (:func:`analysis.schedule.wave_lines`; none: no part)."""
     if mechanisms is None:
         mechanisms = env_mechanisms(analysis, loaded)
     lines = [f"# Threshold report: {experiment}", "",
@@ -382,6 +385,9 @@ def render_markdown(
                                 (dose_figures or {}).get(env.env_id))
         lines += mechanism_lines(env, mechanisms[env.env_id], analysis.ci_level)
         lines += ["### Criteria", ""] + _criteria_table(env) + [""]
+    if waves:
+        lines += ["## Waves", "", "Why each wave after the first went where it did (`analysis.schedule`, recorded "
+                  "on the stage run as it chose):", "", *waves, ""]
     if loaded.left_out:
         lines += ["## Runs left out by status", ""] + [f"- {w}" for w in loaded.left_out] + [""]
     if loaded.notes or analysis.warnings:
@@ -464,8 +470,9 @@ def write_files(
                     for env_id, env in analysis.envs.items()}
     report_path = out_dir / "report.md"
     mechanisms = env_mechanisms(analysis, loaded)
+    waves = wave_lines(stage.tags) if stage is not None else []
     report_path.write_text(render_markdown(source.name, analysis, figures, out_dir, loaded, mechanisms,
-                                           doses, dose_figures))
+                                           doses, dose_figures, waves))
     summary = analysis_summary(analysis, source.name)
     for env_id, mech in mechanisms.items():
         summary["envs"][env_id]["mechanism"] = mech.to_dict()

@@ -44,7 +44,7 @@ if str(ROOT) not in sys.path:
 
 from analysis.criteria import CriterionSpec, judge  # noqa: E402
 from analysis.dose import fit_criterion  # noqa: E402
-from analysis.model import BASELINE_P, Verdict, combine  # noqa: E402
+from analysis.model import BASELINE_P, Verdict  # noqa: E402
 from analysis.schedule import CriterionState, Plan, next_wave, planned_level, walk_stop  # noqa: E402
 from analysis.settle import design_seeds, is_settleable  # noqa: E402
 from analysis.spending import nominal_levels  # noqa: E402

@@ -114,7 +114,6 @@ def test_the_settleability_level_is_the_plans_last_look() -> None:
 
 
 def test_each_waves_choice_is_tagged_on_the_stage_run_and_the_report_says_it(tmp_path: Path) -> None:
-    import mlflow
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
@@ -130,7 +129,6 @@ def test_each_waves_choice_is_tagged_on_the_stage_run_and_the_report_says_it(tmp
         "- wave 2, p = 0.75: settle 0.75: entropy level_tail undecided (settleable)",
         "- wave 3: none added: the answer is settled and the settle list decided"]
     assert wave_lines({"other": "x"}) == []
-    del mlflow
 
 
 # -- the threshold stage's settle key ---------------------------------------------------------------------
@@ -184,3 +182,37 @@ def test_the_schedule_settles_075_and_narrows_the_walk_where_todays_feeds_an_uns
     assert spent["new"] <= spent["old"] == 70.0
     assert decided["new"] >= 0.8 and decided["new"] >= decided["old"] + 0.15, decided
     assert p_star["new"] <= p_star["old"] - 0.03, p_star
+
+
+# -- the stage's wiring ---------------------------------------------------------------------------------------
+
+@pytest.mark.filterwarnings("ignore::analysis.model.ThresholdWarning")
+def test_the_stage_asks_the_schedule_prints_why_and_tags_the_choice(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """open_p_after_waves on a real MLflow store (CartPole-v1 runs at p = 1 ... 0.5, 5 seeds): one console
+    line per p it opens, the choice tagged on the stage run, and the report's Waves part from that tag."""
+    from mlflow.tracking import MlflowClient
+    from test_report import log_threshold_study
+
+    from analysis.report import write_files
+    from records.source import MlflowRunSource
+    from study.spec import SeedPlan, ThresholdStageSpec
+    from study.stages.threshold import open_p_after_waves
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri)
+    exp_id, stage_id = log_threshold_study(client, tmp_path, "study", (1.0, 0.9, 0.8, 0.75, 0.7, 0.5), n_seeds=5)
+    th = ThresholdStageSpec((1.0, 0.9, 0.8, 0.75, 0.7, 0.5), SeedPlan(initial=5, step=5, max=20), 10_000)
+    ctx = SimpleNamespace(spec=SimpleNamespace(threshold=th), tracking_uri=uri, experiment_id=exp_id)
+    opened = open_p_after_waves(ctx, stage_id, 1)  # type: ignore[arg-type]
+    out = capsys.readouterr().out
+    # This store's answer is settled (p* = 0.7, p = 0.5 different; the model's next p shown different
+    # too; 0.75 equivalent): no p, and one line saying why.
+    lines = [line for line in out.splitlines() if line.startswith("[threshold] wave 2 (CartPole-v1): ")]
+    assert opened == [] and lines == [("[threshold] wave 2 (CartPole-v1): the answer is settled and the settle "
+                                       "list decided: no p left open")], out
+    body = json.loads(client.get_run(stage_id).data.tags[f"{WAVE_TAG}2"])["CartPole-v1"]
+    assert body["ps"] == [] and body["why_none"].startswith("the answer is settled")
+    _, report, _, _ = write_files(MlflowRunSource(client, client.get_experiment(exp_id)), tmp_path / "report")
+    text = report.read_text()
+    assert "## Waves" in text and "- wave 2: none added: the answer is settled" in text

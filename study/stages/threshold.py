@@ -55,10 +55,15 @@ def threshold_plan(spec: StudySpec, choice: Mapping[str, Mapping[str, Any]] | No
 
 
 def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[float] | None:
-    """The p values whose verdict can still change p*, from an analysis of the stage's runs so far
-    (before wave ``k``, 0-based); None when no analysis is possible (e.g. every p = 1 trial failed for
-    good): a warning line says why and the stage adds no more waves (``--resume`` retries the failed
-    trials, then goes on).
+    """The p values that wave ``k`` (0-based) adds seeds to, from an analysis of the stage's runs so far;
+    None when no analysis is possible (e.g. every p = 1 trial failed for good): a warning line says why
+    and the stage adds no more waves (``--resume`` retries the failed trials, then goes on).
+
+    The p are those of :func:`analysis.schedule.next_wave`: the model-free walk's edge, the model-based
+    bound (:mod:`analysis.dose`) and the threshold stage's ``settle`` list, on the settleable criteria,
+    with p = 1 whenever any p gets seeds. The console gets one line per p saying why; the stage run gets
+    the choice as the tag ``schedule.wave<k+1>`` (JSON: ps, reasons, why_none), which the report's
+    "Waves" part reads.
 
     The same analysis as the final report (``analysis``, the study's margins), with alpha spent over the
     planned looks (``SeedPlan.looks``) as the report spends it (O'Brien-Fleming at the information
@@ -67,10 +72,13 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
     """
     from mlflow.tracking import MlflowClient
 
-    from analysis import analyse, open_p
+    from analysis import analyse
+    from analysis.dose import env_dose
     from analysis.loader import load_threshold_runs
-    from analysis.report import SPENDING
     from analysis.margins import env_facts
+    from analysis.report import SPENDING
+    from analysis.schedule import Plan, next_wave, planned_level, record_wave, states
+    from trainables.ppo.metrics import STABILITY_METRICS
 
     th = ctx.spec.threshold
     assert th is not None
@@ -86,9 +94,18 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
         print(f"[threshold] warning: no analysis before wave {k + 1} ({exc}); no more waves are added")
         return None
     opened: set[float] = set()
+    choices = {}
     for env_id, env in analysis.envs.items():
-        opened.update(open_p(env))
         print(f"[threshold] analysis so far ({env_id}): p* = {env.p_star:g}, stop: {env.stop_reason}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            dose = env_dose(env_id, env.criterion_values, analysis.alpha_per_look, STABILITY_METRICS)
+        wave = next_wave(states(env, dose, planned_level(th.seeds.looks, analysis.alpha, SPENDING)), Plan(th.p_grid, env.n_seeds, th.seeds.max, th.settle))
+        for line in wave.lines():
+            print(f"[threshold] wave {k + 1} ({env_id}): {line}")
+        opened.update(wave.ps)
+        choices[env_id] = wave
+    record_wave(client, stage_run_id, k, choices)
     return sorted(opened, reverse=True)
 
 
@@ -155,14 +172,14 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
                 break
             ps = list(opened)
             if not seeds or not ps:
-                print(f"[threshold] wave {k + 1}: no p left open; the answer is settled" if not ps else
+                print(f"[threshold] wave {k + 1}: no p left open; the answer is settled and the settle list decided" if not ps else
                       f"[threshold] wave {k + 1}: no seeds left in the plan")
                 break
             groups = seed_groups(seeds, spec.seeds_per_trial)
             wave = _new_wave(ctx, N.STAGE_THRESHOLD, run, [{"p": p, "seeds": g} for p in ps for g in groups])
             if k:
                 print(f"[threshold] wave {k + 1}: seeds {seeds[0]}-{seeds[-1]} for p = "
-                      + ", ".join(f"{p:g}" for p in ps) + " (their verdicts can still change p*)")
+                      + ", ".join(f"{p:g}" for p in ps) + " (the schedule's reasons above)")
         groups = seed_groups(seeds, spec.seeds_per_trial)
         cells = th.cells(ps)
         # A grid over cells (p, and the control arm at p < 1) crossed with the seed groups.
