@@ -62,9 +62,11 @@ CASES: dict[str, tuple[tuple[str, str], ...]] = {
     "hopper": (("eval_return", "final_return"), ("entropy", "level_tail"), ("critic_loss", "level_tail"),
                ("kl", "level_tail")),
     "halfcheetah": (("eval_return", "final_return"), ("entropy", "level_tail"), ("kl", "level_tail")),
+    "cartpole": (("entropy", "level_tail"), ("kl", "level_tail"), ("critic_loss", "level_tail")),
 }
-"""The criteria of each world (those the committed answers turn on; Hopper-v5's critic_loss level_tail
-and HalfCheetah-v5's return need more than 20 seeds at 0.75: not settleable)."""
+"""The criteria of each world (those the committed answers turn on; Hopper-v5's critic_loss level_tail,
+HalfCheetah-v5's return and CartPole-v1's tail critic_loss need more than 20 seeds: not settleable, the
+last by far, so it holds today's all-criteria stop for good)."""
 
 INITIAL, STEP, MAX_SEEDS = 5, 5, 20
 LOOKS = 1 + (MAX_SEEDS - INITIAL) // STEP
