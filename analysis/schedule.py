@@ -32,7 +32,10 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from analysis.model import BASELINE_P, Verdict, combine
+from analysis.settle import design_seeds, is_settleable
 
 OPEN_VERDICTS = (Verdict.INCONCLUSIVE, Verdict.INSUFFICIENT)
 """Pairwise verdicts more seeds can still change."""
@@ -181,6 +184,8 @@ def next_wave(criteria: Sequence[CriterionState], plan: Plan) -> Wave:
         if undecided:
             add(p, 2, f"settle {p:g}: {', '.join(undecided)} undecided (settleable)")
     if not reasons:
+        if not any(c.settleable for c in criteria):
+            return Wave((), {}, "no criterion is settleable with the plan's seeds: none pulls seeds (analysis/settle.py)")
         return Wave((), {}, "the answer is settled and the settle list decided: no p left open")
     full = sorted(p for p in reasons if not has_room.get(p, False))
     chosen = [p for p in reasons if has_room.get(p, False)]
@@ -260,8 +265,6 @@ def states(env, dose=None, settle_alpha: float | None = None) -> list[CriterionS
     out (no seeds settle them). Settleable: the design figure of :mod:`analysis.settle` from the p = 1
     seeds so far within the plan's maximum, at ``settle_alpha`` (:func:`planned_level`; None: as the
     analysis judged it, ``env.settle``, where a criterion without an entry is not settleable)."""
-    from analysis.settle import design_seeds, is_settleable
-
     fits = {}
     if dose is not None:
         for m, md in dose.per_metric.items():
@@ -279,7 +282,6 @@ def states(env, dose=None, settle_alpha: float | None = None) -> list[CriterionS
         if settle_alpha is None or key not in env.criterion_values:
             return bool(settle.get(key, (env.max_seeds is None,))[0])
         spec, by_p = env.criterion_values[key]
-        import numpy as np
         x1 = np.asarray(by_p.get(BASELINE_P, ()), dtype=float)
         return is_settleable(design_seeds(spec, x1, settle_alpha), env.max_seeds)
 

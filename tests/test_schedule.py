@@ -58,6 +58,8 @@ def test_an_unsettleable_criterion_never_pulls_seeds() -> None:
                       CriterionState("entropy", "level_tail", True, verdicts(),
                                      dose(0.5, {}))], plan())
     assert wave.ps == () and "settled" in wave.why_none
+    assert "no criterion is settleable" in next_wave(
+        [CriterionState("critic_loss", "level_tail", False, open_everywhere)], plan()).why_none
 
 
 def test_the_model_bound_goes_to_the_next_p_beside_it_and_both_sides_of_the_crossing() -> None:
