@@ -227,8 +227,9 @@ def rates(world: World, shape: str, studies: int, seed: int, budget: int, resamp
     """Per schedule: the means over ``studies`` and their Monte-Carlo SEs, on the same worlds."""
     p_true, _ = truth(shape)
     out: dict[str, dict] = {}
+    kept: dict[str, list[dict[str, float]]] = {}
     for schedule in ("old", "new"):
-        rows = [simulate(world, schedule, seed + i, budget, resamples) for i in range(studies)]
+        rows = kept[schedule] = [simulate(world, schedule, seed + i, budget, resamples) for i in range(studies)]
         table: dict[str, float] = {}
         for key in ("width_model", "width_free", "decided_075", "spent"):
             x = np.array([r[key] for r in rows])
@@ -237,6 +238,10 @@ def rates(world: World, shape: str, studies: int, seed: int, budget: int, resamp
         table["past_model"] = float(np.mean([r["p_model"] < p_true - 1e-9 for r in rows]))
         table["past_free"] = float(np.mean([r["p_star"] < p_true - 1e-9 for r in rows]))
         out[schedule] = table
+    for key in ("width_model", "width_free", "decided_075"):  # paired: the same seeds under both schedules
+        x = np.array([n[key] - o[key] for n, o in zip(kept["new"], kept["old"])])
+        out["new"]["diff_" + key] = float(x.mean())
+        out["new"]["diff_" + key + "_se"] = float(x.std(ddof=1) / math.sqrt(studies)) if studies > 1 else math.nan
     return out
 
 
@@ -254,8 +259,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{MAX_SEEDS}, budget {args.budget} seed runs, {args.studies} studies per world, "
           f"{args.resamples} resamples")
     print("| env | shape | true p* | schedule | seed runs | width, model | width, model-free | P(0.75 decided) "
-          "| P(past) model / free |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| P(past) model / free | new - old (paired): width model / model-free / P(0.75 decided) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     worlds = ([tuple(w.split(":", 1)) for w in args.worlds] if args.worlds
               else [(name, shape) for name in args.envs for shape in args.shapes])
     for name, shape in worlds:
@@ -271,8 +276,10 @@ def main(argv: list[str] | None = None) -> int:
                       f"{t['width_model']:.3f} ± {t['width_model_se']:.3f} | "
                       f"{t['width_free']:.3f} ± {t['width_free_se']:.3f} | "
                       f"{t['decided_075']:.2f} ± {t['decided_075_se']:.2f} | "
-                      f"{t['past_model']:.3f} / {t['past_free']:.3f} |"
-                      + (f"  ({time.time() - start:.0f} s)" if schedule == "new" else ""), flush=True)
+                      f"{t['past_model']:.3f} / {t['past_free']:.3f} | "
+                      + (" / ".join(f"{t['diff_' + k]:+.3f} ± {t['diff_' + k + '_se']:.3f}"
+                                    for k in ("width_model", "width_free", "decided_075"))
+                         + f" |  ({time.time() - start:.0f} s)" if schedule == "new" else "|"), flush=True)
     return 0
 
 
