@@ -61,7 +61,9 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
 
     The p are those of :func:`analysis.schedule.next_wave`: the model-free walk's edge, the model-based
     bound (:mod:`analysis.dose`) and the threshold stage's ``settle`` list, on the settleable criteria,
-    with p = 1 whenever any p gets seeds. The console gets one line per p saying why; the stage run gets
+    with p = 1 whenever any p gets seeds, in the schedule's priority order (p = 1 first, then the p that
+    serve the most reasons), so a budget check that trims the list from the end keeps the most useful.
+    The console gets one line per p saying why; the stage run gets
     the choice as the tag ``schedule.wave<k+1>`` (JSON: ps, reasons, why_none), which the report's
     "Waves" part reads.
 
@@ -93,7 +95,7 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
     except ValueError as exc:  # ReportError, ThresholdError, MarginError: the runs so far cannot be analysed
         print(f"[threshold] warning: no analysis before wave {k + 1} ({exc}); no more waves are added")
         return None
-    opened: set[float] = set()
+    opened: list[float] = []  # the schedule's priority order (p = 1 first), so a budget that trims keeps the head
     choices = {}
     for env_id, env in analysis.envs.items():
         print(f"[threshold] analysis so far ({env_id}): p* = {env.p_star:g}, stop: {env.stop_reason}")
@@ -103,10 +105,10 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
         wave = next_wave(states(env, dose, planned_level(th.seeds.looks, analysis.alpha, SPENDING)), Plan(th.p_grid, env.n_seeds, th.seeds.max, th.settle))
         for line in wave.lines():
             print(f"[threshold] wave {k + 1} ({env_id}): {line}")
-        opened.update(wave.ps)
+        opened += [p for p in wave.ps if p not in opened]
         choices[env_id] = wave
     record_wave(client, stage_run_id, k, choices)
-    return sorted(opened, reverse=True)
+    return opened
 
 
 def settings_line(spec: StudySpec, used: dict[str, Any]) -> str:
