@@ -34,6 +34,7 @@ from mlflow.tracking import MlflowClient
 
 from analysis.criteria import SCALE_LOG_RATIO, SCALE_RATIO
 from analysis.dose import EnvDose, env_dose, metric_at, settleable_p_model
+from analysis.schedule import wave_lines
 from analysis.dose import env_dict as dose_env_dict
 from analysis.loader import (
     LoadedRuns, MlflowRunSource, ReportError, RunSource, analysed_stage, analysis_runs, find_experiment, load_runs,
@@ -556,13 +557,14 @@ def render_markdown(
     loaded: LoadedRuns, mechanisms: Mapping[str, Mechanism] | None = None,
     doses: Mapping[str, EnvDose] | None = None, dose_figures: Mapping[str, Path] | None = None,
     budget_stop: str | None = None, arm_figures: Mapping[str, Path | None] | None = None,
+    waves: Sequence[str] = (),
 ) -> str:
     """report.md text; figures: env_id -> (curves PNG, grid PNG), embedded relative to out_dir; doses:
     env_id -> its dose-response answer (:mod:`analysis.dose`), with its figure; budget_stop: why the
     stage stopped adding waves at its budget (the stage run's ``names.TAG_BUDGET``), if it did;
-    arm_figures: env_id -> the control arms' curves (None: no control arm). The first part says each answer
-    in plain words (:func:`plain_lines`); every criterion is in its own file per environment
-    (:func:`criteria_text`)."""
+    arm_figures: env_id -> the control arms' curves (None: no control arm); waves: the "Waves" part's
+    lines (:func:`analysis.schedule.wave_lines`; none: no part). The first part says each answer in plain
+    words (:func:`plain_lines`); every criterion is in its own file per environment (:func:`criteria_text`)."""
     if mechanisms is None:
         mechanisms = env_mechanisms(analysis, loaded)
     lines = [f"# Threshold report: {experiment}", "",
@@ -624,6 +626,9 @@ def render_markdown(
         lines += mechanism_lines(env, mechanisms[env.env_id], analysis.ci_level)
         if arms_figure is not None:
             lines += [f"![control arms]({arms_figure.relative_to(out_dir).as_posix()})", ""]
+    if waves:
+        lines += ["## Waves", "", "Why each wave after the first went where it did (`analysis.schedule`, recorded "
+                  "on the stage run as it chose):", "", *waves, ""]
     if loaded.left_out:
         lines += ["## Runs left out by status", ""] + [f"- {w}" for w in loaded.left_out] + [""]
     if loaded.notes or analysis.warnings:
@@ -766,8 +771,9 @@ def write_files(
     report_path = out_dir / "report.md"
     mechanisms = env_mechanisms(analysis, loaded)
     budget_stop = stage.tags.get(names.TAG_BUDGET) if stage is not None else None
+    waves = wave_lines(stage.tags) if stage is not None else []
     report_path.write_text(render_markdown(source.name, analysis, figures, out_dir, loaded, mechanisms,
-                                           doses, dose_figures, budget_stop, arm_figures))
+                                           doses, dose_figures, budget_stop, arm_figures, waves))
     summary = analysis_summary(analysis, source.name)
     if budget_stop:
         summary["budget_stop"] = budget_stop

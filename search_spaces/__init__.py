@@ -24,6 +24,11 @@ defaults of study/spec.py, and why; each file's docstring says only what is its 
   between its committed study's threshold env steps (results/<env>/record.json) and twice them, from the
   cost of a seed run there and what the committed study's design figures say more seeds can settle (the
   dry run's power plan prints them). The budget, not the count, is what stops the cheap studies.
+- Those later waves go where they narrow the answer (``analysis.schedule``): the edge of the model-free
+  walk, the model-based bound (the next p to claim and the tested p beside the estimated crossing), and
+  the p of ``"settle"`` (default ``[0.75]``, the paper's claim) until each of its settleable criteria is
+  decided; p = 1 joins every wave. The console and the report's "Waves" part say why each wave went where
+  it did.
 - Everything else is the default of study/spec.py: the preset's budget per seed run of the threshold stage
   (half of it per tune trial), the default p grid (1.0 ... 0.5) and 5 seeds per trial.
 """
