@@ -14,7 +14,7 @@ from mlflow.tracking import MlflowClient
 
 from records import names as N
 from study.spec import SeedPlan, SpecError, load_study, parse_budget_option
-from study.stages.threshold import budget_stop, run_threshold, threshold_plan, wave_price
+from study.stages.threshold import budget_stop, fit_budget, run_threshold, threshold_plan, wave_price
 from study.state import FINISHED, StageState, Wave, fingerprint
 from tests.study_helpers import ROOT, study_context
 
@@ -96,6 +96,23 @@ def test_a_wave_is_priced_with_its_control_arms_and_the_stage_stops_before_it_pa
     assert budget_stop(dataclasses.replace(limited, budget=dataclasses.replace(
         th.budget, env_steps=spent + 24_002_560)), waves, [1.0, 0.75], 5, rollout, 2) is None
     assert budget_stop(dataclasses.replace(th, budget=None), waves, [1.0, 0.75], 5, rollout, 2) is None
+
+
+def test_a_wave_over_the_budget_keeps_the_head_of_the_schedule_when_that_fits() -> None:
+    """The schedule's p come in priority order (p = 1 first): a wave that would pass the budget is cut
+    from its end, never below p = 1 and one other p; when even that passes, the stage stops."""
+    from study.spec import StageBudget
+
+    th, rollout = load_study(HOPPER).threshold, load_study(HOPPER).rollout_steps()
+    cell = wave_price(th, [1.0], 5, rollout)  # p = 1 and 0.9 one cell each; 0.75 three (its controls)
+
+    def budget(cells: float):  # type: ignore[no-untyped-def]
+        return dataclasses.replace(th, budget=StageBudget(env_steps=cells * cell))
+
+    assert fit_budget(budget(2.5), [], [1.0, 0.9, 0.75], 5, rollout, 1) == ([1.0, 0.9], None)
+    assert fit_budget(budget(10), [], [1.0, 0.9, 0.75], 5, rollout, 1) == ([1.0, 0.9, 0.75], None)
+    ps, stop = fit_budget(budget(1.5), [], [1.0, 0.9, 0.75], 5, rollout, 1)
+    assert ps == [1.0, 0.9, 0.75] and stop is not None and stop.endswith("no more waves")
 
 
 def test_an_hours_budget_is_converted_at_the_rate_the_waves_ran() -> None:

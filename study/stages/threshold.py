@@ -163,6 +163,19 @@ def budget_stop(th: ThresholdStageSpec, waves: Sequence[Wave], ps: Sequence[floa
     return None
 
 
+def fit_budget(th: ThresholdStageSpec, waves: Sequence[Wave], ps: Sequence[float], seeds: int,
+               rollout_steps: int, k: int) -> tuple[list[float], str | None]:
+    """The p of wave ``k`` that fit the budget: the schedule's list (priority order, p = 1 first) cut from
+    its end while it passes the budget, down to p = 1 and one other p; with the stop line of
+    :func:`budget_stop` when even that does not fit (None: it fits)."""
+    kept = list(ps)
+    stop = budget_stop(th, waves, kept, seeds, rollout_steps, k)
+    while stop is not None and len(kept) > 2:
+        kept = kept[:-1]
+        stop = budget_stop(th, waves, kept, seeds, rollout_steps, k)
+    return (list(ps), stop) if stop is not None else (kept, None)
+
+
 def record_budget(ctx: Context, run: StageState, text: str) -> None:
     """The budget's outcome on the threshold stage run in MLflow (tag ``names.TAG_BUDGET``), where the
     report reads it."""
@@ -240,8 +253,12 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
                 print(f"[threshold] wave {k + 1}: no p left open; the answer is settled and the settle list decided" if not ps else
                       f"[threshold] wave {k + 1}: no seeds left in the plan")
                 break
-            stop = budget_stop(th, run.waves, ps, len(seeds), spec.rollout_steps(), k)
-            if stop is not None:  # the next wave would pass the stage's budget
+            wanted = list(ps)
+            ps, stop = fit_budget(th, run.waves, ps, len(seeds), spec.rollout_steps(), k)
+            if stop is None and len(ps) < len(wanted):
+                print(f"[threshold] wave {k + 1}: within the budget only p = " + ", ".join(f"{p:g}" for p in ps)
+                      + " of the schedule's " + ", ".join(f"{p:g}" for p in wanted))
+            if stop is not None:  # even the smallest useful wave would pass the stage's budget
                 print(stop)
                 record_budget(ctx, run, stop.removeprefix("[threshold] "))
                 break
