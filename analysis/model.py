@@ -370,6 +370,10 @@ class EnvResult:
     settle: Mapping[tuple[str, str], Any] = field(default_factory=dict, compare=False, repr=False)
     """(metric, criterion name) -> (settleable at the plan's maximum, its design SeedsNeeded from the
     p = 1 seeds alone) for every decidable criterion (:mod:`analysis.settle`)."""
+    seed_values: Mapping[tuple[str, str], Mapping[float, Mapping[int, float]]] = field(
+        default_factory=dict, compare=False, repr=False)
+    """(metric, criterion name) -> {p: {seed: its per-seed value}}: :attr:`criterion_values` by seed, on the
+    scale judged (log of a critic_loss level and of every variability); what ``study.views`` logs."""
     p_star_settleable: float | None = None
     """The all-metric walk on the settleable criteria only (metrics without one left out); None when no
     plan maximum is declared (then every criterion counts as settleable and it equals p_star)."""

@@ -396,7 +396,8 @@ def analyse_env(
                      max(raw_different, default=None), stop_p, stop_verdict, stop_metric, stop_criterion,
                      stop_reason, non_monotone, n_seeds, facts, env.budget, spans, target, diverged,
                      tuple(env_notes), alpha_per_look, metric_walks(p_values, verdicts), env.kl_estimate, family,
-                     max_seeds, criterion_values=values, settle=settle, p_star_settleable=p_star_settleable)
+                     max_seeds, criterion_values=values, settle=settle, p_star_settleable=p_star_settleable,
+                     seed_values=_seed_values(p_found, finals, return_spec, samples, specs))
 
 
 def _settleable_rows(p_values: tuple[float, ...], verdicts: Mapping[tuple[float, str], MetricVerdict],
@@ -412,6 +413,15 @@ def _settleable_rows(p_values: tuple[float, ...], verdicts: Mapping[tuple[float,
                 kept.append(metric_verdict(m, p, criteria).verdict)
         rows[p] = combine(kept) if kept else Verdict.NOT_DECIDABLE
     return rows
+
+
+def _seed_values(p_found, finals, return_spec, samples, specs):  # type: ignore[no-untyped-def]
+    """(metric, criterion) -> {p: {seed: value}} of every criterion (EnvResult.seed_values)."""
+    out = {(EVAL_RETURN, return_spec.name): {p: dict(finals[p].values) for p in p_found}}
+    for (metric, kind, window), spec in specs.items():
+        out[(metric, spec.name)] = {p: dict(samples[(kind, window, metric, p)].values) for p in p_found
+                                    if (kind, window, metric, p) in samples}
+    return out
 
 
 def _criterion_values(p_found, finals, return_spec, samples, specs):  # type: ignore[no-untyped-def]

@@ -8,28 +8,32 @@ Needs, besides the project: playwright for Python and a Chromium. Neither is a p
 ``PYTHONPATH=DIR``), and the system Chromium (Debian: ``apt-get install chromium``); the script points
 playwright at it (``--chromium``), so ``playwright install`` (a browser download) is not needed.
 
-What it does, on a copy of the store in a temporary folder (the given store is never written):
+What it does, on a copy of the store in a temporary folder (the given store is never written). The store
+needs the ``group`` tag and the judged values (a study writes them; after an archive import run
+``python -m study.views`` on the store first):
 
-1. writes the saved view of ``study.ui.saved_view_tag`` to the copy's experiment (to check
+1. writes the saved views of ``study.ui.saved_view_tags`` to the copy's experiment (to check
    ``saved_view_link``);
 2. starts ``mlflow ui`` on the copy, bound to 127.0.0.1, one worker, and waits for ``/health``;
 3. drives headless Chromium and checks, failing loudly when the UI does not show what is expected:
-   - ``runs_link``: the runs table, the search box holding the filter, exactly the threshold stage's seed
-     runs listed flat (no stage run), a p = 1 run first -> ``runs_link.png``;
-   - grouping by hand ("Group by" -> Tags -> ``subsample_fraction``): one group per p of the store
+   - ``runs_link``: the runs table, the search box holding the compared arm's filter, its seed runs listed
+     flat (no stage run, no control arm), a p = 1 run first -> ``runs_link.png``;
+   - grouping by hand ("Group by" -> Tags -> ``group``): one group per p of the compared arm
      -> ``runs_grouped.png``;
-   - the chart view with the charts' search set to ``study.ui.CHARTS_FILTER``: exactly the six compared
-     metrics' charts, the kl chart's legend naming every p -> ``charts_grouped.png``, ``chart_kl.png``,
-     ``chart_eval_return.png``;
    - back in the table, the grouping removed (its ``x``), the search ``tags.role = 'analysis'`` lists the
      analysis run alone;
-   - ``saved_view_link`` in a fresh browser profile, table and chart view: grouped by p, the compared
-     metrics as columns, the six charts, with the UI's shared-view banner -> ``saved_view_table.png``,
-     ``saved_view_charts.png``;
+   - ``saved_view_link`` of both views, in a fresh browser profile each, table and chart view: the
+     groups of the view (the compared arm's p; the control arms with p = 1), the judged values as
+     columns in their order and as charts, the UI's shared-view banner, and the first screen's time
+     (``FirstScreen``) -> ``saved_view_table.png``, ``saved_view_charts.png``, ``controls_view_table.png``,
+     ``controls_view_charts.png``;
+   - in the compared arm's chart view, the charts' search set to ``study.ui.CHARTS_FILTER``: exactly the
+     six judged curves (``kl_after``, not ``kl``), the kl_after chart's legend naming every group
+     -> ``charts_grouped.png``, ``chart_kl_after.png``, ``chart_eval_return.png``;
    - ``run_link`` of the analysis run's ``report.md``: the rendered report -> ``analysis_report.png``;
    - a p = 1 seed run's page: clicking its ``repro.command`` tag shows the command the store holds
      -> ``repro_command.png``;
-4. stops the server and removes the copy.
+4. prints the first-screen times and stops the server and removes the copy.
 
 Artifacts (the report) are read where the store's runs say they are. Exit code 0 when every check
 passed, 1 when one failed (the message names it; a screenshot of the page is left as ``failed.png``),
@@ -60,9 +64,10 @@ from mlflow.tracking import MlflowClient
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this checkout's study.ui, whatever the environment has installed
 
-from records.names import ROLE_ANALYSIS, STAGE_THRESHOLD, TAG_P, TAG_REPRO_COMMAND, TAG_ROLE, TAG_STAGE
-from study.ui import (CHARTS_FILTER, COMPARED_METRICS, THRESHOLD_TRIALS_FILTER, run_link, runs_link,
-                      saved_view_link, saved_view_tag)
+from records.names import (JUDGED_FINAL_RETURN, ROLE_ANALYSIS, STAGE_THRESHOLD, TAG_GROUP, TAG_METHOD,
+                           TAG_REPRO_COMMAND, TAG_ROLE, TAG_STAGE, CONTROL_METHODS)
+from study.ui import (CHARTS_FILTER, COMPARED_FILTER, COMPARED_METRICS, THRESHOLD_TRIALS_FILTER, judged_columns,
+                      run_link, runs_link, saved_view_link, saved_view_tags)
 
 VIEWPORT = {"width": 1400, "height": 900}
 COLORS = 256
@@ -83,9 +88,13 @@ class StudyFacts:
     experiment_id: str
     """The study's experiment."""
     trial_names: tuple[str, ...]
-    """Run names of the threshold stage's seed runs."""
-    p_values: tuple[str, ...]
-    """The ``subsample_fraction`` tag values of those runs, largest p first."""
+    """Run names of the threshold stage's seed runs of the compared arm (vanilla and subsample)."""
+    groups: tuple[str, ...]
+    """Their group tags (``1 vanilla``, ``0.9 subsample``, ...), largest p first."""
+    control_groups: tuple[str, ...]
+    """The groups of the control arms' view: the control arms' groups and the baseline's, in the UI's order."""
+    judged: tuple[str, ...]
+    """The judged-value metric keys the seed runs hold (``study.views``)."""
     analysis_run_id: str | None
     """The threshold report's analysis run, if there is one."""
     baseline_run_id: str
@@ -114,14 +123,24 @@ def read_facts(tracking_uri: str, experiment: str | None) -> StudyFacts:
     if not trials:
         raise SystemExit(f"error: experiment {candidates[0].name!r} has no threshold seed runs "
                          f"({THRESHOLD_TRIALS_FILTER})")
-    p_values = tuple(sorted({r.data.tags[TAG_P] for r in trials}, key=float, reverse=True))
-    if float(p_values[0]) != 1.0:
-        raise SystemExit(f"error: the threshold stage has no p = 1 runs (p values {p_values})")
-    baseline = next(r for r in trials if r.data.tags[TAG_P] == p_values[0])
+    missing = [r.info.run_name for r in trials if TAG_GROUP not in r.data.tags]
+    if missing:
+        raise SystemExit(f"error: {len(missing)} seed runs have no {TAG_GROUP!r} tag (e.g. {missing[0]!r}); run "
+                         "python -m study.views on the store first")
+    compared = [r for r in trials if r.data.tags.get(TAG_METHOD) not in CONTROL_METHODS]
+    controls = [r for r in trials if r.data.tags.get(TAG_METHOD) != "subsample"]
+    groups = tuple(sorted({r.data.tags[TAG_GROUP] for r in compared}, reverse=True))
+    if not groups[0].startswith("1 "):
+        raise SystemExit(f"error: the threshold stage has no p = 1 runs (groups {groups})")
+    baseline = next(r for r in compared if r.data.tags[TAG_GROUP] == groups[0])
     analysis = client.search_runs([exp_id], f"tags.{TAG_ROLE} = '{ROLE_ANALYSIS}' and "
                                   f"tags.{TAG_STAGE} = '{STAGE_THRESHOLD}'", max_results=1)
-    return StudyFacts(experiment_id=exp_id, trial_names=tuple(r.info.run_name for r in trials),
-                      p_values=p_values, analysis_run_id=analysis[0].info.run_id if analysis else None,
+    judged = tuple(k for k in judged_columns() if all(k in r.data.metrics for r in compared))
+    if JUDGED_FINAL_RETURN not in judged:
+        raise SystemExit("error: the seed runs hold no judged values; run python -m study.views on the store first")
+    return StudyFacts(experiment_id=exp_id, trial_names=tuple(r.info.run_name for r in compared), groups=groups,
+                      control_groups=tuple(sorted({r.data.tags[TAG_GROUP] for r in controls}, reverse=True)),
+                      judged=judged, analysis_run_id=analysis[0].info.run_id if analysis else None,
                       baseline_run_id=baseline.info.run_id,
                       baseline_command=baseline.data.tags.get(TAG_REPRO_COMMAND, ""))
 
@@ -217,7 +236,7 @@ def listed_runs(page) -> list[str]:  # noqa: ANN001
 
 
 def groups_shown(page) -> list[str]:  # noqa: ANN001
-    return [m.group(1) for line in body_lines(page) if (m := re.fullmatch(r"Group: (\S+)", line))]
+    return [m.group(1) for line in body_lines(page) if (m := re.fullmatch(r"Group: (.+)", line))]
 
 
 def chart_card(page, metric: str):  # noqa: ANN001, ANN201
@@ -234,22 +253,73 @@ def wait_for_charts(page, count: int, timeout_ms: int) -> None:  # noqa: ANN001
     page.wait_for_timeout(2500)
 
 
-def show_charts(page, timeout_ms: int) -> None:  # noqa: ANN001
-    """Switch to the chart view and put CHARTS_FILTER in the charts' search box."""
-    page.locator("label:has(input[value='CHART'])").click()
+def show_charts(page, timeout_ms: int, switch: bool = True) -> None:  # noqa: ANN001
+    """Switch to the chart view (unless ``switch`` is False: already there) and put CHARTS_FILTER in the
+    charts' search box."""
+    if switch:
+        page.locator("label:has(input[value='CHART'])").click()
     box = page.get_by_placeholder("Search metric charts")
     box.wait_for(timeout=timeout_ms)
     box.fill(CHARTS_FILTER)
     wait_for_charts(page, len(COMPARED_METRICS), timeout_ms)
 
 
-def check_charts(page, facts: StudyFacts) -> None:  # noqa: ANN001
-    """The six compared metrics' charts, and a legend entry per p in the kl chart."""
+def check_charts(page, facts: StudyFacts, timeout_ms: int) -> None:  # noqa: ANN001
+    """The six judged metrics' charts, and a legend entry per group in the kl_after chart (waiting for the
+    histories: on a large store the line charts load for tens of seconds)."""
     titles = sorted(page.locator(f"{CARD} h4").all_inner_texts())
     check(titles == sorted(COMPARED_METRICS), f"charts shown {titles}, expected {sorted(COMPARED_METRICS)}")
-    legend = chart_card(page, "kl").inner_text().splitlines()
-    missing = [p for p in facts.p_values if f"{p} (kl)" not in legend]
-    check(not missing, f"the kl chart's legend lacks the groups p = {missing}: {legend}")
+    kl = COMPARED_METRICS[1]
+    deadline = time.monotonic() + timeout_ms / 1000
+    while time.monotonic() < deadline and f"{facts.groups[-1]} ({kl})" not in chart_card(page, kl).inner_text():
+        page.wait_for_timeout(1000)
+    page.wait_for_timeout(2000)
+    legend = chart_card(page, kl).inner_text().splitlines()
+    missing = [g for g in facts.groups if f"{g} ({kl})" not in legend]
+    check(not missing, f"the {kl} chart's legend lacks the groups {missing}: {legend}")
+
+
+class FirstScreen:
+    """Times a page's first screen: from ``goto`` to the end of the last data request (``/ajax-api/``,
+    ``/graphql``) before a pause of ``quiet_ms`` in which no data request starts or ends, once the runs
+    (and the charts, if asked) are shown. The pause ends the first screen: the UI refreshes the runs on
+    its own every 30 s or so, and a request the page dropped may never report its end."""
+
+    DATA = ("/ajax-api/", "/graphql")
+
+    def __init__(self, page) -> None:  # noqa: ANN001
+        self.page, self.requests, self.last_end, self.last_event, self.started = page, 0, 0.0, 0.0, 0.0
+        page.on("request", self._start)
+        page.on("requestfinished", self._end)
+        page.on("requestfailed", self._end)
+
+    def _data(self, request) -> bool:  # noqa: ANN001
+        return any(part in request.url for part in self.DATA)
+
+    def _start(self, request) -> None:  # noqa: ANN001
+        if self._data(request):
+            self.requests += 1
+            self.last_event = time.monotonic()
+
+    def _end(self, request) -> None:  # noqa: ANN001
+        if self._data(request):
+            self.last_end = self.last_event = time.monotonic()
+
+    def settle(self, timeout_ms: int, quiet_ms: int = 5000) -> float:
+        """Wait for the pause; seconds from the start to the last data request's end."""
+        deadline = time.monotonic() + timeout_ms / 1000
+        while time.monotonic() < deadline and time.monotonic() - self.last_event < quiet_ms / 1000:
+            self.page.wait_for_timeout(250)
+        return max(self.last_end, self.started) - self.started
+
+    def open(self, link: str, charts: int | None, timeout_ms: int) -> float:
+        self.requests = 0
+        self.started = self.last_event = time.monotonic()
+        self.page.goto(link)
+        wait_for_runs(self.page, timeout_ms)
+        if charts is not None:
+            wait_for_charts(self.page, charts, timeout_ms)
+        return self.settle(timeout_ms)
 
 
 def shoot_chart(page, metric: str, shots: Shots, timeout_ms: int) -> None:  # noqa: ANN001
@@ -296,14 +366,17 @@ class Shots:
         shrink(self.out / name, self.colors)
 
 
-def run_checks(base: str, facts: StudyFacts, shots: Shots, chromium: str, timeout_ms: int) -> None:
+def run_checks(base: str, facts: StudyFacts, shots: Shots, chromium: str, timeout_ms: int) -> dict[str, float]:
+    """Every check and screenshot; returns the first-screen times (s) of the saved views' links."""
     from playwright.sync_api import sync_playwright
 
+    times: dict[str, float] = {}
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
         page = None
         try:
             context = browser.new_context(viewport=VIEWPORT)
+            context.set_default_timeout(timeout_ms)  # a page drawing many charts can take a while to answer
             context.add_init_script(CLOSE_ASSISTANT)
             page = context.new_page()
 
@@ -312,36 +385,30 @@ def run_checks(base: str, facts: StudyFacts, shots: Shots, chromium: str, timeou
             page.goto(link)
             count = wait_for_runs(page, timeout_ms)
             check(count == len(facts.trial_names),
-                  f"runs_link lists {count} runs, the store has {len(facts.trial_names)} threshold seed runs")
+                  f"runs_link lists {count} runs, the store has {len(facts.trial_names)} compared-arm seed runs")
             box = page.get_by_test_id("search-box").input_value()
-            check(box == THRESHOLD_TRIALS_FILTER, f"the search box holds {box!r}, not the link's filter")
-            names = listed_runs(page)
-            check(sorted(names) == sorted(facts.trial_names),
-                  f"runs_link shows {names}, expected the {len(facts.trial_names)} seed runs flat")
-            check(f"p={facts.p_values[0]} " in names[0] + " ", f"the first row is {names[0]!r}, not a p = 1 run")
+            check(box == COMPARED_FILTER, f"the search box holds {box!r}, not the link's filter")
+            names = listed_runs(page)  # the grid renders the rows in view (all of a short list)
+            check(names and set(names) <= set(facts.trial_names),
+                  f"runs_link shows {names[:5]}..., expected the compared arm's seed runs flat")
+            check(" p=1 " in f" {names[0]} ", f"the first row is {names[0]!r}, not a p = 1 run")
             lines = body_lines(page)  # the sidebar differs: "Model registry" vs "Evaluation runs"
             check("Model registry" in lines and "Evaluation runs" not in lines,
                   "the page is not the model-training view of the runs")
             shots.page(page, "runs_link.png")
 
             page.get_by_role("button", name="Group by").click()
-            page.get_by_role("menu").get_by_text(TAG_P, exact=True).first.click()  # Tags come before Params
+            page.get_by_role("menu").get_by_text(TAG_GROUP, exact=True).first.click()  # Tags come before Params
             page.keyboard.press("Escape")
             page.wait_for_timeout(1500)
             groups = groups_shown(page)
-            check(groups == list(facts.p_values), f"grouped by hand: groups {groups}, expected {list(facts.p_values)}")
+            check(groups == list(facts.groups), f"grouped by hand: groups {groups}, expected {list(facts.groups)}")
             shots.page(page, "runs_grouped.png")
-
-            show_charts(page, timeout_ms)
-            check_charts(page, facts)
-            shots.page(page, "charts_grouped.png")
-            for metric in ("kl", "eval_return"):
-                shoot_chart(page, metric, shots, timeout_ms)
 
             if facts.analysis_run_id is not None:
                 # The documented way to the analysis run: table, grouping removed, search its role.
                 page.locator("label:has(input[value='TABLE'])").click()
-                page.locator(f"button:has-text('Group by: {TAG_P}') span[role=button]").click()
+                page.locator(f"button:has-text('Group by: {TAG_GROUP}') span[role=button]").click()
                 page.wait_for_timeout(1000)
                 check(groups_shown(page) == [], "the x on 'Group by' left the grouping on")
                 box = page.get_by_test_id("search-box")
@@ -351,29 +418,51 @@ def run_checks(base: str, facts: StudyFacts, shots: Shots, chromium: str, timeou
                 names = listed_runs(page)
                 check(names == ["analysis"], f"searching tags.role = 'analysis' lists {names}")
 
-            # A fresh profile: nothing remembered, so the grouping must come from the saved view.
-            context.close()
-            context = browser.new_context(viewport=VIEWPORT)
-            context.add_init_script(CLOSE_ASSISTANT)
-            page = context.new_page()
-            for charts in (False, True):
-                link = saved_view_link(base, facts.experiment_id, charts=charts)
-                print(f"saved_view_link: {link}")
-                page.goto(link)
-                wait_for_runs(page, timeout_ms)
-                groups = groups_shown(page)
-                check(groups == list(facts.p_values), f"saved view: groups {groups}, expected {list(facts.p_values)}")
-                check(any("viewing a shared view" in line for line in body_lines(page)),
-                      "saved view: the UI shows no shared-view banner")
-                if charts:
-                    wait_for_charts(page, len(COMPARED_METRICS), timeout_ms)
-                    check_charts(page, facts)
-                    shots.page(page, "saved_view_charts.png")
-                else:
-                    headers = set(page.locator("[role=columnheader]").all_inner_texts())
-                    check(set(COMPARED_METRICS) <= headers,
-                          f"saved view: the table's columns {sorted(headers)} lack {sorted(COMPARED_METRICS)}")
-                    shots.page(page, "saved_view_table.png")
+            for controls, expected, stem in ((False, facts.groups, "saved_view"),
+                                             (True, facts.control_groups, "controls_view")):
+                for charts in (False, True):
+                    # A fresh profile each time: nothing remembered, so everything comes from the saved view
+                    # and the first screen is timed as a new visitor sees it.
+                    context.close()
+                    context = browser.new_context(viewport=VIEWPORT)
+                    context.set_default_timeout(timeout_ms)
+                    context.add_init_script(CLOSE_ASSISTANT)
+                    page = context.new_page()
+                    timer = FirstScreen(page)
+                    link = saved_view_link(base, facts.experiment_id, charts=charts, controls=controls)
+                    print(f"saved_view_link{' (controls)' if controls else ''}: {link}")
+                    seconds = timer.open(link, None, timeout_ms)
+                    if charts:  # the section "judged (21)"; cards below the fold are drawn when scrolled to
+                        page.get_by_text(f"judged ({len(facts.judged)})", exact=True).wait_for(timeout=timeout_ms)
+                        page.locator(f"{CARD} h4").first.wait_for(timeout=timeout_ms)
+                        seconds = timer.settle(timeout_ms)
+                    times[f"{stem}_{'charts' if charts else 'table'}"] = seconds
+                    print(f"  first screen: {seconds:.1f} s, {timer.requests} requests")
+                    groups = groups_shown(page)
+                    check(groups == list(expected), f"{stem}: groups {groups}, expected {list(expected)}")
+                    check(any("viewing a shared view" in line for line in body_lines(page)),
+                          f"{stem}: the UI shows no shared-view banner")
+                    if charts:
+                        titles = set(page.locator(f"{CARD} h4").evaluate_all(
+                            "els => els.map(e => e.getAttribute('title') || e.innerText)"))
+                        check(titles and titles <= set(facts.judged),
+                              f"{stem}: charts {sorted(titles)}, expected judged values only")
+                        shots.page(page, f"{stem}_charts.png")
+                        if not controls:
+                            # The per-update curves of the judged metrics, one search away. (Typed here rather
+                            # than after grouping by hand: the chart view without a search draws every metric
+                            # of every run, minutes of work for the browser on a large store.)
+                            show_charts(page, timeout_ms, switch=False)
+                            check_charts(page, facts, timeout_ms)
+                            shots.page(page, "charts_grouped.png")
+                            for metric in (COMPARED_METRICS[1], "eval_return"):
+                                shoot_chart(page, metric, shots, timeout_ms)
+                    else:
+                        headers = [h.strip() for h in page.locator("[role=columnheader]").all_inner_texts()]
+                        shown = list(dict.fromkeys(h for h in headers if h.startswith("judged/")))  # once each
+                        check(shown and shown == list(facts.judged[:len(shown)]),
+                              f"{stem}: the table's judged columns {shown}, expected them in the order {facts.judged}")
+                        shots.page(page, f"{stem}_table.png")
 
             if facts.analysis_run_id is None:
                 print("  no analysis run in the store: analysis_report.png skipped")
@@ -401,6 +490,7 @@ def run_checks(base: str, facts: StudyFacts, shots: Shots, chromium: str, timeou
             raise
         finally:
             browser.close()
+    return times
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -434,15 +524,18 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copyfile(args.store, db)
         uri = f"sqlite:///{db}"
         facts = read_facts(uri, args.experiment)
-        print(f"experiment {facts.experiment_id}: {len(facts.trial_names)} threshold seed runs, p {facts.p_values}")
-        MlflowClient(uri).set_experiment_tag(facts.experiment_id, *saved_view_tag())
+        print(f"experiment {facts.experiment_id}: {len(facts.trial_names)} compared-arm seed runs, groups "
+              f"{facts.groups}; the control arms' view: {facts.control_groups}")
+        for key, value in saved_view_tags():
+            MlflowClient(uri).set_experiment_tag(facts.experiment_id, key, value)
         port = args.port or free_port()
         started = time.monotonic()
         proc = start_server(db, port, Path(tmp) / "server.log", args.server_timeout)
         print(f"mlflow ui answered after {time.monotonic() - started:.0f} s on 127.0.0.1:{port}")
         try:
-            run_checks(f"http://127.0.0.1:{port}", facts, Shots(args.out, args.colors), args.chromium,
-                       int(args.page_timeout * 1000))
+            times = run_checks(f"http://127.0.0.1:{port}", facts, Shots(args.out, args.colors), args.chromium,
+                               int(args.page_timeout * 1000))
+            print("first screen of each saved view (s): " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
             rss = group_rss_gib(proc.pid)
             if rss is not None:
                 print(f"mlflow ui held {rss:.2f} GiB after the checks")

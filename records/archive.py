@@ -45,7 +45,7 @@ import numpy as np
 
 from records import names as N
 from records.source import RunRecord, RunSource
-from records.store import resolve_tracking_uri, search_all
+from records.store import resolve_tracking_uri, search_all, tag_groups
 
 FORMAT = "ppo-subsample-study-archive"
 SCHEMA_VERSION = 1
@@ -472,6 +472,8 @@ def import_archive(archive: Path, tracking_uri: str) -> dict[str, int]:
             client.set_terminated(run_id, row["status"], end_time=row["end_time"])
         existing[source] = run_id
         imported += 1
+    # After the loop: seed runs of archives written before the group tag get it (records.store.tag_groups).
+    tag_groups(client, experiment_id)
     return {"imported": imported, "skipped": skipped}
 
 

@@ -75,3 +75,43 @@ TAG_PARENT = "mlflow.parentRunId"  # MLflow's own tag for nested runs
 TAG_NOTE = "mlflow.note.content"  # MLflow's own tag for a run's description
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+
+TAG_GROUP = "group"
+"""Tag of every seed run: the group it is compared in, its p and arm (:func:`group_name`): ``1 vanilla``
+(the baseline), ``0.75 subsample`` (the compared arm), ``0.75 steps_matched`` / ``0.75 resampled`` (the
+control arms). Grouping by it never mixes arms, where grouping by ``subsample_fraction`` puts a p's
+control seeds in its line."""
+COMPARED_METHODS: tuple[str, ...] = ("vanilla", "subsample")
+"""The compared arm (p = 1 is the baseline)."""
+CONTROL_METHODS: tuple[str, ...] = ("steps_matched", "resampled")
+"""The threshold stage's control arms, shown beside the compared arm, never its baseline."""
+
+
+def group_name(p_text: str, method: str) -> str:
+    """The :data:`TAG_GROUP` value of a seed run from its ``subsample_fraction`` tag (``f"{p:g}"``) and
+    ``method`` tag: the compared arm is ``vanilla`` at p = 1 and ``subsample`` below it; any other method
+    is named as itself (``0.75 steps_matched``). String order of the values, descending, is p descending
+    (the baseline first), then the arm."""
+    if method in COMPARED_METHODS:
+        method = "vanilla" if float(p_text) == 1.0 else "subsample"
+    return f"{p_text} {method}"
+
+
+JUDGED_PREFIX = "judged/"
+"""Prefix of the per-seed values the threshold report compares, logged on each threshold seed run
+(``study.views``); the UI draws them in a chart section of that name."""
+JUDGED_FINAL_RETURN = JUDGED_PREFIX + "final return"
+"""The seed's final return: the mean of its evaluations in the final window (a diverged seed: the
+random-policy return)."""
+
+
+def judged_key(metric: str, criterion: str) -> str:
+    """The metric key of one per-seed value: ``judged/final return`` for ``final_return``, else
+    ``judged/<logged metric> <window>`` for a level (``judged/kl_after tail``) and
+    ``judged/<logged metric> <window> noise`` for a variability (``judged/entropy learning noise``)."""
+    if criterion == "final_return":
+        return JUDGED_FINAL_RETURN
+    kind, _, window = criterion.partition("_")
+    if kind not in ("level", "variability") or not window:
+        raise ValueError(f"criterion {criterion!r} is not final_return, level_<window> or variability_<window>")
+    return f"{JUDGED_PREFIX}{metric} {window}" + (" noise" if kind == "variability" else "")

@@ -90,3 +90,20 @@ def delete_runs(client: MlflowClient, run_ids: Sequence[str]) -> None:
     """Soft-delete runs (MLflow keeps them in its trash until ``mlflow gc``)."""
     for run_id in run_ids:
         client.delete_run(run_id)
+
+
+def tag_groups(client: MlflowClient, experiment_id: str) -> int:
+    """Set the group tag (``records.names.TAG_GROUP``, :func:`records.names.group_name`) on every seed run
+    of the experiment that has none: runs written before the tag existed (the committed archives).
+    Returns how many runs were tagged."""
+    from mlflow.entities import RunTag
+
+    tagged = 0
+    for run in search_all(client, experiment_id, f"tags.{N.TAG_ROLE} = '{N.ROLE_TRIAL}'"):
+        tags = run.data.tags
+        if N.TAG_GROUP in tags or N.TAG_P not in tags:
+            continue
+        group = N.group_name(tags[N.TAG_P], tags.get(N.TAG_METHOD, "subsample"))
+        client.log_batch(run.info.run_id, tags=[RunTag(N.TAG_GROUP, group)])
+        tagged += 1
+    return tagged

@@ -195,7 +195,7 @@ class StagePlan:
 
 def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
     from study.stages.common import stage_intervals, tune_seeds
-    from study.stages.tune import tune_trials
+    from study.stages.tune import search_used, tune_trials
     from trainables.trial_config import updates_per_report
 
     def report_note(budget: int) -> str:
@@ -209,7 +209,7 @@ def plan(spec: StudySpec, stages: tuple[str, ...]) -> list[StagePlan]:
     if "tune" in stages and spec.tune is not None:
         t = spec.tune
         notes = [f"sweeps {', '.join(f'{k} {d.kind} {list(d.values)}' for k, d in t.space.items())}",
-                 f"search {t.search} (seed {t.search_seed}), scheduler {t.scheduler}"
+                 f"search {search_used(t)}, scheduler {t.scheduler}"
                  + (f" (time attr env_steps, grace {steps_text(t.grace)}, reduction {t.reduction_factor:g})"
                     if t.scheduler == "asha" else ""),
                  f"each trial trains seeds {tune_seeds(spec)} together; ranked by their mean eval_return",
@@ -739,8 +739,10 @@ def _summary(spec: StudySpec, tracking_uri: str, storage: str, seconds: float, e
     else:
         ui = tracking_uri
     if spec.threshold is not None:
-        print(f"    the threshold seed runs, p = 1 first: {runs_link(ui, experiment_id)}")
-        print(f"    grouped by p with the six stability charts (saved view): {saved_view_link(ui, experiment_id)}")
+        print(f"    the compared arm's seed runs, p = 1 first: {runs_link(ui, experiment_id)}")
+        print(f"    the judged values by p and arm (saved view): {saved_view_link(ui, experiment_id)}")
+        if spec.threshold.control_ps:
+            print(f"    the control arms beside p = 1 (saved view): {saved_view_link(ui, experiment_id, controls=True)}")
     else:
         print(f"    the experiment: {ui}/#/experiments/{experiment_id}/runs")
 

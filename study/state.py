@@ -96,8 +96,9 @@ class StageState:
     started: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M:%S"))
     waves: list[Wave] = field(default_factory=list)
     result: dict[str, Any] = field(default_factory=dict)
-    """What the stage chose: the tune stage's ``best_per_p`` and ``optuna_study`` (the threshold stage's
-    p* is on its analysis run in MLflow, not here)."""
+    """What the stage chose: the tune stage's ``best_per_p``, ``search`` (the search it really ran: a grid,
+    Optuna's TPE or random) and, when Optuna searched, ``optuna_study`` (the threshold stage's p* is on
+    its analysis run in MLflow, not here)."""
     failed_trials: list[str] = field(default_factory=list)
     """Trials that failed for good (after their retries), as "<trial id> (p=<p>, seeds [...]): <reason>"."""
 

@@ -49,10 +49,11 @@ than the GenAI (traces) view."""
 def get_or_create_experiment(client: MlflowClient, name: str) -> str:
     """The id of the experiment ``name``, created (or restored from deleted) if needed.
 
-    The experiment carries MLflow 3's experiment-type tag and the saved UI view "threshold: compare p"
-    (``study.ui.saved_view_tag``: the seed runs grouped by p, every run shown, the six stability charts),
-    which :func:`study.ui.saved_view_link` opens."""
-    from study.ui import saved_view_tag
+    The experiment carries MLflow 3's experiment-type tag and the saved UI views "threshold: compare p"
+    and "threshold: control arms" (``study.ui.saved_view_tags``: the seed runs grouped by p and arm,
+    every run shown, the judged values), which :func:`study.ui.saved_view_link` opens (the threshold
+    stage rewrites them with its ``kl_estimate``, ``study.views``)."""
+    from study.ui import saved_view_tags
 
     experiment = client.get_experiment_by_name(name)
     if experiment is None:
@@ -60,8 +61,7 @@ def get_or_create_experiment(client: MlflowClient, name: str) -> str:
         experiment = client.get_experiment(experiment_id)
     if experiment.lifecycle_stage == "deleted":
         client.restore_experiment(experiment.experiment_id)
-    view_key, view = saved_view_tag(experiment.creation_time)
-    for key, value in (EXPERIMENT_KIND, (view_key, view)):
+    for key, value in (EXPERIMENT_KIND, *saved_view_tags(experiment.creation_time)):
         if experiment.tags.get(key) is None:
             client.set_experiment_tag(experiment.experiment_id, key, value)
     return experiment.experiment_id
@@ -243,6 +243,7 @@ class SeedRunLogger:
             tags = {
                 N.TAG_PARENT: self.parent_run_id, N.TAG_ROLE: N.ROLE_TRIAL, N.TAG_STAGE: self.stage,
                 N.TAG_ENV: config.env_id, N.TAG_METHOD: config.method, N.TAG_P: p_key(config.subsample_fraction),
+                N.TAG_GROUP: N.group_name(p_key(config.subsample_fraction), config.method),
                 N.TAG_SEED: str(config.seed), N.TAG_TRIAL_ID: trial.trial_id, **self.record,
             }
             if self.command is not None:

@@ -44,14 +44,23 @@ import re
 import time
 from urllib.parse import quote, urlencode, urlsplit
 
-from records.names import ROLE_TRIAL, STAGE_THRESHOLD, TAG_P, TAG_ROLE, TAG_STAGE
-from trainables.ppo.metrics import CRITIC_LOSS, ENTROPY, EVAL_RETURN, EXPLAINED_VARIANCE, KL, VALUE_BIAS
+from records.names import (CONTROL_METHODS, JUDGED_FINAL_RETURN, ROLE_TRIAL, STAGE_THRESHOLD, TAG_GROUP,
+                           TAG_METHOD, TAG_ROLE, TAG_STAGE, judged_key)
+from trainables.ppo.metrics import CRITIC_LOSS, ENTROPY, EVAL_RETURN, EXPLAINED_VARIANCE, KL_AFTER, VALUE_BIAS
 
 THRESHOLD_TRIALS_FILTER = f"tags.{TAG_ROLE} = '{ROLE_TRIAL}' and tags.{TAG_STAGE} = '{STAGE_THRESHOLD}'"
-"""MLflow search filter: the seed runs of the threshold stage."""
+"""MLflow search filter: the seed runs of the threshold stage (every arm)."""
 
-P_ORDER_KEY = f"tags.`{TAG_P}`"
-"""The runs table's sort key for the p tag (the UI's form: ``tags.`<key>```)."""
+COMPARED_FILTER = THRESHOLD_TRIALS_FILTER + "".join(f" and tags.{TAG_METHOD} != '{m}'" for m in CONTROL_METHODS)
+"""The threshold stage's compared arm: p = 1 (vanilla) and subsample at each p, no control arm (MLflow's
+search has no ``or``, so the control methods are excluded one by one)."""
+
+CONTROLS_FILTER = THRESHOLD_TRIALS_FILTER + f" and tags.{TAG_METHOD} != 'subsample'"
+"""The control arms at their p with the p = 1 baseline (method vanilla) beside them."""
+
+P_ORDER_KEY = f"tags.`{TAG_GROUP}`"
+"""The runs table's sort key: the group tag (the UI's form: ``tags.`<key>```), whose text order,
+descending, is p descending (the baseline ``1 vanilla`` first), then the arm."""
 
 WORKFLOW_TYPE = "machine_learning"
 """``workflowType`` of the UI's model-training view (the other value is ``genai``)."""
@@ -62,20 +71,54 @@ TABLE_VIEW = "TABLE"
 CHART_VIEW = "CHART"
 """``compareRunsMode`` of the chart view."""
 
-COMPARED_METRICS: tuple[str, ...] = (EVAL_RETURN, KL, ENTROPY, EXPLAINED_VARIANCE, VALUE_BIAS, CRITIC_LOSS)
-"""The metrics whose charts the comparison looks at (the six stability metrics)."""
+COMPARED_METRICS: tuple[str, ...] = (EVAL_RETURN, KL_AFTER, ENTROPY, EXPLAINED_VARIANCE, VALUE_BIAS, CRITIC_LOSS)
+"""The logged metrics the six stability criteria judge, with the judged KL (``kl_after`` by default;
+the study's ``kl_estimate``)."""
 
-CHARTS_FILTER = "^(" + "|".join(re.escape(m) for m in COMPARED_METRICS) + ")$"
-"""For the charts' search box, which takes a case-insensitive regular expression of metric names."""
+
+def compared_metrics(kl_estimate: str | None = None) -> tuple[str, ...]:
+    """:data:`COMPARED_METRICS` with ``kl_estimate`` (``kl_after`` or ``kl``) as the judged KL."""
+    return tuple((kl_estimate or KL_AFTER) if m == KL_AFTER else m for m in COMPARED_METRICS)
+
+
+def charts_filter(kl_estimate: str | None = None) -> str:
+    """For the charts' search box (a case-insensitive regular expression of metric names): the per-update
+    curves of the judged metrics."""
+    return "^(" + "|".join(re.escape(m) for m in compared_metrics(kl_estimate)) + ")$"
+
+
+CHARTS_FILTER = charts_filter()
+"""The charts' search for the judged curves (with ``kl_after``, not the in-update ``kl``)."""
+
+JUDGED_WINDOWS: tuple[str, ...] = ("tail", "learning")
+
+
+def judged_columns(kl_estimate: str | None = None) -> tuple[str, ...]:
+    """The per-seed values the report compares (``study.views``), as metric keys: the final return, then
+    per metric its tail and learning levels and noise."""
+    keys = [JUDGED_FINAL_RETURN]
+    for metric in compared_metrics(kl_estimate)[1:]:
+        keys += [judged_key(metric, f"{kind}_{w}") for kind in ("level", "variability") for w in JUDGED_WINDOWS]
+    return tuple(keys)
+
+
+JUDGED_CHARTS_FILTER = "^judged/"
+"""The charts' search for the judged per-seed values (one bar per group: their mean over its seeds)."""
 
 SAVED_VIEW_KEY = "threshold-by-p"
-"""The saved view's key: its experiment tag is ``mlflow.sharedViewState.<key>``."""
+"""The compared arm's saved view's key: its experiment tag is ``mlflow.sharedViewState.<key>``."""
+
+CONTROLS_VIEW_KEY = "threshold-controls"
+"""The control arms' saved view's key."""
 
 SAVED_VIEW_TAG_PREFIX = "mlflow.sharedViewState."
 """The UI's prefix of saved-view experiment tags."""
 
 SAVED_VIEW_NAME = "threshold: compare p"
-"""The name the UI's "Views" menu shows for the saved view."""
+"""The name the UI's "Views" menu shows for the compared arm's saved view."""
+
+CONTROLS_VIEW_NAME = "threshold: control arms"
+"""The name the UI's "Views" menu shows for the control arms' saved view."""
 
 SAVED_VIEW_MAX_CHARS = 20_000
 """The UI refuses to save a view envelope longer than this; the one built here stays under it too."""
@@ -121,7 +164,7 @@ def runs_link(ui_url: str, experiment_id: str, *, charts: bool = False) -> str:
     _check_id(experiment_id, "experiment_id")
     params = {
         "workflowType": WORKFLOW_TYPE,
-        "searchFilter": THRESHOLD_TRIALS_FILTER,
+        "searchFilter": COMPARED_FILTER,
         "orderByKey": P_ORDER_KEY,
         "orderByAsc": "false",
     }
@@ -130,51 +173,88 @@ def runs_link(ui_url: str, experiment_id: str, *, charts: bool = False) -> str:
     return f"{base}/#/experiments/{experiment_id}/runs?{_query(params)}"
 
 
-def saved_view_state() -> dict[str, object]:
-    """The saved view's state: the search facets of :func:`runs_link`, grouping by p, every run shown
-    in the charts, the charts' search set to :data:`CHARTS_FILTER`, and the compared metrics' last
-    values as the table's columns (a group row shows their mean over the group's seeds).
+TABLE_LEAD_COLUMNS: tuple[str, ...] = ("attributes.`Run Name`", "runDateAndNestInfo", "duration")
+"""The UI's column ids of the run name, "Created" and "Duration" columns, kept before the judged values."""
+
+
+def column_width(column: str) -> int:
+    """Pixels for a table column whose header is ``column``'s metric key shown whole (about 7 px a
+    character in the UI's header font, plus the sort icon), between 120 and 320."""
+    key = column.split("`")[1] if "`" in column else column
+    return max(120, min(320, 7 * len(key) + 40))
+
+
+def saved_view_state(kl_estimate: str | None = None, controls: bool = False) -> dict[str, object]:
+    """A saved view's state: the seed runs of the compared arm (``controls``: the control arms with the
+    p = 1 baseline) sorted and grouped by the group tag (one group per p and arm, arms never mixed),
+    every run shown in the charts, the charts' search set to the judged per-seed values
+    (:data:`JUDGED_CHARTS_FILTER`: bar charts, no per-update history to load), and those values as the
+    table's columns (a group row shows their mean over the group's seeds). The judged curves are one
+    search away (:func:`charts_filter`).
 
     Keys the state leaves out take the UI's defaults when the view is opened.
     """
+    columns = [f"metrics.`{m}`" for m in judged_columns(kl_estimate)]
     return {
-        "searchFilter": THRESHOLD_TRIALS_FILTER,
+        "searchFilter": CONTROLS_FILTER if controls else COMPARED_FILTER,
         "orderByKey": P_ORDER_KEY,
         "orderByAsc": False,
-        "groupBy": {"aggregateFunction": "average", "groupByKeys": [{"mode": "tag", "groupByData": TAG_P}]},
+        "groupBy": {"aggregateFunction": "average", "groupByKeys": [{"mode": "tag", "groupByData": TAG_GROUP}]},
         "runsHiddenMode": "SHOW_ALL",
-        "chartsSearchFilter": CHARTS_FILTER,
-        "selectedColumns": [f"metrics.`{m}`" for m in COMPARED_METRICS],
+        "chartsSearchFilter": JUDGED_CHARTS_FILTER,
+        "selectedColumns": columns,
+        # The UI sorts metric columns by name; the order and widths below put the final return first and
+        # leave each header whole (a column's id is its selectedColumns entry).
+        "columnOrder": [*TABLE_LEAD_COLUMNS, *columns],
+        "columnWidths": {c: column_width(c) for c in columns},
     }
 
 
-def saved_view_tag(created_ms: int | None = None) -> tuple[str, str]:
+def _envelope(name: str, state: dict[str, object], created_ms: int | None) -> str:
+    if created_ms is None:
+        created_ms = int(time.time() * 1000)
+    if not isinstance(created_ms, int) or isinstance(created_ms, bool) or created_ms < 0:
+        raise ValueError(f"created_ms {created_ms!r} is not a non-negative int of ms since the epoch")
+    envelope = {"name": name, "createdAt": created_ms, "updatedAt": created_ms,
+                "state": json.dumps(state, separators=(",", ":"))}
+    return json.dumps(envelope, separators=(",", ":"))
+
+
+def saved_view_tag(created_ms: int | None = None, kl_estimate: str | None = None) -> tuple[str, str]:
     """The experiment tag (key, value) that defines the saved view :data:`SAVED_VIEW_NAME`.
 
     ``created_ms``: the view's creation time in ms since the epoch (default: now). Written to the
     study's experiment (``MlflowClient().set_experiment_tag(experiment_id, *saved_view_tag())``), the
     view appears in the runs page's "Views" menu and :func:`saved_view_link` opens it.
     """
-    if created_ms is None:
-        created_ms = int(time.time() * 1000)
-    if not isinstance(created_ms, int) or isinstance(created_ms, bool) or created_ms < 0:
-        raise ValueError(f"created_ms {created_ms!r} is not a non-negative int of ms since the epoch")
-    envelope = {"name": SAVED_VIEW_NAME, "createdAt": created_ms, "updatedAt": created_ms,
-                "state": json.dumps(saved_view_state(), separators=(",", ":"))}
-    return SAVED_VIEW_TAG_PREFIX + SAVED_VIEW_KEY, json.dumps(envelope, separators=(",", ":"))
+    return (SAVED_VIEW_TAG_PREFIX + SAVED_VIEW_KEY,
+            _envelope(SAVED_VIEW_NAME, saved_view_state(kl_estimate), created_ms))
 
 
-def saved_view_link(ui_url: str, experiment_id: str, *, charts: bool = True) -> str:
-    """The UI URL that opens the saved view of :func:`saved_view_tag` (grouped by p, all runs shown).
+def controls_view_tag(created_ms: int | None = None, kl_estimate: str | None = None) -> tuple[str, str]:
+    """The experiment tag (key, value) of the saved view :data:`CONTROLS_VIEW_NAME` (the control arms
+    at their p, the p = 1 baseline beside them); ``saved_view_link(..., controls=True)`` opens it."""
+    return (SAVED_VIEW_TAG_PREFIX + CONTROLS_VIEW_KEY,
+            _envelope(CONTROLS_VIEW_NAME, saved_view_state(kl_estimate, controls=True), created_ms))
 
-    Only useful once that tag is on the experiment; otherwise the UI says the share key does not exist.
-    ``charts`` (default) opens the chart view, else the table. The URL must name no search facet, or
-    the UI ignores the saved view; the UI shows a "You're viewing a shared view" banner and keeps the
-    user's own remembered view untouched unless they choose "Override saved view".
+
+def saved_view_tags(created_ms: int | None = None, kl_estimate: str | None = None) -> list[tuple[str, str]]:
+    """Both saved views' experiment tags."""
+    return [saved_view_tag(created_ms, kl_estimate), controls_view_tag(created_ms, kl_estimate)]
+
+
+def saved_view_link(ui_url: str, experiment_id: str, *, charts: bool = False, controls: bool = False) -> str:
+    """The UI URL that opens a saved view of :func:`saved_view_tags` (the compared arm's, or with
+    ``controls`` the control arms'), grouped by p and arm, all runs shown.
+
+    Only useful once the tag is on the experiment; otherwise the UI says the share key does not exist.
+    ``charts`` opens the chart view, else (default) the table of judged values. The URL must name no
+    search facet, or the UI ignores the saved view; the UI shows a "You're viewing a shared view" banner
+    and keeps the user's own remembered view untouched unless they choose "Override saved view".
     """
     base = _base(ui_url)
     _check_id(experiment_id, "experiment_id")
-    params = {"workflowType": WORKFLOW_TYPE, "viewStateShareKey": SAVED_VIEW_KEY,
+    params = {"workflowType": WORKFLOW_TYPE, "viewStateShareKey": CONTROLS_VIEW_KEY if controls else SAVED_VIEW_KEY,
               "compareRunsMode": CHART_VIEW if charts else TABLE_VIEW}
     return f"{base}/#/experiments/{experiment_id}/runs?{_query(params)}"
 

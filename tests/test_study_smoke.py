@@ -99,6 +99,20 @@ def test_best_config_and_optuna_study_are_written(smoke, tmp_path: Path) -> None
     storage = f"sqlite:///{cwd / 'ray_results' / 'cartpole-smoke' / 'optuna.db'}"
     studies = optuna.get_all_study_summaries(storage)
     assert len(studies) == 1 and studies[0].n_trials >= 4
+    # The state says which search ran (here Optuna: 4 samples of a larger space) and names its study.
+    state = json.loads((cwd / "ray_results" / "cartpole-smoke" / "study_state.json").read_text())
+    result = state["stages"]["tune"]["result"]
+    assert result["search"] == "optuna TPE (seed 0)" and result["optuna_study"] == studies[0].study_name
+
+
+def test_seed_runs_carry_their_group_and_the_judged_values(smoke) -> None:
+    cwd, stdout = smoke
+    trials = study_runs(cwd, "cartpole-smoke")[N.ROLE_TRIAL]
+    groups = {(t.data.tags[N.TAG_STAGE], t.data.tags[N.TAG_GROUP]) for t in trials}
+    assert groups == {("tune", "1 vanilla"), ("threshold", "1 vanilla"), ("threshold", "0.75 subsample")}
+    threshold = [t for t in trials if t.data.tags[N.TAG_STAGE] == "threshold"]
+    assert all(t.data.metrics.get(N.JUDGED_FINAL_RETURN) is not None for t in threshold), stdout[-2000:]
+    assert "[tune] search: optuna TPE (seed 0)" in stdout
 
 
 def test_a_seed_runs_repro_command_gives_the_same_metrics(smoke, tmp_path: Path) -> None:

@@ -104,6 +104,15 @@ def test_the_dry_run_counts_an_enumerated_space_once(tmp_path: Path) -> None:
     assert tune_plan.max_env_steps == 4 * 2800
     sampled = load(tmp_path, STUDY.replace('"num_samples": 10', '"num_samples": 3'))
     assert R.plan(sampled, ("tune",))[0].trials == 3  # a sample of 3 of the 4 configurations
+    # The plan says which search really runs: a grid uses no Optuna, though "search" defaults to optuna.
+    assert spec.tune.search == "optuna"
+    assert any(n.startswith("search grid: each of the 4 configurations once") for n in tune_plan.notes)
+    assert not any("optuna" in n and "would apply" not in n for n in tune_plan.notes)
+    assert any(n.startswith("search optuna TPE (seed 0)") for n in R.plan(sampled, ("tune",))[0].notes)
+    randomly = load(tmp_path, STUDY.replace('"num_samples": 10', '"num_samples": 3, "search": {"type": "random"}'))
+    from study.stages.tune import search_used
+
+    assert search_used(randomly.tune) == "random (seed 0)"
 
 
 def test_an_mlflow_error_in_the_report_is_one_warning_line(

@@ -16,11 +16,13 @@ import mlflow
 import pytest
 from mlflow.tracking import MlflowClient
 
-from records.names import TAG_P
-from study.ui import (CHARTS_FILTER, COMPARED_METRICS, P_ORDER_KEY, SAVED_VIEW_KEY, SAVED_VIEW_MAX_CHARS,
-                      SAVED_VIEW_NAME, SAVED_VIEW_TAG_PREFIX, THRESHOLD_TRIALS_FILTER, run_link, runs_link,
-                      saved_view_link, saved_view_state, saved_view_tag)
-from trainables.ppo.metrics import METRIC_NAMES, STABILITY_METRICS
+from records.names import TAG_GROUP, group_name
+from study.ui import (CHARTS_FILTER, COMPARED_FILTER, COMPARED_METRICS, CONTROLS_FILTER, CONTROLS_VIEW_KEY,
+                      CONTROLS_VIEW_NAME, JUDGED_CHARTS_FILTER, P_ORDER_KEY, SAVED_VIEW_KEY, SAVED_VIEW_MAX_CHARS,
+                      SAVED_VIEW_NAME, SAVED_VIEW_TAG_PREFIX, THRESHOLD_TRIALS_FILTER, charts_filter,
+                      controls_view_tag, judged_columns, run_link, runs_link, saved_view_link, saved_view_state,
+                      saved_view_tag)
+from trainables.ppo.metrics import KL, KL_AFTER, METRIC_NAMES, STABILITY_METRICS
 
 UI = "http://127.0.0.1:5000"
 
@@ -39,8 +41,9 @@ def test_runs_link_parts() -> None:
     assert route == "/experiments/7/runs"
     assert query == {
         "workflowType": ["machine_learning"],
-        "searchFilter": ["tags.role = 'trial' and tags.stage = 'threshold'"],
-        "orderByKey": ["tags.`subsample_fraction`"],
+        "searchFilter": ["tags.role = 'trial' and tags.stage = 'threshold' and tags.method != 'steps_matched' "
+                         "and tags.method != 'resampled'"],
+        "orderByKey": ["tags.`group`"],
         "orderByAsc": ["false"],
     }
 
@@ -50,7 +53,8 @@ def test_runs_link_charts_and_prefix() -> None:
     assert before == "https://host.example/mlflow/"
     assert route == "/experiments/12/runs"
     assert query["compareRunsMode"] == ["CHART"]
-    assert query["searchFilter"] == [THRESHOLD_TRIALS_FILTER]
+    assert query["searchFilter"] == [COMPARED_FILTER]
+    assert COMPARED_FILTER.startswith(THRESHOLD_TRIALS_FILTER) and CONTROLS_FILTER.startswith(THRESHOLD_TRIALS_FILTER)
 
 
 def test_links_need_no_quoting_by_a_terminal() -> None:
@@ -60,11 +64,15 @@ def test_links_need_no_quoting_by_a_terminal() -> None:
         assert re.fullmatch(r"[A-Za-z0-9:/._#?&=%-]+", url), url
 
 
-def test_p_sort_key_orders_p_as_numbers() -> None:
-    # The UI sorts the tag as text; for p written as f"{p:g}" text order is numeric order.
-    assert P_ORDER_KEY == f"tags.`{TAG_P}`"
+def test_group_sort_key_orders_p_as_numbers_baseline_first() -> None:
+    # The UI sorts the tag as text; for p written as f"{p:g}" and the arm after it, text order is p order.
+    assert P_ORDER_KEY == f"tags.`{TAG_GROUP}`"
     grid = [1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5, 0.25, 0.1, 0.05]
-    assert sorted((f"{p:g}" for p in grid), reverse=True) == [f"{p:g}" for p in sorted(grid, reverse=True)]
+    groups = [group_name(f"{p:g}", "vanilla" if p == 1 else "subsample") for p in grid]
+    assert sorted(groups, reverse=True) == groups and groups[0] == "1 vanilla"
+    arms = sorted([group_name("0.75", m) for m in ("subsample", "steps_matched", "resampled")], reverse=True)
+    assert arms == ["0.75 subsample", "0.75 steps_matched", "0.75 resampled"]
+    assert group_name("0.75", "vanilla") == "0.75 subsample" and group_name("1", "subsample") == "1 vanilla"
 
 
 def test_saved_view_link_parts() -> None:
@@ -72,9 +80,9 @@ def test_saved_view_link_parts() -> None:
     assert before == UI + "/"
     assert route == "/experiments/3/runs"
     assert query == {"workflowType": ["machine_learning"], "viewStateShareKey": [SAVED_VIEW_KEY],
-                     "compareRunsMode": ["CHART"]}
-    _, _, table = split_link(saved_view_link(UI, "3", charts=False))
-    assert table["compareRunsMode"] == ["TABLE"]
+                     "compareRunsMode": ["TABLE"]}
+    _, _, charts = split_link(saved_view_link(UI, "3", charts=True, controls=True))
+    assert charts["compareRunsMode"] == ["CHART"] and charts["viewStateShareKey"] == [CONTROLS_VIEW_KEY]
     # A search facet in the URL makes the UI ignore the saved view.
     facets = {"searchFilter", "orderByKey", "orderByAsc", "startTime", "lifecycleFilter",
               "modelVersionFilter", "datasetsFilter"}
@@ -119,13 +127,18 @@ def test_bad_artifact(bad: str) -> None:
         run_link(UI, "1", "abc", bad)
 
 
-def test_charts_filter_matches_the_stability_metrics_only() -> None:
-    # The UI applies it as new RegExp(filter, "i") to each chart's metric name.
-    assert sorted(COMPARED_METRICS) == sorted(STABILITY_METRICS)
+def test_charts_filter_matches_the_judged_metrics_only() -> None:
+    # The UI applies it as new RegExp(filter, "i") to each chart's metric name: the judged kl_after, not kl.
+    judged = sorted(KL_AFTER if m == KL else m for m in STABILITY_METRICS)
+    assert sorted(COMPARED_METRICS) == judged
     pattern = re.compile(CHARTS_FILTER, re.IGNORECASE)
-    shown = [m for m in METRIC_NAMES if pattern.search(m)]
-    assert sorted(shown) == sorted(STABILITY_METRICS)
-    assert not pattern.search("kl_after") and not pattern.search("entropy_squashed")
+    assert sorted(m for m in METRIC_NAMES if pattern.search(m)) == judged
+    assert not pattern.search("kl") and not pattern.search("entropy_squashed")
+    assert re.compile(charts_filter("kl")).search("kl") and not re.compile(charts_filter("kl")).search("kl_after")
+    # The judged values' chart filter keeps exactly the judged columns.
+    columns = judged_columns()
+    assert len(columns) == 1 + 5 * 4 and all(re.search(JUDGED_CHARTS_FILTER, c) for c in columns)
+    assert not any(re.search(JUDGED_CHARTS_FILTER, m) for m in METRIC_NAMES)
 
 
 def test_saved_view_tag_envelope() -> None:
@@ -138,13 +151,23 @@ def test_saved_view_tag_envelope() -> None:
                         "updatedAt": 1_700_000_000_000, "state": envelope["state"]}
     state = json.loads(envelope["state"])
     assert state == saved_view_state()
-    assert state["searchFilter"] == THRESHOLD_TRIALS_FILTER
+    assert state["searchFilter"] == COMPARED_FILTER
     assert state["groupBy"] == {"aggregateFunction": "average",
-                                "groupByKeys": [{"mode": "tag", "groupByData": TAG_P}]}
+                                "groupByKeys": [{"mode": "tag", "groupByData": TAG_GROUP}]}
     assert state["runsHiddenMode"] == "SHOW_ALL"
-    assert state["chartsSearchFilter"] == CHARTS_FILTER
+    assert state["chartsSearchFilter"] == JUDGED_CHARTS_FILTER
     # The table's column ids are "<type>.`<key>`" (the UI's canonical sort and column key).
-    assert state["selectedColumns"] == [f"metrics.`{m}`" for m in COMPARED_METRICS]
+    assert state["selectedColumns"] == [f"metrics.`{m}`" for m in judged_columns()]
+    # The UI sorts metric columns by name unless the state orders them: the final return first, after the
+    # run name, creation and duration columns, each header wide enough for its name.
+    assert state["columnOrder"][3:] == state["selectedColumns"] and state["columnOrder"][3] == "metrics.`judged/final return`"
+    assert all(7 * len(c.split("`")[1]) <= w <= 320 for c, w in state["columnWidths"].items())
+    assert set(state["columnWidths"]) == set(state["selectedColumns"])
+    key, value = controls_view_tag(5)
+    controls = json.loads(value)
+    assert key == SAVED_VIEW_TAG_PREFIX + CONTROLS_VIEW_KEY and controls["name"] == CONTROLS_VIEW_NAME
+    assert json.loads(controls["state"]) == {**state, "searchFilter": CONTROLS_FILTER}
+    assert len(value) <= SAVED_VIEW_MAX_CHARS
 
 
 def test_saved_view_tag_default_time_and_bad_time() -> None:

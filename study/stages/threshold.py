@@ -186,6 +186,10 @@ def run_threshold(ctx: Context, choice: Mapping[str, Mapping[str, Any]] | None,
         wave.status = FAILED if wave.failed else FINISHED
         ctx.save_state()
         session_results.extend(results)
+        from study.views import after_wave  # the per-seed values the report compares, as run metrics
+
+        after_wave(ctx.tracking_uri, ctx.experiment_id, AnalysisSettings(
+            th.margins, looks=th.seeds.looks, kl_estimate=th.kl_estimate, max_seeds=th.seeds.max), k)
     failed = [f for w in run.waves for f in w.failed]
     _finish(ctx, N.STAGE_THRESHOLD, run, failed, sum_summaries([w.summary for w in run.waves]), started)
     _print_failures(N.STAGE_THRESHOLD, failed)

@@ -1,8 +1,8 @@
 """The tune stage: ASHA (time attribute env_steps) stops weak configurations while seeded Optuna TPE
 proposes them (``study.search``), or a small all-choice space runs as a grid, costliest first; every
 trial trains ``seeds_per_trial`` seeds and is ranked by their mean eval_return (``score``: -inf once a
-seed diverges). It leaves the best settings per p in the state file and ``best_config.json``, and the
-Optuna study for optuna-dashboard.
+seed diverges). It leaves the best settings per p in the state file and ``best_config.json``, the search
+it really ran in the state (``search``), and, when Optuna searched, the Optuna study (``optuna.db``).
 """
 
 from __future__ import annotations
@@ -123,6 +123,16 @@ def tune_trials(t: TuneStageSpec) -> int:
     return int(t.space_size) if enumerates(t) else t.num_samples
 
 
+def search_used(t: TuneStageSpec) -> str:
+    """Which search the tune stage really runs, in words (the plan's note, the log, the state's
+    ``search``): a grid when the space is enumerated (:func:`enumerates`; no Optuna then, whatever
+    ``search`` says), else Optuna's TPE or Tune's random search, with their seed."""
+    if enumerates(t):
+        return (f"grid: each of the {int(t.space_size)} configurations once, costliest first "
+                f"(no searcher; search {t.search!r} would apply to a space larger than num_samples)")
+    return f"optuna TPE (seed {t.search_seed})" if t.search == "optuna" else f"random (seed {t.search_seed})"
+
+
 def random_search(seed: int) -> Any:
     """Tune's random search, seeded so that a study proposes the same configurations every time."""
     from ray.tune.search.basic_variant import BasicVariantGenerator
@@ -146,8 +156,13 @@ def run_tune(ctx: Context) -> dict[str, dict[str, Any]]:
     started = time.monotonic()
     keys = tuple(t.space)
     wave = run.waves[-1] if (ctx.resume and run.waves) else _new_wave(ctx, N.STAGE_TUNE, run, [])
-    run.result["optuna_study"] = f"{spec.name}-{wave.path.rsplit('/', 1)[-1]}"
     enumerate_space = enumerates(t)
+    run.result["search"] = search_used(t)
+    if not enumerate_space and t.search == "optuna":  # the only case with an Optuna study
+        run.result["optuna_study"] = f"{spec.name}-{wave.path.rsplit('/', 1)[-1]}"
+    else:
+        run.result.pop("optuna_study", None)
+    print(f"[tune] search: {run.result['search']}")
     # A stage recovered from MLflow (no Tune storage): its trials that MLflow holds complete count; the
     # remaining ones run in a new Tune run, with Optuna's history rebuilt from the complete ones.
     fresh_rerun = ctx.resume and wave.recovered and not tune.Tuner.can_restore(wave.path)
