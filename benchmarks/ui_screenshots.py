@@ -281,14 +281,15 @@ def check_charts(page, facts: StudyFacts, timeout_ms: int) -> None:  # noqa: ANN
 
 class FirstScreen:
     """Times a page's first screen: from ``goto`` to the end of the last data request (``/ajax-api/``,
-    ``/graphql``) before a pause of ``quiet_ms`` in which no data request starts or ends, once the runs
-    (and the charts, if asked) are shown. The pause ends the first screen: the UI refreshes the runs on
-    its own every 30 s or so, and a request the page dropped may never report its end."""
+    ``/graphql``) before a pause of ``quiet_ms`` with no data request in flight, started or ended, once
+    the runs (and the charts, if asked) are shown. The pause ends the first screen: the UI refreshes the
+    runs on its own every 30 s or so."""
 
     DATA = ("/ajax-api/", "/graphql")
 
     def __init__(self, page) -> None:  # noqa: ANN001
         self.page, self.requests, self.last_end, self.last_event, self.started = page, 0, 0.0, 0.0, 0.0
+        self.in_flight: set[int] = set()
         page.on("request", self._start)
         page.on("requestfinished", self._end)
         page.on("requestfailed", self._end)
@@ -299,16 +300,19 @@ class FirstScreen:
     def _start(self, request) -> None:  # noqa: ANN001
         if self._data(request):
             self.requests += 1
+            self.in_flight.add(id(request))
             self.last_event = time.monotonic()
 
     def _end(self, request) -> None:  # noqa: ANN001
         if self._data(request):
+            self.in_flight.discard(id(request))
             self.last_end = self.last_event = time.monotonic()
 
     def settle(self, timeout_ms: int, quiet_ms: int = 5000) -> float:
-        """Wait for the pause; seconds from the start to the last data request's end."""
+        """Wait for the pause (no data request in flight, none started or ended for ``quiet_ms``); seconds
+        from the start to the last data request's end."""
         deadline = time.monotonic() + timeout_ms / 1000
-        while time.monotonic() < deadline and time.monotonic() - self.last_event < quiet_ms / 1000:
+        while time.monotonic() < deadline and (self.in_flight or time.monotonic() - self.last_event < quiet_ms / 1000):
             self.page.wait_for_timeout(250)
         return max(self.last_end, self.started) - self.started
 
@@ -432,9 +436,9 @@ def run_checks(base: str, facts: StudyFacts, shots: Shots, chromium: str, timeou
                     link = saved_view_link(base, facts.experiment_id, charts=charts, controls=controls)
                     print(f"saved_view_link{' (controls)' if controls else ''}: {link}")
                     seconds = timer.open(link, None, timeout_ms)
-                    if charts:  # the section "judged (21)"; cards below the fold are drawn when scrolled to
-                        page.get_by_text(f"judged ({len(facts.judged)})", exact=True).wait_for(timeout=timeout_ms)
-                        page.locator(f"{CARD} h4").first.wait_for(timeout=timeout_ms)
+                    if charts:  # the judged values' cards (those below the fold are drawn when scrolled to)
+                        page.locator(f"{CARD} h4[title^='judged/']").first.wait_for(timeout=timeout_ms)
+                        page.wait_for_timeout(1000)
                         seconds = timer.settle(timeout_ms)
                     times[f"{stem}_{'charts' if charts else 'table'}"] = seconds
                     print(f"  first screen: {seconds:.1f} s, {timer.requests} requests")
