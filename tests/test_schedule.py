@@ -205,7 +205,8 @@ def test_the_stage_asks_the_schedule_prints_why_and_tags_the_choice(tmp_path: Pa
     client = MlflowClient(uri)
     exp_id, stage_id = log_threshold_study(client, tmp_path, "study", (1.0, 0.9, 0.8, 0.75, 0.7, 0.5), n_seeds=5)
     th = ThresholdStageSpec((1.0, 0.9, 0.8, 0.75, 0.7, 0.5), SeedPlan(initial=5, step=5, max=20), 10_000)
-    ctx = SimpleNamespace(spec=SimpleNamespace(threshold=th), tracking_uri=uri, experiment_id=exp_id)
+    spec = SimpleNamespace(threshold=th, env_kwargs=None, env_module=None, return_range=None)
+    ctx = SimpleNamespace(spec=spec, tracking_uri=uri, experiment_id=exp_id)
     opened = open_p_after_waves(ctx, stage_id, 1)  # type: ignore[arg-type]
     out = capsys.readouterr().out
     # This store's answer is settled (p* = 0.7, p = 0.5 different; the model's next p shown different
