@@ -30,6 +30,7 @@ fails in seconds with one line.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -59,6 +60,9 @@ TOKEN_NOTICE_LOGGER = "ray._private.authentication.authentication_token_setup"
 """The logger that prints Ray's token notice on every local start."""
 TOKEN_NOTICE = "Token authentication is enabled for this Ray cluster"
 """The start of that notice; only records starting with it are dropped."""
+LEAN_ENV = "STUDY_RAY_LEAN"
+"""Set to ``1`` (the test suite does): a local Ray starts without its autoscaler monitor, its log monitor
+and its minimal dashboard API server (see ``_lean_local_start``)."""
 TOKEN_HELP = ("`ray get-auth-token` on the head node prints the cluster's token; put it in ~/.ray/auth_token "
               "here (mode 600), or set RAY_AUTH_TOKEN, or RAY_AUTH_TOKEN_PATH to a file holding it")
 """How to get the token, the end of every token error."""
@@ -288,6 +292,44 @@ def _use_auth_mode(mode: str) -> None:
 
 
 # --------------------------------------------------------------------------------------------- init
+@contextlib.contextmanager
+def _lean_local_start():
+    """While ``STUDY_RAY_LEAN=1``: the local Ray that ``ray.init`` starts inside leaves out three Python
+    processes a study on one machine does not use: the autoscaler monitor (a local Ray has a fixed size),
+    the log monitor (it only forwards worker output to the driver, which ``log_to_driver=False`` turns
+    off) and the minimal dashboard API server (job submission and the state API; Tune uses neither).
+    Each costs about 0.7 to 1.1 CPU-seconds at every start (measured with Ray 2.60 on the 2-core
+    machine), which the test suite, with dozens of short local studies, pays dozens of times; starting
+    fewer processes at once also makes a start on a loaded machine less likely to time out.
+    Ray's ``ray.init`` has no option for them, so the switch goes through Ray's internal ``RayParams``
+    and ``Node``, patched for the one call and restored after; when their names change in a later Ray,
+    the start is Ray's usual one. Off by default: a user's study starts Ray as Ray does."""
+    if os.environ.get(LEAN_ENV) != "1":
+        yield
+        return
+    try:
+        from ray._private import node as ray_node
+        from ray._private import parameter as ray_parameter
+
+        original_params, original_api = ray_parameter.RayParams.__init__, ray_node.Node.start_api_server
+    except (ImportError, AttributeError):
+        yield
+        return
+
+    def params(self, *args, **kwargs):
+        original_params(self, *args, **kwargs)
+        self.include_log_monitor, self.no_monitor = False, True
+
+    def api_server(self, *args, **kwargs):
+        return None
+
+    ray_parameter.RayParams.__init__, ray_node.Node.start_api_server = params, api_server
+    try:
+        yield
+    finally:
+        ray_parameter.RayParams.__init__, ray_node.Node.start_api_server = original_params, original_api
+
+
 def init_ray(address: str | None, num_cpus: int | None, timeout_s: float = PROBE_TIMEOUT_S) -> None:
     """Start the study's local Ray (``address`` None and no ``RAY_ADDRESS``, or ``"local"``) with
     ``num_cpus`` CPUs (None: all cores), or join the cluster at ``address`` / ``RAY_ADDRESS``.
@@ -311,7 +353,8 @@ def init_ray(address: str | None, num_cpus: int | None, timeout_s: float = PROBE
         if num_cpus is not None and (isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1):
             raise PreflightError(f"--num-cpus must be an integer >= 1, got {num_cpus!r}")
         ensure_local_token()
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, **quiet)
+        with _lean_local_start():
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, **quiet)
         return
     if num_cpus is not None:
         raise PreflightError(f"--num-cpus {num_cpus} sets the size of a local Ray; the cluster at {address} "
