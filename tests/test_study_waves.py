@@ -127,3 +127,22 @@ def test_random_search_proposes_the_same_configurations_for_the_same_seed(flag: 
 
     first = proposals(3, "a")
     assert proposals(3, "b") == first and proposals(4, "c") != first
+
+
+def test_the_suite_s_local_ray_is_lean_and_ray_is_left_unpatched(flag: Path) -> None:
+    """STUDY_RAY_LEAN=1 (tests/conftest.py): the local Ray these tests (waves above) run on has its GCS,
+    raylet and agents but no autoscaler monitor, log monitor or dashboard API server, and Ray's own
+    RayParams and Node are what they were once ray.init returned (the patch was for that call only)."""
+    import ray
+    from ray._private import node as ray_node
+    from ray._private import parameter as ray_parameter
+
+    from study import ray_setup
+
+    assert os.environ.get(ray_setup.LEAN_ENV) == "1"
+    started = set(ray._private.worker._global_node.all_processes)
+    assert {"gcs_server", "raylet"} <= started, started
+    assert not started & {"monitor", "log_monitor", "dashboard"}, started
+    assert ray_parameter.RayParams.__init__.__module__ == ray_parameter.__name__
+    assert ray_node.Node.start_api_server.__module__ == ray_node.__name__
+    assert ray_parameter.RayParams().include_log_monitor is None  # Ray's default again
