@@ -11,8 +11,10 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch first and exactly: this version resolves to the CPU build here; a looser request may pull CUDA.
-	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
+	# --no-compile: pip would byte-compile all ~21k installed modules (about a minute of CPU on the 2-core
+	# machine); Python compiles the few thousand a study imports on their first import instead, once.
+	$(PY) -m pip install --quiet --no-compile torch==2.13.0
+	$(PY) -m pip install --quiet --no-compile -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -20,9 +22,12 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m study.run search_spaces/demo/cartpole_quick.py
 
-# Two workers, one test file each at a time (a file's module fixtures run once): most tests wait on Ray
-# starts, subprocesses and sqlite, so two of them share the 2-core CI machine well (about 10 min, not 16).
-TEST_WORKERS ?= 2
+# Three workers, one test file each at a time (a file's module fixtures run once; tests/conftest.py hands out
+# the longest files first): most tests wait on Ray starts, subprocesses and sqlite, and with two workers a
+# clean clone's make test kept the 2-core CI machine about 1.1 cores busy (14.2 CPU-min, install included,
+# in 12.7 min), so a third worker fills the idle core.
+# TEST_WORKERS=2 gives the old layout.
+TEST_WORKERS ?= 3
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=10

@@ -13,3 +13,22 @@ os.environ.setdefault("STUDY_RAY_LEAN", "1")
 torch.set_num_threads(1)
 threadpoolctl.threadpool_limits(1, user_api="blas")  # numpy's BLAS single-threaded too: one trial = one CPU
 
+
+# The files that take longest (each a real study or several), first: with `make test`'s `--dist loadfile`
+# a worker takes whole files in collection order, so a long file collected last would run alone at the end
+# while the other workers wait. Measured per file on the 2-core machine; the rest keep their order after.
+LONGEST_FIRST = (
+    "test_study_lifecycle.py",
+    "test_study_reliability.py",
+    "test_own_env.py",
+    "test_study_interrupts.py",
+    "test_study_smoke.py",
+    "test_study_asha.py",
+    "test_study_cluster.py",
+    "test_study_waves.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's own order is kept
