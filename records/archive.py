@@ -394,9 +394,7 @@ def import_archive(archive: Path, tracking_uri: str) -> dict[str, int]:
     Everything is checked first (:func:`read_archive`); then the experiment is created if needed and the
     runs are written parents first. A run already imported (or the original run itself, in the store
     the archive came from) is skipped; one whose import was cut short is replaced."""
-    from mlflow.entities import Metric, Param
     from mlflow.tracking import MlflowClient
-
 
     archive = Path(archive)
     manifest, tables = read_archive(archive)
@@ -424,13 +422,12 @@ def import_archive(archive: Path, tracking_uri: str) -> dict[str, int]:
             partial.append(run.info.run_id)
     for run_id in partial:
         client.delete_run(run_id)
-    import pyarrow.compute as pc
-
     by_run: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for table in ("params", "tags"):
         for row in tables[table]:
             by_run.setdefault(row["run_id"], {}).setdefault(table, []).append(row)
-    metric_table = tables["metrics"]
+    points = _points_by_run(tables["metrics"])
+    spans = points.pop("spans")
     parents = {r["run_id"]: r["value"] for r in tables["tags"] if r["key"] == PARENT}
 
     def depth(run_id: str) -> int:
@@ -455,24 +452,112 @@ def import_archive(archive: Path, tracking_uri: str) -> dict[str, int]:
         tags[TAG_SOURCE] = source
         run = client.create_run(experiment_id, start_time=row["start_time"], tags=tags, run_name=row["run_name"])
         run_id = run.info.run_id
-        params = [Param(p["key"], p["value"]) for p in data.get("params", [])]
-        for i in range(0, len(params), 100):
-            client.log_batch(run_id, params=params[i:i + 100])
-        points = metric_table.filter(pc.equal(metric_table["run_id"], source))
-        metrics = [Metric(k, v, t, s) for k, v, t, s in zip(
-            points["key"].to_pylist(), points["value"].to_pylist(), points["timestamp"].to_pylist(),
-            points["step"].to_pylist())]
-        for i in range(0, len(metrics), 1000):
-            client.log_batch(run_id, metrics=metrics[i:i + 1000])
         for path in files.get(source, []):
             parent = str(Path(path).parent)
             client.log_artifact(run_id, str(archive / "files" / source / path), None if parent == "." else parent)
-        client.set_tag(run_id, TAG_COMPLETE, "true")
+        # Params, every metric point and last the complete tag (one transaction on a SQL store).
+        _write_run_data(client, run_id, data.get("params", []), points, spans.get(source, (0, 0)))
         if row["status"] != "RUNNING":
             client.set_terminated(run_id, row["status"], end_time=row["end_time"])
         existing[source] = run_id
         imported += 1
     return {"imported": imported, "skipped": skipped}
+
+
+def _points_by_run(metrics: Any) -> dict[str, Any]:
+    """The metrics table as columns grouped by run (a stable sort: each run's points keep the archive's
+    order) and ``spans``: run id -> (start, stop) of its rows."""
+    import pyarrow.compute as pc
+
+    order = pc.sort_indices(metrics, sort_keys=[("run_id", "ascending")])
+    table = metrics.take(order)
+    run_ids = table["run_id"].to_pylist()
+    spans: dict[str, tuple[int, int]] = {}
+    for i, run_id in enumerate(run_ids):
+        if run_id not in spans:
+            spans[run_id] = (i, i)
+    bounds = sorted(spans.values()) + [(len(run_ids), len(run_ids))]
+    spans = {run_ids[a]: (a, b[0]) for (a, _), b in zip(bounds[:-1], bounds[1:])}
+    return {"key": table["key"].to_pylist(), "value": table["value"].to_numpy(),
+            "timestamp": table["timestamp"].to_numpy(), "step": table["step"].to_numpy(), "spans": spans}
+
+
+def _sql_store(client: Any) -> Any:
+    """The client's SQLAlchemy tracking store (sqlite, Postgres, MySQL), or None for any other store."""
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
+    store = getattr(getattr(client, "_tracking_client", None), "store", None)
+    return store if isinstance(store, SqlAlchemyStore) else None
+
+
+_MAX_FLOAT = 1.7976931348623157e308
+"""What MLflow's SQL store writes for +-inf (SQL has no infinity); NaN is written as 0 with is_nan set."""
+
+
+def _write_run_data(client: Any, run_id: str, params: Sequence[Mapping[str, str]], points: Mapping[str, Any],
+                    span: tuple[int, int]) -> None:
+    """A freshly created run's params, its metric points (rows span[0]:span[1] of ``points``) and last the
+    tag that marks its import complete.
+
+    On a SQL store all of it goes in one transaction as bulk inserts (the metric history, each key's
+    latest point, the params, the tag): what ``log_batch`` and ``set_tag`` write, without building an
+    entity, a validation and an ORM object per point (the archive's keys, types and limits were checked
+    before anything was written). Same rules as MLflow's store: NaN stored as 0 with ``is_nan``, +-inf as
+    +-max float, a point equal to an earlier one of the run (key, timestamp, step, value) written once,
+    the latest point of a key the largest (step, timestamp, value), the first of equals. Other stores get
+    ``log_batch`` (batches of 100 params and 1000 points, MLflow's limits) and ``set_tag``."""
+    start, stop = span
+    keys = points["key"][start:stop]
+    values, stamps, steps = (points[c][start:stop] for c in ("value", "timestamp", "step"))
+    store = _sql_store(client)
+    if store is None:
+        from mlflow.entities import Metric, Param
+
+        batch = [Param(p["key"], p["value"]) for p in params]
+        for i in range(0, len(batch), 100):
+            client.log_batch(run_id, params=batch[i:i + 100])
+        metrics = [Metric(k, float(v), int(t), int(s)) for k, v, t, s in zip(keys, values, stamps, steps)]
+        for i in range(0, len(metrics), 1000):
+            client.log_batch(run_id, metrics=metrics[i:i + 1000])
+        client.set_tag(run_id, TAG_COMPLETE, "true")
+        return
+    from sqlalchemy import insert
+    from mlflow.store.tracking.dbmodels.models import SqlLatestMetric, SqlMetric, SqlParam, SqlTag
+
+    nan = np.isnan(values)
+    stored = np.where(nan, 0.0, np.clip(values, -_MAX_FLOAT, _MAX_FLOAT))
+    rows: list[tuple[Any, ...]] = []
+    seen: set[tuple[Any, ...]] = set()
+    latest: dict[str, tuple[Any, ...]] = {}
+    for key, value, stamp, step, is_nan in zip(keys, stored.tolist(), stamps.tolist(), steps.tolist(), nan.tolist()):
+        ident = (key, stamp, step, value, is_nan)
+        if ident in seen:
+            continue
+        seen.add(ident)
+        rows.append(ident)
+        best = latest.get(key)
+        if best is None or (step, stamp, value) > (best[2], best[1], best[3]):
+            latest[key] = ident
+    columns = ("key", "timestamp", "step", "value", "is_nan")
+    with store.ManagedSessionMaker(read_only=False) as session:
+        store._check_run_is_active(store._get_run(run_uuid=run_id, session=session))
+        connection = session.connection()
+        for table, batch in ((SqlMetric.__table__, rows), (SqlLatestMetric.__table__, list(latest.values()))):
+            if not batch:
+                continue
+            if connection.dialect.name == "sqlite":  # the driver's own executemany: no per-row binding in Python
+                sql = (f"INSERT INTO {table.name} ({', '.join(columns)}, run_uuid) "
+                       f"VALUES ({', '.join('?' * (len(columns) + 1))})")
+                for i in range(0, len(batch), 50_000):
+                    connection.exec_driver_sql(sql, [r + (run_id,) for r in batch[i:i + 50_000]])
+            else:
+                for i in range(0, len(batch), 20_000):
+                    connection.execute(insert(table), [dict(zip(columns, r), run_uuid=run_id)
+                                                       for r in batch[i:i + 20_000]])
+        if params:
+            connection.execute(insert(SqlParam.__table__), [{"key": p["key"], "value": p["value"], "run_uuid": run_id}
+                                                            for p in params])
+        connection.execute(insert(SqlTag.__table__), [{"key": TAG_COMPLETE, "value": "true", "run_uuid": run_id}])
 
 
 class ArchiveRunSource(RunSource):
