@@ -23,7 +23,11 @@ Method (docs/analysis.md, "Dose-response"):
   whole fit (every shape, its profile and the AIC weights) repeated per resample; the bound at level
   alpha is the estimate minus/plus t_{1-alpha, df} times the bootstrap SD of the averaged effect, df the
   fewer seeds of the two tested p's nearest the dose minus 1 (a bootstrap-SE t bound: a plain percentile
-  bound from 5-seed arms is liberal). A capped return keeps the pairwise ceiling guard at each tested p.
+  bound from 5-seed arms is liberal). Each bound starts from the least favourable plausible shape: the
+  lower bound from the lowest of the averaged effect and every shape with AIC weight >= PLAUSIBLE (the
+  upper from the highest), since a bias of the averaging itself (on a concave world power and the hockey
+  stick both fall back to the line, and the average leans to the chord) is redone in every resample and
+  so is not in the bootstrap SD. A capped return keeps the pairwise ceiling guard at each tested p.
 - **Tolerated drop**: the tested d's in increasing order, a fixed sequence (each claim "the effect at d
   is inside the margin", at one-sided level alpha on the harmful side(s)): the tolerated drop is the
   largest d whose claim and every smaller d's claim hold, so the many d cost no extra error;
@@ -58,6 +62,10 @@ MODELS: tuple[str, ...] = ("linear", "power", "emax", "sigemax", "hockey")
 
 RESAMPLES = 400
 """Bootstrap resamples per criterion."""
+
+PLAUSIBLE = 0.05
+"""AIC weight from which a shape is plausible: each bound starts from the least favourable of the averaged
+effect and every plausible shape's (docs/analysis.md, "Dose-response calibration")."""
 
 CURVE_POINTS = 101
 """Points of the fine dose grid the crossing and the figure's band use."""
@@ -267,11 +275,14 @@ def _not_decidable(spec: CriterionSpec, alpha: float, why: str) -> DoseResult:
 
 
 def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha: float,
-                  models: Sequence[str] = MODELS, resamples: int = RESAMPLES, seed: int = 0) -> DoseResult:
+                  models: Sequence[str] = MODELS, resamples: int = RESAMPLES, seed: int = 0,
+                  guard: bool = True) -> DoseResult:
     """The dose-response result of one criterion from its per-seed values per p ({p: shape (n_p,)}).
 
     ``alpha``: one-sided level of every bound; ``models``: the candidate set (a subset of MODELS);
-    ``resamples``: bootstrap resamples; ``seed``: the bootstrap's generator seed (fixed: reproducible).
+    ``resamples``: bootstrap resamples; ``seed``: the bootstrap's generator seed (fixed: reproducible);
+    ``guard``: start each bound from the least favourable plausible shape (the rule; False is the rule
+    before it, from the average alone, liberal on concave worlds, kept for the calibration).
     p's with fewer than MIN_SEEDS values are left out; the baseline p = 1 must have them.
     """
     if not 0.0 < alpha < 0.5:
@@ -341,9 +352,19 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
     # rule gives the pairwise interval; the sum of the two - 2 was liberal on skewed returns).
     nearest = np.argsort(np.abs(grid[:, None] - d[None, :]), axis=1)[:, :2]
     df = np.maximum(n[nearest].min(axis=1) - 1.0, 1.0)
+    # The bounds start from the least favourable plausible shape: the lowest (highest) of the average and
+    # every shape holding at least PLAUSIBLE of the AIC weight, since a bias of the averaging itself is
+    # redone in every resample and so is not in the bootstrap SD.
+    low_from, high_from = effect0, effect0
+    if guard:
+        shapes0 = np.stack([fits0[m + ".g"][0] for m in models], axis=0)  # (M, D)
+        plausible = shapes0[weights0[0] >= PLAUSIBLE]
+        if plausible.size:
+            low_from = np.minimum(effect0, plausible.min(axis=0))
+            high_from = np.maximum(effect0, plausible.max(axis=0))
     t = stats.t.ppf(1.0 - alpha, df)
-    curve_low = np.where(bad, -np.inf, effect0 - t * sd)
-    curve_high = np.where(bad, np.inf, effect0 + t * sd)
+    curve_low = np.where(bad, -np.inf, low_from - t * sd)
+    curve_high = np.where(bad, np.inf, high_from + t * sd)
 
     doses, effect = d[1:], effect0[at_dose[1:]]
     low, high = curve_low[at_dose[1:]].copy(), curve_high[at_dose[1:]]

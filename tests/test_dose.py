@@ -234,3 +234,20 @@ def test_the_fixed_sequence_keeps_the_family_error_and_finds_the_lowest_p_more_o
     # Positive control: the lowest p's 3-margin difference with 5 seeds is found more often than by Holm
     # over all 84 tests (which then needs p < alpha / 84).
     assert found_new / half > found_old / half + 0.15, (found_new, found_old)
+
+
+def test_the_plausible_shapes_guard_keeps_a_concave_world_within_alpha_where_the_average_alone_does_not(hopper) -> None:
+    # Hopper-v5's real returns, a concave effect (sqrt(d / 0.2) margins: 1 M at d = 0.2, steepest at small d)
+    # and 20 seeds at every p. Power (k >= 1) and the hockey stick both fall back to the line on such a world,
+    # so the AIC average leans to the chord (-0.81 M at d = 0.2 noise-free, the truth -1 M) and the bootstrap,
+    # which redoes the same averaging, cannot see it: bounds from the average pass the true tolerated drop
+    # 0.15 in about 3.6 x alpha' of studies (docs/analysis.md); from the least favourable plausible shape
+    # they do not. Same worlds and resamples for both rules.
+    spec_, base = hopper[("eval_return", "final_return")]
+    studies, alpha = 300, 0.0125
+    r = rates(spec_, base, "concave", 20, 20, alpha, studies, seed=24, resamples=100, old=True)
+    assert r["truth"] == 0.15
+    assert r["past"] <= bound(alpha, studies), r
+    assert r["past_old"] > bound(alpha, studies), r
+    # Positive control: the rule still locates a tolerated drop on these worlds, further than the pairwise walk.
+    assert r["tolerated"] > 0.02 and r["tolerated"] > r["pairwise"] + 0.01, r
