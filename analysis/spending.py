@@ -22,8 +22,9 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import optimize, stats
 
-SPENDINGS: tuple[str, ...] = ("even", "obf")
-"""``even``: alpha / looks at every look (Bonferroni); ``obf``: Lan-DeMets O'Brien-Fleming spending."""
+SPENDINGS: tuple[str, ...] = ("even", "obf", "pocock")
+"""``even``: alpha / looks at every look (Bonferroni); ``obf``: Lan-DeMets O'Brien-Fleming spending;
+``pocock``: Lan-DeMets Pocock-like spending, alpha ln(1 + (e - 1) t) (more early, less at the last look)."""
 
 
 class SpendingError(ValueError):
@@ -35,6 +36,16 @@ def obf_spent(t: float, alpha: float) -> float:
     if t <= 0.0:
         return 0.0
     return float(2.0 - 2.0 * stats.norm.cdf(stats.norm.ppf(1.0 - alpha / 2.0) / math.sqrt(min(t, 1.0))))
+
+
+def pocock_spent(t: float, alpha: float) -> float:
+    """Alpha spent by information fraction t under the Pocock-like function alpha ln(1 + (e - 1) t)."""
+    if t <= 0.0:
+        return 0.0
+    return float(alpha * math.log(1.0 + (math.e - 1.0) * min(t, 1.0)))
+
+
+SPENT = {"obf": obf_spent, "pocock": pocock_spent}
 
 
 def _check(fractions: Sequence[float], alpha: float) -> np.ndarray:
@@ -54,18 +65,20 @@ _GRID = 2001
 """Points of the numerical integration over the not-yet-crossed sum (accuracy about 1e-7 in a level)."""
 
 
-def obf_boundaries(fractions: Sequence[float], alpha: float) -> tuple[float, ...]:
+def obf_boundaries(fractions: Sequence[float], alpha: float, spending: str = "obf") -> tuple[float, ...]:
     """The one-sided z boundaries c_1 .. c_K of Lan-DeMets O'Brien-Fleming spending at ``fractions``.
 
     By the recursive integration of Armitage, McPherson and Rowe (1969): on the score scale
     S_k = Z_k sqrt(t_k) (a Brownian motion in t), the density of S_k on the paths that have not crossed is
     carried from look to look by the normal increment of variance t_k - t_{k-1}; each c_k solves
-    P(first crossing at k) = alpha(t_k) - alpha(t_{k-1}) (deterministic, milliseconds)."""
+    P(first crossing at k) = alpha(t_k) - alpha(t_{k-1}) (deterministic, milliseconds). ``spending``
+    picks alpha(t): ``obf`` (the default) or ``pocock``."""
     t = _check(fractions, alpha)
+    spent = SPENT[spending]
     bounds: list[float] = []
     grid = weights = density = None
     for k in range(t.size):
-        spend = obf_spent(float(t[k]), alpha) - (obf_spent(float(t[k - 1]), alpha) if k else 0.0)
+        spend = spent(float(t[k]), alpha) - (spent(float(t[k - 1]), alpha) if k else 0.0)
         if k == 0:
             c = float(stats.norm.isf(spend)) if spend > 0 else math.inf
         else:
@@ -92,13 +105,13 @@ def obf_boundaries(fractions: Sequence[float], alpha: float) -> tuple[float, ...
 
 def nominal_levels(fractions: Sequence[float], alpha: float, spending: str = "obf") -> tuple[float, ...]:
     """The one-sided nominal level of each look at ``fractions``: alpha / K for ``even``, 1 - Phi(c_k)
-    for ``obf``."""
+    for ``obf`` and ``pocock``."""
     if spending not in SPENDINGS:
         raise SpendingError(f"spending must be one of {', '.join(SPENDINGS)}, got {spending!r}")
     t = _check(fractions, alpha)
     if spending == "even":
         return tuple(alpha / t.size for _ in t)
-    return tuple(float(stats.norm.sf(c)) for c in obf_boundaries(t, alpha))
+    return tuple(float(stats.norm.sf(c)) for c in obf_boundaries(t, alpha, spending))
 
 
 def look_fractions(seeds_per_look: Sequence[int], max_seeds: int) -> tuple[float, ...]:
@@ -109,4 +122,5 @@ def look_fractions(seeds_per_look: Sequence[int], max_seeds: int) -> tuple[float
     return tuple(min(n / max_seeds, 1.0) for n in seeds_per_look)
 
 
-__all__ = ["SPENDINGS", "SpendingError", "look_fractions", "nominal_levels", "obf_boundaries", "obf_spent"]
+__all__ = ["SPENDINGS", "SpendingError", "look_fractions", "nominal_levels", "obf_boundaries", "obf_spent",
+           "pocock_spent"]

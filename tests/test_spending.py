@@ -13,7 +13,7 @@ from scipy import stats
 
 from analysis import ThresholdWarning, analyse
 from analysis.model import ThresholdError
-from analysis.spending import SpendingError, look_fractions, nominal_levels, obf_boundaries, obf_spent
+from analysis.spending import SpendingError, look_fractions, nominal_levels, obf_boundaries, obf_spent, pocock_spent
 from threshold_helpers import ENV, FACTS, synthetic_runs
 
 ALPHA = 0.05
@@ -40,11 +40,12 @@ def test_the_boundaries_keep_the_family_error_of_a_group_sequential_test() -> No
     rng = np.random.default_rng(1)
     studies = 200_000
     for t in ((0.25, 0.5, 0.75, 1.0), (0.25, 1.0), (0.3, 0.45, 0.9)):
-        c = np.array(obf_boundaries(t, ALPHA))
         z = np.cumsum(rng.standard_normal((studies, len(t))) * np.sqrt(np.diff(np.r_[0.0, t])), axis=1) / np.sqrt(t)
-        rate = float(np.mean((z >= c).any(axis=1)))
-        assert rate <= bound(obf_spent(t[-1], ALPHA), studies), (t, rate)
-        assert rate >= obf_spent(t[-1], ALPHA) - 3.0 * math.sqrt(ALPHA / studies), (t, rate)  # not conservative
+        for spending, spent in (("obf", obf_spent), ("pocock", pocock_spent)):
+            c = np.array(obf_boundaries(t, ALPHA, spending))
+            rate = float(np.mean((z >= c).any(axis=1)))
+            assert rate <= bound(spent(t[-1], ALPHA), studies), (spending, t, rate)
+            assert rate >= spent(t[-1], ALPHA) - 3.0 * math.sqrt(ALPHA / studies), (spending, t, rate)
 
 
 def _wave_study(level_of_look, studies: int, delta: float, seed: int) -> float:
@@ -82,7 +83,9 @@ def test_analyse_takes_the_spending_and_rejects_bad_fractions() -> None:
         assert obf.envs[ENV].alpha_per_look == obf.alpha_per_look and obf.look_fractions == (0.25, 0.5, 0.75, 1.0)
         with pytest.raises(ThresholdError, match="increase"):
             analyse(runs, FACTS, spending="obf", look_fractions=(0.5, 0.5))
+        pocock = analyse(runs, FACTS, looks=4, spending="pocock")
+        assert pocock.alpha_per_look == pytest.approx(0.0209, abs=5e-4)  # Pocock-like: less at the last look
         with pytest.raises(ThresholdError, match="spending must be"):
-            analyse(runs, FACTS, spending="pocock")
+            analyse(runs, FACTS, spending="haybittle")
     with pytest.raises(SpendingError, match="seeds"):
         look_fractions((0, 5), 20)
