@@ -441,6 +441,26 @@ def _at(env: Mapping[str, Any], p: str) -> str:
     return " ".join(f"{SHORT[m]}{mark.get(verdicts[m]['verdict'], '?')}" for m in METRICS if m in verdicts)
 
 
+def _at_model(env: Mapping[str, Any], p: str) -> str:
+    """Each metric's model-based verdict at p (the dose-response block's, its decidable criteria combined
+    as the pairwise rule combines them); '-' without a dose block or a tested p."""
+    from analysis.model import combine
+
+    dose, d = env.get("dose"), round(1.0 - float(p), 12)
+    if not dose:
+        return "-"
+    mark = {"equivalent": "=", "different": "≠", "inconclusive": "?", "insufficient": "…", "not decidable": "n/d"}
+    out = []
+    for m in METRICS:
+        md = dose["per_metric"].get(m)
+        if md is None:
+            continue
+        found = [Verdict(v) for c in md["criteria"].values() if not c.get("not_decidable")
+                 for dose_d, v in zip(c["doses"], c["verdicts"]) if math.isclose(dose_d, d, abs_tol=1e-9)]
+        out.append(f"{SHORT[m]}{mark.get(combine(found).value, '?') if found else 'n/d'}")
+    return " ".join(out) or "-"
+
+
 def _open(env: Mapping[str, Any]) -> str:
     parts = []
     for p in env["open_p"]:
@@ -486,8 +506,8 @@ def tables(results: Path) -> tuple[str, str]:
                 state = "running: " + ", ".join(f"{s['stage']} {s['status']} ({s['finished_seed_runs']} seed runs)"
                                                 for s in record["stages"])
                 state += f"; {_hms(record['wall_time_s'])} so far"
-            rows.append(f"| {env_id} | {state} | | | | | | | |")
-            short.append(f"| {env_id} | {state} | | | | |")
+            rows.append(f"| {env_id} | {state} | | | | | | | | |")
+            short.append(f"| {env_id} | {state} | | | | | |")
             continue
         summary = json.loads((folder / "summary.json").read_text())
         record = json.loads((folder / "record.json").read_text())
@@ -498,9 +518,9 @@ def tables(results: Path) -> tuple[str, str]:
         seeds = ", ".join(f"{p}: {n}" for p, n in env["seeds"].items())
         cost = f"{_hms(record['wall_time_s'])}, {_steps(record['env_steps'])} steps"
         rows.append(f"| [{env_id}]({name}/report.md) | {_fmt(env['p_star'])}{done} | {_interval(env)} | {_model(env)} | "
-                    f"{per} | {_at(env, PAPER_P)} | {seeds} | {_open(env)} | {cost} |")
+                    f"{per} | {_at(env, PAPER_P)} | {_at_model(env, PAPER_P)} | {seeds} | {_open(env)} | {cost} |")
         short.append(f"| {env_id} | {_fmt(env['p_star'])}{done} | {_interval(env)} | {_model(env)} | "
-                     f"{_at(env, PAPER_P)} | {cost} |")
+                     f"{_at(env, PAPER_P)} | {_at_model(env, PAPER_P)} | {cost} |")
         mech = env.get("mechanism", {})
         at = mech.get("at_p1", {})
         mech_rows.append(f"| {env_id} | {_fmt(env['p_star'])} | " + " | ".join(_stat(at.get(k)) for k in (
@@ -508,26 +528,31 @@ def tables(results: Path) -> tuple[str, str]:
             "grad_design_effect", "b_simple_over_T")) + " |")
         arm_rows.append(f"| {env_id} | {_arm(mech, '0.75')} | {_arm(mech, '0.5')} |")
         paragraphs.append(paragraph(env_id, env, record))
-    legend = ("Verdicts at p = 0.75: = equivalent, ≠ different (adjusted), ? inconclusive, … insufficient, n/d not "
-              "decidable; kl (kl_after), ent entropy, ev explained_variance, vb value_bias, cl critic_loss, ret "
+    legend = ("Verdicts at p = 0.75, pairwise (that p's seeds against p = 1's alone) and model-based (the "
+              "dose-response bound at d = 0.25 from every p's seeds, each metric's decidable criteria combined as "
+              "the pairwise rule combines them): = equivalent, ≠ different (adjusted), ? inconclusive, … "
+              "insufficient, n/d not decidable; kl (kl_after), ent entropy, ev explained_variance, vb value_bias, cl critic_loss, ret "
               "eval_return. Intervals are (largest p shown different, p*]. Model-based: the dose-response p_model "
               "(docs/analysis.md), on all criteria / on those settleable with the plan's seeds. Open p: the p whose verdict more seeds can "
               "change so that p* moves, with the baseline p = 1 that every comparison shares, and the most seeds "
               "per side that a criterion there needs (design figure); the shipped studies stop at 20 seeds per p.")
     block = "\n".join([
-        "| env | p* (all metrics) | interval | model-based | each metric's own p* | at p = 0.75 | seeds per p | open p "
-        "| cost |",
-        "|---|---|---|---|---|---|---|---|---|", *rows, "", legend, "",
+        "| env | p* (all metrics) | interval | model-based | each metric's own p* | at p = 0.75, pairwise "
+        "| at p = 0.75, model-based | seeds per p | open p | cost |",
+        "|---|---|---|---|---|---|---|---|---|---|", *rows, "", legend, "",
         f"The mechanism at p = 1 (tail window, seed mean [{level * 100:.3g}% t interval]; not judged):", "",
         "| env | p* | cos lag 1 | cos lag 4 | cos lag 64 | cos random pairs | design effect | B_simple / T |",
         "|---|---|---|---|---|---|---|---|", *mech_rows, "",
         f"Final return of subsample / steps_matched / resampled (seed mean [{level * 100:.3g}% t interval]):", "",
         "| env | p = 0.75 | p = 0.5 |", "|---|---|---|", *arm_rows, "", "\n\n".join(paragraphs)])
-    short_block = "\n".join(["| env | p* | interval | model-based | at p = 0.75 | cost |", "|---|---|---|---|---|---|",
+    short_block = "\n".join(["| env | p* | interval | model-based | at p = 0.75, pairwise | at p = 0.75, model-based "
+                              "| cost |", "|---|---|---|---|---|---|---|",
                              *short, "",
                              "p* and its interval: the pairwise walk (no shape assumed); model-based: the dose-response "
                              "model's p_model across p, on all criteria / on those the plan's seeds can settle. Verdicts "
-                             "at p = 0.75 per metric (= equivalent, ≠ different, ? inconclusive); the whole table, each "
+                             "at p = 0.75 per metric (= equivalent, ≠ different, ? inconclusive), pairwise (0.75's "
+                             "seeds against p = 1's) and model-based (the dose-response bound there, from every p's "
+                             "seeds); the whole table, each "
                              "metric's own p*, the mechanism and the control arms: [results/README.md](results/README.md)."])
     return block, short_block
 
