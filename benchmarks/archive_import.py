@@ -89,15 +89,16 @@ def main(argv: list[str] | None = None) -> int:
 
         MlflowClient(uri).search_experiments()  # the schema's migrations, outside the timing
         profiler = cProfile.Profile() if args.profile else None
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         if profiler:
             profiler.enable()
         counts = module.import_archive(args.archive, uri)
         if profiler:
             profiler.disable()
             profiler.dump_stats(args.profile)
-        seconds = time.perf_counter() - start
-        print(f"{args.archive}: {counts}, {points} points in {seconds:.1f} s = {points / seconds:,.0f} points/s "
+        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+        print(f"{args.archive}: {counts}, {points} points in {seconds:.1f} s = {points / seconds:,.0f} points/s; "
+              f"process CPU {cpu:.1f} s = {points / cpu:,.0f} points per CPU second "
               f"({args.module or 'records/archive.py'}; load average {os.getloadavg()[0]:.1f})")
         print(f"store fingerprint {fingerprint(db)}")
         if args.keep:

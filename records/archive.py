@@ -25,7 +25,9 @@ export names an imported run by its source run id (without those two tags), so a
 an import exports to an archive that imports again like the first.
 
 ``study.report --archive DIR`` reports from an archive's tables directly (:class:`ArchiveRunSource`, no
-store: a whole study's archive in seconds, where an import writes about 8k metric points a second).
+store: a whole study's archive in seconds). An import into a SQL store writes each run's rows as bulk
+inserts in one transaction (:func:`_write_run_data`): the Hopper-v5 archive's 1.06 M points took 81 s on
+the loaded 2-core machine, 682 s with ``log_batch`` (docs/mlflow.md).
 """
 
 from __future__ import annotations
