@@ -22,12 +22,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m study.run search_spaces/demo/cartpole_quick.py
 
-# Three workers, one test file each at a time (a file's module fixtures run once; tests/conftest.py hands out
-# the longest files first): most tests wait on Ray starts, subprocesses and sqlite, and with two workers a
-# clean clone's make test kept the 2-core CI machine about 1.1 cores busy (14.2 CPU-min, install included,
-# in 12.7 min), so a third worker fills the idle core.
-# TEST_WORKERS=2 gives the old layout.
-TEST_WORKERS ?= 3
+# Two workers, one test file each at a time (a file's module fixtures run once; tests/conftest.py hands out
+# the longest files first): most tests wait on Ray starts, subprocesses and sqlite, so two share the 2-core
+# CI machine well. Three were tried on a clean clone: 21.3 min and 24 CPU-min instead of 12.7 and 14.2
+# (three local Rays at once starve each other, and their daemons burn CPU while they wait).
+TEST_WORKERS ?= 2
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=10

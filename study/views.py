@@ -180,8 +180,8 @@ def prepare(client: Any, experiment: Any) -> dict[str, int]:
 def after_wave(tracking_uri: str, experiment_id: str, settings: Any, step: int) -> None:
     """The threshold stage's call after each seed wave: the group tags, the judged values of its runs so
     far at ``step`` (the wave, 0-based) and the saved views with its ``kl_estimate``. An analysis that is
-    not possible yet (e.g. no p = 1 seed completed), a store error or any other error is a warning line,
-    not a failure of the study."""
+    not possible yet (e.g. no p = 1 seed completed) logs nothing (the stage's own analysis says why); a
+    store error or any other error is a warning line, not a failure of the study."""
     from mlflow.exceptions import MlflowException
     from mlflow.tracking import MlflowClient
 
@@ -194,8 +194,11 @@ def after_wave(tracking_uri: str, experiment_id: str, settings: Any, step: int) 
         tag_groups(client, experiment_id)
         log_judged(client, judged_values(MlflowRunSource(client, experiment), settings), step)
         write_saved_views(client, experiment_id, settings.kl_estimate)
-    except (ValueError, MlflowException) as exc:  # ReportError, ThresholdError: nothing to judge yet
-        print(f"[threshold] warning: no judged values logged after wave {step + 1} ({exc})")
+    except ValueError:  # ReportError, ThresholdError: nothing to judge yet. The stage's analysis before the
+        pass            # next wave and the final report say why in one line each; a third would repeat it.
+    except MlflowException as exc:
+        print(f"[threshold] warning: no judged values logged after wave {step + 1} ({exc}); python -m "
+              "study.views writes them later")
     except Exception as exc:  # noqa: BLE001 - a view step must never end a study; say what went wrong
         print(f"[threshold] warning: no judged values logged after wave {step + 1} "
               f"({type(exc).__name__}: {exc}); python -m study.views writes them later")
