@@ -36,6 +36,7 @@ import numpy as np
 
 from analysis.model import BASELINE_P, Verdict, combine
 from analysis.settle import design_seeds, is_settleable
+from records import names
 
 OPEN_VERDICTS = (Verdict.INCONCLUSIVE, Verdict.INSUFFICIENT)
 """Pairwise verdicts more seeds can still change."""
@@ -206,13 +207,13 @@ def next_wave(criteria: Sequence[CriterionState], plan: Plan) -> Wave:
     return Wave((BASELINE_P, *chosen), text)
 
 
-WAVE_TAG = "schedule.wave"
+WAVE_TAG = names.TAG_SCHEDULE_WAVE
 """Prefix of the threshold stage run's tags that record each later wave's choice (``schedule.wave2``, ...)."""
 
 
-def record_wave(client, stage_run_id: str, k: int, choices: Mapping[str, Wave]) -> None:  # type: ignore[no-untyped-def]
-    """Tag the stage run with wave ``k``'s (0-based) choice per environment, as JSON (MLflow's tag limit
-    kept: reasons are shortened first)."""
+def wave_tag(k: int, choices: Mapping[str, Wave]) -> tuple[str, str]:
+    """(key, value) of the stage run's tag for wave ``k``'s (0-based) choice per environment, as JSON
+    (MLflow's tag limit kept: reasons are shortened first); the threshold stage sets it."""
     import json
 
     body = {env_id: wave.to_dict() for env_id, wave in sorted(choices.items())}
@@ -221,7 +222,7 @@ def record_wave(client, stage_run_id: str, k: int, choices: Mapping[str, Wave]) 
         for entry in body.values():
             entry["reasons"] = {p: r[:120] for p, r in entry["reasons"].items()}
         text = json.dumps(body, sort_keys=True)[:5000]
-    client.set_tag(stage_run_id, f"{WAVE_TAG}{k + 1}", text)
+    return f"{WAVE_TAG}{k + 1}", text
 
 
 def wave_lines(tags: Mapping[str, str]) -> list[str]:
@@ -290,4 +291,4 @@ def states(env, dose=None, settle_alpha: float | None = None) -> list[CriterionS
 
 
 __all__ = ["GOALS", "OPEN_VERDICTS", "WAVE_TAG", "CriterionState", "Plan", "Wave", "next_wave", "planned_level",
-           "record_wave", "states", "walk_stop", "wave_lines"]
+           "states", "walk_stop", "wave_lines", "wave_tag"]

@@ -76,6 +76,10 @@ list, one entry per extension, of ``{"after_wave", "seeds", "max_seeds", "looks"
 it had then, the new seed plan and the new plan's fingerprint. The params keep the plan the stage started with
 (MLflow params cannot change); the last entry's ``max_seeds`` and ``looks`` are what the analysis uses."""
 
+TAG_SCHEDULE_WAVE = "schedule.wave"
+"""Prefix of the threshold stage run's tags recording why each later wave went where it did
+(``schedule.wave2``, ...: JSON per environment of the p chosen and their reasons; ``analysis.schedule``)."""
+
 TAG_P_STAR = "p_star"
 """Tag and metric of p* on the analysis run (``p_star_<env>`` when the study has several envs)."""
 TAG_BUDGET = "budget_stop"

@@ -13,7 +13,7 @@ import pytest
 
 from analysis.criteria import SCALE_DIFFERENCE, CriterionSpec
 from analysis.model import Harm, Verdict
-from analysis.schedule import (WAVE_TAG, CriterionState, Plan, Wave, next_wave, planned_level, record_wave,
+from analysis.schedule import (WAVE_TAG, CriterionState, Plan, Wave, next_wave, planned_level, wave_tag,
                                wave_lines)
 
 GRID = (1.0, 0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.5)
@@ -121,9 +121,9 @@ def test_each_waves_choice_is_tagged_on_the_stage_run_and_the_report_says_it(tmp
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     experiment = client.create_experiment("waves", artifact_location=(tmp_path / "art").as_uri())
     run_id = client.create_run(experiment).info.run_id
-    record_wave(client, run_id, 1, {"Hopper-v5": Wave((1.0, 0.75), {1.0: "baseline (enters every comparison)",
-                                                                     0.75: "settle 0.75: entropy level_tail undecided (settleable)"})})
-    record_wave(client, run_id, 2, {"Hopper-v5": Wave((), {}, "the answer is settled and the settle list decided")})
+    client.set_tag(run_id, *wave_tag(1, {"Hopper-v5": Wave((1.0, 0.75), {1.0: "baseline (enters every comparison)",
+                                                                     0.75: "settle 0.75: entropy level_tail undecided (settleable)"})}))
+    client.set_tag(run_id, *wave_tag(2, {"Hopper-v5": Wave((), {}, "the answer is settled and the settle list decided")}))
     tags = client.get_run(run_id).data.tags
     assert json.loads(tags[f"{WAVE_TAG}2"])["Hopper-v5"]["ps"] == [1.0, 0.75]
     assert wave_lines(tags) == [

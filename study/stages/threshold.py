@@ -80,7 +80,7 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
     from analysis.loader import load_threshold_runs
     from analysis.margins import env_facts
     from analysis.report import SPENDING, headline
-    from analysis.schedule import Plan, next_wave, planned_level, record_wave, states
+    from analysis.schedule import Plan, next_wave, planned_level, states, wave_tag
     from trainables.ppo.metrics import STABILITY_METRICS
 
     th = ctx.spec.threshold
@@ -109,7 +109,7 @@ def open_p_after_waves(ctx: Context, stage_run_id: str, k: int = 1) -> list[floa
             print(f"[threshold] wave {k + 1} ({env_id}): {line}")
         opened += [p for p in wave.ps if p not in opened]
         choices[env_id] = wave
-    record_wave(client, stage_run_id, k, choices)
+    client.set_tag(stage_run_id, *wave_tag(k, choices))  # the report's "Waves" part reads it
     return opened
 
 
