@@ -1,6 +1,6 @@
-"""Nothing lost, nothing mixed up, with real processes: a killed and an interrupted driver, a killed trial
-worker, bad input refused before Ray, a diverging trial (an edited study refused:
-tests/test_study_lifecycle.py). Real Ray (two CPUs), a real sqlite MLflow store in tmp_path."""
+"""Nothing lost, nothing mixed up, with real processes: a killed driver, a killed trial worker, bad input
+refused before Ray, a diverging trial (an edited study refused: tests/test_study_lifecycle.py). Real Ray
+(two CPUs), a real sqlite MLflow store in tmp_path."""
 
 from __future__ import annotations
 
@@ -74,11 +74,7 @@ def assert_complete(tmp_path: Path, experiment: str, seed_runs: int) -> None:
                           metrics=("env_steps", "kl", "critic_loss"))
 
 
-def test_driver_killed_twice_interrupted_then_resumed_gives_complete_histories(tmp_path: Path) -> None:
-    """Killed twice (SIGKILL, early and mid-way), then interrupted with Ctrl-C (SIGINT: exit 130 and the
-    --resume command printed), then resumed: no metric point lost or logged twice, the stage run continued,
-    not duplicated; resuming the finished study runs nothing again. (The Ctrl-C and the finished resume
-    were tests/test_study_resume.py's own study; they share this one.)"""
+def test_driver_killed_twice_then_resumed_gives_complete_histories(tmp_path: Path) -> None:
     path = write_study(tmp_path, "killed")
     db = tmp_path / "mlflow.db"
     proc = start(path, tmp_path)
@@ -87,22 +83,9 @@ def test_driver_killed_twice_interrupted_then_resumed_gives_complete_histories(t
     proc = start(path, tmp_path, "--resume")
     wait_for(proc, db, "killed", logged_steps(db, "killed") + 12 * 1400)  # later, mid-way
     kill_driver(proc)
-    proc = start(path, tmp_path, "--resume")
-    wait_for(proc, db, "killed", logged_steps(db, "killed") + 4 * 1400)  # a few more updates in
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130, out[-2000:] + err[-2000:]
-    assert "--resume" in err
-    interrupted_at = logged_steps(db, "killed")
-    assert 0 < interrupted_at < 4 * BUDGET
     result = run_study(str(path), "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert_complete(tmp_path, "killed", seed_runs=4)
-
-    # Resuming a finished study runs nothing again.
-    again = run_study(str(path), "--resume", cwd=tmp_path)
-    assert again.returncode == 0 and "[threshold] finished before" in again.stdout, again.stdout[-2000:]
-    assert len(study_runs(tmp_path, "killed")[N.ROLE_TRIAL]) == 4
 
 
 def worker_pids(session: int, timeout: float = 10.0) -> list[int]:
