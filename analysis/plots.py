@@ -190,6 +190,18 @@ def margin_lines(env: EnvResult, metric: str) -> list[tuple[str, float, float, t
     return out
 
 
+def _finish_panel(ax, env, metric: str, log: bool) -> None:  # type: ignore[no-untyped-def]
+    """What every curve panel ends with: the random policy's return on eval_return, the log axis, the
+    title and grid, env_steps tick labels."""
+    if metric == EVAL_RETURN:
+        ax.axhline(env.facts.random_return, color="tab:red", lw=0.8, ls=":", label="random policy")
+    if log:
+        ax.set_yscale("log")
+    ax.set_title(panel_title(metric, env.kl_estimate) + (" (log axis)" if log else ""), fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(_steps_label))
+
+
 def _draw_curves(ax, groups, level: float, log: bool) -> None:  # type: ignore[no-untyped-def]
     """Each group (label, histories, colour, dash): the smoothed seed mean and the raw t band."""
     for label, histories, color, dash in groups:
@@ -251,13 +263,7 @@ def curves_figure(env: EnvResult, runs: Mapping[RunKey, SeedRun], level: float):
                 for y in ys:
                     ax.plot([start, end], [y, y], color="black", lw=1.0, ls=(0, (2, 2)),
                             label="margin" if i == 0 and y == ys[0] else None)
-        if metric == EVAL_RETURN:
-            ax.axhline(env.facts.random_return, color="tab:red", lw=0.8, ls=":", label="random policy")
-        if log:
-            ax.set_yscale("log")
-        ax.set_title(panel_title(metric, env.kl_estimate) + (" (log axis)" if log else ""), fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(_steps_label))
+        _finish_panel(ax, env, metric, log)
     for ax in axes.flat[len(metrics):]:
         ax.set_visible(False)
     for i, ax in enumerate(axes.flat[:len(metrics)]):
@@ -309,13 +315,7 @@ def plot_arms(env: EnvResult, runs: Mapping[RunKey, SeedRun], arms: Mapping[str,
         everything = [h for _, hs, _, _ in groups for h in hs]
         log = log_axis(metric, everything)
         _draw_curves(ax, groups, level, log)
-        if metric == EVAL_RETURN:
-            ax.axhline(env.facts.random_return, color="tab:red", lw=0.8, ls=":", label="random policy")
-        if log:
-            ax.set_yscale("log")
-        ax.set_title(panel_title(metric, env.kl_estimate) + (" (log axis)" if log else ""), fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(_steps_label))
+        _finish_panel(ax, env, metric, log)
     for ax in axes.flat[len(metrics):]:
         ax.set_visible(False)
     for ax in axes.flat[(rows - 1) * cols:]:

@@ -47,7 +47,7 @@ import numpy as np
 
 from records import names as N
 from records.source import RunRecord, RunSource
-from records.store import resolve_tracking_uri, search_all, tag_groups
+from records.store import quiet_store_logs, resolve_tracking_uri, search_all, tag_groups
 
 FORMAT = "ppo-subsample-study-archive"
 SCHEMA_VERSION = 1
@@ -634,10 +634,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                            "else sqlite:///mlflow.db)")
     args = parser.parse_args(argv)
     uri = resolve_tracking_uri(args.tracking_uri)
-    import logging
-
-    logging.getLogger("mlflow").setLevel(logging.WARNING)
-    logging.getLogger("alembic").setLevel(logging.WARNING)
+    quiet_store_logs()
     started = time.monotonic()
     try:
         if args.command == "export":

@@ -121,3 +121,11 @@ def tag_groups(client: MlflowClient, experiment_id: str) -> int:
         client.log_batch(run.info.run_id, tags=[RunTag(N.TAG_GROUP, group)])
         tagged += 1
     return tagged
+
+
+def quiet_store_logs() -> None:
+    """A command line's MLflow and alembic loggers at WARNING (no store-creation chatter on every run)."""
+    import logging
+
+    for name in ("mlflow", "alembic"):
+        logging.getLogger(name).setLevel(logging.WARNING)

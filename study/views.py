@@ -210,7 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from analysis.loader import ReportError, find_experiment
     from analysis.model import ThresholdError
-    from records.store import resolve_tracking_uri
+    from records.store import quiet_store_logs, resolve_tracking_uri
 
     parser = argparse.ArgumentParser(prog="python -m study.views", description=__doc__.split("\n\n")[0])
     parser.add_argument("--experiment", help="MLflow experiment (default: the only one with threshold runs)")
@@ -218,10 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=f"MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else {N.DEFAULT_TRACKING_URI})")
     args = parser.parse_args(argv)
     uri = resolve_tracking_uri(args.tracking_uri)
-    import logging
-
-    logging.getLogger("mlflow").setLevel(logging.WARNING)
-    logging.getLogger("alembic").setLevel(logging.WARNING)
+    quiet_store_logs()
     started = time.monotonic()
     try:
         client = MlflowClient(uri)
