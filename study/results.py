@@ -479,7 +479,7 @@ def collect(env: str, work: Path, results: Path) -> Path:
     # The run's own text files, so that a later session on a fresh WORK keeps its history (reproduce.sh
     # copies them back before it resumes the study from the archive).
     (out / "run").mkdir(exist_ok=True)
-    for name in ("log.txt", "load.log", "dry_run.txt"):
+    for name in ("log.txt", "load.log", "dry_run.txt", "dry_run_extend.txt"):
         if (source / name).is_file():
             shutil.copyfile(source / name, out / "run" / name)
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
