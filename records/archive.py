@@ -47,7 +47,7 @@ import numpy as np
 
 from records import names as N
 from records.source import RunRecord, RunSource
-from records.store import quiet_store_logs, resolve_tracking_uri, search_all, tag_groups
+from records.store import ensure_sqlite_store, quiet_store_logs, resolve_tracking_uri, search_all, tag_groups
 
 FORMAT = "ppo-subsample-study-archive"
 SCHEMA_VERSION = 1
@@ -400,6 +400,7 @@ def import_archive(archive: Path, tracking_uri: str) -> dict[str, int]:
 
     archive = Path(archive)
     manifest, tables = read_archive(archive)
+    ensure_sqlite_store(tracking_uri)  # a new store from the cached empty schema, not MLflow's migrations
     client = MlflowClient(tracking_uri)
     name = manifest["experiment"]["name"]
     exp = client.get_experiment_by_name(name)

@@ -129,3 +129,76 @@ def quiet_store_logs() -> None:
 
     for name in ("mlflow", "alembic"):
         logging.getLogger(name).setLevel(logging.WARNING)
+
+
+# -- a new sqlite store from a cached empty schema ---------------------------------------------------------
+
+CACHE_ENV = "STUDY_CACHE_DIR"
+"""Where the empty store is cached (default ``$XDG_CACHE_HOME/ppo-subsample-study``, else
+``~/.cache/ppo-subsample-study``)."""
+
+
+def _cache_dir() -> Path:
+    given = os.environ.get(CACHE_ENV)
+    if given:
+        return Path(given).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "ppo-subsample-study"
+
+
+def empty_store_template() -> Path | None:
+    """A migrated, empty MLflow sqlite database for this MLflow version (no experiment in it), built once
+    per cache folder and version; None where the cache folder cannot be written (then each new store is
+    migrated by MLflow itself).
+
+    MLflow builds a new sqlite store by running every alembic migration since its first schema: about 6
+    CPU-seconds and several hundred committed transactions, each a disk flush. A copy of the result is the
+    same schema at the same alembic head; MLflow's own check of the head runs when the copy is opened.
+    Built in a temporary file and renamed into place, so a killed builder leaves no half-built template
+    and two builders at once both end with a whole one."""
+    import mlflow
+    import sqlite3
+
+    folder = _cache_dir()
+    template = folder / f"mlflow-{mlflow.__version__}-empty.db"
+    if template.is_file() and template.stat().st_size > 0:
+        return template
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f".{template.name}.{os.getpid()}"
+        tmp.unlink(missing_ok=True)
+        MlflowClient(f"sqlite:///{tmp}").search_experiments(max_results=1)  # MLflow migrates the new file
+        with sqlite3.connect(tmp) as connection:  # its Default experiment: each copy makes its own on first open
+            connection.execute("delete from experiment_tags")
+            connection.execute("delete from experiments")
+        connection.close()
+        os.replace(tmp, template)
+    except (OSError, sqlite3.Error):
+        return None
+    return template
+
+
+def new_sqlite_store(path: Path) -> None:
+    """Put an empty MLflow store at ``path`` (which does not exist yet): a copy of
+    :func:`empty_store_template` when there is one, else MLflow's own migration. MLflow then opens it,
+    checks its schema and adds the Default experiment as for any new store."""
+    import shutil
+
+    template = empty_store_template()
+    if template is not None:
+        shutil.copyfile(template, path)
+    MlflowClient(f"sqlite:///{path}").search_experiments(max_results=1)
+
+
+def ensure_sqlite_store(uri: str) -> None:
+    """For a ``sqlite:///PATH`` URI whose file does not exist: :func:`new_sqlite_store` there (with its
+    folder); any other URI, or a file that exists, is left to MLflow. Used where a command writes into a
+    store it may be the first to use (the archive import; the study's preflight builds its own under a
+    lock)."""
+    prefix = "sqlite:///"
+    if not uri.startswith(prefix):
+        return
+    path = Path(uri[len(prefix):].split("?", 1)[0]).expanduser()
+    if str(path) in ("", ":memory:") or path.exists():
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new_sqlite_store(path)

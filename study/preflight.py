@@ -154,6 +154,12 @@ def _create_store(path: Path) -> None:
         stale.unlink(missing_ok=True)
     tmp = path.with_name(f".{path.name}{CREATING}{os.getpid()}")
     try:
+        try:  # a copy of the cached empty schema, opened by MLflow
+            from records.store import new_sqlite_store
+
+            new_sqlite_store(tmp)
+        except Exception:  # noqa: BLE001 - whatever went wrong, MLflow's own creation below says it once
+            tmp.unlink(missing_ok=True)
         _open_store(f"sqlite:///{tmp}", path)
         os.replace(tmp, path)
     finally:

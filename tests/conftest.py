@@ -1,7 +1,10 @@
 """Shared test set-up: single-threaded torch (small nets, deterministic and fast on 2 cores)."""
 
 import os
+import shutil
+import tempfile
 
+import pytest
 import threadpoolctl
 import torch
 
@@ -36,3 +39,30 @@ LONGEST_FIRST = (  # per-file totals of a whole-suite run, longest first
 def pytest_collection_modifyitems(session, config, items) -> None:
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's own order is kept
+
+
+# The suite's temporary folders (tmp_path: each test's MLflow sqlite store, Tune storage, study files) in
+# memory where the machine has a tmpfs: sqlite commits every MLflow write with a flush to disk, about 14 ms
+# each on the 2-core machine's disk against 0.1 ms on /dev/shm, and a tiny study writes thousands. Ray
+# keeps its own temporary folder where it was (RAY_TMPDIR): its sockets' paths have a length limit, and
+# its session logs need no memory. The folder goes when the run ends (STUDY_KEEP_TEST_TMP=1 keeps it).
+RAM_TMP = "/dev/shm"
+RAM_TMP_FREE = 2 << 30  # the suite writes about 300 MB
+_ram_tmp: str | None = None
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_configure(config) -> None:
+    global _ram_tmp
+    if hasattr(config, "workerinput") or config.option.basetemp or os.environ.get("STUDY_TEST_TMP"):
+        return  # an xdist worker (its folder comes from the controller), or a folder given by hand
+    if not (os.path.isdir(RAM_TMP) and os.access(RAM_TMP, os.W_OK) and shutil.disk_usage(RAM_TMP).free > RAM_TMP_FREE):
+        return
+    os.environ.setdefault("RAY_TMPDIR", tempfile.gettempdir())
+    _ram_tmp = tempfile.mkdtemp(prefix="study-tests-", dir=RAM_TMP)
+    os.environ["STUDY_TEST_TMP"] = os.environ["TMPDIR"] = tempfile.tempdir = _ram_tmp  # workers inherit it
+
+
+def pytest_unconfigure(config) -> None:
+    if _ram_tmp and not os.environ.get("STUDY_KEEP_TEST_TMP"):
+        shutil.rmtree(_ram_tmp, ignore_errors=True)

@@ -34,6 +34,15 @@ def run_study(*args: str, cwd: Path, timeout: int = 600,
                           env=study_env() if env is None else env)
 
 
+def new_store(path: Path) -> str:
+    """A new, empty MLflow sqlite store at ``path`` (records.store.new_sqlite_store: a copy of the cached
+    empty schema instead of MLflow's seconds of migrations); its URI."""
+    from records.store import new_sqlite_store
+
+    new_sqlite_store(path)
+    return f"sqlite:///{path}"
+
+
 def study_runs(cwd: Path, experiment: str) -> dict[str, list]:
     """The experiment's runs by role (stage, trial, analysis)."""
     client = MlflowClient(f"sqlite:///{cwd / 'mlflow.db'}")

@@ -18,13 +18,14 @@ from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 from records import archive as A
+from tests.study_helpers import new_store
 
 
 @pytest.fixture(scope="module")
 def empty_db(tmp_path_factory) -> Path:
     """An empty store with MLflow's schema (its migrations take seconds: made once, then copied)."""
     path = tmp_path_factory.mktemp("empty") / "empty.db"
-    MlflowClient(f"sqlite:///{path}").search_experiments()
+    new_store(path)
     return path
 
 

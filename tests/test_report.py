@@ -26,6 +26,7 @@ from analysis.margins import ENV_FACTS, EnvFacts
 from analysis.report import (
     ReportResult, analysis_runs, find_experiment, grid_metrics, main, write_report,
 )
+from tests.study_helpers import new_store
 from trainables.ppo.metrics import (
     ENTROPY, ENTROPY_SQUASHED, ENV_STEPS, EVAL_RETURN, GRAD_NOISE_SCALE, KL_AFTER, RETURN_MEAN, STABILITY_METRICS,
 )
@@ -115,7 +116,7 @@ def log_threshold_study(
 def empty_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A migrated, empty sqlite store, copied by each store below (creating the tables takes seconds)."""
     path = tmp_path_factory.mktemp("empty") / "mlflow.db"
-    MlflowClient(tracking_uri=f"sqlite:///{path}").search_experiments()
+    new_store(path)
     return path
 
 

@@ -28,7 +28,7 @@ from mlflow.tracking import MlflowClient
 from analysis import analyse
 from analysis.criteria import SCALE_DIFFERENCE, Ceiling, CriterionSpec, judge, observed_ceiling
 from analysis.criteria import Sample
-from analysis.margins import ENV_FACTS, PARAM_RETURN_RANGE, EnvFacts, Margins, env_facts
+from analysis.margins import ENV_FACTS, PARAM_RETURN_RANGE, EnvFacts, env_facts
 from analysis.model import Harm, History, RunKey, SeedRun, SeedsNeeded, Verdict
 from analysis.report import NA_LEGEND, criteria_paths, headline, paper_cell, seeds_text, write_report
 from analysis.statistics import ceiling_seeds
@@ -36,6 +36,7 @@ from records import names
 from study.spec import SpecError, load_study
 from trainables.envs import STEP_REWARD_BOUNDS, return_cap
 from trainables.ppo.metrics import ENV_STEPS, EVAL_RETURN
+from tests.study_helpers import new_store
 
 IP = "InvertedPendulum-v5"
 ALPHA = 0.05
@@ -257,8 +258,7 @@ def log_study(client: MlflowClient, root: Path, experiment: str, env_id: str,
 @pytest.fixture(scope="module")
 def store(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     root = tmp_path_factory.mktemp("caps")
-    uri = f"sqlite:///{root / 'mlflow.db'}"
-    MlflowClient(uri).search_experiments()
+    uri = new_store(root / "mlflow.db")
     return root, uri
 
 

@@ -17,7 +17,7 @@ from study import stages as S
 from study.spec import load_study
 from study.state import FAILED, StageState, StudyState, fingerprint
 from study.tracking import end_stage_run, get_or_create_experiment, new_stage_run
-from tests.study_helpers import run_study, study_command, study_env, study_runs
+from tests.study_helpers import new_store, run_study, study_command, study_env, study_runs
 
 THRESHOLD_ONLY = """
 STUDY = {
@@ -36,7 +36,7 @@ def ray_started(pid: int) -> bool:
 def test_ctrl_c_while_ray_starts_is_an_interruption_and_a_tilde_storage_is_the_home_folder(tmp_path: Path) -> None:
     path = tmp_path / "tilde_space.py"
     path.write_text(textwrap.dedent(THRESHOLD_ONLY))
-    MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()  # the tables, created once
+    new_store(tmp_path / "mlflow.db")  # the tables, created once
     home = tmp_path / "home"
     home.mkdir()
     env = {**study_env(), "HOME": str(home)}

@@ -26,7 +26,7 @@ from records import archive as A
 from records import names as N
 from study.report import main as report_main
 from study.search import TUNE_TRIAL_ID
-from tests.study_helpers import assert_complete_study, kill_at_event, run_study, study_command, study_env
+from tests.study_helpers import new_store, assert_complete_study, kill_at_event, run_study, study_command, study_env
 
 BUDGET = 4200  # 3 CartPole updates per threshold seed
 TUNE_BUDGET = 2800
@@ -111,7 +111,7 @@ def life(tmp_path_factory: pytest.TempPathFactory) -> Life:
     path.write_text(study_text())
     edited.write_text(study_text(grid="[1.0, 0.9, 0.75]", budget=2 * BUDGET))
     uri = f"sqlite:///{folder / 'mlflow.db'}"
-    MlflowClient(uri).search_experiments()  # the store's tables first
+    new_store(folder / "mlflow.db")  # the store's tables first
     storage = folder / "ray_results" / "life"
 
     proc = start(path, folder)

@@ -13,7 +13,7 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from records import names as N
-from tests.study_helpers import (kill_at_event, run_study, study_command, study_env,
+from tests.study_helpers import (new_store, kill_at_event, run_study, study_command, study_env,
                                  study_runs)
 
 TUNE_ONLY = """
@@ -35,8 +35,7 @@ def test_an_unfinished_tune_stage_continues_from_mlflow_alone(tmp_path: Path) ->
 
     path = tmp_path / "recov_tune_space.py"
     path.write_text(textwrap.dedent(TUNE_ONLY))
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    MlflowClient(uri).search_experiments()
+    uri = new_store(tmp_path / "mlflow.db")
     proc = subprocess.Popen(study_command(str(path)), cwd=tmp_path, env=study_env(), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     assert kill_at_event(proc, tmp_path, "recov-tune", "tune-seed-run-end"), "no tune trial ended"

@@ -15,7 +15,7 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from records import names as N
-from tests.study_helpers import assert_complete_study, run_study, study_command, study_env, study_runs
+from tests.study_helpers import new_store, assert_complete_study, run_study, study_command, study_env, study_runs
 
 BUDGET = 21_000  # 15 CartPole updates per seed
 
@@ -35,7 +35,7 @@ def write_study(tmp_path: Path, name: str, grid: str = "[1.0, 0.75]", budget: in
     path = tmp_path / f"{name}_space.py"
     path.write_text(textwrap.dedent(STUDY.format(name=name, grid=grid, budget=budget)))
     # Create the store's tables first: two processes migrating one new sqlite file at once collide.
-    MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()
+    new_store(tmp_path / "mlflow.db")
     return path
 
 

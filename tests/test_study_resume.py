@@ -9,7 +9,7 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from records import names as N
-from tests.study_helpers import assert_complete_study, run_study, study_command, study_env, study_runs
+from tests.study_helpers import new_store, assert_complete_study, run_study, study_command, study_env, study_runs
 
 BUDGET = 28_000  # 20 CartPole rollouts per trial: long enough to interrupt after the first few
 
@@ -39,7 +39,7 @@ def test_interrupt_then_resume(tmp_path: Path) -> None:
     path = tmp_path / "resume_space.py"
     path.write_text(textwrap.dedent(STUDY))
     # Create the store's tables first: two processes migrating one new sqlite file at once collide.
-    MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}").search_experiments()
+    new_store(tmp_path / "mlflow.db")
     proc = subprocess.Popen(study_command(str(path)), cwd=tmp_path, env=study_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 400

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import warnings
 from collections import defaultdict
 from pathlib import Path
@@ -18,7 +17,7 @@ from analysis import analyse
 from analysis.criteria import final_return, variability, window_values
 from analysis.loader import load_runs
 from analysis.margins import ENV_FACTS, Margins
-from analysis.model import History, RunKey, SeedRun
+from analysis.model import History, SeedRun
 from records import names
 from records.source import MlflowRunSource
 from records.store import search_all, tag_groups
