@@ -27,7 +27,9 @@ Method (docs/analysis.md, "Dose-response"):
   lower bound from the lowest of the averaged effect and every shape with AIC weight >= PLAUSIBLE (the
   upper from the highest), since a bias of the averaging itself (on a concave world power and the hockey
   stick both fall back to the line, and the average leans to the chord) is redone in every resample and
-  so is not in the bootstrap SD. A capped return keeps the pairwise ceiling guard at each tested p.
+  so is not in the bootstrap SD. A capped return keeps the pairwise ceiling guard at each tested p, and
+  where every baseline seed sits at the cap (no seed noise at d = 0 to calibrate the shape's error
+  against) each tested p's bounds are no tighter than its pairwise interval.
 - **Tolerated drop**: the tested d's in increasing order, a fixed sequence (each claim "the effect at d
   is inside the margin", at one-sided level alpha on the harmful side(s)): the tolerated drop is the
   largest d whose claim and every smaller d's claim hold, so the many d cost no extra error;
@@ -53,7 +55,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from analysis.criteria import SCALE_RATIO, CriterionSpec
+from analysis.criteria import SCALE_RATIO, CriterionSpec, judge
 from analysis.model import BASELINE_P, MIN_SEEDS, Harm, Verdict
 from analysis.statistics import ceiling_excess, decide
 
@@ -276,13 +278,15 @@ def _not_decidable(spec: CriterionSpec, alpha: float, why: str) -> DoseResult:
 
 def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha: float,
                   models: Sequence[str] = MODELS, resamples: int = RESAMPLES, seed: int = 0,
-                  guard: bool = True) -> DoseResult:
+                  guard: bool = True, tied_cap_guard: bool = True) -> DoseResult:
     """The dose-response result of one criterion from its per-seed values per p ({p: shape (n_p,)}).
 
     ``alpha``: one-sided level of every bound; ``models``: the candidate set (a subset of MODELS);
     ``resamples``: bootstrap resamples; ``seed``: the bootstrap's generator seed (fixed: reproducible);
     ``guard``: start each bound from the least favourable plausible shape (the rule; False is the rule
-    before it, from the average alone, liberal on concave worlds, kept for the calibration).
+    before it, from the average alone, liberal on concave worlds, kept for the calibration);
+    ``tied_cap_guard``: where every baseline seed sits at a return cap, no bound tighter than the pairwise
+    one at that p (the rule; False is the rule before it, liberal there, kept for the calibration).
     p's with fewer than MIN_SEEDS values are left out; the baseline p = 1 must have them.
     """
     if not 0.0 < alpha < 0.5:
@@ -367,12 +371,22 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
     curve_high = np.where(bad, np.inf, high_from + t * sd)
 
     doses, effect = d[1:], effect0[at_dose[1:]]
-    low, high = curve_low[at_dose[1:]].copy(), curve_high[at_dose[1:]]
+    low, high = curve_low[at_dose[1:]].copy(), curve_high[at_dose[1:]].copy()
     if spec.ceiling is not None:  # the pairwise guard: collapses the seeds at the cap may hide
         c = spec.ceiling
         for i, x in enumerate(xs[1:]):
             below = int(np.sum(x < c.bound - c.tolerance))
             low[i] = min(low[i], effect[i] - c.width * ceiling_excess(below, x.size, alpha))
+        if tied_cap_guard and bool(np.all(xs[0] >= c.bound - c.tolerance)):
+            # Every baseline seed at the cap: the baseline has no seed noise, the bootstrap SD is the
+            # resolution floor alone, and a shape outside the candidates (a concave drop) is fitted with an
+            # error larger than t x that floor, so the bound would claim "inside" past the true tolerated
+            # drop in every study (docs/analysis.md, "Dose-response calibration"). The model then claims
+            # nothing the pairwise comparison at that p would not.
+            for i, x in enumerate(xs[1:]):
+                pairwise = judge(spec, x, xs[0], alpha, plan=False)
+                low[i] = min(low[i], pairwise.ci_low)
+                high[i] = max(high[i], pairwise.ci_high)
     verdicts = tuple(decide(lo, hi, spec.margin, spec.harm) for lo, hi in zip(low, high))
     crossing0 = float(_crossing(effect0[None, :], grid, spec.margin, spec.harm)[0])
     crossings = _crossing(effectb, grid, spec.margin, spec.harm)

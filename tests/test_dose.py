@@ -16,7 +16,7 @@ from analysis.dose import (
     MODELS, DoseError, different_from_lowest, env_dose, fit_criterion, metric_dose, tolerated_drop,
 )
 from analysis.model import Harm, Verdict
-from benchmarks.dose_calibration import P_GRID, SHAPES, baseline_values, rates, true_tolerated
+from benchmarks.dose_calibration import P_GRID, SHAPES, baseline_values, draw_world, rates, true_tolerated
 
 ROOT = Path(__file__).resolve().parents[1]
 ALPHA = 0.05
@@ -251,3 +251,37 @@ def test_the_plausible_shapes_guard_keeps_a_concave_world_within_alpha_where_the
     assert r["past_old"] > bound(alpha, studies), r
     # Positive control: the rule still locates a tolerated drop on these worlds, further than the pairwise walk.
     assert r["tolerated"] > 0.02 and r["tolerated"] > r["pairwise"] + 0.01, r
+
+
+# -- a baseline tied at a return cap ----------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def cartpole() -> dict:
+    if not (ROOT / "results" / "cartpole" / "archive" / "manifest.json").is_file():
+        pytest.skip("no committed CartPole-v1 archive")
+    return baseline_values("cartpole")
+
+
+def test_a_baseline_tied_at_the_cap_claims_nothing_the_pairwise_comparison_would_not(cartpole) -> None:
+    # CartPole-v1's real p = 1 seeds all sit at the 500 cap, so a world drawn from them has no seed noise:
+    # each p's seeds are 500 minus the same effect. On a concave drop (sqrt(d / 0.2) margins, outside the
+    # candidate shapes; truly tolerated d 0.15) with 20 seeds at every p, the bound without the tied-cap
+    # guard claims d = 0.2 inside in every study; with it, at most alpha often, on the same worlds and
+    # bootstrap seeds. Positive control: the lowest p (about 1.6 margins below) is still shown different.
+    spec_, base = cartpole[("eval_return", "final_return")]
+    c = spec_.ceiling
+    assert c is not None and np.all(base >= c.bound - c.tolerance), base
+    truth = true_tolerated(SHAPES["concave"])
+    assert truth == 0.15
+    rng = np.random.default_rng(41)
+    studies, past, past_before, different = 30, 0, 0, 0
+    for i in range(studies):
+        world = draw_world(spec_, base, SHAPES["concave"], rng, 20, 20)
+        rule = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i)
+        before = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i, tied_cap_guard=False)
+        past += rule.tolerated_drop > truth + 1e-9
+        past_before += before.tolerated_drop > truth + 1e-9
+        different += rule.p_different is not None
+    assert past / studies <= bound(ALPHA, studies), (past, studies)
+    assert past_before / studies > 0.8, (past_before, studies)
+    assert different / studies > 0.9, (different, studies)
