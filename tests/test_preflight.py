@@ -529,3 +529,44 @@ def test_a_server_that_refuses_writes_fails_in_one_line(mode_bits_apply: None, m
     assert message.startswith(f"the MLflow server {uri} did not accept a write (HTTP ")
     assert "readonly database" in message or "unable to open database file" in message
     check_tracking_uri(uri)  # writable again
+
+
+def _schema(db: Path) -> tuple[list, list]:
+    with sqlite3.connect(db) as connection:
+        tables = sorted(connection.execute("SELECT type, name, sql FROM sqlite_master WHERE name NOT LIKE 'sqlite_%'"))
+        return tables, connection.execute("SELECT version_num FROM alembic_version").fetchall()
+
+
+def test_a_store_copied_from_the_cached_empty_schema_is_the_store_mlflow_builds(tmp_path: Path, monkeypatch) -> None:
+    """records.store.new_sqlite_store: the copy has MLflow's own schema at its alembic head, a Default
+    experiment of its own and takes writes; a cache folder that cannot be written falls back to MLflow's
+    migrations (same schema); the template is built once and reused."""
+    from mlflow.tracking import MlflowClient
+
+    from records.store import CACHE_ENV, empty_store_template, new_sqlite_store
+
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
+    own = tmp_path / "own.db"
+    MlflowClient(f"sqlite:///{own}").search_experiments()  # MLflow's migrations, no template
+    template = empty_store_template()
+    assert template is not None and template.parent == tmp_path / "cache"
+    built = template.stat().st_mtime_ns
+    copied = tmp_path / "copied.db"
+    new_sqlite_store(copied)
+    assert _schema(copied) == _schema(own)
+    assert empty_store_template() == template and template.stat().st_mtime_ns == built  # reused, not rebuilt
+    with sqlite3.connect(template) as connection:  # the template itself holds no experiment
+        assert connection.execute("SELECT count(*) FROM experiments").fetchone() == (0,)
+    client = MlflowClient(f"sqlite:///{copied}")
+    assert [e.name for e in client.search_experiments()] == ["Default"]
+    run = client.create_run(client.create_experiment("x"))
+    client.log_metric(run.info.run_id, "m", 1.0, step=3)
+    assert [(m.step, m.value) for m in client.get_metric_history(run.info.run_id, "m")] == [(3, 1.0)]
+
+    # The preflight's new store is such a copy; an unwritable cache folder: MLflow's own, the same schema.
+    check_tracking_uri(f"sqlite:///{tmp_path / 'study' / 'mlflow.db'}")
+    assert _schema(tmp_path / "study" / "mlflow.db") == _schema(own)
+    monkeypatch.setenv(CACHE_ENV, "/proc/no-cache-here")
+    assert empty_store_template() is None
+    check_tracking_uri(f"sqlite:///{tmp_path / 'fallback' / 'mlflow.db'}")
+    assert _schema(tmp_path / "fallback" / "mlflow.db") == _schema(own)
