@@ -823,5 +823,18 @@ def _summary(spec: StudySpec, tracking_uri: str, storage: str, seconds: float, e
         print(f"    the experiment: {ui}/#/experiments/{experiment_id}/runs")
 
 
+def exit_now(code: int) -> None:
+    """End the process with ``code`` once the atexit handlers (logging's flush among them) have run and
+    stdout and stderr are flushed, without the interpreter's teardown of every loaded module: with torch,
+    Ray, MLflow and matplotlib loaded that teardown alone is 1-2 s of every study's exit, and nothing of
+    the study is in it (the stages closed their files, MLflow committed its writes, Ray is shut down)."""
+    import atexit
+
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())
