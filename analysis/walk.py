@@ -523,7 +523,9 @@ def _reached_fractions(runs: Mapping[RunKey, SeedRun], looks: int, max_seeds: in
         return tuple((k + 1) / looks for k in range(looks))
     reached = max(len({k.seed for k in runs if k.p == BASELINE_P and k.env_id == e}) for e in {k.env_id for k in runs})
     planned = [max_seeds * (k + 1) / looks for k in range(looks)]
-    return tuple(n / max_seeds for n in planned if n < reached - 1e-9) + (min(reached / max_seeds, 1.0),)
+    # Seeds past the plan's maximum (a study extended, then read with its first plan) are the last look's.
+    last = min(reached, max_seeds)
+    return tuple(n / max_seeds for n in planned if n < last - 1e-9) + (last / max_seeds,)
 
 
 def open_p(env_result: EnvResult) -> tuple[float, ...]:

@@ -161,8 +161,10 @@ def test_the_stage_stops_at_its_budget_and_records_why_on_its_mlflow_run(tmp_pat
 
 
 def test_the_report_says_the_budget_stopped_the_waves(cartpole, tmp_path: Path, monkeypatch) -> None:
-    """The stage run's tag (as the stage sets it) reaches report.md and summary.json; without it (every
-    committed study) neither changes (tests/test_results.py rebuilds them). The figures are not drawn."""
+    """The stage run's tag (as the stage sets it) reaches report.md and summary.json, and the committed
+    studies show theirs as their stage set it: CartPole-v1's extension was stopped by its 90M budget, the
+    four others (never extended) name none (tests/test_results.py rebuilds them). The figures are not
+    drawn."""
     import warnings
 
     from analysis import report as R
@@ -190,8 +192,13 @@ def test_the_report_says_the_budget_stopped_the_waves(cartpole, tmp_path: Path, 
                                             kl_estimate=settings.kl_estimate, max_seeds=settings.max_seeds)
     assert f"- budget: {line} (the threshold stage's budget stopped the waves)" in report.read_text()
     assert json.loads(summary.read_text())["budget_stop"] == line
-    committed = (RESULTS / "cartpole" / "report.md").read_text()
-    assert "- budget:" not in committed and "budget_stop" not in (RESULTS / "cartpole" / "summary.json").read_text()
+    stopped = "wave 8 would take 5.01M env steps; 2.29M left of the 90M budget: no more waves"
+    assert f"- budget: {stopped} (the threshold stage's budget stopped the waves)" in \
+        (RESULTS / "cartpole" / "report.md").read_text()
+    assert json.loads((RESULTS / "cartpole" / "summary.json").read_text())["budget_stop"] == stopped
+    for env in ("acrobot", "lunarlander", "halfcheetah", "hopper"):
+        assert "- budget:" not in (RESULTS / env / "report.md").read_text(), env
+        assert "budget_stop" not in (RESULTS / env / "summary.json").read_text(), env
 
 
 # -- the power plan --------------------------------------------------------------------------------------
@@ -225,19 +232,23 @@ def test_the_power_plan_prices_the_seeds_each_open_p_needs(tmp_path: Path) -> No
 
 def test_the_dry_run_plan_reads_the_committed_results_and_an_archive_the_same(cartpole) -> None:
     """The plan from results/cartpole/archive (re-analysed with the study's settings) is the plan from
-    the summary.json that archive rebuilds, when the settings are the committed study's."""
+    the summary.json that archive rebuilds, when the settings are the committed study's (the file as it is:
+    the committed study was extended to its plan of up to 40 seeds); read with the first plan (up to 20),
+    the seeds past it are the last look's."""
     from study.power_plan import plan_lines, plan_source, reanalysed
 
     spec = load_study(ROOT / "search_spaces" / "cartpole.py")
-    committed = dataclasses.replace(spec, threshold=dataclasses.replace(
-        spec.threshold, seeds=SeedPlan(initial=5, step=5, max=20)))  # as the committed study ran
-    from_summary = plan_source(committed, RESULTS / "cartpole", None)
-    from_archive = reanalysed(cartpole, committed, "the archive")
+    from_summary = plan_source(spec, RESULTS / "cartpole", None)
+    from_archive = reanalysed(cartpole, spec, "the archive")
     assert from_archive.env["verdicts"] == from_summary.env["verdicts"]
-    lines = plan_lines(committed, from_summary)
-    assert lines[1:] == plan_lines(committed, from_archive, from_summary.rate, from_summary.rate_where)[2:]
-    assert "rate: 80,249 env steps/s, measured over the threshold stage of" in lines[1]
-    assert any(line.startswith("  the paper's p = 0.75 alone: 105 seed runs, 52.6M env steps") for line in lines)
+    lines = plan_lines(spec, from_summary)
+    assert lines[1:] == plan_lines(spec, from_archive, from_summary.rate, from_summary.rate_where)[2:]
+    assert "rate: 44,036 env steps/s, measured over the threshold stage of" in lines[1]
+    assert any(line.startswith("  p = 0.75 (15 seeds; 35 at p = 1): eval_return final_return 36 (36)") for line in lines)
+    assert any(line.startswith("  the paper's p = 0.75 alone: 80 seed runs, 40.1M env steps") for line in lines)
+    first = dataclasses.replace(spec, threshold=dataclasses.replace(
+        spec.threshold, seeds=SeedPlan(initial=5, step=5, max=20)))  # the plan the study first ran
+    assert reanalysed(cartpole, first, "the archive").env["seeds"] == from_summary.env["seeds"]
     with pytest.raises(SpecError, match=r"^--plan-from: .* is not allowed: a folder or file with a summary.json"):
         plan_source(spec, ROOT / "search_spaces", None)
 
@@ -257,8 +268,11 @@ def test_the_record_says_what_each_wave_bought(cartpole) -> None:
     stage = next(s for s in manifest["study"]["stages"] if s["stage"] == N.STAGE_THRESHOLD)
     waves = next(s for s in record["stages"] if s["stage"] == N.STAGE_THRESHOLD)["waves"]
     cost = answer_cost(cartpole, stage["waves"], [w["env_steps"] for w in waves])
-    assert [c["env_steps"] for c in cost] == [30_072_000.0, 35_084_000.0, 40_096_000.0, 45_108_000.0]
-    assert [c["seeds"]["1"] for c in cost] == [5, 10, 15, 20] and all(c["seeds"]["0.75"] == 5 for c in cost)
+    # Waves 1-4 as first run (p = 1 and 0.9 up to 20 seeds), 5-7 the extension's (p = 0.75 among them).
+    assert [c["env_steps"] for c in cost] == [30_072_000.0, 35_084_000.0, 40_096_000.0, 45_108_000.0,
+                                              62_650_000.0, 80_192_000.0, 87_710_000.0]
+    assert [c["seeds"]["1"] for c in cost] == [5, 10, 15, 20, 25, 30, 35]
+    assert [c["seeds"]["0.75"] for c in cost] == [5, 5, 5, 5, 10, 15, 15]
     last = cost[-1]
     assert last["seeds"] == summary["seeds"]
     assert last["model_free"] == {"interval": [summary["p_different"], summary["p_star"]],
@@ -268,7 +282,7 @@ def test_the_record_says_what_each_wave_bought(cartpole) -> None:
     assert last["decided_at_0.75"]["pairwise"] == [sum(v in ("equivalent", "different") for v in at), len(at)]
     assert cost[0]["decided_at_0.75"]["pairwise"][0] < last["decided_at_0.75"]["pairwise"][0]
     table = cost_lines(cost)
-    assert table[0] == "## What the env steps bought" and len([ln for ln in table if ln.startswith("| ")]) == 5
+    assert table[0] == "## What the env steps bought" and len([ln for ln in table if ln.startswith("| ")]) == 1 + 7  # the header and a row per wave
 
 
 def test_plan_from_needs_the_dry_run(tmp_path: Path, capsys) -> None:

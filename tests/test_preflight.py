@@ -532,8 +532,13 @@ def test_a_server_that_refuses_writes_fails_in_one_line(mode_bits_apply: None, m
 
 
 def _schema(db: Path) -> tuple[list, list]:
+    """Every table and index with its definition's lines as a set (MLflow's own migrations write a
+    table's constraints in an order that varies from run to run, Python's string hashing being
+    randomised), and the alembic head."""
     with sqlite3.connect(db) as connection:
-        tables = sorted(connection.execute("SELECT type, name, sql FROM sqlite_master WHERE name NOT LIKE 'sqlite_%'"))
+        rows = connection.execute("SELECT type, name, sql FROM sqlite_master WHERE name NOT LIKE 'sqlite_%'")
+        tables = sorted((kind, name, frozenset(line.strip().rstrip(",") for line in (sql or "").splitlines()))
+                        for kind, name, sql in rows)
         return tables, connection.execute("SELECT version_num FROM alembic_version").fetchall()
 
 

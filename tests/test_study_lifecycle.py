@@ -346,5 +346,5 @@ def test_the_dry_runs_power_plan_reads_the_studys_own_runs(life: Life, tmp_path:
     assert any(line.startswith("  p = 0.75 (2 seeds; 2 at p = 1): ") for line in lines)
     missing = tmp_path / "none.db"
     committed = plan_source(spec, None, f"sqlite:///{missing}")
-    assert committed.where.startswith("the committed study ") and committed.env["seeds"]["1"] == 20
+    assert committed.where.startswith("the committed study ") and committed.env["seeds"]["1"] == 35
     assert not missing.exists()
