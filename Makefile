@@ -11,10 +11,12 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch first and exactly: this version resolves to the CPU build here; a looser request may pull CUDA.
-	# --no-compile: pip would byte-compile all ~21k installed modules (about a minute of CPU on the 2-core
-	# machine); Python compiles the few thousand a study imports on their first import instead, once.
-	$(PY) -m pip install --quiet --no-compile torch==2.13.0
-	$(PY) -m pip install --quiet --no-compile -c constraints.txt -e '.[test]'
+	# pip byte-compiles what it installs (about a minute of CPU here). Without it, where the environment sets
+	# PYTHONDONTWRITEBYTECODE=1 (this machine does), no .pyc is ever written and every process compiles
+	# torch, Ray, MLflow and scipy from source again: 13.2 s instead of 6.1 s to import them, and the
+	# suite's CPU time twice as much (a clean clone's make test: 22.7 min against 12.8 min).
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
 install: $(STAMP)
