@@ -106,7 +106,7 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
     path = write_study(tmp_path, "worker")
     db = tmp_path / "mlflow.db"
     proc = start(path, tmp_path)
-    wait_for(proc, db, "worker", 4 * 5 * 1400)  # each seed about 5 of its 15 updates in
+    wait_for(proc, db, "worker", 4 * 2 * 1400)  # each seed about 2 of its 15 updates in: mid-run, however fast
     pids = worker_pids(proc.pid)  # start_new_session: the driver leads its own session
     assert pids, "no trial worker found"
     for pid in pids:
