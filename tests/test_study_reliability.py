@@ -1,6 +1,7 @@
 """Nothing lost, nothing mixed up, with real processes: a killed driver, a killed trial worker, bad input
 refused before Ray, a diverging trial (an edited study refused: tests/test_study_lifecycle.py). Real Ray
-(two CPUs), a real sqlite MLflow store in tmp_path."""
+(two CPUs), a real sqlite MLflow store in tmp_path. The interrupted studies run a CartPole that holds
+still at a gate (tests/gated_env.py), so each kill lands where the test chose, on any machine."""
 
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from records import names as N
+from tests import gated_env
+from tests.gated_env import ENV_ID, GATE_VARIABLE, clear_blocked
 from tests.study_helpers import new_store, assert_complete_study, run_study, study_command, study_env, study_runs
 
 BUDGET = 21_000  # 15 CartPole updates per seed
@@ -22,7 +25,8 @@ BUDGET = 21_000  # 15 CartPole updates per seed
 STUDY = """
 STUDY = {{
     "name": "{name}",
-    "env_id": "CartPole-v1",
+    "env_id": "{env_id}",
+    "preset": None,
     "base": {{"eval_interval": 7_000, "eval_episodes": 2}},
     "seeds_per_trial": 2,
     "report_every_steps": 0,
@@ -33,32 +37,31 @@ STUDY = {{
 
 def write_study(tmp_path: Path, name: str, grid: str = "[1.0, 0.75]", budget: int = BUDGET) -> Path:
     path = tmp_path / f"{name}_space.py"
-    path.write_text(textwrap.dedent(STUDY.format(name=name, grid=grid, budget=budget)))
+    path.write_text(textwrap.dedent(STUDY.format(name=name, env_id=ENV_ID, grid=grid, budget=budget)))
     # Create the store's tables first: two processes migrating one new sqlite file at once collide.
     new_store(tmp_path / "mlflow.db")
     return path
 
 
-def logged_steps(db: Path, experiment: str) -> int:
-    """Env steps logged so far over all seed runs (0 while nothing is there)."""
-    client = MlflowClient(f"sqlite:///{db}")
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
-        return 0
-    return sum(int(r.data.metrics.get("env_steps", 0)) for r in client.search_runs([exp.experiment_id])
-               if r.data.tags.get(N.TAG_ROLE) == N.ROLE_TRIAL)
+UPDATE = 1400  # env steps per seed per update
+TRIALS = 2  # p = 1 and p = 0.75, two seeds each, side by side on the two CPUs
 
 
-def start(path: Path, cwd: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen(study_command(str(path), *args), cwd=cwd, env=study_env(), stdout=subprocess.PIPE,
+def start(path: Path, cwd: Path, *args: str, gate: Path | None = None) -> subprocess.Popen:
+    env = study_env() | ({GATE_VARIABLE: str(gate)} if gate else {})
+    return subprocess.Popen(study_command(str(path), *args), cwd=cwd, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
-def wait_for(proc: subprocess.Popen, db: Path, experiment: str, steps: int, timeout: float = 300) -> None:
-    deadline = time.monotonic() + timeout
-    while logged_steps(db, experiment) < steps and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.5)
-    assert proc.poll() is None, "the study ended before it could be interrupted"
+def shut_gate(tmp_path: Path, updates: int) -> Path:
+    """A gate that lets each trial worker take ``updates`` updates of its two seeds (a few steps more
+    where an evaluation falls in them) before it waits."""
+    return gated_env.shut_gate(tmp_path, updates * 2 * UPDATE)
+
+
+def wait_blocked(proc: subprocess.Popen, gate: Path) -> list[int]:
+    """Wait until both trial workers wait at the gate; returns their pids."""
+    return gated_env.wait_blocked(proc, gate, TRIALS)
 
 
 def kill_driver(proc: subprocess.Popen) -> None:
@@ -76,13 +79,15 @@ def assert_complete(tmp_path: Path, experiment: str, seed_runs: int) -> None:
 
 def test_driver_killed_twice_then_resumed_gives_complete_histories(tmp_path: Path) -> None:
     path = write_study(tmp_path, "killed")
-    db = tmp_path / "mlflow.db"
-    proc = start(path, tmp_path)
-    wait_for(proc, db, "killed", 4 * 1400)  # early: a few updates logged
+    gate = shut_gate(tmp_path, 3)
+    proc = start(path, tmp_path, gate=gate)
+    wait_blocked(proc, gate)  # early: each trial 3 of its 15 updates in, the last rows still in MLflow's buffer
     kill_driver(proc)
-    proc = start(path, tmp_path, "--resume")
-    wait_for(proc, db, "killed", logged_steps(db, "killed") + 12 * 1400)  # later, mid-way
+    clear_blocked(gate)
+    proc = start(path, tmp_path, "--resume", gate=gate)
+    wait_blocked(proc, gate)  # mid-way: 3 updates past each trial's last checkpoint
     kill_driver(proc)
+    gate.unlink()
     result = run_study(str(path), "--resume", cwd=tmp_path)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert_complete(tmp_path, "killed", seed_runs=4)
@@ -104,13 +109,13 @@ def worker_pids(session: int, timeout: float = 10.0) -> list[int]:
 
 def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) -> None:
     path = write_study(tmp_path, "worker")
-    db = tmp_path / "mlflow.db"
-    proc = start(path, tmp_path)
-    wait_for(proc, db, "worker", 4 * 2 * 1400)  # each seed about 2 of its 15 updates in: mid-run, however fast
-    pids = worker_pids(proc.pid)  # start_new_session: the driver leads its own session
-    assert pids, "no trial worker found"
+    gate = shut_gate(tmp_path, 3)
+    proc = start(path, tmp_path, gate=gate)
+    pids = wait_blocked(proc, gate)  # each trial 3 of its 15 updates in
+    assert set(pids) <= set(worker_pids(proc.pid)), (pids, worker_pids(proc.pid))  # Ray's trial workers
     for pid in pids:
         os.kill(pid, signal.SIGKILL)
+    gate.unlink()  # the retried trials run to the end
     out, err = proc.communicate(timeout=400)
     assert proc.returncode == 0, out[-3000:] + err[-3000:]
     assert "lost its process; retrying from its last checkpoint" in out
@@ -121,25 +126,18 @@ def test_a_killed_trial_worker_is_retried_from_its_checkpoint(tmp_path: Path) ->
     # and repeats every row the checkpoint held; a restart would begin again at 1400 env steps, one row.
     files = sorted(tmp_path.glob("ray_results/worker/threshold-*/*/result.json"))
     assert len(files) == 2  # the two trials of two seeds
-    restored = 0
-    for file in files:
+    for file in files:  # both workers were killed inside a step, so both trials were retried
         results = [json.loads(line) for line in file.read_text().splitlines()]
         retries = [i for i, r in enumerate(results) if i > 0 and r["iterations_since_restore"] == 1]
-        assert len(retries) <= 1, (file, retries)
-        if not retries:  # a trial whose worker was between tasks when the others were killed ran straight on
-            assert [r["env_steps"] for r in results] == list(range(1400, BUDGET + 1, 1400)), file
-            continue
-        restored += 1
+        assert len(retries) == 1, (file, retries)
         killed, first = results[retries[0] - 1], results[retries[0]]
-        # Past the first update (a restart begins at 1400); not bounded by the last row in result.json before
-        # the kill: the worker may have checkpointed further than the driver's file shows (seen: 2800 in
-        # the file, the restore at 19600 of 21000), or the checkpoint may be a row behind it.
-        assert first["env_steps"] > 1400, (file, killed["env_steps"], first["env_steps"])
-        steps = list(range(1400, int(first["env_steps"]) + 1, 1400))
+        # Past the first update (a restart begins at 1400), and from a checkpoint of at most the 3 updates
+        # the gate let through (it stopped each worker inside its 4th).
+        assert UPDATE < first["env_steps"] <= 4 * UPDATE, (file, killed["env_steps"], first["env_steps"])
+        steps = list(range(UPDATE, int(first["env_steps"]) + 1, UPDATE))
         assert {seed: [row["env_steps"] for row in rows] for seed, rows in first["history"].items()} == \
             {"0": steps, "1": steps}
-        assert [r["env_steps"] for r in results[retries[0]:]] == list(range(int(first["env_steps"]), BUDGET + 1, 1400))
-    assert restored >= 1, "no trial was restored from a checkpoint"
+        assert [r["env_steps"] for r in results[retries[0]:]] == list(range(int(first["env_steps"]), BUDGET + 1, UPDATE))
 
 
 def closed_port() -> int:
@@ -159,7 +157,7 @@ def test_fast_clear_failures_before_ray(tmp_path: Path) -> None:
 
     path = write_study(tmp_path, "checks", budget=2800)
     typo = tmp_path / "typo_space.py"
-    typo.write_text(path.read_text().replace('"CartPole-v1"', '"CartPoel-v1", "preset": None'))
+    typo.write_text(path.read_text().replace(f'"{ENV_ID}"', '"CartPoel-v1"'))
     port, db = closed_port(), f"mlflow-{os.getpid()}.db"
     cases = [
         ((str(path), "--tracking-uri", f"http://127.0.0.1:{port}"),

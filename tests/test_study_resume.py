@@ -1,4 +1,5 @@
-"""An interrupted study continues with --resume: no trial or metric point lost, none duplicated."""
+"""An interrupted study continues with --resume: no trial or metric point lost, none duplicated. The study
+runs a CartPole that holds still at a gate (tests/gated_env.py), so Ctrl-C lands mid-way on any machine."""
 
 import signal
 import subprocess
@@ -9,6 +10,7 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from records import names as N
+from tests.gated_env import ENV_ID, GATE_VARIABLE, shut_gate, wait_blocked
 from tests.study_helpers import new_store, assert_complete_study, run_study, study_command, study_env, study_runs
 
 BUDGET = 28_000  # 20 CartPole rollouts per trial: long enough to interrupt after the first few
@@ -16,7 +18,8 @@ BUDGET = 28_000  # 20 CartPole rollouts per trial: long enough to interrupt afte
 STUDY = f"""
 STUDY = {{
     "name": "resume",
-    "env_id": "CartPole-v1",
+    "env_id": "{ENV_ID}",
+    "preset": None,
     "base": {{"eval_interval": 14_000}},
     "threshold": {{"p_grid": [1.0, 0.75], "seeds": [0], "budget_steps": {BUDGET}}},
 }}
@@ -40,13 +43,13 @@ def test_interrupt_then_resume(tmp_path: Path) -> None:
     path.write_text(textwrap.dedent(STUDY))
     # Create the store's tables first: two processes migrating one new sqlite file at once collide.
     new_store(tmp_path / "mlflow.db")
-    proc = subprocess.Popen(study_command(str(path)), cwd=tmp_path, env=study_env(),
+    gate = shut_gate(tmp_path, 4 * 1400)  # each trial (one seed) 4 of its 20 updates in
+    proc = subprocess.Popen(study_command(str(path)), cwd=tmp_path, env=study_env() | {GATE_VARIABLE: str(gate)},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 400
-    while logged_steps(tmp_path / "mlflow.db") < 5600 and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    assert proc.poll() is None, "the study ended before it could be interrupted"
+    wait_blocked(proc, gate, 2)
     proc.send_signal(signal.SIGINT)
+    time.sleep(1)
+    gate.unlink()  # the workers may finish the step they were in; the study stops all the same
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, out[-2000:] + err[-2000:]
     assert "--resume" in err
