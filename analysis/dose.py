@@ -175,10 +175,11 @@ def _wls(y: np.ndarray, w: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.nd
     """
     y3, w3, h3 = y[:, None, :], w[:, None, :], h[None, :, :]
     s0 = w3.sum(-1)
-    s1 = (w3 * h3).sum(-1)
-    s2 = (w3 * h3 * h3).sum(-1)
+    wh = w3 * h3  # (B, K, G), shared by three sums: the products are evaluated as before, left to right
+    s1 = wh.sum(-1)
+    s2 = (wh * h3).sum(-1)
     t0 = (w3 * y3).sum(-1)
-    t1 = (w3 * h3 * y3).sum(-1)
+    t1 = (wh * y3).sum(-1)
     det = s0 * s2 - s1 * s1
     with np.errstate(divide="ignore", invalid="ignore"):
         b = np.where(det > 1e-300 * np.maximum(s0 * s2, 1e-300), (s0 * t1 - s1 * t0) / det, 0.0)

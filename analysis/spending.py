@@ -16,6 +16,7 @@ docs/analysis.md ("Spending over looks") has the calibration.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -63,9 +64,23 @@ def _check(fractions: Sequence[float], alpha: float) -> np.ndarray:
 
 _GRID = 2001
 """Points of the numerical integration over the not-yet-crossed sum (accuracy about 1e-7 in a level)."""
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
+
+
+def _norm_pdf(z: np.ndarray) -> np.ndarray:
+    """``scipy.stats.norm.pdf(z)`` to the bit (scipy's own formula), without its argument checks and
+    support masks, which cost more than the formula on the 2001 x 2001 kernel of every look."""
+    return np.exp(-z ** 2 / 2.0) / _SQRT_2PI
 
 
 def obf_boundaries(fractions: Sequence[float], alpha: float, spending: str = "obf") -> tuple[float, ...]:
+    """The one-sided z boundaries c_1 .. c_K (see :func:`_boundaries`), remembered per fractions, alpha and
+    spending: an analysis asks for the same looks once per criterion and p, a record once per wave."""
+    return _boundaries(tuple(float(f) for f in fractions), float(alpha), spending)
+
+
+@functools.lru_cache(maxsize=256)
+def _boundaries(fractions: tuple[float, ...], alpha: float, spending: str) -> tuple[float, ...]:
     """The one-sided z boundaries c_1 .. c_K of Lan-DeMets O'Brien-Fleming spending at ``fractions``.
 
     By the recursive integration of Armitage, McPherson and Rowe (1969): on the score scale
@@ -95,9 +110,9 @@ def obf_boundaries(fractions: Sequence[float], alpha: float, spending: str = "ob
             new_weights = np.full(_GRID, new_grid[1] - new_grid[0])
             new_weights[[0, -1]] /= 2.0
             if k == 0:
-                density = stats.norm.pdf(new_grid / math.sqrt(t[0])) / math.sqrt(t[0])
+                density = _norm_pdf(new_grid / math.sqrt(t[0])) / math.sqrt(t[0])
             else:
-                kernel = stats.norm.pdf((new_grid[:, None] - grid[None, :]) / sd) / sd
+                kernel = _norm_pdf((new_grid[:, None] - grid[None, :]) / sd) / sd
                 density = kernel @ (weights * density)
             grid, weights = new_grid, new_weights
     return tuple(bounds)

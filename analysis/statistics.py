@@ -22,9 +22,42 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
-from scipy import stats
+from scipy import special, stats
 
 from analysis.model import MIN_SEEDS, POWER, SEEDS_CAP, Harm, SeedsNeeded, Verdict
+
+try:  # the ufunc behind scipy.stats.nct.sf (private name; the public path below when it moves)
+    from scipy.special._ufuncs import _nct_sf
+except ImportError:  # pragma: no cover - another scipy
+    _nct_sf = None
+
+
+# -- scalar t quantiles and tails ---------------------------------------------------------------------
+# scipy.stats' distribution methods check and broadcast their arguments on every call (about 100 us); the
+# power search and the walk call them tens of thousands of times per analysis, where that was a quarter
+# of a committed study's record build. On the domain below these call the ufuncs the methods end in, so
+# every value is the same to the bit (tests/test_analysis_units.py); elsewhere they are the methods.
+
+def t_ppf(q: float, df: float) -> float:
+    """``scipy.stats.t.ppf(q, df)`` for a scalar."""
+    if 0.0 < q < 1.0 and 0.0 < df < math.inf:
+        return float(special.stdtrit(df, q))
+    return float(stats.t.ppf(q, df))
+
+
+def t_sf(x: float, df: float) -> float:
+    """``scipy.stats.t.sf(x, df)`` for a scalar."""
+    if math.isfinite(x) and 0.0 < df < math.inf:
+        return float(special.stdtr(df, -x))
+    return float(stats.t.sf(x, df))
+
+
+def nct_sf(x: float, df: float, nc: float) -> float:
+    """``scipy.stats.nct.sf(x, df, nc)`` for a scalar."""
+    if _nct_sf is not None and math.isfinite(x) and 0.0 < df < math.inf and math.isfinite(nc):
+        value = float(_nct_sf(x, df, nc))
+        return 0.0 if value < 0.0 else 1.0 if value > 1.0 else value
+    return float(stats.nct.sf(x, df, nc))
 
 
 class Interval(NamedTuple):
@@ -93,7 +126,7 @@ def difference_interval(x_p: np.ndarray, x_1: np.ndarray, level: float, sd_floor
     df = degrees_of_freedom(a, b, x_p.size, x_1.size)
     if se == 0.0:
         return Interval(d, d, d, 0.0, math.inf)
-    half = float(stats.t.ppf(0.5 + level / 2.0, df)) * se
+    half = t_ppf(0.5 + level / 2.0, df) * se
     return Interval(d, d - half, d + half, se, df)
 
 
@@ -113,7 +146,7 @@ def ratio_interval(x_p: np.ndarray, x_1: np.ndarray, level: float, sd_floor: flo
     df = degrees_of_freedom(v_p, v_1, x_p.size, x_1.size)
     estimate = math.log(m_p / m_1) if m_p > 0 and m_1 > 0 else math.nan
     se = math.sqrt(v_p / m_p ** 2 + v_1 / m_1 ** 2) if m_p > 0 and m_1 > 0 else math.nan
-    t = float(stats.t.ppf(0.5 + level / 2.0, df)) if math.isfinite(df) else 0.0
+    t = t_ppf(0.5 + level / 2.0, df) if math.isfinite(df) else 0.0
     a = m_1 * m_1 - t * t * v_1
     if m_1 <= 0 or a <= 0:
         return Interval(estimate, -math.inf, math.inf, se, df)
@@ -176,7 +209,7 @@ def p_value_different(estimate: float, se: float, df: float, margin: float, harm
     def beyond(t_stat: float) -> float:  # P(T >= t_stat)
         if se == 0.0:
             return 0.0 if t_stat > 0 else 1.0
-        return float(stats.t.sf(t_stat / se, df))
+        return t_sf(t_stat / se, df)
 
     if harm is Harm.DECREASE:
         return beyond(-margin - estimate)
@@ -202,7 +235,7 @@ def holm(p_values: Sequence[float], alpha: float) -> list[bool]:
 
 def _one_sided_power(shift: float, se: float, df: float, t_crit: float) -> float:
     """P(estimate / se crosses t_crit) for a t test whose true standardized shift is shift / se."""
-    return float(stats.nct.sf(t_crit, df, shift / se))
+    return nct_sf(t_crit, df, shift / se)
 
 
 def criterion_power(
@@ -222,7 +255,7 @@ def criterion_power(
         return math.nan
     se = math.sqrt(var / n)
     df = var * var * (n - 1) / (sd_p ** 4 + sd_1 ** 4)
-    t_crit = float(stats.t.ppf(1.0 - alpha, df))
+    t_crit = t_ppf(1.0 - alpha, df)
     if harm is Harm.DECREASE:
         return _one_sided_power(delta + margin if delta > -margin else -margin - delta, se, df, t_crit)
     if harm is Harm.INCREASE:
@@ -290,5 +323,5 @@ def mean_ci(values: Sequence[float], level: float) -> tuple[float, float, float]
     mean = float(np.mean(x))
     if x.size < 2:
         return mean, math.nan, math.nan
-    half = float(stats.t.ppf(0.5 + level / 2, x.size - 1)) * float(np.std(x, ddof=1)) / math.sqrt(x.size)
+    half = t_ppf(0.5 + level / 2, x.size - 1) * float(np.std(x, ddof=1)) / math.sqrt(x.size)
     return mean, mean - half, mean + half

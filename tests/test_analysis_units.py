@@ -549,3 +549,27 @@ def test_mechanism_ratios_to_the_rollout_by_hand() -> None:
     assert (s.mean, s.low, s.high) == pytest.approx((190 / 3, 190 / 3 - half, 190 / 3 + half), rel=1e-6)
     assert mech.at_baseline[GRAD_DESIGN_EFFECT].mean == pytest.approx(11 / 3)
 
+
+
+def test_the_fast_t_functions_give_scipys_values_to_the_bit() -> None:
+    """analysis.statistics' scalar t_ppf, t_sf and nct_sf skip scipy.stats' argument checks: on a seeded
+    sweep (df from 0.5 to 10^4, both tails, non-central shifts of either sign) and at the edges that take
+    the checked path (q at 0 or 1, infinite x or df, df <= 0, a NaN shift) they equal scipy.stats exactly."""
+    import random
+
+    from analysis.statistics import nct_sf, t_ppf, t_sf
+
+    rng = random.Random(7)
+    for _ in range(3000):
+        df = 10 ** rng.uniform(-0.3, 4)
+        x, nc, q = rng.uniform(-12, 12), rng.uniform(-15, 15), rng.uniform(1e-9, 1 - 1e-9)
+        assert t_ppf(q, df) == float(stats.t.ppf(q, df)), (q, df)
+        assert t_sf(x, df) == float(stats.t.sf(x, df)), (x, df)
+        assert nct_sf(x, df, nc) == float(stats.nct.sf(x, df, nc)), (x, df, nc)
+    same = lambda a, b: a == b or (math.isnan(a) and math.isnan(b))  # noqa: E731
+    for q, df in ((0.0, 5.0), (1.0, 5.0), (0.5, math.inf), (0.9, -1.0), (0.9, 0.0)):
+        assert same(t_ppf(q, df), float(stats.t.ppf(q, df))), (q, df)
+    for x, df, nc in ((math.inf, 5.0, 1.0), (-math.inf, 5.0, 1.0), (1.0, math.inf, 0.5), (1.0, 0.0, 0.5),
+                      (1.0, 5.0, math.nan)):
+        assert same(t_sf(x, df), float(stats.t.sf(x, df))), (x, df)
+        assert same(nct_sf(x, df, nc), float(stats.nct.sf(x, df, nc))), (x, df, nc)
