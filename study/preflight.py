@@ -454,10 +454,9 @@ def check_env_id(env_id: str) -> None:
 def check_env(env_id: str, env_kwargs: dict[str, Any] | None = None, env_module: str | None = None) -> None:
     """Raise PreflightError unless ``env_id`` (after importing ``env_module``) is registered, gymnasium makes
     it with ``env_kwargs``, and its observation and action spaces are ones the learners support
-    (``trainables.ppo.trainer.SUPPORTED_SPACES``): one environment is made and closed here, before Ray
+    (``trainables.envs.SUPPORTED_SPACES``): one environment is made and closed here, before Ray
     starts, so that a bad environment is one line in seconds instead of a failure in every trial."""
-    from trainables.envs import make_env
-    from trainables.ppo.trainer import SUPPORTED_SPACES, space_problem
+    from trainables.envs import SUPPORTED_SPACES, make_env, space_problem
 
     if env_module:
         import_env_module(env_module, "env_module")

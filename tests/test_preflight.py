@@ -575,3 +575,23 @@ def test_a_store_copied_from_the_cached_empty_schema_is_the_store_mlflow_builds(
     assert empty_store_template() is None
     check_tracking_uri(f"sqlite:///{tmp_path / 'fallback' / 'mlflow.db'}")
     assert _schema(tmp_path / "fallback" / "mlflow.db") == _schema(own)
+
+
+def test_the_driver_checks_an_env_and_holds_the_trainable_without_importing_torch() -> None:
+    """A study's driver never trains: the preflight's environment check and the Tune trainable class it hands
+    to Ray leave torch to the trial workers (about 2 CPU-seconds and 300 MiB saved at every study start).
+    In a fresh interpreter, since this one has torch already; the same modules then build a trainer."""
+    code = textwrap.dedent("""
+        import sys
+        import study.run, study.stages.tune, study.stages.threshold
+        from study.preflight import check_env
+        from trainables.tune_trainable import PPOTrainable
+        check_env("CartPole-v1")
+        check_env("Hopper-v5")
+        assert "torch" not in sys.modules, sorted(m for m in sys.modules if m.startswith("torch"))[:5]
+        from trainables.ppo.trainer import PPOTrainer, space_problem
+        assert "torch" in sys.modules
+    """)
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert result.returncode == 0, result.stderr[-2000:]

@@ -29,6 +29,7 @@ from types import ModuleType
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 
 @functools.lru_cache(maxsize=None)
@@ -139,3 +140,29 @@ def return_cap(env_id: str, env_kwargs: Mapping[str, Any] | None = None, env_mod
         return ReturnCap(None, None, f"{env_id} has no time limit (max_episode_steps)")
     return ReturnCap(steps * low, steps * high,
                      f"inferred: time limit {steps} steps x reward per step in [{low:.6g}, {high:.6g}]")
+
+
+# -- spaces the learners support (here, not in the trainer: the study's preflight checks them without torch)
+
+SUPPORTED_SPACES = ("observations: a flat Box, shape (n,); actions: Discrete(n) starting at 0, or a flat Box, "
+                    "shape (n,), with finite bounds")
+"""The spaces the learners handle (both read obs_space.shape[0], and squash a Box action into its bounds)."""
+
+
+def space_problem(obs_space: gym.Space, act_space: gym.Space) -> str | None:
+    """What the learners cannot handle in these spaces (None: both supported; see SUPPORTED_SPACES)."""
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        kind = ("an image or other multi-dimensional Box" if isinstance(obs_space, gym.spaces.Box)
+                else f"a {type(obs_space).__name__} space")
+        return f"observation space {obs_space} is {kind}"
+    if isinstance(act_space, gym.spaces.Discrete):
+        if int(act_space.start) != 0:
+            return f"action space {act_space} starts at {int(act_space.start)}, not 0"
+    elif isinstance(act_space, gym.spaces.Box):
+        if len(act_space.shape) != 1:
+            return f"action space {act_space} is a multi-dimensional Box"
+        if not (np.all(np.isfinite(act_space.low)) and np.all(np.isfinite(act_space.high))):
+            return f"action space {act_space} has infinite bounds"
+    else:
+        return f"action space {act_space} is a {type(act_space).__name__} space"
+    return None

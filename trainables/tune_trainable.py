@@ -40,13 +40,11 @@ import resource
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
 from ray import tune
 from threadpoolctl import threadpool_limits
 
-from trainables.ppo.learner import Learner, make_learner
 from trainables.ppo.metrics import ENV_STEPS
 from trainables.trial_config import (DIVERGENCE, HISTORY, HISTORY_FILE, SCORE, STATE_FILE, split_params,
                                      trial_configs, updates_per_report)
@@ -62,6 +60,14 @@ def peak_rss_mib() -> float:
     except OSError:
         pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+if TYPE_CHECKING:
+    from trainables.ppo.learner import Learner
+
+# torch and the learners are imported where a trial first needs them (in the Ray worker), not with this
+# module: the study's driver imports it to hand the class to Tune and never trains, and torch's import
+# costs it about 2 CPU-seconds and 300 MiB at every study start.
 
 
 class PPOTrainable(tune.Trainable):
@@ -91,6 +97,10 @@ class PPOTrainable(tune.Trainable):
         # leave a reserved one idle: torch's and the process-wide BLAS limit (kept for the worker's life)
         # for the torch learner, and the seed-batched learner's own limit, which it sets around every
         # iteration (make_learner's threads).
+        import torch
+
+        from trainables.ppo.learner import make_learner
+
         torch.set_num_threads(cpus)
         threadpool_limits(limits=cpus, user_api="blas")
         self.learner: Learner = make_learner(self.configs, threads=cpus, env_factory=self.settings.env_factory())
@@ -127,11 +137,15 @@ class PPOTrainable(tune.Trainable):
         return self.settings.stop_on_divergence and any(d is not None for d in self.learner.divergence)
 
     def save_checkpoint(self, checkpoint_dir: str) -> None:
+        import torch
+
         torch.save(self.learner.state_dict(), Path(checkpoint_dir) / STATE_FILE)
         with open(Path(checkpoint_dir) / HISTORY_FILE, "wb") as handle:
             pickle.dump(self.rows, handle)
 
     def load_checkpoint(self, checkpoint: str | dict | None) -> None:
+        import torch
+
         state = torch.load(Path(str(checkpoint)) / STATE_FILE, weights_only=False)
         self.learner.load_state_dict(state)
         with open(Path(str(checkpoint)) / HISTORY_FILE, "rb") as handle:

@@ -31,6 +31,7 @@ from trainables.ppo.diagnostics import (block_bounds, factored_dots, gradient_no
 from trainables.ppo.gae import compute_gae, normalize
 from trainables.ppo.networks import NumpyActor, make_networks
 from trainables.ppo.normalize import ObservationNormalizer, RewardScaler
+from trainables.envs import SUPPORTED_SPACES, space_problem  # noqa: F401 - re-exported
 
 EVAL_SEED_OFFSET = 1_000_000
 """Evaluation episode k of a run with seed s is reset with seed EVAL_SEED_OFFSET + 1000 * s + k, so every
@@ -91,30 +92,6 @@ def make_env(env_id: str) -> gym.Env:
         return gym.make(env_id)
     except gym.error.Error as exc:
         raise ValueError(f"cannot make environment '{env_id}': {exc}") from exc
-
-
-SUPPORTED_SPACES = ("observations: a flat Box, shape (n,); actions: Discrete(n) starting at 0, or a flat Box, "
-                    "shape (n,), with finite bounds")
-"""The spaces the learners handle (both read obs_space.shape[0], and squash a Box action into its bounds)."""
-
-
-def space_problem(obs_space: gym.Space, act_space: gym.Space) -> str | None:
-    """What the learners cannot handle in these spaces (None: both supported; see SUPPORTED_SPACES)."""
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        kind = ("an image or other multi-dimensional Box" if isinstance(obs_space, gym.spaces.Box)
-                else f"a {type(obs_space).__name__} space")
-        return f"observation space {obs_space} is {kind}"
-    if isinstance(act_space, gym.spaces.Discrete):
-        if int(act_space.start) != 0:
-            return f"action space {act_space} starts at {int(act_space.start)}, not 0"
-    elif isinstance(act_space, gym.spaces.Box):
-        if len(act_space.shape) != 1:
-            return f"action space {act_space} is a multi-dimensional Box"
-        if not (np.all(np.isfinite(act_space.low)) and np.all(np.isfinite(act_space.high))):
-            return f"action space {act_space} has infinite bounds"
-    else:
-        return f"action space {act_space} is a {type(act_space).__name__} space"
-    return None
 
 
 def check_spaces(env_id: str, envs: list[gym.Env]) -> None:
