@@ -26,7 +26,7 @@ an import exports to an archive that imports again like the first.
 
 ``study.report --archive DIR`` reports from an archive's tables directly (:class:`ArchiveRunSource`, no
 store: a whole study's archive in seconds). An import into a SQL store writes each run's rows as bulk
-inserts in one transaction (:func:`_write_run_data`): the Hopper-v5 archive's 1.06 M points took 81 s on
+inserts in one transaction (:func:`write_run_data`): the Hopper-v5 archive's 1.06 M points took 81 s on
 the loaded 2-core machine, 682 s with ``log_batch`` (docs/mlflow.md).
 """
 
@@ -502,18 +502,28 @@ _MAX_FLOAT = 1.7976931348623157e308
 def _write_run_data(client: Any, run_id: str, params: Sequence[Mapping[str, str]], points: Mapping[str, Any],
                     span: tuple[int, int]) -> None:
     """A freshly created run's params, its metric points (rows span[0]:span[1] of ``points``) and last the
-    tag that marks its import complete.
+    tag that marks its import complete (:func:`write_run_data`)."""
+    start, stop = span
+    write_run_data(client, run_id, params, points["key"][start:stop],
+                   *(points[c][start:stop] for c in ("value", "timestamp", "step")), tags={TAG_COMPLETE: "true"})
+
+
+def write_run_data(client: Any, run_id: str, params: Sequence[Mapping[str, str]], keys: Sequence[str],
+                   values: Any, stamps: Any, steps: Any, tags: Mapping[str, str] | None = None) -> None:
+    """An active run's params, metric points (parallel sequences of keys, values, timestamps in ms and
+    steps) and last ``tags``: what ``log_batch`` and ``set_tag`` would write, for a run's whole history at
+    once (the archive import; tests that build a store of synthetic runs).
 
     On a SQL store all of it goes in one transaction as bulk inserts (the metric history, each key's
-    latest point, the params, the tag): what ``log_batch`` and ``set_tag`` write, without building an
-    entity, a validation and an ORM object per point (the archive's keys, types and limits were checked
-    before anything was written). Same rules as MLflow's store: NaN stored as 0 with ``is_nan``, +-inf as
-    +-max float, a point equal to an earlier one of the run (key, timestamp, step, value) written once,
-    the latest point of a key the largest (step, timestamp, value), the first of equals. Other stores get
-    ``log_batch`` (batches of 100 params and 1000 points, MLflow's limits) and ``set_tag``."""
-    start, stop = span
-    keys = points["key"][start:stop]
-    values, stamps, steps = (points[c][start:stop] for c in ("value", "timestamp", "step"))
+    latest point, the params, the tags), without building an entity, a validation and an ORM object per
+    point: the caller has checked keys, types and limits. Same rules as MLflow's store: NaN stored as 0
+    with ``is_nan``, +-inf as +-max float, a point equal to an earlier one of the run (key, timestamp,
+    step, value) written once, the latest point of a key the largest (step, timestamp, value), the first of
+    equals. Other stores get ``log_batch`` (batches of 100 params and 1000 points, MLflow's limits) and
+    ``set_tag``."""
+    keys = list(keys)
+    values, stamps, steps = (np.asarray(a, dtype=dt) for a, dt in ((values, float), (stamps, np.int64), (steps, np.int64)))
+    tags = dict(tags or {})
     store = _sql_store(client)
     if store is None:
         from mlflow.entities import Metric, Param
@@ -524,7 +534,8 @@ def _write_run_data(client: Any, run_id: str, params: Sequence[Mapping[str, str]
         metrics = [Metric(k, float(v), int(t), int(s)) for k, v, t, s in zip(keys, values, stamps, steps)]
         for i in range(0, len(metrics), 1000):
             client.log_batch(run_id, metrics=metrics[i:i + 1000])
-        client.set_tag(run_id, TAG_COMPLETE, "true")
+        for key, value in tags.items():
+            client.set_tag(run_id, key, value)
         return
     from sqlalchemy import insert
     from mlflow.store.tracking.dbmodels.models import SqlLatestMetric, SqlMetric, SqlParam, SqlTag
@@ -562,7 +573,9 @@ def _write_run_data(client: Any, run_id: str, params: Sequence[Mapping[str, str]
         if params:
             connection.execute(insert(SqlParam.__table__), [{"key": p["key"], "value": p["value"], "run_uuid": run_id}
                                                             for p in params])
-        connection.execute(insert(SqlTag.__table__), [{"key": TAG_COMPLETE, "value": "true", "run_uuid": run_id}])
+        if tags:
+            connection.execute(insert(SqlTag.__table__), [{"key": k, "value": v, "run_uuid": run_id}
+                                                          for k, v in tags.items()])
 
 
 class ArchiveRunSource(RunSource):

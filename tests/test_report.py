@@ -16,10 +16,11 @@ import pytest
 from matplotlib import colors as matplotlib_colors
 from matplotlib import image as mpimg
 from matplotlib import pyplot as plt
-from mlflow.entities import Metric, Param
+from mlflow.entities import Param
 from mlflow.tracking import MlflowClient
 
 from records import names
+from records.archive import write_run_data
 from trainables.ppo import metrics as M
 from analysis.summary import analysis_summary
 from analysis.margins import ENV_FACTS, EnvFacts
@@ -85,12 +86,12 @@ def log_trial(
     if status is not None:
         tags[names.TAG_TRIAL_STATUS] = status
     run = client.create_run(exp_id, run_name=trial_id, tags=tags)
-    metrics = [Metric(ENV_STEPS, float(step), 0, int(step)) for step in STEPS]
-    metrics += [Metric(name, float(v), 0, int(step)) for name, (steps, values) in histories.items()
-                for step, v in zip(steps, values)]
-    for i in range(0, len(metrics), 1000):  # MLflow's batch limit
-        client.log_batch(run.info.run_id, metrics=metrics[i:i + 1000],
-                         params=[Param("rollout_steps", str(ROLLOUT))] if i == 0 else [])
+    points = [(ENV_STEPS, float(step), int(step)) for step in STEPS]
+    points += [(name, float(v), int(step)) for name, (steps, values) in histories.items()
+               for step, v in zip(steps, values)]
+    # What log_batch writes, in one transaction (log_batch took 12 s for this file's 60 runs).
+    write_run_data(client, run.info.run_id, [{"key": "rollout_steps", "value": str(ROLLOUT)}],
+                   [k for k, _, _ in points], [v for _, v, _ in points], [0] * len(points), [s for _, _, s in points])
     client.set_terminated(run.info.run_id)
     return run.info.run_id
 
