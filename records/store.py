@@ -6,6 +6,7 @@ runs, reconciliation) are in ``study.tracking``."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -162,9 +163,9 @@ def empty_store_template() -> Path | None:
     template = folder / f"mlflow-{mlflow.__version__}-empty.db"
     if template.is_file() and template.stat().st_size > 0:
         return template
+    tmp = folder / f".{template.name}.{os.getpid()}"
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / f".{template.name}.{os.getpid()}"
         tmp.unlink(missing_ok=True)
         MlflowClient(f"sqlite:///{tmp}").search_experiments(max_results=1)  # MLflow migrates the new file
         with sqlite3.connect(tmp) as connection:  # its Default experiment: each copy makes its own on first open
@@ -174,6 +175,9 @@ def empty_store_template() -> Path | None:
         os.replace(tmp, template)
     except (OSError, sqlite3.Error):
         return None
+    finally:  # a migration that failed part-way leaves no half-built file in the cache
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
     return template
 
 
@@ -194,11 +198,33 @@ def ensure_sqlite_store(uri: str) -> None:
     folder); any other URI, or a file that exists, is left to MLflow. Used where a command writes into a
     store it may be the first to use (the archive import; the study's preflight builds its own under a
     lock)."""
-    prefix = "sqlite:///"
-    if not uri.startswith(prefix):
+    try:
+        path = sqlite_path(uri)
+    except SqliteUriError:  # not a sqlite file: MLflow's to handle (or refuse)
         return
-    path = Path(uri[len(prefix):].split("?", 1)[0]).expanduser()
-    if str(path) in ("", ":memory:") or path.exists():
+    if path.exists():
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     new_sqlite_store(path)
+
+
+class SqliteUriError(ValueError):
+    """A tracking URI that is not a sqlite file (another scheme, or an in-memory database)."""
+
+
+def sqlite_path(uri: str) -> Path:
+    """The database file of a ``sqlite:///relative.db`` or ``sqlite:////abs/path.db`` URI (query dropped),
+    made absolute. SqliteUriError for another scheme and for an in-memory database (``sqlite://``,
+    ``sqlite:///:memory:``), whose runs would vanish with the process."""
+    prefix = "sqlite:///"
+    if not uri.lower().startswith(prefix):
+        if uri.lower().rstrip("/") == "sqlite:":
+            raise SqliteUriError(f"tracking URI {uri!r} is an in-memory database; a study needs a file: "
+                                 f"sqlite:///PATH/mlflow.db")
+        raise SqliteUriError(f"tracking URI {uri!r} is not a sqlite file URI; use sqlite:///relative/mlflow.db "
+                             f"or sqlite:////absolute/path/mlflow.db")
+    raw = uri[len(prefix):].split("?", 1)[0]
+    if raw in ("", ":memory:"):
+        raise SqliteUriError(f"tracking URI {uri!r} is an in-memory database; a study needs a file: "
+                             f"sqlite:///PATH/mlflow.db")
+    return Path(raw).expanduser().absolute()

@@ -106,23 +106,15 @@ def check_tracking_uri(uri: str, timeout_s: float = 5.0) -> None:
 
 
 def sqlite_path(uri: str) -> Path:
-    """The database file of a ``sqlite:///relative.db`` or ``sqlite:////abs/path.db`` URI (query dropped).
+    """The database file of a ``sqlite:///relative.db`` or ``sqlite:////abs/path.db`` URI (the record
+    layer's rule, ``records.store.sqlite_path``); PreflightError for an in-memory database or another
+    scheme: a study's runs would vanish with the process."""
+    from records.store import SqliteUriError, sqlite_path as store_path
 
-    Raises PreflightError for an in-memory database (``sqlite://``, ``sqlite:///:memory:``): a study's
-    runs would vanish with the process.
-    """
-    prefix = "sqlite:///"
-    if not uri.lower().startswith(prefix):
-        if uri.lower().rstrip("/") == "sqlite:":
-            raise PreflightError(f"tracking URI {uri!r} is an in-memory database; a study needs a file: "
-                                 f"sqlite:///PATH/mlflow.db")
-        raise PreflightError(f"tracking URI {uri!r} is not a sqlite file URI; use sqlite:///relative/mlflow.db "
-                             f"or sqlite:////absolute/path/mlflow.db")
-    raw = uri[len(prefix):].split("?", 1)[0]
-    if raw in ("", ":memory:"):
-        raise PreflightError(f"tracking URI {uri!r} is an in-memory database; a study needs a file: "
-                             f"sqlite:///PATH/mlflow.db")
-    return Path(raw).expanduser().absolute()
+    try:
+        return store_path(uri)
+    except SqliteUriError as exc:
+        raise PreflightError(str(exc)) from None
 
 
 def _check_sqlite(uri: str, timeout_s: float) -> None:

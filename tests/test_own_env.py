@@ -386,3 +386,16 @@ def test_the_settings_and_seeds_lines_say_what_a_preset_free_study_runs(tmp_path
                                                                 "settings: {'update_epochs': 4})")
     hopper = load_study(ROOT / "search_spaces" / "hopper.py")
     assert settings_line(hopper, {}).endswith("settings: the 'paper' preset with the file's base)")
+
+
+def test_a_registration_file_is_the_same_module_in_every_process(tmp_path: Path) -> None:
+    """An env_module given as a .py file is imported under a name made from its path, the same in every
+    process (a Ray worker unpickles the classes the file defines by that name); str hashes are not."""
+    import subprocess
+
+    module = tmp_path / "my_env.py"
+    module.write_text("X = 1\n")
+    code = f"from trainables.envs import load_env_module; print(load_env_module({str(module)!r}).__name__)"
+    names = {subprocess.run([sys.executable, "-c", code], env={**study_env(), "PYTHONHASHSEED": seed},
+                            capture_output=True, text=True, check=True).stdout.strip() for seed in ("1", "2")}
+    assert len(names) == 1 and next(iter(names)).startswith("_study_env_"), names

@@ -18,6 +18,7 @@ guard (docs/analysis.md, "Ceilings").
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib
 import math
 import importlib.util
@@ -39,7 +40,9 @@ def load_env_module(module: str) -> ModuleType:
         path = Path(module)
         if not path.is_file():
             raise ImportError(f"no such file: {path}")
-        name = f"_study_env_{abs(hash(str(path.resolve())))}"
+        # The same name in every process (hash() of a str differs between processes): an object of a class
+        # the file defines pickles by this module name and must unpickle in a Ray worker too.
+        name = f"_study_env_{hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:16]}"
         spec = importlib.util.spec_from_file_location(name, path)
         if spec is None or spec.loader is None:
             raise ImportError(f"cannot load {path} as a module")
