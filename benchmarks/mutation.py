@@ -46,15 +46,20 @@ FAST_TESTS: tuple[str, ...] = (
     "tests/test_threshold_summary.py",
     "tests/test_threshold_windows.py",
     "tests/test_floor_calibration.py",
+    "tests/test_dose.py",
+    "tests/test_schedule.py",
+    "tests/test_spending.py",
+    "tests/test_settle.py",
 )
-"""The default selection: the analysis's own tests that run in seconds (about 30 s in all on the 2-core
-machine). Left out: tests/test_calibration_shapes.py and tests/test_threshold_calibration.py (seeded
+"""The default selection: the analysis's own tests that run in seconds, the dose-response, schedule,
+spending and settleability files included (about 75 s in all on the 2-core machine). Left out: tests/test_calibration_shapes.py and tests/test_threshold_calibration.py (seeded
 simulations, minutes), tests/test_report.py (a real MLflow store, minutes) and the golden rebuild."""
 DESELECT: tuple[str, ...] = (
     "tests/test_threshold_margins.py::test_the_table_holds_what_the_measurement_gives",
+    "tests/test_analysis_units.py::test_every_planted_bug_of_the_mutation_check_still_applies",
 )
-"""Always left out: plays 500 random episodes (9 s) and reads no analysis code a
-mutant changes."""
+"""Always left out: the first plays 500 random episodes (9 s) and reads no analysis code a mutant changes;
+the second checks that every mutant's old text is in the unmutated files, so it fails under every mutant."""
 
 
 class Mutant(NamedTuple):
@@ -66,6 +71,7 @@ class Mutant(NamedTuple):
 
 S, C, M, W, MO, SU, ME = ("analysis/statistics.py", "analysis/criteria.py", "analysis/margins.py",
                           "analysis/walk.py", "analysis/model.py", "analysis/summary.py", "analysis/mechanism.py")
+D, SP, SE, SC = "analysis/dose.py", "analysis/spending.py", "analysis/settle.py", "analysis/schedule.py"
 
 MUTANTS: tuple[Mutant, ...] = (
     # -- statistics.py ----------------------------------------------------------------------------------
@@ -102,12 +108,12 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("tost-power-as-min", S,
            "        return max(0.0, p_low + p_high - 1.0)", "        return min(p_low, p_high)"),
     Mutant("power-two-sided-quantile", S,
-           "    t_crit = float(stats.t.ppf(1.0 - alpha, df))", "    t_crit = float(stats.t.ppf(1.0 - alpha / 2, df))"),
+           "    t_crit = t_ppf(1.0 - alpha, df)", "    t_crit = t_ppf(1.0 - alpha / 2, df)"),
     Mutant("ceiling-seeds-off-by-one", S,
            "math.floor(math.log(alpha) / math.log1p(-margin / width)) + 1)",
            "math.floor(math.log(alpha) / math.log1p(-margin / width)))"),
     Mutant("mean-ci-df", S,
-           "stats.t.ppf(0.5 + level / 2, x.size - 1)", "stats.t.ppf(0.5 + level / 2, x.size)"),
+           "t_ppf(0.5 + level / 2, x.size - 1)", "t_ppf(0.5 + level / 2, x.size)"),
     # -- criteria.py --------------------------------------------------------------------------------------
     Mutant("variability-without-sqrt2", C,
            "    return float(np.std(np.diff(values), ddof=1) / math.sqrt(2.0))",
@@ -225,6 +231,38 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("mechanism-t-over-design-effect-inverted", ME,
            "            at[T_OVER_DEFF] = Stat.of([rollout_steps / v for v in values if v > 0], level)",
            "            at[T_OVER_DEFF] = Stat.of([v / rollout_steps for v in values if v > 0], level)"),
+    # The dose-response analysis, the spending, the settleability rule and the seed schedule. The first
+    # two are the rules that never decide: a test whose claim is only "no false answer" passes them.
+    Mutant("dose-tolerated-drop-never-found", D,
+           "    tolerated = 0.0\n    for d, lo, hi in sorted(zip(doses, low, high)):",
+           "    tolerated = 0.0\n    for d, lo, hi in ():"),
+    Mutant("dose-different-never-found", D,
+           "    found = None\n    for d, lo, hi in sorted(zip(doses, low, high), reverse=True):",
+           "    found = None\n    for d, lo, hi in ():"),
+    Mutant("dose-bound-is-the-point-estimate", D,
+           "    curve_low = np.where(bad, -np.inf, low_from - t * sd)",
+           "    curve_low = np.where(bad, -np.inf, low_from)"),
+    Mutant("dose-tolerated-drop-skips-failures", D,
+           "            break\n        tolerated = d", "            continue\n        tolerated = d"),
+    Mutant("dose-no-plausible-shapes-guard", D, "    if guard:\n        shapes0", "    if False:\n        shapes0"),
+    Mutant("dose-no-tied-cap-guard", D,
+           "        if tied_cap_guard and bool(np.all(xs[0] >= c.bound - c.tolerance)):",
+           "        if False and bool(np.all(xs[0] >= c.bound - c.tolerance)):"),
+    Mutant("dose-no-ceiling-guard", D,
+           "            low[i] = min(low[i], effect[i] - c.width * ceiling_excess(below, x.size, alpha))",
+           "            low[i] = low[i]"),
+    Mutant("dose-metric-least-restrictive", D,
+           "    worst = max(decidable, key=lambda r: r.p_model)", "    worst = min(decidable, key=lambda r: r.p_model)"),
+    Mutant("spending-even-split-for-all", SP, '    if spending == "even":\n        return tuple(alpha / t.size',
+           '    if True:\n        return tuple(alpha / t.size'),
+    Mutant("settle-everything-settleable", SE,
+           "    return design.n is not None and design.n <= max_seeds", "    return True"),
+    Mutant("schedule-edge-reason-names-unsettleable", SC,
+           "        undecided = [c.label for c in criteria if c.settleable and c.verdicts.get(stop) in OPEN_VERDICTS]",
+           "        undecided = [c.label for c in criteria if c.verdicts.get(stop) in OPEN_VERDICTS]"),
+    Mutant("schedule-settle-list-ignored", SC, "    for p in plan.settle:", "    for p in ():"),
+    Mutant("schedule-no-model-picks", SC,
+           "    for p, text in _model_picks(criteria, tested, plan.seeds).items():", "    for p, text in {}.items():"),
 )
 
 

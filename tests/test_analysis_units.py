@@ -573,3 +573,12 @@ def test_the_fast_t_functions_give_scipys_values_to_the_bit() -> None:
                       (1.0, 5.0, math.nan)):
         assert same(t_sf(x, df), float(stats.t.sf(x, df))), (x, df)
         assert same(nct_sf(x, df, nc), float(stats.nct.sf(x, df, nc))), (x, df, nc)
+
+
+def test_every_planted_bug_of_the_mutation_check_still_applies() -> None:
+    """benchmarks/mutation.py plants each bug by replacing a text that must occur exactly once in its file;
+    an analysis edit that moves such a text would make the check stop, so the suite says so first."""
+    from benchmarks.mutation import MUTANTS, check
+
+    check(MUTANTS)  # exits with the list of mutants that no longer apply
+    assert len(MUTANTS) >= 70 and any(m.file == "analysis/dose.py" for m in MUTANTS)

@@ -97,6 +97,12 @@ def test_the_ceiling_guard_is_kept_for_seeds_at_a_return_cap() -> None:
     # reason), while without the cap every dose would be.
     assert r.tolerated_drop == 0.0
     assert fit_criterion(spec(Harm.DECREASE, margin=47.6, sd_floor=2.4), values, ALPHA).tolerated_drop == 0.5
+    # A baseline with seeds below the cap (so the tied-cap guard, which takes each p's pairwise interval,
+    # is not what holds the bound) and every p below 1 at the cap: the model's own ceiling guard still
+    # keeps every dose from being shown inside.
+    untied = {p: (np.array([500.0] * 7 + [470.0, 480.0, 490.0]) if p == 1.0 else np.full(10, 500.0)) for p in P_GRID}
+    assert fit_criterion(capped, untied, ALPHA).tolerated_drop == 0.0
+    assert fit_criterion(spec(Harm.DECREASE, margin=47.6, sd_floor=2.4), untied, ALPHA).tolerated_drop == 0.5
 
 
 def test_bad_input_gets_a_clear_error_or_not_decidable() -> None:

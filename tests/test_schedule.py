@@ -47,6 +47,9 @@ def test_the_walk_edge_gets_seeds_with_the_baseline_first_and_a_reason() -> None
     assert wave.ps == (1.0, 0.85)
     assert wave.reasons[0.85] == "walk edge (inconclusive at 0.85: entropy level_tail)"
     assert wave.lines()[0].startswith("p = 1: baseline")
+    # An unsettleable criterion open at the same p neither moves the edge nor is named as its reason.
+    crit.append(CriterionState("critic_loss", "level_tail", False, verdicts(p0_9=I, p0_85=I)))
+    assert next_wave(crit, plan(settle=())).reasons[0.85] == "walk edge (inconclusive at 0.85: entropy level_tail)"
 
 
 def test_an_unsettleable_criterion_never_pulls_seeds() -> None:
