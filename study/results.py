@@ -475,13 +475,17 @@ def collect(env: str, work: Path, results: Path) -> Path:
         summary = json.loads((out / "summary.json").read_text())
     for path in manifest["study"].get("best_config", []):
         shutil.copyfile(out / "archive" / "files" / path, out / "best_config.json")
-    record = study_record(out / "archive", summary, source / "log.txt", source / "load.log", source / "dry_run.txt")
     # The run's own text files, so that a later session on a fresh WORK keeps its history (reproduce.sh
-    # copies them back before it resumes the study from the archive).
-    (out / "run").mkdir(exist_ok=True)
+    # copies them back before it resumes the study from the archive). Copied first, and the record read
+    # from the copies: the log of a study that is still running grows while the record is built, and the
+    # committed record must be the one its committed log gives (tests/test_results.py rebuilds it).
+    run = out / "run"
+    run.mkdir(exist_ok=True)
     for name in ("log.txt", "load.log", "dry_run.txt", "dry_run_extend.txt"):
         if (source / name).is_file():
-            shutil.copyfile(source / name, out / "run" / name)
+            shutil.copyfile(source / name, run / name)
+    record = study_record(out / "archive", summary, *(run / n if (source / n).is_file() else source / n
+                                                      for n in ("log.txt", "load.log", "dry_run.txt")))
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
     (out / "record.md").write_text(record_markdown(record))
     return out
