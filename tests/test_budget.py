@@ -196,9 +196,13 @@ def test_the_report_says_the_budget_stopped_the_waves(cartpole, tmp_path: Path, 
     assert f"- budget: {stopped} (the threshold stage's budget stopped the waves)" in \
         (RESULTS / "cartpole" / "report.md").read_text()
     assert json.loads((RESULTS / "cartpole" / "summary.json").read_text())["budget_stop"] == stopped
-    for env in ("acrobot", "lunarlander", "halfcheetah", "hopper"):
-        assert "- budget:" not in (RESULTS / env / "report.md").read_text(), env
-        assert "budget_stop" not in (RESULTS / env / "summary.json").read_text(), env
+    for env in ("acrobot", "lunarlander", "halfcheetah", "hopper"):  # extended or not: report and summary agree
+        stop = json.loads((RESULTS / env / "summary.json").read_text()).get("budget_stop")
+        report_text = (RESULTS / env / "report.md").read_text()
+        if stop is None:
+            assert "- budget:" not in report_text, env
+        else:
+            assert f"- budget: {stop} (the threshold stage's budget stopped the waves)" in report_text, env
 
 
 # -- the power plan --------------------------------------------------------------------------------------
