@@ -459,7 +459,9 @@ def import_archive(archive: Path, tracking_uri: str) -> dict[str, int]:
             parent = str(Path(path).parent)
             client.log_artifact(run_id, str(archive / "files" / source / path), None if parent == "." else parent)
         # Params, every metric point and last the complete tag (one transaction on a SQL store).
-        _write_run_data(client, run_id, data.get("params", []), points, spans.get(source, (0, 0)))
+        start, stop = spans.get(source, (0, 0))
+        write_run_data(client, run_id, data.get("params", []), points["key"][start:stop],
+                       *(points[c][start:stop] for c in ("value", "timestamp", "step")), tags={TAG_COMPLETE: "true"})
         if row["status"] != "RUNNING":
             client.set_terminated(run_id, row["status"], end_time=row["end_time"])
         existing[source] = run_id
@@ -497,15 +499,6 @@ def _sql_store(client: Any) -> Any:
 
 _MAX_FLOAT = 1.7976931348623157e308
 """What MLflow's SQL store writes for +-inf (SQL has no infinity); NaN is written as 0 with is_nan set."""
-
-
-def _write_run_data(client: Any, run_id: str, params: Sequence[Mapping[str, str]], points: Mapping[str, Any],
-                    span: tuple[int, int]) -> None:
-    """A freshly created run's params, its metric points (rows span[0]:span[1] of ``points``) and last the
-    tag that marks its import complete (:func:`write_run_data`)."""
-    start, stop = span
-    write_run_data(client, run_id, params, points["key"][start:stop],
-                   *(points[c][start:stop] for c in ("value", "timestamp", "step")), tags={TAG_COMPLETE: "true"})
 
 
 def write_run_data(client: Any, run_id: str, params: Sequence[Mapping[str, str]], keys: Sequence[str],

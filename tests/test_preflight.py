@@ -580,7 +580,7 @@ def test_a_store_copied_from_the_cached_empty_schema_is_the_store_mlflow_builds(
 def test_the_driver_checks_an_env_and_holds_the_trainable_without_importing_torch() -> None:
     """A study's driver never trains: the preflight's environment check and the Tune trainable class it hands
     to Ray leave torch to the trial workers (about 2 CPU-seconds and 300 MiB saved at every study start).
-    In a fresh interpreter, since this one has torch already; the same modules then build a trainer."""
+    In a fresh interpreter, since this one has torch already; importing the trainer then brings torch in."""
     code = textwrap.dedent("""
         import sys
         import study.run, study.stages.tune, study.stages.threshold
