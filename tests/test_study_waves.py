@@ -114,19 +114,29 @@ def test_an_analysis_error_between_waves_stops_the_waves_with_one_warning(
 
 
 def test_random_search_proposes_the_same_configurations_for_the_same_seed(flag: Path, tmp_path: Path) -> None:
+    """What a Tuner run with the seeded generator proposes (one fit, its four trials in one reused actor) is
+    what the generator alone proposes for that seed, again for the same seed, and not for another."""
     from ray import tune
+
+    space = {"lr": tune.loguniform(1e-5, 1e-2), "epochs": tune.randint(1, 9)}
 
     def trainable(config: dict) -> None:
         tune.report({"score": config["lr"]})
 
-    def proposals(seed: int, name: str) -> list[tuple[float, int]]:
-        tuner = tune.Tuner(trainable, param_space={"lr": tune.loguniform(1e-5, 1e-2), "epochs": tune.randint(1, 9)},
-                           tune_config=tune.TuneConfig(search_alg=S.random_search(seed), num_samples=4),
-                           run_config=tune.RunConfig(name=name, storage_path=str(tmp_path), verbose=0))
-        return sorted((r.config["lr"], r.config["epochs"]) for r in tuner.fit())
+    def generated(seed: int) -> list[tuple[float, int]]:
+        search = S.random_search(seed)
+        search.add_configurations({"proposals": {"run": trainable, "config": space, "num_samples": 4}})
+        out = []
+        while (trial := search.next_trial()) is not None:
+            out.append((trial.config["lr"], trial.config["epochs"]))
+        return sorted(out)
 
-    first = proposals(3, "a")
-    assert proposals(3, "b") == first and proposals(4, "c") != first
+    tuner = tune.Tuner(tune.with_resources(trainable, {"cpu": 2}), param_space=space,
+                       tune_config=tune.TuneConfig(search_alg=S.random_search(3), num_samples=4, reuse_actors=True),
+                       run_config=tune.RunConfig(name="a", storage_path=str(tmp_path), verbose=0))
+    fitted = sorted((r.config["lr"], r.config["epochs"]) for r in tuner.fit())
+    assert len(set(fitted)) == 4
+    assert generated(3) == fitted and generated(3) == fitted and generated(4) != fitted
 
 
 def extendable(tmp_path: Path, name: str, most: int, budget: int = BUDGET, initial: int = 2) -> StudySpec:
@@ -191,11 +201,13 @@ def test_a_finished_stage_is_extended_with_its_waves_kept_and_the_new_plan_recor
 
 def test_the_suite_s_local_ray_is_lean_and_ray_is_left_unpatched(flag: Path) -> None:
     """STUDY_RAY_LEAN=1 (tests/conftest.py): the local Ray these tests (waves above) run on has its GCS,
-    raylet and agents but no autoscaler monitor, log monitor or dashboard API server, and Ray's own
-    RayParams and Node are what they were once ray.init returned (the patch was for that call only)."""
+    raylet and agents but no autoscaler monitor, log monitor or dashboard API server, its raylet was told
+    to prestart no idle workers, and Ray's own RayParams, Node and start_ray_process are what they were
+    once ray.init returned (the patch was for that call only)."""
     import ray
     from ray._private import node as ray_node
     from ray._private import parameter as ray_parameter
+    from ray._private import services as ray_services
 
     from study import ray_setup
 
@@ -206,3 +218,8 @@ def test_the_suite_s_local_ray_is_lean_and_ray_is_left_unpatched(flag: Path) -> 
     assert ray_parameter.RayParams.__init__.__module__ == ray_parameter.__name__
     assert ray_node.Node.start_api_server.__module__ == ray_node.__name__
     assert ray_parameter.RayParams().include_log_monitor is None  # Ray's default again
+    assert ray_services.start_ray_process.__module__ == ray_services.__name__
+    (raylet,) = ray._private.worker._global_node.all_processes["raylet"]
+    command = Path(f"/proc/{raylet.process.pid}/cmdline").read_bytes().decode().split("\0")
+    flags = [a for a in command if a.startswith(ray_setup.PRESTART_FLAG)]
+    assert flags == [ray_setup.PRESTART_NONE], flags
