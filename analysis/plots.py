@@ -88,6 +88,33 @@ def _grid_shape(n: int, columns: int = 3) -> tuple[int, int]:
     return math.ceil(n / cols), cols
 
 
+PANEL_MARGINS_IN = {"left": 0.8, "right": 0.25, "top": 0.5, "row_gap": 0.5, "col_gap": 0.75, "axis": 0.55,
+                    "legend_row": 0.2}
+"""The panel figures' margins in inches, set once (:func:`panel_layout`): room for the suptitle, each
+panel's title, the y tick labels between columns, the bottom row's x tick labels and label, and the
+legend's rows under them."""
+
+
+def panel_layout(fig, rows: int, cols: int, legend_rows: int, **inches: float) -> float:  # type: ignore[no-untyped-def]
+    """Place the panels of ``fig`` (a rows x cols grid) with :data:`PANEL_MARGINS_IN` (``inches``: the
+    margins a figure needs otherwise), and return the
+    legend's bottom edge in figure coordinates. Fixed margins instead of constrained layout, which measures
+    every tick label of every panel two or three times per save: 43% of the curves figure's time
+    (2.3 s of CPU instead of 1.3 s for CartPole-v1's committed study)."""
+    m = {**PANEL_MARGINS_IN, **inches}
+    width, height = fig.get_size_inches()
+    bottom = m["axis"] + m["legend_row"] * legend_rows + 0.1
+    panel_w = (width - m["left"] - m["right"] - (cols - 1) * m["col_gap"]) / cols
+    panel_h = (height - m["top"] - bottom - (rows - 1) * m["row_gap"]) / rows
+    fig.subplots_adjust(left=m["left"] / width, right=1 - m["right"] / width, top=1 - m["top"] / height,
+                        bottom=bottom / height, wspace=m["col_gap"] / panel_w, hspace=m["row_gap"] / panel_h)
+    return 0.08 / height
+
+
+def _legend_rows(entries: int, ncol: int) -> int:
+    return math.ceil(entries / max(ncol, 1))
+
+
 def smooth(values: np.ndarray, width: int) -> np.ndarray:
     """Centred moving average over ``width`` points (odd; NaN points left out of each average, a point
     with no finite neighbour stays NaN); width 1 returns the values."""
@@ -235,8 +262,7 @@ def curves_figure(env: EnvResult, runs: Mapping[RunKey, SeedRun], level: float):
     p_values = sorted({k.p for k in runs}, reverse=True)
     colors = p_colors(p_values)
     rows, cols = _grid_shape(len(metrics))
-    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows + 0.6), sharex=True, squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows + 0.6), sharex=True, squeeze=False)
     learning, tail, final = env.windows.get("learning"), env.windows.get("tail"), env.windows.get("final")
     for ax, metric in zip(axes.flat, metrics):
         judged = (KL if metric == env.kl_estimate else None if metric == KL
@@ -274,11 +300,13 @@ def curves_figure(env: EnvResult, runs: Mapping[RunKey, SeedRun], level: float):
     extra = [Patch(color="tab:blue", alpha=0.2, label="learning window"),
              Patch(color="grey", alpha=0.3, label="tail window"),
              Patch(color="tab:red", alpha=0.2, label="final-return window")]
-    fig.legend(handles + extra, labels + [h.get_label() for h in extra], loc="outside lower center",
-               ncol=min(len(labels) + 3, 7), fontsize=8, frameon=False)
+    ncol = min(len(labels) + 3, 7)
+    below = panel_layout(fig, rows, cols, _legend_rows(len(labels) + 3, ncol))
+    fig.legend(handles + extra, labels + [h.get_label() for h in extra], loc="lower center",
+               bbox_to_anchor=(0.5, below), ncol=ncol, fontsize=8, frameon=False)
     fig.suptitle(f"{env.env_id}: seed mean per p, smoothed over {SMOOTH_FRACTION:.0%} of the points, over the "
                  f"raw {level * 100:.3g}% t band; dashed black: each level criterion's margin around p = 1",
-                 fontsize=10)
+                 fontsize=10, y=1 - 0.1 / fig.get_size_inches()[1], va="top")
     return fig
 
 
@@ -298,8 +326,7 @@ def plot_arms(env: EnvResult, runs: Mapping[RunKey, SeedRun], arms: Mapping[str,
     metrics = tuple(env.kl_estimate if m == KL else m for m in STABILITY_METRICS)
     colors = p_colors(sorted({k.p for k in runs}, reverse=True))
     rows, cols = _grid_shape(len(metrics))
-    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows + 0.6), sharex=True, squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.4 * rows + 0.6), sharex=True, squeeze=False)
     for ax, metric in zip(axes.flat, metrics):
         groups = []
         base = [r.histories[metric] for k, r in runs.items() if k.p == BASELINE_P and metric in r.histories]
@@ -321,9 +348,13 @@ def plot_arms(env: EnvResult, runs: Mapping[RunKey, SeedRun], arms: Mapping[str,
     for ax in axes.flat[(rows - 1) * cols:]:
         ax.set_xlabel("env_steps")
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4), fontsize=8, frameon=False)
+    ncol = min(len(labels), 4)
+    below = panel_layout(fig, rows, cols, _legend_rows(len(labels), ncol))
+    fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, below), ncol=ncol, fontsize=8,
+               frameon=False)
     fig.suptitle(f"{env.env_id}: the control arms at their p beside subsample and p = 1 (seed mean, smoothed, "
-                 f"over the raw {level * 100:.3g}% t band; not judged)", fontsize=10)
+                 f"over the raw {level * 100:.3g}% t band; not judged)", fontsize=10,
+                 y=1 - 0.1 / fig.get_size_inches()[1], va="top")
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
@@ -493,8 +524,9 @@ def plot_dose(env: EnvResult, dose, path: Path) -> Path:  # type: ignore[no-unty
         ax.set_ylabel("effect / margin")
         ax.set_title(f"{metric} {r.criterion}", fontsize=9)
         ax.legend(fontsize=6, loc="best")
-    fig.suptitle(f"{env.env_id}: each metric's deciding criterion across p (dashed: the margin)", fontsize=10)
-    fig.tight_layout()
+    fig.suptitle(f"{env.env_id}: each metric's deciding criterion across p (dashed: the margin)", fontsize=10,
+                 y=1 - 0.1 / fig.get_size_inches()[1], va="top")
+    panel_layout(fig, rows, cols, 0, left=0.75, col_gap=0.85, row_gap=0.75, top=0.55)  # each panel: x and y labels
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
