@@ -16,6 +16,7 @@ from mlflow.tracking import MlflowClient
 from records import names as N
 from study import run as R
 from study import stages as S
+from study.stages import tune as tune_stage
 from tests.study_helpers import study_context
 from study.spec import StudySpec, load_study
 from study.state import FAILED, RUNNING, StageState, StudyState, fingerprint
@@ -94,6 +95,40 @@ def test_best_config_json_is_strict_json_with_null_for_an_unscored_trial(tmp_pat
     document = json.loads(path.read_text(), parse_constant=no_constants)
     assert document["per_p"]["0.75"]["score"] is None and document["per_p"]["1"]["score"] == 21.123457
     assert document["best"]["p"] == "1"
+
+
+def test_the_importance_plot_needs_enough_distinct_complete_trials(tmp_path: Path, capsys) -> None:
+    """The history is always drawn; the importance only from IMPORTANCE_MIN_TRIALS distinct complete
+    trials on (a repeated configuration does not count), with a line saying why it is missing."""
+    import optuna
+
+    spec = load(tmp_path)
+    ctx = context(spec, tmp_path, resume=False)
+    storage = tune_stage._optuna_storage(ctx)
+    need = tune_stage.IMPORTANCE_MIN_TRIALS
+    for name, trials in (("few", [(1.0, 5e-4)] * need + [(0.75, 1e-3)] * 3), ("enough", None)):
+        study = optuna.create_study(study_name=name, storage=storage, direction="maximize",
+                                    sampler=optuna.samplers.RandomSampler(seed=0))
+        if trials is None:  # distinct settings: lr on a continuous range
+            study.optimize(lambda t: t.suggest_float("lr", 1e-4, 1e-2, log=True) + t.suggest_int("epochs", 1, 9),
+                           n_trials=need)
+        else:
+            for fraction, lr in trials:
+                study.enqueue_trial({"fraction": fraction, "lr": lr})
+            study.optimize(lambda t: t.suggest_float("fraction", 0.5, 1.0) + t.suggest_float("lr", 1e-4, 1e-2),
+                           n_trials=len(trials))
+        ctx.state.stages[N.STAGE_TUNE] = StageState(RUNNING, "f", {}, "run", result={"optuna_study": name})
+        out = tmp_path / name
+        out.mkdir()
+        paths = S.optuna_plots(ctx, out)
+        said = capsys.readouterr().out
+        if trials is None:
+            assert [p.name for p in paths] == ["optuna_history.png", "optuna_importance.png"], said
+        else:
+            assert [p.name for p in paths] == ["optuna_history.png"]
+            assert f"[tune] no optuna_importance.png: 2 distinct complete trial(s); the importance" in said
+            assert f"needs at least {need}" in said
+        assert all(p.stat().st_size > 1000 for p in paths)
 
 
 def test_the_dry_run_counts_an_enumerated_space_once(tmp_path: Path) -> None:

@@ -280,6 +280,12 @@ def write_best_config(ctx: Context, best: Mapping[str, Mapping[str, Any]], enume
     return path
 
 
+IMPORTANCE_MIN_TRIALS = 8
+"""Complete trials with distinct settings the importance plot needs: Optuna's fANOVA fits a random forest
+to them, and on fewer (a test's 3-trial study) its ranking is noise, drawn for about a CPU-second. The
+default studies search 9 to 12 trials."""
+
+
 def optuna_plots(ctx: Context, out: Path) -> list[Path]:
     """Optimisation history and hyperparameter importance of the persisted Optuna study, as PNGs."""
     import matplotlib
@@ -300,8 +306,12 @@ def optuna_plots(ctx: Context, out: Path) -> list[Path]:
     paths = []
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     plots = [("optuna_history.png", ovm.plot_optimization_history)]
-    if len(complete) >= 2 and len({tuple(sorted(t.params.items())) for t in complete}) >= 2:
+    distinct = len({tuple(sorted(t.params.items())) for t in complete})
+    if distinct >= IMPORTANCE_MIN_TRIALS:
         plots.append(("optuna_importance.png", ovm.plot_param_importances))
+    else:
+        print(f"[tune] no optuna_importance.png: {distinct} distinct complete trial(s); the importance "
+              f"(fANOVA's random forest) needs at least {IMPORTANCE_MIN_TRIALS}")
     for file, plot in plots:
         try:
             with warnings.catch_warnings():
