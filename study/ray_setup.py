@@ -61,6 +61,8 @@ TOKEN_NOTICE_LOGGER = "ray._private.authentication.authentication_token_setup"
 TOKEN_NOTICE = "Token authentication is enabled for this Ray cluster"
 """The start of that notice; only records starting with it are dropped."""
 LEAN_ENV = "STUDY_RAY_LEAN"
+PRESTART_FLAG = "--num_prestart_python_workers="
+PRESTART_NONE = PRESTART_FLAG + "0"
 """Set to ``1`` (the test suite does): a local Ray starts without its autoscaler monitor, its log monitor
 and its minimal dashboard API server (see ``_lean_local_start``)."""
 TOKEN_HELP = ("`ray get-auth-token` on the head node prints the cluster's token; put it in ~/.ray/auth_token "
@@ -299,11 +301,15 @@ def _lean_local_start():
     the log monitor (it only forwards worker output to the driver, which ``log_to_driver=False`` turns
     off) and the minimal dashboard API server (job submission and the state API; Tune uses neither).
     Each costs about 0.7 to 1.1 CPU-seconds at every start (measured with Ray 2.60 on the 2-core
-    machine), which the test suite, with dozens of short local studies, pays dozens of times; starting
-    fewer processes at once also makes a start on a loaded machine less likely to time out.
-    Ray's ``ray.init`` has no option for them, so the switch goes through Ray's internal ``RayParams``
-    and ``Node``, patched for the one call and restored after; when their names change in a later Ray,
-    the start is Ray's usual one. Off by default: a user's study starts Ray as Ray does."""
+    machine). Its raylet also prestarts no idle workers: it would start one per CPU, 0.55 CPU-s each to
+    import Ray, and a Tune trial's actor takes a new process anyway (the smoke study ended with both
+    prestarted workers idle; the suite's 26 local starts left 45 idle, 27 CPU-s). The test suite, with
+    dozens of short local studies, pays all of these dozens of times; starting fewer processes at once
+    also makes a start on a loaded machine less likely to time out.
+    Ray's ``ray.init`` has no option for them, so the switch goes through Ray's internal ``RayParams``,
+    ``Node`` and ``services.start_ray_process`` (the raylet's command line), patched for the one call and
+    restored after; when their names change in a later Ray, the start is Ray's usual one. Off by
+    default: a user's study starts Ray as Ray does."""
     if os.environ.get(LEAN_ENV) != "1":
         yield
         return
@@ -323,11 +329,26 @@ def _lean_local_start():
     def api_server(self, *args, **kwargs):
         return None
 
+    try:
+        from ray._private import services as ray_services
+
+        original_start = ray_services.start_ray_process
+    except (ImportError, AttributeError):
+        original_start = None
+
+    def start(command, *args, **kwargs):
+        command = [PRESTART_NONE if c.startswith(PRESTART_FLAG) else c for c in command]
+        return original_start(command, *args, **kwargs)
+
     ray_parameter.RayParams.__init__, ray_node.Node.start_api_server = params, api_server
+    if original_start is not None:
+        ray_services.start_ray_process = start
     try:
         yield
     finally:
         ray_parameter.RayParams.__init__, ray_node.Node.start_api_server = original_params, original_api
+        if original_start is not None:
+            ray_services.start_ray_process = original_start
 
 
 def init_ray(address: str | None, num_cpus: int | None, timeout_s: float = PROBE_TIMEOUT_S) -> None:
