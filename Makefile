@@ -6,17 +6,22 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test install clean
 
+# Every recipe may write .pyc files (see the install's comment).
+unexport PYTHONDONTWRITEBYTECODE
+
 $(STAMP): pyproject.toml constraints.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found; set PYTHON=/path/to/python3.11"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch first and exactly: this version resolves to the CPU build here; a looser request may pull CUDA.
-	# pip byte-compiles what it installs (about a minute of CPU here). Without it, where the environment sets
-	# PYTHONDONTWRITEBYTECODE=1 (this machine does), no .pyc is ever written and every process compiles
-	# torch, Ray, MLflow and scipy from source again: 13.2 s instead of 6.1 s to import them, and the
-	# suite's CPU time twice as much (a clean clone's make test: 22.7 min against 12.8 min).
-	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[test]'
+	# --no-compile: pip would byte-compile all 20,700 modules it installs (75 CPU-s here, one core); Python
+	# compiles a module the first time it is imported instead. Where the environment sets
+	# PYTHONDONTWRITEBYTECODE=1 (this machine does) no .pyc would ever be written and every process would
+	# compile torch, Ray, MLflow and scipy again (13.2 s instead of 6.1 s to import them), so the recipes here
+	# run without it (unexport above), and the install imports the stack once: 4,000 modules, 10 CPU-s.
+	$(PY) -m pip install --quiet --no-compile torch==2.13.0
+	$(PY) -m pip install --quiet --no-compile -c constraints.txt -e '.[test]'
+	$(PY) -c "import torch, ray.tune, mlflow, optuna, scipy.stats, matplotlib.pyplot, gymnasium, mujoco, pyarrow.parquet"
 	touch $(STAMP)
 
 install: $(STAMP)
