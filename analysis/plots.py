@@ -224,7 +224,7 @@ def _finish_panel(ax, env, metric: str, log: bool) -> None:  # type: ignore[no-u
         ax.axhline(env.facts.random_return, color="tab:red", lw=0.8, ls=":", label="random policy")
     if log:
         ax.set_yscale("log")
-    ax.set_title(panel_title(metric, env.kl_estimate) + (" (log axis)" if log else ""), fontsize=9)
+    ax.set_title(panel_title(metric, env.kl_estimate) + (" (log axis)" if log else ""), fontsize=9, y=1.0)
     ax.grid(alpha=0.3)
     ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(_steps_label))
 
@@ -496,7 +496,7 @@ def plot_dose(env: EnvResult, dose, path: Path) -> Path:  # type: ignore[no-unty
         md = dose.per_metric[metric]
         r = next((c for c in md.criteria if c.criterion == md.criterion), None)
         if r is None or not r.decidable:
-            ax.set_title(f"{metric}: not decidable", fontsize=9)
+            ax.set_title(f"{metric}: not decidable", fontsize=9, y=1.0)
             ax.axis("off")
             continue
         spec, values = env.criterion_values[(metric, r.criterion)]
@@ -522,7 +522,7 @@ def plot_dose(env: EnvResult, dose, path: Path) -> Path:  # type: ignore[no-unty
         ax.set_ylim(-4, 4)
         ax.set_xlabel("p")
         ax.set_ylabel("effect / margin")
-        ax.set_title(f"{metric} {r.criterion}", fontsize=9)
+        ax.set_title(f"{metric} {r.criterion}", fontsize=9, y=1.0)
         ax.legend(fontsize=6, loc="best")
     fig.suptitle(f"{env.env_id}: each metric's deciding criterion across p (dashed: the margin)", fontsize=10,
                  y=1 - 0.1 / fig.get_size_inches()[1], va="top")

@@ -20,19 +20,22 @@ threadpoolctl.threadpool_limits(1, user_api="blas")  # numpy's BLAS single-threa
 # The files that take longest (each a real study or several), first: with `make test`'s `--dist loadfile`
 # a worker takes whole files in collection order, so a long file collected last would run alone at the end
 # while the other workers wait. Measured per file on the 2-core machine; the rest keep their order after.
-LONGEST_FIRST = (  # per-file totals of a whole-suite run, longest first
+LONGEST_FIRST = (  # per-file totals of a whole-suite run (a clean clone, 2026-12-24), longest first
     "test_study_reliability.py",
-    "test_own_env.py",
     "test_study_lifecycle.py",
-    "test_study_waves.py",
-    "test_study_interrupts.py",
     "test_study_cluster.py",
-    "test_report.py",
+    "test_own_env.py",
+    "test_study_waves.py",
     "test_results.py",
-    "test_study_smoke.py",
     "test_study_recover.py",
-    "test_threshold_calibration.py",
+    "test_report.py",
+    "test_study_resume.py",
+    "test_study_interrupts.py",
+    "test_study_smoke.py",
+    "test_preflight.py",
     "test_search_spaces.py",
+    "test_dose.py",
+    "test_threshold_calibration.py",
 )
 
 
