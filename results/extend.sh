@@ -22,8 +22,14 @@ if [ "$(ps -o sid= -p $$ | tr -d ' ')" = "$$" ] && [ -w /proc/self/autogroup ]; 
   echo 19 > /proc/self/autogroup 2>/dev/null
 fi
 log="$WORK/$env/log.txt"
-# A wave's "seeds ..." line is printed when the wave before it has ended and been analysed.
-waves() { grep -cE "\[threshold\] wave [0-9]+: seeds" "$log" 2>/dev/null || echo 0; }
+# A wave's "seeds ..." line is printed when the wave before it has ended and been analysed. Only those of
+# this session count (after the last "command:" line reproduce.sh writes), and only once a trial of this
+# session has reported progress: an extended study prints its first new wave's line at once, for a wave
+# that ended in an earlier session (the log holds the earlier sessions' lines too: the import copies them).
+ended() {
+  awk '/command: /{p = 0; n = 0} /\[threshold\] trials /{p = 1} p && /\[threshold\] wave [0-9]+: seeds/{n++}
+       END {print n + 0}' "$log" 2>/dev/null || echo 0
+}
 commit() {
   "$PY" -m study.results collect "$env" > /dev/null && "$PY" -m study.results table > /dev/null \
     || { echo "$(date -u +%FT%TZ) collect failed; the next wave retries"; return; }
@@ -35,16 +41,15 @@ commit() {
       && echo "$(date -u +%FT%TZ) committed: $1"
   fi
 }
-before=$(waves)
 EXTEND=1 results/reproduce.sh "$env" &
 study=$!
-seen=$before
+seen=0
 while kill -0 "$study" 2>/dev/null; do
   sleep 60
-  now=$(waves)
+  now=$(ended)
   if [ "$now" -gt "$seen" ]; then
     seen=$now
-    commit "a wave ended ($((now - before)) new wave line(s) in the log)"
+    commit "a wave ended ($now in this session)"
   fi
 done
 wait "$study"
