@@ -97,10 +97,10 @@ legend's rows under them."""
 
 def panel_layout(fig, rows: int, cols: int, legend_rows: int, **inches: float) -> float:  # type: ignore[no-untyped-def]
     """Place the panels of ``fig`` (a rows x cols grid) with :data:`PANEL_MARGINS_IN` (``inches``: the
-    margins a figure needs otherwise), and return the
-    legend's bottom edge in figure coordinates. Fixed margins instead of constrained layout, which measures
-    every tick label of every panel two or three times per save: 43% of the curves figure's time
-    (2.3 s of CPU instead of 1.3 s for CartPole-v1's committed study)."""
+    margins a figure needs otherwise) and return the legend's bottom edge in figure coordinates. Fixed
+    margins instead of constrained layout, which measures every tick label of every panel two or three
+    times per save: 43% of the curves figure's time (2.3 CPU-s instead of 1.3 s for CartPole-v1's committed
+    study)."""
     m = {**PANEL_MARGINS_IN, **inches}
     width, height = fig.get_size_inches()
     bottom = m["axis"] + m["legend_row"] * legend_rows + 0.1

@@ -177,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--alpha", type=float, default=0.0125)
     parser.add_argument("--resamples", type=int, default=200)
     parser.add_argument("--criteria", nargs="+", default=None, help="only these, as metric:criterion")
+    parser.add_argument("--other-criteria", action="store_true",
+                        help="instead of the cases above, every other decidable criterion of each env")
     parser.add_argument("--old", action="store_true", help="also the rule before the plausible-shapes guard "
                         "(bounds from the average alone), on the same worlds (a last column)")
     args = parser.parse_args(argv)
@@ -188,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if args.old else ""))
     for name in args.envs:
         base = baseline_values(name)
-        for key in CASES[name]:
+        keys = [k for k in sorted(base) if k not in CASES[name]] if args.other_criteria else CASES[name]
+        for key in keys:
             if args.criteria and f"{key[0]}:{key[1]}" not in args.criteria:
                 continue
             spec, x = base[key]
