@@ -6,6 +6,7 @@ takes seconds per study, so this runs in `make test`."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -37,13 +38,48 @@ def test_every_collected_study_is_a_default_study_with_all_its_files() -> None:
         assert not list(folder.rglob("*.pkl")) and not list(folder.rglob("checkpoint*"))  # no checkpoints
 
 
+def assert_same_summary(rebuilt, committed, path: str = "", rel: float = 1e-9) -> None:
+    """Equal, except that floats need agree only to ``rel``: the fits' last digits depend on the CPU
+    (OpenBLAS picks its kernels per CPU; an AMD EPYC with AVX-512 rebuilt the summaries committed on another
+    machine with relative differences up to 3.3e-13 and identical reports). Keys, lengths, strings, ints,
+    None and every verdict must be the same."""
+    if isinstance(committed, dict):
+        assert isinstance(rebuilt, dict) and rebuilt.keys() == committed.keys(), path
+        for key in committed:
+            assert_same_summary(rebuilt[key], committed[key], f"{path}/{key}", rel)
+    elif isinstance(committed, list):
+        assert isinstance(rebuilt, list) and len(rebuilt) == len(committed), path
+        for i, (a, b) in enumerate(zip(rebuilt, committed)):
+            assert_same_summary(a, b, f"{path}/{i}", rel)
+    elif isinstance(committed, float) and isinstance(rebuilt, float):
+        assert math.isclose(rebuilt, committed, rel_tol=rel, abs_tol=1e-300) or rebuilt == committed or (
+            math.isnan(rebuilt) and math.isnan(committed)), \
+            (path, rebuilt, committed)
+    else:
+        assert type(rebuilt) is type(committed) and rebuilt == committed, (path, rebuilt, committed)
+
+
+def test_the_summary_comparison_allows_only_the_last_digits() -> None:
+    committed = {"a": [1.0, 0.1 + 0.2, None, "equivalent"], "n": 3, "nan": float("nan")}
+    assert_same_summary({"a": [1.0, 0.3 * (1 + 1e-13), None, "equivalent"], "n": 3, "nan": float("nan")},
+                        committed)
+    for wrong in ({"a": [1.0, 0.3 * (1 + 1e-6), None, "equivalent"], "n": 3, "nan": float("nan")},
+                  {"a": [1.0, 0.3, None, "inconclusive"], "n": 3, "nan": float("nan")},
+                  {"a": [1.0, 0.3, None, "equivalent"], "n": 3.0, "nan": float("nan")},
+                  {"a": [1.0, 0.3, None], "n": 3, "nan": float("nan")},
+                  {"a": [1.0, 0.3, None, "equivalent"], "n": 3, "nan": 1.0},
+                  {"a": [1.0, 0.3, None, "equivalent"], "n": 3}):
+        with pytest.raises(AssertionError):
+            assert_same_summary(wrong, committed)
+
+
 @pytest.mark.parametrize("name", [n for n in COLLECTED if (RESULTS / n / "summary.json").is_file()])
 def test_the_committed_summary_is_rebuilt_from_its_archive(name: str, tmp_path: Path) -> None:
     folder = RESULTS / name
     assert report_main(["--archive", str(folder / "archive"), "--out", str(tmp_path)]) == 0
     rebuilt = json.loads((tmp_path / "summary.json").read_text())
     committed = json.loads((folder / "summary.json").read_text())
-    assert rebuilt == committed
+    assert_same_summary(rebuilt, committed)
     assert (tmp_path / "report.md").read_text() == (folder / "report.md").read_text()
     record = json.loads((folder / "record.json").read_text())
     env = committed["envs"][R.ENVS[name]]
