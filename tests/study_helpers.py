@@ -29,9 +29,75 @@ def study_command(*args: str) -> list[str]:
 def run_study(*args: str, cwd: Path, timeout: int = 600,
               env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     """``python -m study.run ARGS`` in ``cwd`` (its MLflow db and Tune storage land there), with
-    ``env`` (default: ``study_env()``)."""
-    return subprocess.run(study_command(*args), capture_output=True, text=True, cwd=cwd, timeout=timeout,
-                          env=study_env() if env is None else env)
+    ``env`` (default: ``study_env()``), run to its end: a process forked by this test worker's fork server
+    (tests/study_forkserver.py), which has the libraries imported already; STUDY_TEST_FORKSERVER=0 runs a
+    new interpreter instead."""
+    env = study_env() if env is None else env
+    if os.environ.get("STUDY_TEST_FORKSERVER", "1") == "0":
+        return subprocess.run(study_command(*args), capture_output=True, text=True, cwd=cwd, timeout=timeout,
+                              env=env)
+    return _ForkServer.get().run(list(args), cwd=Path(cwd), env=env, timeout=timeout)
+
+
+class _ForkServer:
+    """The client side of tests/study_forkserver.py: one server per test process, started on first use."""
+
+    _instance: _ForkServer | None = None
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "study_forkserver.py")],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=study_env(),
+                                     cwd=ROOT)
+        self.pending = b""
+
+    @classmethod
+    def get(cls) -> _ForkServer:
+        if cls._instance is None or cls._instance.proc.poll() is not None:
+            cls._instance = cls()
+        return cls._instance
+
+    def _reply(self, key: str, timeout: float | None) -> int:
+        """The next reply line's ``key``, read from the pipe's descriptor itself (a buffered reader could
+        hold the next line where select() cannot see it)."""
+        import json
+        import select
+        import time
+
+        deadline = None if timeout is None else time.monotonic() + timeout
+        fd = self.proc.stdout.fileno()
+        while b"\n" not in self.pending:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not select.select([fd], [], [], left)[0]:
+                raise TimeoutError
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                raise RuntimeError(f"the study fork server ended (exit status {self.proc.wait()})")
+            self.pending += chunk
+        line, self.pending = self.pending.split(b"\n", 1)
+        return int(json.loads(line)[key])
+
+    def run(self, argv: list[str], cwd: Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
+        import json
+        import signal
+        import tempfile
+
+        command = study_command(*argv)
+        with tempfile.TemporaryDirectory(prefix="study-run-") as folder:
+            out, err = Path(folder, "stdout"), Path(folder, "stderr")
+            request = {"argv": argv, "cwd": str(cwd.resolve()), "env": dict(env), "stdout": str(out),
+                       "stderr": str(err)}
+            self.proc.stdin.write(json.dumps(request) + "\n")
+            self.proc.stdin.flush()
+            pid = self._reply("pid", 60)
+            try:
+                rc = self._reply("rc", timeout)
+            except TimeoutError:
+                os.kill(pid, signal.SIGKILL)
+                self._reply("rc", 60)
+                raise subprocess.TimeoutExpired(command, timeout, out.read_text(errors="replace"),
+                                                err.read_text(errors="replace")) from None
+            return subprocess.CompletedProcess(command, rc, out.read_text(errors="replace"),
+                                               err.read_text(errors="replace"))
 
 
 def new_store(path: Path) -> str:
