@@ -29,14 +29,18 @@ Method (docs/analysis.md, "Dose-response"):
   stick both fall back to the line, and the average leans to the chord) is redone in every resample and
   so is not in the bootstrap SD. A capped return keeps the pairwise ceiling guard at each tested p, and
   where every baseline seed sits at the cap (no seed noise at d = 0 to calibrate the shape's error
-  against) each tested p's bounds are no tighter than its pairwise interval.
+  against) each tested p's bounds are no tighter than its pairwise interval. The bootstrap SD is at
+  least the SE the pairwise interval has at the criterion's SD floor (the fewer seeds of the two nearest
+  tested p's against the baseline's): a spread below the floor is no evidence of precision.
 - **Tolerated drop**: the tested d's in increasing order, a fixed sequence (each claim "the effect at d
   is inside the margin", at one-sided level alpha on the harmful side(s)): the tolerated drop is the
   largest d whose claim and every smaller d's claim hold, so the many d cost no extra error;
   p_model = 1 - it.
 - **Crossing**: the smallest d on a fine grid of [0, max d] where the averaged fit reaches the margin's
   edge (none when it stays inside), with the bootstrap percentile interval (a resample that never
-  crosses counts as crossing beyond max d: the interval's upper end is then null).
+  crosses counts as crossing beyond max d: the interval's upper end is then null). Where every baseline
+  seed sits at the cap, the interval is the bracket of the guarded bounds instead: from the tolerated
+  drop to the smallest tested d shown beyond the margin (null: none is).
 - **Different**: a fixed sequence from the largest d down, each p's bound beyond the margin on its
   harmful side, moving on only while the larger drop was shown different; p_different is the largest p
   reached.
@@ -279,7 +283,7 @@ def _not_decidable(spec: CriterionSpec, alpha: float, why: str) -> DoseResult:
 
 def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha: float,
                   models: Sequence[str] = MODELS, resamples: int = RESAMPLES, seed: int = 0,
-                  guard: bool = True, tied_cap_guard: bool = True) -> DoseResult:
+                  guard: bool = True, tied_cap_guard: bool = True, floor_guard: bool = True) -> DoseResult:
     """The dose-response result of one criterion from its per-seed values per p ({p: shape (n_p,)}).
 
     ``alpha``: one-sided level of every bound; ``models``: the candidate set (a subset of MODELS);
@@ -287,7 +291,10 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
     ``guard``: start each bound from the least favourable plausible shape (the rule; False is the rule
     before it, from the average alone, liberal on concave worlds, kept for the calibration);
     ``tied_cap_guard``: where every baseline seed sits at a return cap, no bound tighter than the pairwise
-    one at that p (the rule; False is the rule before it, liberal there, kept for the calibration).
+    one at that p (the rule; False is the rule before it, liberal there, kept for the calibration);
+    ``floor_guard``: the bootstrap SD of the effect no smaller than the SE the pairwise interval has at the
+    criterion's SD floor (the rule; False: before it, liberal where the seeds' spread is below the floor,
+    kept for the calibration).
     p's with fewer than MIN_SEEDS values are left out; the baseline p = 1 must have them.
     """
     if not 0.0 < alpha < 0.5:
@@ -357,6 +364,20 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
     # rule gives the pairwise interval; the sum of the two - 2 was liberal on skewed returns).
     nearest = np.argsort(np.abs(grid[:, None] - d[None, :]), axis=1)[:, :2]
     df = np.maximum(n[nearest].min(axis=1) - 1.0, 1.0)
+    floored = np.zeros(grid.size, dtype=bool)
+    if floor_guard and spec.sd_floor > 0:
+        # The resolution the pairwise interval keeps: each side's SD at least the criterion's SD floor.
+        # The bootstrap resamples the seeds' own spread, which below the floor (every Hopper-v5 and
+        # HalfCheetah-v5 seed's entropy variability on one value; Hopper-v5's value_bias at 0.012 margins)
+        # is no evidence of precision: bounds of zero width there let a shape's fitting error through
+        # (P(past) 1.00 and 0.26 on a concave world, 20 seeds). The SE at the floor, of the fewer seeds of
+        # the two nearest tested p's against the baseline's, on the effect's scale:
+        floor_se = spec.sd_floor * np.sqrt(1.0 / n[nearest].min(axis=1) + 1.0 / n[0])
+        if ratio:
+            m_1 = float(np.mean(xs[0]))
+            floor_se = floor_se / m_1 if m_1 > 0 else np.zeros_like(floor_se)
+        floored = floor_se > sd
+        sd = np.maximum(sd, floor_se)
     # The bounds start from the least favourable plausible shape: the lowest (highest) of the average and
     # every shape holding at least PLAUSIBLE of the AIC weight, since a bias of the averaging itself is
     # redone in every resample and so is not in the bootstrap SD.
@@ -373,12 +394,14 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
 
     doses, effect = d[1:], effect0[at_dose[1:]]
     low, high = curve_low[at_dose[1:]].copy(), curve_high[at_dose[1:]].copy()
+    tied = False
     if spec.ceiling is not None:  # the pairwise guard: collapses the seeds at the cap may hide
         c = spec.ceiling
         for i, x in enumerate(xs[1:]):
             below = int(np.sum(x < c.bound - c.tolerance))
             low[i] = min(low[i], effect[i] - c.width * ceiling_excess(below, x.size, alpha))
-        if tied_cap_guard and bool(np.all(xs[0] >= c.bound - c.tolerance)):
+        tied = tied_cap_guard and bool(np.all(xs[0] >= c.bound - c.tolerance))
+        if tied:
             # Every baseline seed at the cap: the baseline has no seed noise, the bootstrap SD is the
             # resolution floor alone, and a shape outside the candidates (a concave drop) is fitted with an
             # error larger than t x that floor, so the bound would claim "inside" past the true tolerated
@@ -394,6 +417,15 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
     ranked = np.sort(crossings)  # inf (never crossing) sorts last
     c_low = ranked[int(math.floor(alpha * (resamples - 1)))]
     c_high = ranked[int(math.ceil((1.0 - alpha) * (resamples - 1)))]
+    if tied or bool(floored[at_dose[1:]].any()):
+        # The bootstrap's crossings have only the resolution floor's spread here, so their interval never
+        # held the true crossing of a shape outside the candidates (CartPole-v1's return, convex, concave,
+        # hockey@0.2 and step worlds: 0.00 at 5, 10 and 20 seeds), nor where the SD floor binds (their
+        # spread is below the resolution). The bracket the guarded bounds give instead: past the tolerated drop, and at
+        # or before the smallest d shown beyond the margin.
+        c_low = tolerated_drop(doses, low, high, spec.margin, spec.harm)
+        beyond = [x for x, v in zip(doses, verdicts) if v is Verdict.DIFFERENT]
+        c_high = min(beyond) if beyond else math.inf
 
     fits = []
     groups = d.size

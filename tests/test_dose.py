@@ -280,14 +280,56 @@ def test_a_baseline_tied_at_the_cap_claims_nothing_the_pairwise_comparison_would
     truth = true_tolerated(SHAPES["concave"])
     assert truth == 0.15
     rng = np.random.default_rng(41)
-    studies, past, past_before, different = 30, 0, 0, 0
+    studies, past, past_before, different, covered, covered_before = 30, 0, 0, 0, 0, 0
+    crossing = 0.2  # the concave world reaches one margin at d = 0.2
+
+    def covers(interval: tuple) -> bool:
+        lo, hi = interval
+        return lo is not None and lo <= crossing + 1e-9 and hi is not None and crossing <= hi + 1e-9
+
     for i in range(studies):
         world = draw_world(spec_, base, SHAPES["concave"], rng, 20, 20)
         rule = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i)
-        before = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i, tied_cap_guard=False)
+        before = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i, tied_cap_guard=False,
+                               floor_guard=False)
         past += rule.tolerated_drop > truth + 1e-9
         past_before += before.tolerated_drop > truth + 1e-9
         different += rule.p_different is not None
+        covered += covers(rule.crossing_interval)
+        covered_before += covers(before.crossing_interval)
     assert past / studies <= bound(ALPHA, studies), (past, studies)
     assert past_before / studies > 0.8, (past_before, studies)
+    assert different / studies > 0.9, (different, studies)
+    # The crossing's interval: the guarded bracket holds the true crossing where the bootstrap's
+    # percentiles (their spread only the resolution floor's) never did.
+    assert covered / studies > 0.9, (covered, studies)
+    assert covered_before / studies < 0.1, (covered_before, studies)
+
+
+@pytest.mark.parametrize("criterion, studies", [(("entropy", "variability_tail"), 20),
+                                                (("value_bias", "level_tail"), 40)])
+def test_a_spread_below_the_sd_floor_gives_no_bound_finer_than_the_floor(hopper, criterion, studies) -> None:
+    # Hopper-v5's real p = 1 seeds: every seed's entropy variability sits on one value (the floor), and its
+    # value_bias spreads 0.012 margins. The bootstrap resamples that spread, so without the floor guard the
+    # bounds are (nearly) zero-width and a concave drop, which no candidate shape fits exactly, passes
+    # d = 0.2 (1 margin there; truly tolerated 0.15) in most studies. With the guard the bound keeps the
+    # pairwise interval's resolution: at most alpha, on the same worlds and bootstrap seeds. Positive
+    # control: the tolerated drop still reaches the true one (0.15) in most studies, and the lowest p is
+    # shown different.
+    spec_, base = hopper[criterion]
+    assert spec_.sd_floor > 0 and np.std(base, ddof=1) < spec_.sd_floor, (np.std(base, ddof=1), spec_.sd_floor)
+    truth = true_tolerated(SHAPES["concave"])
+    rng = np.random.default_rng(43)
+    past = past_before = reached = different = 0
+    for i in range(studies):
+        world = draw_world(spec_, base, SHAPES["concave"], rng, 20, 20)
+        rule = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i)
+        before = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i, floor_guard=False)
+        past += rule.tolerated_drop > truth + 1e-9
+        past_before += before.tolerated_drop > truth + 1e-9
+        reached += abs(rule.tolerated_drop - truth) < 1e-9
+        different += rule.p_different is not None
+    assert past / studies <= bound(ALPHA, studies), (past, studies)
+    assert past_before / studies > 0.1, (past_before, studies)
+    assert reached / studies > 0.8, (reached, studies)
     assert different / studies > 0.9, (different, studies)

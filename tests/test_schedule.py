@@ -194,7 +194,9 @@ def test_the_schedule_settles_075_and_narrows_the_walk_where_todays_feeds_an_uns
 @pytest.mark.filterwarnings("ignore::analysis.model.ThresholdWarning")
 def test_the_stage_asks_the_schedule_prints_why_and_tags_the_choice(tmp_path: Path,
                                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    """open_p_after_waves on a real MLflow store (CartPole-v1 runs at p = 1 ... 0.5, 5 seeds): one console
+    """open_p_after_waves on a real MLflow store (CartPole-v1 runs at p = 1 ... 0.5, 10 seeds; at 5 the
+    synthetic seeds' spread is below the SD floor and the model's floored bound at df 4 leaves kl open at
+    0.9, so the answer would not be settled): one console
     line per p it opens, the choice tagged on the stage run, and the report's Waves part from that tag."""
     from mlflow.tracking import MlflowClient
     from test_report import log_threshold_study
@@ -206,7 +208,7 @@ def test_the_stage_asks_the_schedule_prints_why_and_tags_the_choice(tmp_path: Pa
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = MlflowClient(uri)
-    exp_id, stage_id = log_threshold_study(client, tmp_path, "study", (1.0, 0.9, 0.8, 0.75, 0.7, 0.5), n_seeds=5)
+    exp_id, stage_id = log_threshold_study(client, tmp_path, "study", (1.0, 0.9, 0.8, 0.75, 0.7, 0.5), n_seeds=10)
     th = ThresholdStageSpec((1.0, 0.9, 0.8, 0.75, 0.7, 0.5), SeedPlan(initial=5, step=5, max=20), 10_000)
     spec = SimpleNamespace(threshold=th, env_kwargs=None, env_module=None, return_range=None)
     ctx = SimpleNamespace(spec=spec, tracking_uri=uri, experiment_id=exp_id)
