@@ -280,7 +280,7 @@ def test_a_baseline_tied_at_the_cap_claims_nothing_the_pairwise_comparison_would
     truth = true_tolerated(SHAPES["concave"])
     assert truth == 0.15
     rng = np.random.default_rng(41)
-    studies, past, past_before, different, covered, covered_before = 30, 0, 0, 0, 0, 0
+    studies, past, past_before, different, covered, covered_before, past_tied_only = 30, 0, 0, 0, 0, 0, 0
     crossing = 0.2  # the concave world reaches one margin at d = 0.2
 
     def covers(interval: tuple) -> bool:
@@ -292,12 +292,17 @@ def test_a_baseline_tied_at_the_cap_claims_nothing_the_pairwise_comparison_would
         rule = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i)
         before = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i, tied_cap_guard=False,
                                floor_guard=False)
+        # Either guard alone holds here (the floor guard came later and also covers a tied baseline):
+        # the tied-cap guard without the floor guard, so that each is shown to work.
+        tied_only = fit_criterion(spec_, world, ALPHA, resamples=100, seed=i, floor_guard=False)
+        past_tied_only += tied_only.tolerated_drop > truth + 1e-9
         past += rule.tolerated_drop > truth + 1e-9
         past_before += before.tolerated_drop > truth + 1e-9
         different += rule.p_different is not None
         covered += covers(rule.crossing_interval)
         covered_before += covers(before.crossing_interval)
     assert past / studies <= bound(ALPHA, studies), (past, studies)
+    assert past_tied_only / studies <= bound(ALPHA, studies), (past_tied_only, studies)
     assert past_before / studies > 0.8, (past_before, studies)
     assert different / studies > 0.9, (different, studies)
     # The crossing's interval: the guarded bracket holds the true crossing where the bootstrap's
