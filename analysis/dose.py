@@ -39,8 +39,8 @@ Method (docs/analysis.md, "Dose-response"):
 - **Crossing**: the smallest d on a fine grid of [0, max d] where the averaged fit reaches the margin's
   edge (none when it stays inside), with the bootstrap percentile interval (a resample that never
   crosses counts as crossing beyond max d: the interval's upper end is then null). Where every baseline
-  seed sits at the cap, the interval is the bracket of the guarded bounds instead: from the tolerated
-  drop to the smallest tested d shown beyond the margin (null: none is).
+  seed sits at the cap, or the SD floor binds at a tested d, the interval is the bracket of the guarded
+  bounds instead: from the tolerated drop to the smallest tested d shown beyond the margin (null: none is).
 - **Different**: a fixed sequence from the largest d down, each p's bound beyond the margin on its
   harmful side, moving on only while the larger drop was shown different; p_different is the largest p
   reached.
@@ -421,8 +421,8 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
         # The bootstrap's crossings have only the resolution floor's spread here, so their interval never
         # held the true crossing of a shape outside the candidates (CartPole-v1's return, convex, concave,
         # hockey@0.2 and step worlds: 0.00 at 5, 10 and 20 seeds), nor where the SD floor binds (their
-        # spread is below the resolution). The bracket the guarded bounds give instead: past the tolerated drop, and at
-        # or before the smallest d shown beyond the margin.
+        # spread is below the resolution). The bracket the guarded bounds give instead: past the tolerated
+        # drop, and at or before the smallest d shown beyond the margin.
         c_low = tolerated_drop(doses, low, high, spec.margin, spec.harm)
         beyond = [x for x, v in zip(doses, verdicts) if v is Verdict.DIFFERENT]
         c_high = min(beyond) if beyond else math.inf

@@ -88,7 +88,7 @@ class _ForkServer:
                        "stderr": str(err)}
             self.proc.stdin.write(json.dumps(request) + "\n")
             self.proc.stdin.flush()
-            pid = self._reply("pid", 60)
+            pid = self._reply("pid", 180)  # the first request waits for the server's imports
             try:
                 rc = self._reply("rc", timeout)
             except TimeoutError:
