@@ -111,6 +111,11 @@ def panel_layout(fig, rows: int, cols: int, legend_rows: int, **inches: float) -
     return 0.08 / height
 
 
+def panel_suptitle(fig, text: str) -> None:  # type: ignore[no-untyped-def]
+    """The title of a figure :func:`panel_layout` places: 0.1 inch below the top edge, in the top margin."""
+    fig.suptitle(text, fontsize=10, y=1 - 0.1 / fig.get_size_inches()[1], va="top")
+
+
 def _legend_rows(entries: int, ncol: int) -> int:
     return math.ceil(entries / max(ncol, 1))
 
@@ -304,9 +309,8 @@ def curves_figure(env: EnvResult, runs: Mapping[RunKey, SeedRun], level: float):
     below = panel_layout(fig, rows, cols, _legend_rows(len(labels) + 3, ncol))
     fig.legend(handles + extra, labels + [h.get_label() for h in extra], loc="lower center",
                bbox_to_anchor=(0.5, below), ncol=ncol, fontsize=8, frameon=False)
-    fig.suptitle(f"{env.env_id}: seed mean per p, smoothed over {SMOOTH_FRACTION:.0%} of the points, over the "
-                 f"raw {level * 100:.3g}% t band; dashed black: each level criterion's margin around p = 1",
-                 fontsize=10, y=1 - 0.1 / fig.get_size_inches()[1], va="top")
+    panel_suptitle(fig, f"{env.env_id}: seed mean per p, smoothed over {SMOOTH_FRACTION:.0%} of the points, over "
+                        f"the raw {level * 100:.3g}% t band; dashed black: each level criterion's margin around p = 1")
     return fig
 
 
@@ -352,9 +356,8 @@ def plot_arms(env: EnvResult, runs: Mapping[RunKey, SeedRun], arms: Mapping[str,
     below = panel_layout(fig, rows, cols, _legend_rows(len(labels), ncol))
     fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, below), ncol=ncol, fontsize=8,
                frameon=False)
-    fig.suptitle(f"{env.env_id}: the control arms at their p beside subsample and p = 1 (seed mean, smoothed, "
-                 f"over the raw {level * 100:.3g}% t band; not judged)", fontsize=10,
-                 y=1 - 0.1 / fig.get_size_inches()[1], va="top")
+    panel_suptitle(fig, f"{env.env_id}: the control arms at their p beside subsample and p = 1 (seed mean, "
+                        f"smoothed, over the raw {level * 100:.3g}% t band; not judged)")
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
@@ -524,8 +527,7 @@ def plot_dose(env: EnvResult, dose, path: Path) -> Path:  # type: ignore[no-unty
         ax.set_ylabel("effect / margin")
         ax.set_title(f"{metric} {r.criterion}", fontsize=9, y=1.0)
         ax.legend(fontsize=6, loc="best")
-    fig.suptitle(f"{env.env_id}: each metric's deciding criterion across p (dashed: the margin)", fontsize=10,
-                 y=1 - 0.1 / fig.get_size_inches()[1], va="top")
+    panel_suptitle(fig, f"{env.env_id}: each metric's deciding criterion across p (dashed: the margin)")
     panel_layout(fig, rows, cols, 0, left=0.75, col_gap=0.85, row_gap=0.75, top=0.55)  # each panel: x and y labels
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import os
+import select
+import signal
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 from mlflow.tracking import MlflowClient
@@ -59,10 +64,6 @@ class _ForkServer:
     def _reply(self, key: str, timeout: float | None) -> int:
         """The next reply line's ``key``, read from the pipe's descriptor itself (a buffered reader could
         hold the next line where select() cannot see it)."""
-        import json
-        import select
-        import time
-
         deadline = None if timeout is None else time.monotonic() + timeout
         fd = self.proc.stdout.fileno()
         while b"\n" not in self.pending:
@@ -77,10 +78,6 @@ class _ForkServer:
         return int(json.loads(line)[key])
 
     def run(self, argv: list[str], cwd: Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
-        import json
-        import signal
-        import tempfile
-
         command = study_command(*argv)
         with tempfile.TemporaryDirectory(prefix="study-run-") as folder:
             out, err = Path(folder, "stdout"), Path(folder, "stderr")
@@ -178,9 +175,6 @@ EVENTS = {
 def kill_at_event(proc, cwd: Path, study: str, event: str, timeout: float = 300.0, poll: float = 0.05) -> bool:
     """SIGKILL the process group of ``proc`` (started with ``start_new_session``) as soon as ``event``
     happens; False when the process ended (or the timeout passed) first."""
-    import signal
-    import time
-
     count = EVENTS[event]
     before = count(cwd, study)
     deadline = time.monotonic() + timeout

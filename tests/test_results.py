@@ -52,9 +52,8 @@ def assert_same_summary(rebuilt, committed, path: str = "", rel: float = 1e-9) -
         for i, (a, b) in enumerate(zip(rebuilt, committed)):
             assert_same_summary(a, b, f"{path}/{i}", rel)
     elif isinstance(committed, float) and isinstance(rebuilt, float):
-        assert math.isclose(rebuilt, committed, rel_tol=rel, abs_tol=1e-300) or rebuilt == committed or (
-            math.isnan(rebuilt) and math.isnan(committed)), \
-            (path, rebuilt, committed)
+        assert math.isclose(rebuilt, committed, rel_tol=rel, abs_tol=1e-300) or (
+            math.isnan(rebuilt) and math.isnan(committed)), (path, rebuilt, committed)
     else:
         assert type(rebuilt) is type(committed) and rebuilt == committed, (path, rebuilt, committed)
 

@@ -126,7 +126,7 @@ def test_the_importance_plot_needs_enough_distinct_complete_trials(tmp_path: Pat
             assert [p.name for p in paths] == ["optuna_history.png", "optuna_importance.png"], said
         else:
             assert [p.name for p in paths] == ["optuna_history.png"]
-            assert f"[tune] no optuna_importance.png: 2 distinct complete trial(s); the importance" in said
+            assert "[tune] no optuna_importance.png: 2 distinct complete trial(s); the importance" in said
             assert f"needs at least {need}" in said
         assert all(p.stat().st_size > 1000 for p in paths)
 
