@@ -2,7 +2,8 @@
 # Runs the five default studies one after another, each in its own MLflow store and Tune folder under
 # $WORK (default ./results-work), resuming any that an earlier run left unfinished, and logs every line
 # with a UTC time stamp (the record's wave times come from these lines) plus the load average each minute;
-# before a study's first start it saves the dry run's estimate (dry_run.txt) that its record compares with.
+# before a study's first start it saves the dry run's estimate (dry_run.txt) that its record compares with,
+# and before an extension's first session dry_run_extend.txt.
 #
 #   nice -n 19 results/reproduce.sh [ENV ...]          # default: all five, cheapest first
 #   python -m study.results collect ENV                 # then: archive, report and record into results/ENV
@@ -36,10 +37,15 @@ for env in "${ENVS[@]}"; do
     resume=(--resume)
   fi
   [ -n "${EXTEND:-}" ] && [ ${#resume[@]} -gt 0 ] && resume=(--extend)
-  if [ ${#resume[@]} -eq 0 ]; then  # the estimate the record compares the real times with
+  # The estimate the record compares the real times with: before a study's first start, and before the
+  # first session of an extension (its power plan from the committed study, and the grown plan's cost).
+  estimate=""
+  [ ${#resume[@]} -eq 0 ] && estimate=dry_run.txt
+  [ -n "${EXTEND:-}" ] && [ ! -e "$dir/dry_run_extend.txt" ] && estimate=dry_run_extend.txt
+  if [ -n "$estimate" ]; then
     { echo "measured $(date -u +%FT%TZ), load $(cut -d' ' -f1-3 /proc/loadavg)"
       RAY_AUTH_MODE=disabled "$PY" -m study.run "search_spaces/$env.py" --dry-run 2>&1 | grep -v "settotalmass\|^$"
-    } > "$dir/dry_run.txt"
+    } > "$dir/$estimate"
   fi
   (while sleep 60; do echo "load $(cut -d' ' -f1-3 /proc/loadavg)"; done) | stamp >> "$dir/load.log" &
   watcher=$!
