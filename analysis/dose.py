@@ -27,7 +27,10 @@ Method (docs/analysis.md, "Dose-response"):
   lower bound from the lowest of the averaged effect and every shape with AIC weight >= PLAUSIBLE (the
   upper from the highest), since a bias of the averaging itself (on a concave world power and the hockey
   stick both fall back to the line, and the average leans to the chord) is redone in every resample and
-  so is not in the bootstrap SD. A capped return keeps the pairwise ceiling guard at each tested p, and
+  so is not in the bootstrap SD. The plausible shapes include each shape at every value of its nonlinear
+  parameter whose AIC is within PROFILE_DELTA of the best fit's (the profile guard): where noise lets a
+  steeper power or a later change point fit nearly as well as the true one, the bootstrap, centred on
+  the steeper fit, repeats it, and the shallower fit the data do not rule out is where the bound starts. A capped return keeps the pairwise ceiling guard at each tested p, and
   where every baseline seed sits at the cap (no seed noise at d = 0 to calibrate the shape's error
   against) each tested p's bounds are no tighter than its pairwise interval. The bootstrap SD is at
   least the SE the pairwise interval has at the criterion's SD floor (the fewer seeds of the two nearest
@@ -72,6 +75,11 @@ RESAMPLES = 400
 PLAUSIBLE = 0.05
 """AIC weight from which a shape is plausible: each bound starts from the least favourable of the averaged
 effect and every plausible shape's (docs/analysis.md, "Dose-response calibration")."""
+
+PROFILE_DELTA = 2.0
+"""AIC distance from the best fit within which a shape's nonlinear parameter value (k, ed50, change point)
+is plausible too: each bound also starts from the least favourable of those (docs/analysis.md, "A shape's
+parameter the data do not pin: the profile guard")."""
 
 CURVE_POINTS = 101
 """Points of the fine dose grid the crossing and the figure's band use."""
@@ -211,6 +219,22 @@ def _fit_all(y: np.ndarray, w: np.ndarray, d: np.ndarray, dmax: float, models: S
     return out
 
 
+def _plausible_profiles(y: np.ndarray, w: np.ndarray, d: np.ndarray, dmax: float, models: Sequence[str],
+                        grid: np.ndarray, delta: float) -> np.ndarray:
+    """The effect on ``grid`` of every (shape, nonlinear parameter) of the observed fit (y, w: (1, G))
+    whose AIC is within ``delta`` of the best one's, (P, D)."""
+    found, best = [], math.inf
+    for name in models:
+        _, h = _bases(name, d, dmax)
+        _, b, chi2 = _wls(y, w, h)
+        aic = chi2[0] + 2.0 * _parameters(name)
+        _, hg = _bases(name, grid, dmax)
+        found.append((aic, b[0][:, None] * hg))
+        best = min(best, float(np.nanmin(aic)))
+    rows = [g[np.isfinite(aic) & (aic <= best + delta)] for aic, g in found]
+    return np.concatenate(rows) if rows else np.empty((0, grid.size))
+
+
 def _parameters(name: str) -> int:
     return {"linear": 2, "sigemax": 4}.get(name, 3)
 
@@ -283,7 +307,8 @@ def _not_decidable(spec: CriterionSpec, alpha: float, why: str) -> DoseResult:
 
 def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha: float,
                   models: Sequence[str] = MODELS, resamples: int = RESAMPLES, seed: int = 0,
-                  guard: bool = True, tied_cap_guard: bool = True, floor_guard: bool = True) -> DoseResult:
+                  guard: bool = True, tied_cap_guard: bool = True, floor_guard: bool = True,
+                  profile_guard: bool = True) -> DoseResult:
     """The dose-response result of one criterion from its per-seed values per p ({p: shape (n_p,)}).
 
     ``alpha``: one-sided level of every bound; ``models``: the candidate set (a subset of MODELS);
@@ -294,7 +319,9 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
     one at that p (the rule; False is the rule before it, liberal there, kept for the calibration);
     ``floor_guard``: the bootstrap SD of the effect no smaller than the SE the pairwise interval has at the
     criterion's SD floor (the rule; False: before it, liberal where the seeds' spread is below the floor,
-    kept for the calibration).
+    kept for the calibration); ``profile_guard``: the least favourable plausible shape taken over every
+    shape's nonlinear parameter values within PROFILE_DELTA of the best AIC too (the rule; False: the
+    shapes' best fits alone, liberal on noisy criteria, kept for the calibration).
     p's with fewer than MIN_SEEDS values are left out; the baseline p = 1 must have them.
     """
     if not 0.0 < alpha < 0.5:
@@ -380,11 +407,17 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
         sd = np.maximum(sd, floor_se)
     # The bounds start from the least favourable plausible shape: the lowest (highest) of the average and
     # every shape holding at least PLAUSIBLE of the AIC weight, since a bias of the averaging itself is
-    # redone in every resample and so is not in the bootstrap SD.
+    # redone in every resample and so is not in the bootstrap SD. The profile guard adds each shape at every
+    # parameter value within PROFILE_DELTA of the best AIC: on a noisy criterion (Acrobot-v1's entropy
+    # variability, 2.3 margins of seed SD) steep arms at 0.35 and 0.5 let a steeper power or a later change
+    # point win, every such shape puts d = 0.3 near 0 where a cubic truth has 1 margin, and the bootstrap,
+    # centred on that fit, repeats its choice (P(past) 0.055 at alpha' 0.0125 without the guard).
     low_from, high_from = effect0, effect0
     if guard:
         shapes0 = np.stack([fits0[m + ".g"][0] for m in models], axis=0)  # (M, D)
         plausible = shapes0[weights0[0] >= PLAUSIBLE]
+        if profile_guard:
+            plausible = np.concatenate([plausible, _plausible_profiles(y0, w0, d, dmax, models, grid, PROFILE_DELTA)])
         if plausible.size:
             low_from = np.minimum(effect0, plausible.min(axis=0))
             high_from = np.maximum(effect0, plausible.max(axis=0))

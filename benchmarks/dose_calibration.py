@@ -123,19 +123,22 @@ def pairwise_tolerated(spec: CriterionSpec, world: Mapping[float, np.ndarray], a
 
 def rates(spec: CriterionSpec, base: np.ndarray, shape: str, n_big: int, n_small: int, alpha: float,
           studies: int, seed: int, models: Sequence[str] = MODELS, resamples: int = 200,
-          old: bool = False) -> dict[str, float]:
+          old: bool = False, before_profile: bool = False) -> dict[str, float]:
     """Per world: ``past`` P(tolerated drop > the true one) by the bound, ``past_point`` the same rule on
     the point estimate, ``pairwise_past`` the pairwise walk's; ``tolerated`` / ``pairwise`` the mean
     tolerated drops; ``different`` P(the lowest p shown different by the model); ``covered`` P(the crossing's interval
     holds the true crossing ``crossing``); with ``old``, ``past_old``: the rule before the plausible-shapes
-    guard (``guard=False``: bounds from the averaged effect alone) on the same worlds and resamples."""
+    guard (``guard=False``: bounds from the averaged effect alone) on the same worlds and resamples; with
+    ``before_profile``, ``past_before_profile``: the rule before the profile guard (``profile_guard=False``:
+    each shape's best fit alone), the same way."""
     g = SHAPES[shape]
     truth = true_tolerated(g)
     rng = np.random.default_rng(seed)
     fine = np.linspace(0.0, max(DOSES), 2001)
     hit = np.nonzero(np.abs(g(fine)) >= 1.0 - 1e-9)[0]
     crossing = float(fine[hit[0]]) if hit.size else math.inf
-    past = past_point = pair_past = diff = covered = past_old = 0
+    past = past_point = pair_past = diff = covered = past_old = past_before = 0
+    tol_before = 0.0
     tol_sum = pair_sum = 0.0
     for i in range(studies):
         world = draw_world(spec, base, g, rng, n_big, n_small)
@@ -143,6 +146,10 @@ def rates(spec: CriterionSpec, base: np.ndarray, shape: str, n_big: int, n_small
         if old:
             past_old += fit_criterion(spec, world, alpha, models, resamples, seed=i,
                                       guard=False).tolerated_drop > truth + 1e-9
+        if before_profile:
+            rb = fit_criterion(spec, world, alpha, models, resamples, seed=i, profile_guard=False)
+            past_before += rb.tolerated_drop > truth + 1e-9
+            tol_before += rb.tolerated_drop
         past += r.tolerated_drop > truth + 1e-9
         past_point += tolerated_drop(r.doses, r.effect, r.effect, spec.margin, spec.harm) > truth + 1e-9
         pw = pairwise_tolerated(spec, world, alpha)
@@ -156,7 +163,9 @@ def rates(spec: CriterionSpec, base: np.ndarray, shape: str, n_big: int, n_small
     return {"truth": truth, "past": past / studies, "past_point": past_point / studies,
             "pairwise_past": pair_past / studies, "tolerated": tol_sum / studies, "pairwise": pair_sum / studies,
             "different": diff / studies, "crossing": crossing, "covered": covered / studies,
-            "past_old": past_old / studies if old else math.nan}
+            "past_old": past_old / studies if old else math.nan,
+            "past_before_profile": past_before / studies if before_profile else math.nan,
+            "tolerated_before_profile": tol_before / studies if before_profile else math.nan}
 
 
 CASES: dict[str, tuple[tuple[str, str], ...]] = {
@@ -181,13 +190,18 @@ def main(argv: list[str] | None = None) -> int:
                         help="instead of the cases above, every other decidable criterion of each env")
     parser.add_argument("--old", action="store_true", help="also the rule before the plausible-shapes guard "
                         "(bounds from the average alone), on the same worlds (a last column)")
+    parser.add_argument("--before-profile", action="store_true", help="also the rule before the profile guard "
+                        "(each shape's best fit alone), on the same worlds (two last columns: P(past), mean "
+                        "tolerated drop)")
     args = parser.parse_args(argv)
     print(f"alpha {args.alpha:g}, {args.studies} studies per cell (MC SE at alpha: "
           f"{math.sqrt(args.alpha * (1 - args.alpha) / args.studies):.4f}), {args.resamples} resamples")
     print("| env | criterion | shape | seeds (1, 0.9 / rest) | true tol. d | P(past), bound | P(past), point "
           "| P(past), pairwise | mean tol. d model / pairwise | P(lowest p different) | P(crossing covered) |"
-          + (" P(past), average alone |" if args.old else ""))
-    print("|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if args.old else ""))
+          + (" P(past), average alone |" if args.old else "")
+          + (" P(past), before the profile guard | mean tol. d, before |" if args.before_profile else ""))
+    print("|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if args.old else "")
+          + ("---|---|" if args.before_profile else ""))
     for name in args.envs:
         base = baseline_values(name)
         keys = [k for k in sorted(base) if k not in CASES[name]] if args.other_criteria else CASES[name]
@@ -199,11 +213,13 @@ def main(argv: list[str] | None = None) -> int:
                 for n in args.seeds:
                     start = time.time()
                     r = rates(spec, x, shape, max(n, 20), n, args.alpha, args.studies, seed=zlib.crc32(f'{name}{key}{shape}{n}'.encode()),
-                              resamples=args.resamples, old=args.old)
+                              resamples=args.resamples, old=args.old, before_profile=args.before_profile)
                     print(f"| {name} | {key[0]} {key[1]} | {shape} | {max(n, 20)} / {n} | {r['truth']:g} | "
                           f"{r['past']:.3f} | {r['past_point']:.3f} | {r['pairwise_past']:.3f} | "
                           f"{r['tolerated']:.3f} / {r['pairwise']:.3f} | {r['different']:.3f} | {r['covered']:.3f} |"
                           + (f" {r['past_old']:.3f} |" if args.old else "")
+                          + (f" {r['past_before_profile']:.3f} | {r['tolerated_before_profile']:.3f} |"
+                             if args.before_profile else "")
                           + f"  ({time.time() - start:.0f} s)", flush=True)
     return 0
 

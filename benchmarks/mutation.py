@@ -249,6 +249,8 @@ MUTANTS: tuple[Mutant, ...] = (
            "        tied = tied_cap_guard and bool(np.all(xs[0] >= c.bound - c.tolerance))",
            "        tied = False and bool(np.all(xs[0] >= c.bound - c.tolerance))"),
     Mutant("dose-no-floor-guard", D, "        sd = np.maximum(sd, floor_se)\n", "        sd = sd\n"),
+    Mutant("dose-no-profile-guard", D, "        if profile_guard:\n            plausible = np.concatenate",
+           "        if False:\n            plausible = np.concatenate"),
     Mutant("dose-crossing-from-the-bootstrap-where-guarded", D,
            "    if tied or bool(floored[at_dose[1:]].any()):", "    if False:"),
     Mutant("dose-no-ceiling-guard", D,

@@ -152,8 +152,9 @@ def test_the_bound_keeps_the_tolerated_drop_error_where_the_point_estimate_does_
     assert r["past"] <= bound(ALPHA, studies), r
     assert r["past_point"] > 0.3, r
     # Positive control: the true tolerated drop is found (the mean is near 0.2) and more often than the
-    # pairwise walk's, and the lowest p (4 margins) is shown different.
-    assert r["tolerated"] > 0.17 and r["tolerated"] > r["pairwise"] + 0.03, r
+    # pairwise walk's, and the lowest p (4 margins) is shown different. (The return's mean: 0.170, 0.172
+    # before the profile guard; the pairwise walk's 0.133.)
+    assert r["tolerated"] > 0.165 and r["tolerated"] > r["pairwise"] + 0.03, r
     assert r["different"] > 0.9, r
 
 
@@ -338,3 +339,30 @@ def test_a_spread_below_the_sd_floor_gives_no_bound_finer_than_the_floor(hopper,
     assert past_before / studies > 0.1, (past_before, studies)
     assert reached / studies > 0.8, (reached, studies)
     assert different / studies > 0.9, (different, studies)
+
+
+@pytest.fixture(scope="module")
+def acrobot() -> dict:
+    if not (ROOT / "results" / "acrobot" / "archive" / "manifest.json").is_file():
+        pytest.skip("no committed Acrobot-v1 archive")
+    return baseline_values("acrobot")
+
+
+def test_a_shape_parameter_the_data_do_not_pin_widens_the_bound_the_profile_guard(acrobot) -> None:
+    # Acrobot-v1's real p = 1 seeds of entropy's learning-window variability (seed SD 2.3 margins), a cubic
+    # effect ((d / 0.3)^3: 1 M at d = 0.3, truly tolerated 0.25), 20 seeds at every p, alpha' 0.0125.
+    # Noise makes the arms at 0.35 and 0.5 steep in some studies; a steeper power or a later change point
+    # then wins, puts d = 0.3 near 0 and the bootstrap, centred on that fit, repeats it: each shape's best
+    # fit alone goes past 0.25 in 0.05 of these 400 studies (0.02-0.05 over three seeds of 400; the
+    # benchmark's 400 studies at 200 resamples: 0.055), above alpha' + 3 SE. The profile guard (every
+    # parameter value within PROFILE_DELTA of the best AIC is a plausible shape too) keeps it within.
+    spec_, base = acrobot[("entropy", "variability_learning")]
+    studies, alpha = 400, 0.0125
+    r = rates(spec_, base, "convex", 20, 20, alpha, studies, seed=1, resamples=100, before_profile=True)
+    assert r["truth"] == 0.25
+    assert r["past"] <= bound(alpha, studies), r
+    assert r["past_before_profile"] > bound(alpha, studies), r
+    # Positive control: the model still locates far more than the pairwise walk (the noisy arms leave it
+    # little), and the lowest p (9 margins) is shown different.
+    assert r["tolerated"] > r["pairwise"] + 0.08, r
+    assert r["different"] > 0.95, r
