@@ -76,10 +76,12 @@ PLAUSIBLE = 0.05
 """AIC weight from which a shape is plausible: each bound starts from the least favourable of the averaged
 effect and every plausible shape's (docs/analysis.md, "Dose-response calibration")."""
 
-PROFILE_DELTA = 2.0
+PROFILE_DELTA = 3.84
 """AIC distance from the best fit within which a shape's nonlinear parameter value (k, ed50, change point)
-is plausible too: each bound also starts from the least favourable of those (docs/analysis.md, "A shape's
-parameter the data do not pin: the profile guard")."""
+is plausible too: each bound also starts from the least favourable of those. 3.84 is chi^2_1's 95%
+quantile, so within one shape these are the values of its 95% profile-likelihood set; 2 left Acrobot-v1's
+kl variability_learning on a concave world at 2.1 x alpha' (docs/analysis.md, "A shape's parameter the
+data do not pin: the profile guard")."""
 
 CURVE_POINTS = 101
 """Points of the fine dose grid the crossing and the figure's band use."""

@@ -152,9 +152,9 @@ def test_the_bound_keeps_the_tolerated_drop_error_where_the_point_estimate_does_
     assert r["past"] <= bound(ALPHA, studies), r
     assert r["past_point"] > 0.3, r
     # Positive control: the true tolerated drop is found (the mean is near 0.2) and more often than the
-    # pairwise walk's, and the lowest p (4 margins) is shown different. (The return's mean: 0.170, 0.172
-    # before the profile guard; the pairwise walk's 0.133.)
-    assert r["tolerated"] > 0.165 and r["tolerated"] > r["pairwise"] + 0.03, r
+    # pairwise walk's, and the lowest p (4 margins) is shown different. (Means: entropy 0.174 against the walk's
+    # 0.146, return 0.168 against 0.133; before the profile guard 0.180 and 0.172.)
+    assert r["tolerated"] > 0.165 and r["tolerated"] > r["pairwise"] + 0.02, r
     assert r["different"] > 0.9, r
 
 
@@ -256,8 +256,10 @@ def test_the_plausible_shapes_guard_keeps_a_concave_world_within_alpha_where_the
     assert r["truth"] == 0.15
     assert r["past"] <= bound(alpha, studies), r
     assert r["past_old"] > bound(alpha, studies), r
-    # Positive control: the rule still locates a tolerated drop on these worlds, further than the pairwise walk.
-    assert r["tolerated"] > 0.02 and r["tolerated"] > r["pairwise"] + 0.01, r
+    # Positive control: the rule still locates a tolerated drop on these worlds, further than the pairwise walk
+    # (0.018 against 0.0095, about 3 SE of the difference; 0.039 before the profile guard, whose price is
+    # largest on concave worlds: docs/analysis.md).
+    assert r["tolerated"] > 0.015 and r["tolerated"] > r["pairwise"] + 0.005, r
 
 
 # -- a baseline tied at a return cap ----------------------------------------------------------------------
@@ -355,14 +357,15 @@ def test_a_shape_parameter_the_data_do_not_pin_widens_the_bound_the_profile_guar
     # then wins, puts d = 0.3 near 0 and the bootstrap, centred on that fit, repeats it: each shape's best
     # fit alone goes past 0.25 in 0.05 of these 400 studies (0.02-0.05 over three seeds of 400; the
     # benchmark's 400 studies at 200 resamples: 0.055), above alpha' + 3 SE. The profile guard (every
-    # parameter value within PROFILE_DELTA of the best AIC is a plausible shape too) keeps it within.
+    # parameter value within PROFILE_DELTA of the best AIC is a plausible shape too) keeps it within
+    # (0.0025 here; 0.0025-0.01 over the three seeds).
     spec_, base = acrobot[("entropy", "variability_learning")]
     studies, alpha = 400, 0.0125
     r = rates(spec_, base, "convex", 20, 20, alpha, studies, seed=1, resamples=100, before_profile=True)
     assert r["truth"] == 0.25
     assert r["past"] <= bound(alpha, studies), r
     assert r["past_before_profile"] > bound(alpha, studies), r
-    # Positive control: the model still locates far more than the pairwise walk (the noisy arms leave it
-    # little), and the lowest p (9 margins) is shown different.
+    # Positive control: the model still locates far more than the pairwise walk (0.130 against 0.023; the
+    # noisy arms leave the walk little), and the lowest p (9 margins) is shown different.
     assert r["tolerated"] > r["pairwise"] + 0.08, r
     assert r["different"] > 0.95, r
