@@ -22,6 +22,13 @@ ROOT = Path(__file__).resolve().parents[1]
 ALPHA = 0.05
 
 
+def committed_baseline(name: str) -> dict:
+    """A committed study's real p = 1 seeds per criterion (skips where results/ has no archive)."""
+    if not (ROOT / "results" / name / "archive" / "manifest.json").is_file():
+        pytest.skip(f"no committed {name} archive")
+    return baseline_values(name)
+
+
 def bound(rate: float, studies: int) -> float:
     return rate + 3.0 * math.sqrt(rate * (1.0 - rate) / studies)
 
@@ -135,9 +142,12 @@ def test_per_metric_and_all_metric_take_the_most_restrictive() -> None:
 
 @pytest.fixture(scope="module")
 def hopper() -> dict:
-    if not (ROOT / "results" / "hopper" / "archive" / "manifest.json").is_file():
-        pytest.skip("no committed Hopper-v5 archive")
-    return baseline_values("hopper")
+    return committed_baseline("hopper")
+
+
+@pytest.fixture(scope="module")
+def acrobot() -> dict:
+    return committed_baseline("acrobot")
 
 
 @pytest.mark.parametrize("criterion", [("entropy", "level_tail"), ("eval_return", "final_return")])
@@ -243,32 +253,49 @@ def test_the_fixed_sequence_keeps_the_family_error_and_finds_the_lowest_p_more_o
     assert found_new / half > found_old / half + 0.15, (found_new, found_old)
 
 
-def test_the_plausible_shapes_guard_keeps_a_concave_world_within_alpha_where_the_average_alone_does_not(hopper) -> None:
-    # Hopper-v5's real returns, a concave effect (sqrt(d / 0.2) margins: 1 M at d = 0.2, steepest at small d)
-    # and 20 seeds at every p. Power (k >= 1) and the hockey stick both fall back to the line on such a world,
-    # so the AIC average leans to the chord (-0.81 M at d = 0.2 noise-free, the truth -1 M) and the bootstrap,
-    # which redoes the same averaging, cannot see it: bounds from the average pass the true tolerated drop
-    # 0.15 in about 3.6 x alpha' of studies (docs/analysis.md); from the least favourable plausible shape
-    # they do not. Same worlds and resamples for both rules.
-    spec_, base = hopper[("eval_return", "final_return")]
-    studies, alpha = 300, 0.0125
-    r = rates(spec_, base, "concave", 20, 20, alpha, studies, seed=24, resamples=100, old=True)
-    assert r["truth"] == 0.15
+# Two guards of the bound, each shown on real seeds where the rule before it goes past the true tolerated
+# drop more than alpha' + 3 SE, same worlds and resamples for both rules:
+# - plausible shapes (``old``: bounds from the average alone). Hopper-v5's returns, a concave effect
+#   (sqrt(d / 0.2) margins: 1 M at d = 0.2, steepest at small d), 20 seeds at every p. Power (k >= 1) and the
+#   hockey stick both fall back to the line on such a world, so the AIC average leans to the chord (-0.81 M
+#   at d = 0.2 noise-free, the truth -1 M) and the bootstrap, which redoes the same averaging, cannot see
+#   it: the average alone passes 0.15 in about 3.6 x alpha' of studies (docs/analysis.md). Positive
+#   control: 0.018 located against the walk's 0.0095, about 3 SE of the difference (0.039 before the
+#   profile guard, whose price is largest on concave worlds).
+# - profile (``before_profile``: each shape's best fit alone). Acrobot-v1's entropy learning-window
+#   variability (seed SD 2.3 margins), a cubic effect ((d / 0.3)^3: 1 M at d = 0.3, truly tolerated 0.25).
+#   Noise makes the arms at 0.35 and 0.5 steep in some studies; a steeper power or a later change point
+#   then wins, puts d = 0.3 near 0 and the bootstrap, centred on that fit, repeats it: 0.050 of these 400
+#   studies go past (0.02-0.05 over three seeds of 400; the benchmark's 400 at 200 resamples 0.055); every
+#   parameter value within PROFILE_DELTA of the best AIC as a plausible shape keeps it at 0.0025 (0.0025-0.01
+#   over the three seeds). Positive control: 0.130 located against the walk's 0.023 (the noisy arms leave
+#   the walk little), and the lowest p (9 margins) shown different.
+GUARD_CASES = {
+    "plausible-shapes": ("hopper", ("eval_return", "final_return"), "concave", 300, 24, "past_old", 0.015, 0.005, 0.0),
+    "profile": ("acrobot", ("entropy", "variability_learning"), "convex", 400, 1, "past_before_profile", 0.1, 0.08,
+                0.95),
+}
+
+
+@pytest.mark.parametrize("guard", list(GUARD_CASES))
+def test_each_guard_keeps_alpha_on_real_seeds_where_the_rule_before_it_does_not(guard, request) -> None:
+    env, criterion, shape, studies, seed, before, min_tolerated, ahead, min_different = GUARD_CASES[guard]
+    spec_, base = request.getfixturevalue(env)[criterion]
+    alpha = 0.0125
+    r = rates(spec_, base, shape, 20, 20, alpha, studies, seed=seed, resamples=100, old=before == "past_old",
+              before_profile=before == "past_before_profile")
+    assert r["truth"] == true_tolerated(SHAPES[shape])
     assert r["past"] <= bound(alpha, studies), r
-    assert r["past_old"] > bound(alpha, studies), r
-    # Positive control: the rule still locates a tolerated drop on these worlds, further than the pairwise walk
-    # (0.018 against 0.0095, about 3 SE of the difference; 0.039 before the profile guard, whose price is
-    # largest on concave worlds: docs/analysis.md).
-    assert r["tolerated"] > 0.015 and r["tolerated"] > r["pairwise"] + 0.005, r
+    assert r[before] > bound(alpha, studies), r
+    assert r["tolerated"] > min_tolerated and r["tolerated"] > r["pairwise"] + ahead, r
+    assert r["different"] >= min_different, r
 
 
 # -- a baseline tied at a return cap ----------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def cartpole() -> dict:
-    if not (ROOT / "results" / "cartpole" / "archive" / "manifest.json").is_file():
-        pytest.skip("no committed CartPole-v1 archive")
-    return baseline_values("cartpole")
+    return committed_baseline("cartpole")
 
 
 def test_a_baseline_tied_at_the_cap_claims_nothing_the_pairwise_comparison_would_not(cartpole) -> None:
@@ -342,30 +369,3 @@ def test_a_spread_below_the_sd_floor_gives_no_bound_finer_than_the_floor(hopper,
     assert reached / studies > 0.8, (reached, studies)
     assert different / studies > 0.9, (different, studies)
 
-
-@pytest.fixture(scope="module")
-def acrobot() -> dict:
-    if not (ROOT / "results" / "acrobot" / "archive" / "manifest.json").is_file():
-        pytest.skip("no committed Acrobot-v1 archive")
-    return baseline_values("acrobot")
-
-
-def test_a_shape_parameter_the_data_do_not_pin_widens_the_bound_the_profile_guard(acrobot) -> None:
-    # Acrobot-v1's real p = 1 seeds of entropy's learning-window variability (seed SD 2.3 margins), a cubic
-    # effect ((d / 0.3)^3: 1 M at d = 0.3, truly tolerated 0.25), 20 seeds at every p, alpha' 0.0125.
-    # Noise makes the arms at 0.35 and 0.5 steep in some studies; a steeper power or a later change point
-    # then wins, puts d = 0.3 near 0 and the bootstrap, centred on that fit, repeats it: each shape's best
-    # fit alone goes past 0.25 in 0.05 of these 400 studies (0.02-0.05 over three seeds of 400; the
-    # benchmark's 400 studies at 200 resamples: 0.055), above alpha' + 3 SE. The profile guard (every
-    # parameter value within PROFILE_DELTA of the best AIC is a plausible shape too) keeps it within
-    # (0.0025 here; 0.0025-0.01 over the three seeds).
-    spec_, base = acrobot[("entropy", "variability_learning")]
-    studies, alpha = 400, 0.0125
-    r = rates(spec_, base, "convex", 20, 20, alpha, studies, seed=1, resamples=100, before_profile=True)
-    assert r["truth"] == 0.25
-    assert r["past"] <= bound(alpha, studies), r
-    assert r["past_before_profile"] > bound(alpha, studies), r
-    # Positive control: the model still locates far more than the pairwise walk (0.130 against 0.023; the
-    # noisy arms leave the walk little), and the lowest p (9 margins) is shown different.
-    assert r["tolerated"] > r["pairwise"] + 0.08, r
-    assert r["different"] > 0.95, r
