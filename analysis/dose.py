@@ -29,10 +29,11 @@ Method (docs/analysis.md, "Dose-response"):
   stick both fall back to the line, and the average leans to the chord) is redone in every resample and
   so is not in the bootstrap SD. The plausible shapes include each shape at every value of its nonlinear
   parameter whose AIC is within PROFILE_DELTA of the best fit's (the profile guard): where noise lets a
-  steeper power or a later change point fit nearly as well as the true one, the bootstrap, centred on
-  the steeper fit, repeats it, and the shallower fit the data do not rule out is where the bound starts. A capped return keeps the pairwise ceiling guard at each tested p, and
-  where every baseline seed sits at the cap (no seed noise at d = 0 to calibrate the shape's error
-  against) each tested p's bounds are no tighter than its pairwise interval. The bootstrap SD is at
+  steeper power or a later change point win, the bootstrap, centred on that fit, repeats it, and the
+  shallower fit the data do not rule out is where the bound starts. A capped return keeps the pairwise
+  ceiling guard at each tested p, and where every baseline seed sits at the cap (no seed noise at d = 0
+  to calibrate the shape's error against) each tested p's bounds are no tighter than its pairwise
+  interval. The bootstrap SD is at
   least the SE the pairwise interval has at the criterion's SD floor (the fewer seeds of the two nearest
   tested p's against the baseline's): a spread below the floor is no evidence of precision.
 - **Tolerated drop**: the tested d's in increasing order, a fixed sequence (each claim "the effect at d
