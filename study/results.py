@@ -9,7 +9,7 @@
 archive alone (``python -m study.report --archive``: report.md, summary.json, the plots), the tune stage's
 best_config.json, and record.json / record.md: the commands and git commits, the machine, each stage's and
 wave's wall time, env steps and seed runs, the seeds per p, the load average while it ran and the dry
-run's estimate beside the real times. A study still running or cut short is collected as far as it got
+run's estimate beside the real times (an extension's too, from its own dry run: ``extension``). A study still running or cut short is collected as far as it got
 (its record says so). Run it after each stage or wave, then commit.
 
 ``record`` rebuilds results/ENV's record.json and record.md from that folder alone (after a change of
@@ -136,6 +136,35 @@ def read_dry_run(path: Path) -> dict[str, Any] | None:
     return out
 
 
+def _millions(text: str) -> float:
+    return float(text.replace(",", "")) * 1e6
+
+
+def read_dry_run_extend(path: Path) -> dict[str, Any] | None:
+    """The dry run saved before an extension's first session (results/reproduce.sh's dry_run_extend.txt):
+    the threshold stage's budget, what it had spent, the measured rate and what every settleable p would
+    take; the planned extension is the smaller of that and what the budget leaves, priced at the rate."""
+    if not path.is_file():
+        return None
+    text = path.read_text()
+    out: dict[str, Any] = {}
+    for key, pattern, conv in (("budget_env_steps", r"budget: ([\d.,]+)M env steps for the whole stage", _millions),
+                               ("spent_env_steps", r"spent so far ([\d.,]+)M", _millions),
+                               ("rate_env_steps_per_s", r"rate: ([\d,]+) env steps/s",
+                                lambda x: float(x.replace(",", ""))),
+                               ("settleable_env_steps", r"every settleable p: \d+ seed runs, ([\d.,]+)M env steps",
+                                _millions)):
+        m = re.search(pattern, text)
+        out[key] = conv(m.group(1)) if m else None
+    left = (out["budget_env_steps"] - out["spent_env_steps"]
+            if out["budget_env_steps"] is not None and out["spent_env_steps"] is not None else None)
+    wants = [x for x in (left, out["settleable_env_steps"]) if x is not None]
+    out["planned_env_steps"] = max(0.0, min(wants)) if wants else None
+    rate = out["rate_env_steps_per_s"]
+    out["planned_s"] = out["planned_env_steps"] / rate if out["planned_env_steps"] is not None and rate else None
+    return out
+
+
 def first_wave_at_chosen(dry: Mapping[str, Any], source: Any, wave: Mapping[str, Any]) -> float | None:
     """The dry run's rate model (a + b x cost) applied to the first wave as it ran, at the settings the tune
     stage chose (from a p = 1 seed run's params): the estimate the real first wave is compared with, so
@@ -181,8 +210,9 @@ def _machine() -> dict[str, Any]:
 
 
 def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, load: Path | None,
-                 dry_run: Path | None) -> dict[str, Any]:
-    """record.json's content (module docstring) from the archive, the report's summary and the run's files."""
+                 dry_run: Path | None, dry_run_extend: Path | None = None) -> dict[str, Any]:
+    """record.json's content (module docstring) from the archive, the report's summary and the run's files;
+    with an extension's dry run, ``extension``: its estimate beside the waves and sessions it added."""
     from records import names as N
     from records.archive import PARENT, ArchiveRunSource, read_archive
 
@@ -220,12 +250,17 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
                 "wall_time_s": round(wall, 1) if wall is not None else None, "core_idle_share": idle,
                 "env_steps": sum(steps_of(i) for i in ids)}
 
+    def first_start(ids: Sequence[str]) -> float:
+        starts = [runs[i]["start_time"] for i in ids if runs[i]["start_time"]]
+        return min(starts) if starts else math.inf
+
     cores = os.cpu_count() or 1
     per_trial = 1
     for r in source.runs:
         if r.tags.get(N.TAG_ROLE) == N.ROLE_STAGE and r.params.get("seeds_per_trial"):
             per_trial = int(r.params["seeds_per_trial"])
     stages = []
+    wave_starts: list[float] = []
     for stage in manifest["study"]["stages"]:
         ids = [r.run_id for r in trials if r.tags.get(PARENT) == stage["run_id"]]
         entry = {"stage": stage["stage"], "status": stage["state_status"], **span(ids)}
@@ -238,6 +273,7 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
                 seeds = sorted({s for _, s in cells})
                 waves.append({"wave": k + 1, "status": wave["status"], "p": sorted({p for p, _ in cells}, reverse=True),
                               "seeds": [seeds[0], seeds[-1]] if seeds else [], **span(wave_ids)})
+                wave_starts.append(first_start(wave_ids))
             entry["waves"] = waves
         stages.append(entry)
     env = next(iter(summary["envs"].values()), {})
@@ -271,6 +307,16 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
     record["core_idle_share"] = round(1 - busy / (record["wall_time_s"] * cores), 3) if record["wall_time_s"] else None
     record["complete"] = bool(sessions) and sessions[-1]["exit"] == 0 and all(
         s["status"] == "finished" for s in stages)
+    extend = read_dry_run_extend(dry_run_extend) if dry_run_extend is not None else None
+    extended = [s for s in sessions if "--extend" in s["command"]]
+    if extend is not None and extended and waves:
+        # The waves the extension added: those whose first seed run started in or after its first session.
+        since = _time(extended[0]["start"]) * 1000
+        added = [w for w, start in zip(waves, wave_starts) if start >= since]
+        record["extension"] = {
+            "estimate": extend, "waves": [w["wave"] for w in added],
+            "env_steps": sum(w["env_steps"] for w in added),
+            "wall_time_s": sum(s["wall_time_s"] for s in extended), "sessions": len(extended)}
     return record
 
 
@@ -407,7 +453,27 @@ def record_markdown(record: Mapping[str, Any]) -> str:
                 continue
             ratio = f"{real / est:.2f}" if est and real else "-"
             lines.append(f"| {name} | {_hms(est)} | {_hms(real)} | {ratio} |")
+        ext = record.get("extension")
+        if ext:
+            est = ext["estimate"]
+            ratio = (f"{ext['wall_time_s'] / est['planned_s']:.2f}" if est.get("planned_s") and ext["wall_time_s"]
+                     else "-")
+            planned = _steps(est["planned_env_steps"]) if est.get("planned_env_steps") is not None else "-"
+            waves_added = (f"waves {ext['waves'][0]}-{ext['waves'][-1]}" if len(ext["waves"]) > 1
+                           else f"wave {ext['waves'][0]}" if ext["waves"] else "no wave yet")
+            lines.append(f"| the extension ({waves_added}, {ext['sessions']} session(s)) | {_hms(est.get('planned_s'))}, "
+                         f"{planned} steps | {_hms(ext['wall_time_s'])}, {_steps(ext['env_steps'])} steps | {ratio} |")
         lines += ["", "```", *dry["text"], "```"]
+        if ext:
+            est = ext["estimate"]
+            budget, spent, settle = (est.get(k) for k in ("budget_env_steps", "spent_env_steps",
+                                                           "settleable_env_steps"))
+            left = _steps(budget - spent) if budget is not None and spent is not None else "-"
+            rate = est.get("rate_env_steps_per_s")
+            lines += ["", "The extension's estimate (run/dry_run_extend.txt): the smaller of what the budget left "
+                      f"({left}) and what every settleable p would take ({_steps(settle) if settle is not None else '-'}), "
+                      + (f"at the rate measured over the committed threshold stage ({rate:,.0f} env steps/s)."
+                         if rate else "with no rate in it (no time).")]
     lines += ["", "## Seeds per p", "", ", ".join(f"p={p}: {n}" for p, n in record["seeds_per_p"].items()), ""]
     lines += cost_lines(record.get("answer_cost"))
     return "\n".join(lines)
@@ -485,7 +551,8 @@ def collect(env: str, work: Path, results: Path) -> Path:
         if (source / name).is_file():
             shutil.copyfile(source / name, run / name)
     record = study_record(out / "archive", summary, *(run / n if (source / n).is_file() else source / n
-                                                      for n in ("log.txt", "load.log", "dry_run.txt")))
+                                                      for n in ("log.txt", "load.log", "dry_run.txt",
+                                                                "dry_run_extend.txt")))
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
     (out / "record.md").write_text(record_markdown(record))
     return out
@@ -504,7 +571,8 @@ def rebuild_record(env: str, results: Path) -> Path:
                else {"envs": {}})
     run = out / "run"
     record = study_record(out / "archive", summary, *(run / n if (run / n).is_file() else None
-                                                      for n in ("log.txt", "load.log", "dry_run.txt")))
+                                                      for n in ("log.txt", "load.log", "dry_run.txt",
+                                                                "dry_run_extend.txt")))
     if (out / "record.json").is_file():
         record["machine"] = json.loads((out / "record.json").read_text()).get("machine", record["machine"])
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")

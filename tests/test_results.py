@@ -207,7 +207,8 @@ def test_the_committed_record_is_rebuilt_from_its_archive_and_logs(name: str) ->
     summary = (json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file()
                else {"envs": {}})
     run = folder / "run"
-    rebuilt = R.study_record(folder / "archive", summary, run / "log.txt", run / "load.log", run / "dry_run.txt")
+    rebuilt = R.study_record(folder / "archive", summary, run / "log.txt", run / "load.log", run / "dry_run.txt",
+                             run / "dry_run_extend.txt")
     assert {k: v for k, v in rebuilt.items() if k != "machine"} == {
         k: v for k, v in committed.items() if k != "machine"}
     total = committed["wall_time_s"]
@@ -260,3 +261,26 @@ def test_a_return_in_the_thousands_is_written_whole() -> None:
     assert R._stat({"mean": 3598.4, "ci": [1897.6, 5299.2]}, 3) == "3598 [1898, 5299]"
     assert R._stat({"mean": 0.05575, "ci": [-0.000033, 214.2]}, 2) == "0.056 [-3.3e-05, 214]"
     assert R._fmt(-81.94) == "-81.9" and R._fmt(None) == "-"
+
+
+def test_an_extension_is_recorded_against_its_own_dry_run(tmp_path: Path) -> None:
+    """The extension's estimate is the smaller of what the budget left and what every settleable p takes,
+    at the measured rate; its real side is the waves that started in the extension's sessions."""
+    record = json.loads((RESULTS / "cartpole" / "record.json").read_text())
+    ext = record["extension"]
+    waves = next(s for s in record["stages"] if s["stage"] == "threshold")["waves"]
+    assert ext["waves"] == [5, 6, 7] and ext["sessions"] == 1
+    assert ext["env_steps"] == sum(w["env_steps"] for w in waves[4:])
+    assert ext["wall_time_s"] == record["sessions"][1]["wall_time_s"]
+    est = ext["estimate"]
+    assert est["budget_env_steps"] == 90e6 and est["spent_env_steps"] == 45.1e6
+    assert est["planned_env_steps"] == pytest.approx(44.9e6) and est["settleable_env_steps"] == 165e6
+    assert est["planned_s"] == pytest.approx(44.9e6 / 80249)
+    assert "| the extension (waves 5-7, 1 session(s)) |" in (RESULTS / "cartpole" / "record.md").read_text()
+    # A plan the budget does not bind is priced whole; a file without a rate gives no time.
+    f = tmp_path / "dry_run_extend.txt"
+    f.write_text("    budget: 400M env steps for the whole stage (the first wave 30M)\n"
+                 "    every settleable p: 20 seed runs, 10.5M env steps, 0.1 h here; spent so far 45M\n")
+    parsed = R.read_dry_run_extend(f)
+    assert parsed["planned_env_steps"] == pytest.approx(10.5e6) and parsed["planned_s"] is None
+    assert R.read_dry_run_extend(tmp_path / "absent.txt") is None
