@@ -456,12 +456,15 @@ def record_markdown(record: Mapping[str, Any]) -> str:
         ext = record.get("extension")
         if ext:
             est = ext["estimate"]
-            ratio = (f"{ext['wall_time_s'] / est['planned_s']:.2f}" if est.get("planned_s") and ext["wall_time_s"]
-                     else "-")
+            # Per env step: the extension may stop short of its plan (a budget refusal, a session's end).
+            ratio = (f"{(ext['wall_time_s'] / ext['env_steps']) / (est['planned_s'] / est['planned_env_steps']):.2f}"
+                     if est.get("planned_s") and est.get("planned_env_steps") and ext["wall_time_s"]
+                     and ext["env_steps"] else "-")
             planned = _steps(est["planned_env_steps"]) if est.get("planned_env_steps") is not None else "-"
             waves_added = (f"waves {ext['waves'][0]}-{ext['waves'][-1]}" if len(ext["waves"]) > 1
                            else f"wave {ext['waves'][0]}" if ext["waves"] else "no wave yet")
-            lines.append(f"| the extension ({waves_added}, {ext['sessions']} session(s)) | {_hms(est.get('planned_s'))}, "
+            lines.append(f"| the extension ({waves_added}, {ext['sessions']} session(s); the ratio per env step) | "
+                         f"{_hms(est.get('planned_s'))}, "
                          f"{planned} steps | {_hms(ext['wall_time_s'])}, {_steps(ext['env_steps'])} steps | {ratio} |")
         lines += ["", "```", *dry["text"], "```"]
         if ext:

@@ -276,7 +276,10 @@ def test_an_extension_is_recorded_against_its_own_dry_run(tmp_path: Path) -> Non
     assert est["budget_env_steps"] == 90e6 and est["spent_env_steps"] == 45.1e6
     assert est["planned_env_steps"] == pytest.approx(44.9e6) and est["settleable_env_steps"] == 165e6
     assert est["planned_s"] == pytest.approx(44.9e6 / 80249)
-    assert "| the extension (waves 5-7, 1 session(s)) |" in (RESULTS / "cartpole" / "record.md").read_text()
+    row = next(ln for ln in (RESULTS / "cartpole" / "record.md").read_text().splitlines()
+               if ln.startswith("| the extension (waves 5-7, 1 session(s); the ratio per env step) |"))
+    per_step = (ext["wall_time_s"] / ext["env_steps"]) / (est["planned_s"] / est["planned_env_steps"])
+    assert row.endswith(f"| {per_step:.2f} |"), row
     # A plan the budget does not bind is priced whole; a file without a rate gives no time.
     f = tmp_path / "dry_run_extend.txt"
     f.write_text("    budget: 400M env steps for the whole stage (the first wave 30M)\n"
