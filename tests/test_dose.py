@@ -22,11 +22,14 @@ ROOT = Path(__file__).resolve().parents[1]
 ALPHA = 0.05
 
 
-def committed_baseline(name: str) -> dict:
-    """A committed study's real p = 1 seeds per criterion (skips where results/ has no archive)."""
+def committed_baseline(name: str, seeds: int) -> dict:
+    """A committed study's real p = 1 seeds per criterion, at most its first ``seeds`` values (in seed order;
+    skips where results/ has no archive): the seeds the figures in these tests were measured on, so an
+    extension of the committed study, which adds seeds after them, leaves the worlds as they were (exactly
+    for the criteria with a value at every seed, which the tests here use)."""
     if not (ROOT / "results" / name / "archive" / "manifest.json").is_file():
         pytest.skip(f"no committed {name} archive")
-    return baseline_values(name)
+    return {key: (spec_, x[:seeds]) for key, (spec_, x) in baseline_values(name).items()}
 
 
 def bound(rate: float, studies: int) -> float:
@@ -142,12 +145,12 @@ def test_per_metric_and_all_metric_take_the_most_restrictive() -> None:
 
 @pytest.fixture(scope="module")
 def hopper() -> dict:
-    return committed_baseline("hopper")
+    return committed_baseline("hopper", 20)
 
 
 @pytest.fixture(scope="module")
 def acrobot() -> dict:
-    return committed_baseline("acrobot")
+    return committed_baseline("acrobot", 30)
 
 
 @pytest.mark.parametrize("criterion", [("entropy", "level_tail"), ("eval_return", "final_return")])
@@ -295,7 +298,7 @@ def test_each_guard_keeps_alpha_on_real_seeds_where_the_rule_before_it_does_not(
 
 @pytest.fixture(scope="module")
 def cartpole() -> dict:
-    return committed_baseline("cartpole")
+    return committed_baseline("cartpole", 35)
 
 
 def test_a_baseline_tied_at_the_cap_claims_nothing_the_pairwise_comparison_would_not(cartpole) -> None:

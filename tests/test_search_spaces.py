@@ -1,5 +1,6 @@
 """Every search-space file loads, validates and yields its planned trials; bad files fail before Ray."""
 
+import json
 import re
 import textwrap
 from pathlib import Path
@@ -155,12 +156,22 @@ def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> No
     assert "rate model: seconds per env step = " in result.stdout
     # Hopper's base (the paper's 10 epochs, d_model 128) is its space's costliest: no longer threshold stage.
     assert "costliest configuration" not in result.stdout
-    # The power plan from the committed Hopper-v5 study, priced at its measured rate.
+    # The power plan from the committed Hopper-v5 study, priced at the rate its record measured (the figures
+    # move when the committed study is extended, so they are read from its record, not written here).
     assert "power plan from the committed study " in result.stdout
-    assert "rate: 8,961 env steps/s, measured over the threshold stage of " in result.stdout
-    assert "-> 20 seeds per side: 45 seed runs (3 cell(s) at p = 0.75), 54M env steps, 1.7 h here" in result.stdout
-    assert "the paper's p = 0.75 alone: 45 seed runs, 54M env steps, 1.7 h here (within the budget)" in result.stdout
-    assert "the budget 180M env steps does not cover it: 324M env steps would (10 h here)" in result.stdout
+    record = json.loads((ROOT / "results" / "hopper" / "record.json").read_text())
+    stage = next(st for st in record["stages"] if st["stage"] == "threshold")
+    rate = stage["env_steps"] / stage["wall_time_s"]
+    assert f"rate: {rate:,.0f} env steps/s, measured over the threshold stage of " in result.stdout
+    alone = re.search(r"the paper's p = 0\.75 alone: (\d+) seed runs, ([\d.]+)M env steps, ([\d.]+) h here "
+                      r"\((within|past) the budget\)", result.stdout)
+    assert alone, result.stdout
+    runs, steps, hours = int(alone.group(1)), float(alone.group(2)) * 1e6, float(alone.group(3))
+    assert steps == pytest.approx(runs * 1.2e6) and hours == pytest.approx(steps / rate / 3600, rel=0.05, abs=0.01)
+    # What the stage has spent: the committed study's finished threshold seed runs (at most the record's
+    # env steps, which count a wave's runs still running when it was collected too).
+    spent = re.search(r"spent so far ([\d.]+)M", result.stdout)
+    assert spent and 0.9 * stage["env_steps"] <= float(spent.group(1)) * 1e6 <= stage["env_steps"] + 1e6
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "ray_results").exists()
 
 
