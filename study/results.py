@@ -9,8 +9,8 @@
 archive alone (``python -m study.report --archive``: report.md, summary.json, the plots), the tune stage's
 best_config.json, and record.json / record.md: the commands and git commits, the machine, each stage's and
 wave's wall time, env steps and seed runs, the seeds per p, the load average while it ran and the dry
-run's estimate beside the real times (an extension's too, from its own dry run: ``extension``). A study still running or cut short is collected as far as it got
-(its record says so). Run it after each stage or wave, then commit.
+run's estimate beside the real times (an extension's too, from its own dry run: ``extension``). A study
+still running or cut short is collected as far as it got (its record says so). Run it after each stage or wave, then commit.
 
 ``record`` rebuilds results/ENV's record.json and record.md from that folder alone (after a change of
 what a record says). A record's ``answer_cost`` is what the threshold stage's env steps bought, wave by
