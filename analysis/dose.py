@@ -219,23 +219,19 @@ def _fit_all(y: np.ndarray, w: np.ndarray, d: np.ndarray, dmax: float, models: S
         out[name + ".chi2"] = chi2[rows, best]
         out[name + ".theta"] = theta[best]
         out[name + ".g"] = out[name + ".b"][:, None] * hg[best]  # effect (difference scale) on the grid
+        # Every theta's fit too, for the profile guard (:func:`_plausible_profiles`).
+        out[name + ".chi2_all"], out[name + ".b_all"], out[name + ".h_grid"] = chi2, b, hg
     return out
 
 
-def _plausible_profiles(y: np.ndarray, w: np.ndarray, d: np.ndarray, dmax: float, models: Sequence[str],
-                        grid: np.ndarray, delta: float) -> np.ndarray:
-    """The effect on ``grid`` of every (shape, nonlinear parameter) of the observed fit (y, w: (1, G))
-    whose AIC is within ``delta`` of the best one's, (P, D)."""
-    found, best = [], math.inf
-    for name in models:
-        _, h = _bases(name, d, dmax)
-        _, b, chi2 = _wls(y, w, h)
-        aic = chi2[0] + 2.0 * _parameters(name)
-        _, hg = _bases(name, grid, dmax)
-        found.append((aic, b[0][:, None] * hg))
-        best = min(best, float(np.nanmin(aic)))
-    rows = [g[np.isfinite(aic) & (aic <= best + delta)] for aic, g in found]
-    return np.concatenate(rows) if rows else np.empty((0, grid.size))
+def _plausible_profiles(fits: Mapping[str, np.ndarray], models: Sequence[str], delta: float) -> np.ndarray:
+    """The effect on the grid of every (shape, nonlinear parameter) of the observed fit (``_fit_all`` of one
+    row) whose AIC is within ``delta`` of the best one's, (P, D)."""
+    aics = {m: fits[m + ".chi2_all"][0] + 2.0 * _parameters(m) for m in models}
+    best = min(float(np.nanmin(a)) for a in aics.values())
+    rows = [(fits[m + ".b_all"][0][:, None] * fits[m + ".h_grid"])[np.isfinite(a) & (a <= best + delta)]
+            for m, a in aics.items()]
+    return np.concatenate(rows)
 
 
 def _parameters(name: str) -> int:
@@ -420,7 +416,7 @@ def fit_criterion(spec: CriterionSpec, values: Mapping[float, np.ndarray], alpha
         shapes0 = np.stack([fits0[m + ".g"][0] for m in models], axis=0)  # (M, D)
         plausible = shapes0[weights0[0] >= PLAUSIBLE]
         if profile_guard:
-            plausible = np.concatenate([plausible, _plausible_profiles(y0, w0, d, dmax, models, grid, PROFILE_DELTA)])
+            plausible = np.concatenate([plausible, _plausible_profiles(fits0, models, PROFILE_DELTA)])
         if plausible.size:
             low_from = np.minimum(effect0, plausible.min(axis=0))
             high_from = np.maximum(effect0, plausible.max(axis=0))

@@ -237,11 +237,15 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
             return end - start
         return sum(max(0.0, min(end, b) - max(start, a)) for a, b in windows)
 
-    def span(ids: Sequence[str]) -> dict[str, Any]:
+    def first_start(ids: Sequence[str]) -> float:
         starts = [runs[i]["start_time"] for i in ids if runs[i]["start_time"]]
+        return min(starts) if starts else math.inf
+
+    def span(ids: Sequence[str]) -> dict[str, Any]:
+        start = first_start(ids)
         ends = [runs[i]["end_time"] for i in ids if runs[i]["end_time"] and not math.isnan(runs[i]["end_time"])]
         finished = sum(1 for i in ids if runs[i]["status"] != "RUNNING")
-        wall = within(min(starts), max(ends)) if starts and ends else None
+        wall = within(start, max(ends)) if math.isfinite(start) and ends else None
         # Core-seconds the trials used: a trial holds one core and trains seeds_per_trial seed runs together.
         busy = sum(within(runs[i]["start_time"], runs[i]["end_time"]) for i in ids
                    if runs[i]["start_time"] and runs[i]["end_time"] and not math.isnan(runs[i]["end_time"]))
@@ -249,10 +253,6 @@ def study_record(archive: Path, summary: Mapping[str, Any], log: Path | None, lo
         return {"seed_runs": len(ids), "finished_seed_runs": finished,
                 "wall_time_s": round(wall, 1) if wall is not None else None, "core_idle_share": idle,
                 "env_steps": sum(steps_of(i) for i in ids)}
-
-    def first_start(ids: Sequence[str]) -> float:
-        starts = [runs[i]["start_time"] for i in ids if runs[i]["start_time"]]
-        return min(starts) if starts else math.inf
 
     cores = os.cpu_count() or 1
     per_trial = 1
@@ -454,6 +454,7 @@ def record_markdown(record: Mapping[str, Any]) -> str:
             ratio = f"{real / est:.2f}" if est and real else "-"
             lines.append(f"| {name} | {_hms(est)} | {_hms(real)} | {ratio} |")
         ext = record.get("extension")
+        note: list[str] = []
         if ext:
             est = ext["estimate"]
             # Per env step: the extension may stop short of its plan (a budget refusal, a session's end).
@@ -466,17 +467,15 @@ def record_markdown(record: Mapping[str, Any]) -> str:
             lines.append(f"| the extension ({waves_added}, {ext['sessions']} session(s); the ratio per env step) | "
                          f"{_hms(est.get('planned_s'))}, "
                          f"{planned} steps | {_hms(ext['wall_time_s'])}, {_steps(ext['env_steps'])} steps | {ratio} |")
-        lines += ["", "```", *dry["text"], "```"]
-        if ext:
-            est = ext["estimate"]
             budget, spent, settle = (est.get(k) for k in ("budget_env_steps", "spent_env_steps",
                                                            "settleable_env_steps"))
             left = _steps(budget - spent) if budget is not None and spent is not None else "-"
             rate = est.get("rate_env_steps_per_s")
-            lines += ["", "The extension's estimate (run/dry_run_extend.txt): the smaller of what the budget left "
-                      f"({left}) and what every settleable p would take ({_steps(settle) if settle is not None else '-'}), "
-                      + (f"at the rate measured over the committed threshold stage ({rate:,.0f} env steps/s)."
-                         if rate else "with no rate in it (no time).")]
+            note = ["", "The extension's estimate (run/dry_run_extend.txt): the smaller of what the budget left "
+                    f"({left}) and what every settleable p would take ({_steps(settle) if settle is not None else '-'}), "
+                    + (f"at the rate measured over the committed threshold stage ({rate:,.0f} env steps/s)."
+                       if rate else "with no rate in it (no time).")]
+        lines += ["", "```", *dry["text"], "```", *note]
     lines += ["", "## Seeds per p", "", ", ".join(f"p={p}: {n}" for p, n in record["seeds_per_p"].items()), ""]
     lines += cost_lines(record.get("answer_cost"))
     return "\n".join(lines)

@@ -274,24 +274,25 @@ def test_the_fixed_sequence_keeps_the_family_error_and_finds_the_lowest_p_more_o
 #   over the three seeds). Positive control: 0.130 located against the walk's 0.023 (the noisy arms leave
 #   the walk little), and the lowest p (9 margins) shown different.
 GUARD_CASES = {
-    "plausible-shapes": ("hopper", ("eval_return", "final_return"), "concave", 300, 24, "past_old", 0.015, 0.005, 0.0),
-    "profile": ("acrobot", ("entropy", "variability_learning"), "convex", 400, 1, "past_before_profile", 0.1, 0.08,
-                0.95),
+    "plausible-shapes": dict(env="hopper", criterion=("eval_return", "final_return"), shape="concave", studies=300,
+                             seed=24, before="past_old", min_tolerated=0.015, ahead=0.005, min_different=0.0),
+    "profile": dict(env="acrobot", criterion=("entropy", "variability_learning"), shape="convex", studies=400,
+                    seed=1, before="past_before_profile", min_tolerated=0.1, ahead=0.08, min_different=0.95),
 }
 
 
 @pytest.mark.parametrize("guard", list(GUARD_CASES))
 def test_each_guard_keeps_alpha_on_real_seeds_where_the_rule_before_it_does_not(guard, request) -> None:
-    env, criterion, shape, studies, seed, before, min_tolerated, ahead, min_different = GUARD_CASES[guard]
-    spec_, base = request.getfixturevalue(env)[criterion]
-    alpha = 0.0125
-    r = rates(spec_, base, shape, 20, 20, alpha, studies, seed=seed, resamples=100, old=before == "past_old",
-              before_profile=before == "past_before_profile")
-    assert r["truth"] == true_tolerated(SHAPES[shape])
+    case = GUARD_CASES[guard]
+    spec_, base = request.getfixturevalue(case["env"])[case["criterion"]]
+    alpha, studies, before = 0.0125, case["studies"], case["before"]
+    r = rates(spec_, base, case["shape"], 20, 20, alpha, studies, seed=case["seed"], resamples=100,
+              old=before == "past_old", before_profile=before == "past_before_profile")
+    assert r["truth"] == true_tolerated(SHAPES[case["shape"]])
     assert r["past"] <= bound(alpha, studies), r
     assert r[before] > bound(alpha, studies), r
-    assert r["tolerated"] > min_tolerated and r["tolerated"] > r["pairwise"] + ahead, r
-    assert r["different"] >= min_different, r
+    assert r["tolerated"] > case["min_tolerated"] and r["tolerated"] > r["pairwise"] + case["ahead"], r
+    assert r["different"] >= case["min_different"], r
 
 
 # -- a baseline tied at a return cap ----------------------------------------------------------------------
