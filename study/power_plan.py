@@ -52,6 +52,15 @@ class PlanSource:
     notes: list[str] = field(default_factory=list)
 
 
+def _shown(path: Path) -> str:
+    """A path as the plan prints it: from the repository root when it lies in it (results/hopper/...), so
+    that a saved dry run (results/*/run/dry_run_extend.txt) names no folder outside the repository."""
+    try:
+        return str(Path(path).resolve().relative_to(RESULTS.parent))
+    except ValueError:
+        return str(path)
+
+
 def _record_rate(record_path: Path) -> tuple[float | None, str]:
     """A committed record's threshold-stage env steps per second (its env steps over its wall time)."""
     try:
@@ -62,7 +71,7 @@ def _record_rate(record_path: Path) -> tuple[float | None, str]:
     if not stage or not stage.get("wall_time_s") or not stage.get("env_steps"):
         return None, ""
     rate = stage["env_steps"] / stage["wall_time_s"]
-    return rate, f"{rate:,.0f} env steps/s, measured over the threshold stage of {record_path}"
+    return rate, f"{rate:,.0f} env steps/s, measured over the threshold stage of {_shown(record_path)}"
 
 
 def _from_summary(path: Path, env_id: str) -> PlanSource:
@@ -129,7 +138,7 @@ def plan_source(spec: StudySpec, plan_from: Path | None, tracking_uri: str | Non
         path = results / name / "summary.json"
         if env_id == spec.env_id and path.is_file():
             found = _from_summary(path, spec.env_id)
-            found.where = f"the committed study {path}"
+            found.where = f"the committed study {_shown(path)}"
             return found
     return None
 

@@ -158,11 +158,12 @@ def test_dry_run_prints_the_plan_without_starting_anything(tmp_path: Path) -> No
     assert "costliest configuration" not in result.stdout
     # The power plan from the committed Hopper-v5 study, priced at the rate its record measured (the figures
     # move when the committed study is extended, so they are read from its record, not written here).
-    assert "power plan from the committed study " in result.stdout
+    # Named from the repository root, so that a saved dry run names no folder outside it.
+    assert "power plan from the committed study results/hopper/summary.json: " in result.stdout
     record = json.loads((ROOT / "results" / "hopper" / "record.json").read_text())
     stage = next(st for st in record["stages"] if st["stage"] == "threshold")
     rate = stage["env_steps"] / stage["wall_time_s"]
-    assert f"rate: {rate:,.0f} env steps/s, measured over the threshold stage of " in result.stdout
+    assert f"rate: {rate:,.0f} env steps/s, measured over the threshold stage of results/hopper/record.json" in result.stdout
     alone = re.search(r"the paper's p = 0\.75 alone: (\d+) seed runs, ([\d.]+)M env steps, ([\d.]+) h here "
                       r"\((within|past) the budget\)", result.stdout)
     assert alone, result.stdout
