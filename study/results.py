@@ -136,6 +136,11 @@ def read_dry_run(path: Path) -> dict[str, Any] | None:
     return out
 
 
+RUN_FILES = ("log.txt", "load.log", "dry_run.txt", "dry_run_extend.txt")
+"""The run's own text files results/ENV/run/ keeps, in study_record's argument order (log, load, dry run,
+the extension's dry run)."""
+
+
 def _millions(text: str) -> float:
     return float(text.replace(",", "")) * 1e6
 
@@ -549,12 +554,11 @@ def collect(env: str, work: Path, results: Path) -> Path:
     # committed record must be the one its committed log gives (tests/test_results.py rebuilds it).
     run = out / "run"
     run.mkdir(exist_ok=True)
-    for name in ("log.txt", "load.log", "dry_run.txt", "dry_run_extend.txt"):
+    for name in RUN_FILES:
         if (source / name).is_file():
             shutil.copyfile(source / name, run / name)
     record = study_record(out / "archive", summary, *(run / n if (source / n).is_file() else source / n
-                                                      for n in ("log.txt", "load.log", "dry_run.txt",
-                                                                "dry_run_extend.txt")))
+                                                      for n in RUN_FILES))
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")
     (out / "record.md").write_text(record_markdown(record))
     return out
@@ -573,8 +577,7 @@ def rebuild_record(env: str, results: Path) -> Path:
                else {"envs": {}})
     run = out / "run"
     record = study_record(out / "archive", summary, *(run / n if (run / n).is_file() else None
-                                                      for n in ("log.txt", "load.log", "dry_run.txt",
-                                                                "dry_run_extend.txt")))
+                                                      for n in RUN_FILES))
     if (out / "record.json").is_file():
         record["machine"] = json.loads((out / "record.json").read_text()).get("machine", record["machine"])
     (out / "record.json").write_text(json.dumps(record, indent=2) + "\n")

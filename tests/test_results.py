@@ -207,8 +207,7 @@ def test_the_committed_record_is_rebuilt_from_its_archive_and_logs(name: str) ->
     summary = (json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file()
                else {"envs": {}})
     run = folder / "run"
-    rebuilt = R.study_record(folder / "archive", summary, run / "log.txt", run / "load.log", run / "dry_run.txt",
-                             run / "dry_run_extend.txt")
+    rebuilt = R.study_record(folder / "archive", summary, *(run / n for n in R.RUN_FILES))
     assert {k: v for k, v in rebuilt.items() if k != "machine"} == {
         k: v for k, v in committed.items() if k != "machine"}
     total = committed["wall_time_s"]
